@@ -1,0 +1,988 @@
+"""Recorded sessions (session-format.md, ``factorgraph-cal-session/1``): read,
+validate, write.
+
+:func:`read_session` turns a session directory into immutable typed objects
+(:class:`Session`) or raises :class:`SessionError`, whose message names the
+file, the row or key, and what was expected.  Unknown keys and columns give a
+:class:`SessionWarning` and are ignored.  :func:`write_session` writes the same
+format atomically; write → read → write is byte-identical.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import shutil
+import tempfile
+import tomllib
+import warnings
+from collections import Counter
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import MappingProxyType
+from typing import Mapping
+
+import numpy as np
+
+from factorgraph_cal import rotations
+from factorgraph_cal.camera import Intrinsics
+from factorgraph_cal.catalog import Catalog, canonical_star_id, load_hipparcos
+from factorgraph_cal.tables import (
+    RawTable,
+    SessionError,
+    SessionWarning,
+    atomic_write_bytes,
+    decode_utf8,
+    float_column,
+    format_float,
+    int_column,
+    read_csv,
+    read_parquet,
+    require_columns,
+    str_column,
+    time_column,
+    write_csv,
+    write_parquet,
+)
+
+__all__ = [
+    "SESSION_FORMAT", "SessionError", "SessionWarning", "Site", "Weather", "EarthOrientation",
+    "NominalOrientation", "Camera", "Frames", "Detections", "StarTable", "Imu", "TruthCamera",
+    "TruthFrame", "Truth", "Session", "read_session", "write_session", "read_image",
+]
+
+SESSION_FORMAT = "factorgraph-cal-session/1"
+IMAGE_EXTENSIONS = (".fits", ".fit", ".png", ".tif", ".tiff")
+_CAMERA_ID = re.compile(r"[A-Za-z0-9_-]+")
+_ORIENTATION_KEYS = ("ypr_deg", "quaternion_wxyz", "rotation")
+_ROTATION_TOL = 1e-6  # max |RᵀR − I| accepted for a written rotation (≈ 0.2″)
+
+
+def _frozen(a, dtype=None):
+    arr = np.array(a, dtype=dtype)
+    arr.setflags(write=False)
+    return arr
+
+
+# ============================================================================ objects
+
+
+@dataclass(frozen=True)
+class Site:
+    latitude_deg: float  # geodetic, north positive (WGS84)
+    longitude_deg: float  # east positive
+    height_m: float  # above the WGS84 ellipsoid
+
+
+@dataclass(frozen=True)
+class Weather:
+    """Measured weather; ``None`` = not given (the standard atmosphere is used)."""
+
+    pressure_hpa: float | None = None
+    temperature_c: float | None = None
+    relative_humidity: float | None = None  # 0..1
+    wavelength_um: float | None = None
+
+
+@dataclass(frozen=True)
+class EarthOrientation:
+    """User-supplied Earth orientation for dates the bundled IERS tables lack."""
+
+    dut1_s: float  # UT1 − UTC
+    xp_arcsec: float
+    yp_arcsec: float
+
+
+@dataclass(frozen=True)
+class NominalOrientation:
+    """The design orientation ``R_vf_cam`` in the form it was written."""
+
+    form: str  # "ypr_deg" | "quaternion_wxyz" | "rotation"
+    values: tuple  # as written: 3 floats, 4 floats or 3 rows of 3
+
+    @property
+    def R_vf_cam(self) -> np.ndarray:
+        if self.form == "ypr_deg":
+            return rotations.matrix_from_ypr_deg(self.values)
+        if self.form == "quaternion_wxyz":
+            return rotations.matrix_from_quaternion_wxyz(np.array(self.values))
+        return rotations.nearest_rotation(np.array(self.values))
+
+    @classmethod
+    def from_matrix(cls, R_vf_cam) -> "NominalOrientation":
+        return cls("rotation", tuple(tuple(float(v) for v in row) for row in np.asarray(R_vf_cam)))
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One ``[[camera]]`` table: sensor, factory intrinsics (priors) and nominal orientation."""
+
+    id: str
+    width_px: int
+    height_px: int
+    pixel_size_um: float
+    focal_length_mm: float
+    focal_length_sigma_mm: float
+    principal_point_px: tuple[float, float]
+    principal_point_sigma_px: tuple[float, float]
+    radial_distortion: tuple[float, float]  # k1, k2
+    radial_distortion_sigma: tuple[float, float]
+    nominal: NominalOrientation
+    nominal_sigma_deg: float
+    centroid_sigma_px: float | None = None
+    reference: bool = False  # written ``reference = true``
+
+    @property
+    def intrinsics_prior(self) -> Intrinsics:
+        """The factory intrinsics as a camera model."""
+        return Intrinsics(self.focal_length_mm, self.principal_point_px[0], self.principal_point_px[1],
+                          self.radial_distortion[0], self.radial_distortion[1], self.pixel_size_um * 1e-3)
+
+    @property
+    def intrinsics_sigma(self) -> np.ndarray:
+        """1σ of ``[F_mm, x0_px, y0_px, k1, k2]``."""
+        return np.array([self.focal_length_sigma_mm, *self.principal_point_sigma_px, *self.radial_distortion_sigma])
+
+    @property
+    def R_vf_cam_nominal(self) -> np.ndarray:
+        return self.nominal.R_vf_cam
+
+
+@dataclass(frozen=True, eq=False)
+class Frames:
+    frame: np.ndarray  # int64, unique
+    time_utc: tuple[str, ...]  # canonical ISO-8601 UTC, ``...Z``
+    exposure_s: np.ndarray | None = None  # NaN where a cell was empty
+    position: np.ndarray | None = None  # int64
+
+    def __post_init__(self):
+        object.__setattr__(self, "frame", _frozen(self.frame, np.int64))
+        object.__setattr__(self, "time_utc", tuple(self.time_utc))
+        if self.exposure_s is not None:
+            object.__setattr__(self, "exposure_s", _frozen(self.exposure_s, float))
+        if self.position is not None:
+            object.__setattr__(self, "position", _frozen(self.position, np.int64))
+
+    def __len__(self):
+        return len(self.frame)
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    frame: np.ndarray  # int64
+    camera: np.ndarray  # str
+    x_px: np.ndarray
+    y_px: np.ndarray
+    flux: np.ndarray | None = None  # NaN where a cell was empty
+    star_id: np.ndarray | None = None  # str, "" = not identified
+
+    def __post_init__(self):
+        object.__setattr__(self, "frame", _frozen(self.frame, np.int64))
+        object.__setattr__(self, "camera", _frozen(self.camera, str))
+        object.__setattr__(self, "x_px", _frozen(self.x_px, float))
+        object.__setattr__(self, "y_px", _frozen(self.y_px, float))
+        if self.flux is not None:
+            object.__setattr__(self, "flux", _frozen(self.flux, float))
+        if self.star_id is not None:
+            object.__setattr__(self, "star_id", _frozen(self.star_id, str))
+
+    def __len__(self):
+        return len(self.frame)
+
+    @property
+    def identified(self) -> np.ndarray:
+        """Boolean mask of the rows with a star_id."""
+        if self.star_id is None:
+            return np.zeros(len(self), dtype=bool)
+        return self.star_id != ""
+
+
+@dataclass(frozen=True, eq=False)
+class StarTable:
+    """``stars.csv``: catalog entries that override or extend the bundled catalog."""
+
+    star_id: tuple[str, ...]
+    ra_deg: np.ndarray
+    dec_deg: np.ndarray
+    pmra_mas_per_yr: np.ndarray  # μ_α cos δ
+    pmdec_mas_per_yr: np.ndarray
+    parallax_mas: np.ndarray
+    epoch_jyear: np.ndarray
+    mag: np.ndarray
+    radial_velocity_km_s: np.ndarray | None = None
+
+    def __post_init__(self):
+        for name in ("ra_deg", "dec_deg", "pmra_mas_per_yr", "pmdec_mas_per_yr", "parallax_mas",
+                     "epoch_jyear", "mag"):
+            object.__setattr__(self, name, _frozen(getattr(self, name), float))
+        if self.radial_velocity_km_s is not None:
+            object.__setattr__(self, "radial_velocity_km_s", _frozen(self.radial_velocity_km_s, float))
+        object.__setattr__(self, "star_id", tuple(self.star_id))
+
+    def __len__(self):
+        return len(self.star_id)
+
+    def to_catalog(self) -> Catalog:
+        rv = self.radial_velocity_km_s if self.radial_velocity_km_s is not None else np.zeros(len(self))
+        return Catalog(self.star_id, np.radians(self.ra_deg), np.radians(self.dec_deg), self.pmra_mas_per_yr,
+                       self.pmdec_mas_per_yr, self.parallax_mas, rv, self.epoch_jyear, self.mag, source="stars.csv")
+
+
+@dataclass(frozen=True, eq=False)
+class Imu:
+    time_utc: tuple[str, ...]
+    gyro_rad_s: np.ndarray  # (n, 3) in MF
+    acc_m_s2: np.ndarray  # (n, 3) in MF
+
+    def __post_init__(self):
+        object.__setattr__(self, "gyro_rad_s", _frozen(np.reshape(self.gyro_rad_s, (-1, 3)), float))
+        object.__setattr__(self, "acc_m_s2", _frozen(np.reshape(self.acc_m_s2, (-1, 3)), float))
+        object.__setattr__(self, "time_utc", tuple(self.time_utc))
+
+    def __len__(self):
+        return len(self.time_utc)
+
+
+@dataclass(frozen=True)
+class TruthCamera:
+    id: str
+    rotation: tuple  # true R_vf_cam, 3 rows of 3
+    focal_length_mm: float | None = None
+    principal_point_px: tuple[float, float] | None = None
+    radial_distortion: tuple[float, float] | None = None
+
+    @property
+    def R_vf_cam(self) -> np.ndarray:
+        return np.array(self.rotation, dtype=float)
+
+
+@dataclass(frozen=True)
+class TruthFrame:
+    frame: int
+    rotation: tuple  # true R_enu_vf
+
+    @property
+    def R_enu_vf(self) -> np.ndarray:
+        return np.array(self.rotation, dtype=float)
+
+
+@dataclass(frozen=True)
+class Truth:
+    cameras: tuple[TruthCamera, ...] = ()
+    frames: tuple[TruthFrame, ...] = ()
+    extra: Mapping = field(default_factory=lambda: MappingProxyType({}))  # simulator settings, kept verbatim
+
+
+@dataclass(frozen=True, eq=False)
+class Session:
+    name: str
+    site: Site
+    cameras: tuple[Camera, ...]
+    frames: Frames
+    weather: Weather = Weather()
+    earth_orientation: EarthOrientation | None = None
+    detections: Detections | None = None
+    stars: StarTable | None = None
+    images: Mapping[tuple[str, int], Path] = field(default_factory=lambda: MappingProxyType({}))
+    imu: Imu | None = None
+    truth: Truth | None = None
+    path: Path | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "images", MappingProxyType(dict(self.images)))
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(c.id for c in self.cameras)
+
+    @property
+    def reference_camera(self) -> Camera:
+        """The camera with ``reference = true``, else the first one."""
+        for c in self.cameras:
+            if c.reference:
+                return c
+        return self.cameras[0]
+
+    def camera(self, camera_id: str) -> Camera:
+        for c in self.cameras:
+            if c.id == camera_id:
+                return c
+        raise KeyError(f"no camera {camera_id!r} in session {self.name!r} (cameras: {', '.join(self.camera_ids)})")
+
+    def catalog(self) -> Catalog:
+        """The bundled catalog with this session's stars.csv applied."""
+        base = load_hipparcos()
+        return base.with_entries(self.stars.to_catalog()) if self.stars is not None else base
+
+    def image_path(self, camera_id: str, frame: int) -> Path | None:
+        return self.images.get((camera_id, int(frame)))
+
+
+# ============================================================================ session.toml
+
+
+class _Toml:
+    """Typed access to a parsed TOML table with error messages that name the key."""
+
+    def __init__(self, file: str, table: dict, prefix: str, warn):
+        self.file, self.table, self.prefix, self.warn = file, table, prefix, warn
+        self.used: set[str] = set()
+
+    def _where(self, key: str) -> str:
+        return f"key '{self.prefix}{key}'"
+
+    def error(self, key: str, message: str) -> SessionError:
+        return SessionError(self.file, self._where(key), message)
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def get(self, key: str, required: bool = True):
+        self.used.add(key)
+        if key not in self.table:
+            if required:
+                raise SessionError(self.file, self._where(key), "required key is missing")
+            return None
+        return self.table[key]
+
+    def number(self, key, *, required=True, lo=None, hi=None, lo_open=False, unit="", what=None):
+        v = self.get(key, required)
+        if v is None:
+            return None
+        return _check_number(self, key, v, lo, hi, lo_open, unit, what)
+
+    def integer(self, key, *, lo=1, hi=10**6):
+        v = self.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.error(key, f"expected an integer, got {v!r}")
+        if not lo <= v <= hi:
+            raise self.error(key, f"expected an integer in [{lo}, {hi}], got {v}")
+        return v
+
+    def vector(self, key, n, *, required=True, lo=None, hi=None, unit=""):
+        v = self.get(key, required)
+        if v is None:
+            return None
+        if not isinstance(v, list) or len(v) != n:
+            raise self.error(key, f"expected an array of {n} numbers{unit and ' (' + unit + ')'}, got {v!r}")
+        return tuple(_check_number(self, key, x, lo, hi, False, unit, None) for x in v)
+
+    def string(self, key, required=True):
+        v = self.get(key, required)
+        if v is None:
+            return None
+        if not isinstance(v, str):
+            raise self.error(key, f"expected a string, got {v!r}")
+        return v
+
+    def table_of(self, key, required=True):
+        v = self.get(key, required)
+        if v is None:
+            return None
+        if not isinstance(v, dict):
+            raise self.error(key, f"expected a table [{self.prefix}{key}], got {v!r}")
+        return v
+
+    def warn_unknown(self):
+        for k in self.table:
+            if k not in self.used:
+                self.warn(f"{self.file}: unknown key '{self.prefix}{k}' ignored")
+
+
+def _check_number(t: _Toml, key, v, lo, hi, lo_open, unit, what):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise t.error(key, f"expected a number{unit and ' in ' + unit}, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise t.error(key, f"expected a finite number, got {v!r}")
+    bad = (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi)
+    if bad:
+        lo_txt = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
+        hi_txt = "" if hi is None else f"<= {hi:g}"
+        rng = " and ".join(x for x in (lo_txt, hi_txt) if x)
+        raise t.error(key, f"expected {what or 'a number'} {rng}{unit and ' ' + unit}, got {v:g}")
+    return v
+
+
+def _matrix3(t: _Toml, key, v) -> tuple:
+    if not (isinstance(v, list) and len(v) == 3 and all(isinstance(r, list) and len(r) == 3 for r in v)):
+        raise t.error(key, f"expected a 3×3 rotation matrix [[…],[…],[…]] (row-major), got {v!r}")
+    rows = tuple(tuple(_check_number(t, key, x, None, None, False, "", None) for x in r) for r in v)
+    R = np.array(rows)
+    err = rotations.orthonormality_error(R)
+    if err > _ROTATION_TOL or np.linalg.det(R) <= 0:
+        raise t.error(key, f"expected a proper rotation matrix (RᵀR = I within {_ROTATION_TOL:g}, det = +1), "
+                           f"got max |RᵀR − I| = {err:.3g}, det = {np.linalg.det(R):.6g}")
+    return rows
+
+
+def _parse_camera(file, i, raw, warn) -> Camera:
+    if not isinstance(raw, dict):
+        raise SessionError(file, f"[[camera]] #{i + 1}", f"expected a table, got {raw!r}")
+    cid = raw.get("id")
+    label = f"[[camera]] #{i + 1}" + (f" ('{cid}')" if isinstance(cid, str) else "")
+    t = _Toml(file, raw, "", warn)
+    t._where = lambda key: f"{label} key '{key}'"  # type: ignore[method-assign]
+    cid = t.string("id")
+    if not _CAMERA_ID.fullmatch(cid):
+        raise t.error("id", f"expected an id of letters, digits, '_' and '-' only, got {cid!r}")
+    reference = t.get("reference", required=False)
+    if reference is not None and not isinstance(reference, bool):
+        raise t.error("reference", f"expected true or false, got {reference!r}")
+    w = t.integer("width_px", lo=1, hi=100_000)
+    h = t.integer("height_px", lo=1, hi=100_000)
+    a_um = t.number("pixel_size_um", lo=0, hi=1000, lo_open=True, unit="µm", what="a pixel size")
+    F = t.number("focal_length_mm", lo=0, hi=100_000, lo_open=True, unit="mm", what="a focal length")
+    F_sig = t.number("focal_length_sigma_mm", lo=0, unit="mm", what="a sigma")
+    pp = t.vector("principal_point_px", 2, unit="px")
+    if not (-0.5 <= pp[0] <= w - 0.5 and -0.5 <= pp[1] <= h - 0.5):
+        raise t.error("principal_point_px", f"expected a point on the {w}×{h} sensor "
+                                            f"(x in [-0.5, {w - 0.5}], y in [-0.5, {h - 0.5}]), got {list(pp)}")
+    pp_sig = t.vector("principal_point_sigma_px", 2, lo=0, unit="px")
+    k = t.vector("radial_distortion", 2)
+    k_sig = t.vector("radial_distortion_sigma", 2, lo=0)
+    present = [key for key in _ORIENTATION_KEYS if t.has(key)]
+    if len(present) != 1:
+        raise SessionError(file, label, "expected exactly one of ypr_deg, quaternion_wxyz, rotation "
+                                        f"(the nominal R_vf_cam), got {present or 'none'}")
+    form = present[0]
+    if form == "ypr_deg":
+        values = t.vector("ypr_deg", 3, unit="deg")
+    elif form == "quaternion_wxyz":
+        values = t.vector("quaternion_wxyz", 4)
+        norm = math.sqrt(sum(q * q for q in values))
+        if abs(norm - 1.0) > _ROTATION_TOL:
+            raise t.error("quaternion_wxyz", f"expected a unit quaternion (norm 1 within {_ROTATION_TOL:g}), "
+                                             f"got norm {norm:.9g}")
+    else:
+        values = _matrix3(t, "rotation", t.get("rotation"))
+    sigma_deg = t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma")
+    c_sig = t.number("centroid_sigma_px", required=False, lo=0, lo_open=True, unit="px", what="a sigma")
+    t.warn_unknown()
+    return Camera(cid, w, h, a_um, F, F_sig, pp, pp_sig, k, k_sig, NominalOrientation(form, values), sigma_deg,
+                  c_sig, bool(reference))
+
+
+def _read_toml(path: Path, label: str) -> dict:
+    text = decode_utf8(label, path.read_bytes())
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SessionError(label, "", f"expected valid TOML: {exc}") from None
+
+
+def _parse_manifest(path: Path, label: str, default_name: str, warn):
+    doc = _read_toml(path, label)
+    top = _Toml(label, doc, "", warn)
+    fmt = top.get("format")
+    if fmt != SESSION_FORMAT:
+        raise top.error("format", f"expected exactly {SESSION_FORMAT!r}, got {fmt!r}")
+    name = top.string("name", required=False)
+    name = default_name if name is None else name
+
+    site_t = _Toml(label, top.table_of("site"), "site.", warn)
+    site = Site(
+        site_t.number("latitude_deg", lo=-90, hi=90, unit="deg", what="a geodetic latitude"),
+        site_t.number("longitude_deg", lo=-180, hi=360, unit="deg", what="a longitude"),
+        site_t.number("height_m", lo=-500, hi=50_000, unit="m", what="a height above the ellipsoid"),
+    )
+    site_t.warn_unknown()
+
+    weather = Weather()
+    wt = top.table_of("weather", required=False)
+    if wt is not None:
+        w = _Toml(label, wt, "weather.", warn)
+        weather = Weather(
+            w.number("pressure_hpa", required=False, lo=0, hi=1200, lo_open=True, unit="hPa", what="a pressure"),
+            w.number("temperature_c", required=False, lo=-90, hi=60, unit="°C", what="a temperature"),
+            w.number("relative_humidity", required=False, lo=0, hi=1, what="a relative humidity (fraction)"),
+            w.number("wavelength_um", required=False, lo=0.2, hi=3.0, unit="µm", what="an optical wavelength"),
+        )
+        w.warn_unknown()
+
+    eop = None
+    et = top.table_of("earth_orientation", required=False)
+    if et is not None:
+        e = _Toml(label, et, "earth_orientation.", warn)
+        eop = EarthOrientation(
+            e.number("dut1_s", lo=-1, hi=1, unit="s", what="UT1 − UTC"),
+            e.number("xp_arcsec", lo=-2, hi=2, unit="arcsec", what="a polar motion coordinate"),
+            e.number("yp_arcsec", lo=-2, hi=2, unit="arcsec", what="a polar motion coordinate"),
+        )
+        e.warn_unknown()
+
+    cams_raw = top.get("camera")
+    if not isinstance(cams_raw, list) or not cams_raw:
+        raise top.error("camera", f"expected one or more [[camera]] tables, got {cams_raw!r}")
+    cameras = tuple(_parse_camera(label, i, c, warn) for i, c in enumerate(cams_raw))
+    seen: dict[str, int] = {}
+    for i, c in enumerate(cameras):
+        if c.id in seen:
+            raise SessionError(label, f"[[camera]] #{i + 1} key 'id'",
+                               f"camera id '{c.id}' is already used by [[camera]] #{seen[c.id] + 1}")
+        seen[c.id] = i
+    refs = [c.id for c in cameras if c.reference]
+    if len(refs) > 1:
+        raise SessionError(label, "key 'reference'", f"expected at most one camera with reference = true, "
+                                                     f"got {', '.join(refs)}")
+    top.warn_unknown()
+    return name, site, weather, eop, cameras
+
+
+# ============================================================================ tables
+
+
+def _find_table(root: Path, stem: str, required: bool) -> tuple[Path, str] | None:
+    csv_p, pq_p = root / f"{stem}.csv", root / f"{stem}.parquet"
+    if csv_p.exists() and pq_p.exists():
+        raise SessionError(root / stem, "", f"both {stem}.csv and {stem}.parquet exist; expected one of them")
+    for p in (csv_p, pq_p):
+        if p.exists():
+            if not p.is_file():
+                raise SessionError(p, "", "expected a file")
+            return p, "csv" if p.suffix == ".csv" else "parquet"
+    if required:
+        raise SessionError(csv_p, "", f"required table is missing (expected {stem}.csv or {stem}.parquet)")
+    return None
+
+
+def _load_table(root: Path, stem: str, required: bool) -> RawTable | None:
+    found = _find_table(root, stem, required)
+    if found is None:
+        return None
+    path, kind = found
+    return read_csv(path, str(path)) if kind == "csv" else read_parquet(path, str(path))
+
+
+def _parse_frames(t: RawTable, warn) -> Frames:
+    require_columns(t, ("frame", "time_utc"), ("exposure_s", "position"), warn)
+    frame = int_column(t, "frame", minimum=0)
+    first: dict[int, int] = {}
+    for i, f in enumerate(frame.tolist()):
+        if f in first:
+            raise t.error(i, "frame", f"duplicate frame {f}: already at {t.where(first[f])}")
+        first[f] = i
+    times = time_column(t, "time_utc", unique=True)
+    exposure = None
+    if "exposure_s" in t.columns:
+        exposure = float_column(t, "exposure_s", what="a positive exposure in s", allow_empty=True,
+                                check=lambda x: x > 0)
+    position = int_column(t, "position", minimum=0) if "position" in t.columns else None
+    return Frames(frame, times, exposure, position)
+
+
+def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, catalog_ids, warn) -> Detections:
+    require_columns(t, ("frame", "camera", "x_px", "y_px"), ("flux", "star_id"), warn)
+    frame = int_column(t, "frame")
+    known_frames = set(frames.frame.tolist())
+    for i, f in enumerate(frame.tolist()):
+        if f not in known_frames:
+            raise t.error(i, "frame", f"frame {f} is not in frames.csv")
+    cam = str_column(t, "camera")
+    by_id = {c.id: c for c in cameras}
+    for i, c in enumerate(cam):
+        if c not in by_id:
+            raise t.error(i, "camera", f"camera '{c}' is not defined in session.toml "
+                                       f"(cameras: {', '.join(by_id)})")
+    x = float_column(t, "x_px", what="a finite raster coordinate in px")
+    y = float_column(t, "y_px", what="a finite raster coordinate in px")
+    for i, (c, xi, yi) in enumerate(zip(cam, x.tolist(), y.tolist())):
+        cc = by_id[c]
+        if not (-0.5 <= xi <= cc.width_px - 0.5):
+            raise t.error(i, "x_px", f"expected a centroid on the sensor of {c} (x in [-0.5, {cc.width_px - 0.5}]), "
+                                     f"got {xi!r}")
+        if not (-0.5 <= yi <= cc.height_px - 0.5):
+            raise t.error(i, "y_px", f"expected a centroid on the sensor of {c} (y in [-0.5, {cc.height_px - 0.5}]), "
+                                     f"got {yi!r}")
+    flux = float_column(t, "flux", what="a finite flux", allow_empty=True) if "flux" in t.columns else None
+    star_id = None
+    if "star_id" in t.columns:
+        star_id = [canonical_star_id(s) if s else "" for s in str_column(t, "star_id")]
+        for i, s in enumerate(star_id):
+            if s and s not in catalog_ids:
+                raise t.error(i, "star_id", f"star '{s}' is in neither the bundled catalog nor stars.csv")
+        counts = Counter((f, c, s) for f, c, s in zip(frame.tolist(), cam, star_id) if s)
+        dups = [k for k, n in counts.items() if n > 1]
+        if dups:
+            f, c, s = dups[0]
+            warn(f"{t.label}: {len(dups)} star id(s) appear twice in one (frame, camera), e.g. '{s}' in frame {f} "
+                 f"camera {c}: a sure sign of a misidentification; the calibration excludes them")
+    return Detections(frame, np.array(cam, dtype=str), x, y, flux,
+                      None if star_id is None else np.array(star_id, dtype=str))
+
+
+def _parse_stars(t: RawTable, warn) -> StarTable:
+    cols = ("star_id", "ra_deg", "dec_deg", "pmra_mas_per_yr", "pmdec_mas_per_yr", "parallax_mas",
+            "epoch_jyear", "mag")
+    require_columns(t, cols, ("radial_velocity_km_s",), warn)
+    ids = [canonical_star_id(s) for s in str_column(t, "star_id")]
+    first: dict[str, int] = {}
+    for i, s in enumerate(ids):
+        if not s:
+            raise t.error(i, "star_id", "expected an identifier, the cell is empty")
+        if s in first:
+            raise t.error(i, "star_id", f"star '{s}' is already defined at {t.where(first[s])}")
+        first[s] = i
+    rv = None
+    if "radial_velocity_km_s" in t.columns:
+        rv = np.nan_to_num(float_column(t, "radial_velocity_km_s", what="a radial velocity in km/s",
+                                        allow_empty=True), nan=0.0)
+    return StarTable(
+        tuple(ids),
+        float_column(t, "ra_deg", what="a right ascension in [0, 360] deg", check=lambda v: 0 <= v <= 360),
+        float_column(t, "dec_deg", what="a declination in [-90, 90] deg", check=lambda v: -90 <= v <= 90),
+        float_column(t, "pmra_mas_per_yr", what="a proper motion in mas/yr"),
+        float_column(t, "pmdec_mas_per_yr", what="a proper motion in mas/yr"),
+        float_column(t, "parallax_mas", what="a parallax in mas (0 if unknown)"),
+        float_column(t, "epoch_jyear", what="an epoch in Julian years, 1800..2200",
+                     check=lambda v: 1800 <= v <= 2200),
+        float_column(t, "mag", what="a magnitude"),
+        rv,
+    )
+
+
+_IMU_COLUMNS = ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2")
+
+
+def _parse_imu(t: RawTable, warn) -> Imu:
+    require_columns(t, ("time_utc",) + _IMU_COLUMNS, (), warn)
+    times = time_column(t, "time_utc", unique=True)
+    cols = [float_column(t, c) for c in _IMU_COLUMNS]
+    return Imu(times, np.stack(cols[:3], axis=1), np.stack(cols[3:], axis=1))
+
+
+def _parse_truth(path: Path, label: str, cameras, frames: Frames, warn) -> Truth:
+    doc = _read_toml(path, label)
+    cam_ids = {c.id for c in cameras}
+    frame_ids = set(frames.frame.tolist())
+    out_c, out_f = [], []
+    extra = {k: v for k, v in doc.items() if k not in ("camera", "frame")}
+    for key, sink in (("camera", out_c), ("frame", out_f)):
+        items = doc.get(key, [])
+        if not isinstance(items, list):
+            raise SessionError(label, f"key '{key}'", f"expected [[{key}]] tables, got {items!r}")
+        for i, raw in enumerate(items):
+            if not isinstance(raw, dict):
+                raise SessionError(label, f"[[{key}]] #{i + 1}", f"expected a table, got {raw!r}")
+            t = _Toml(label, raw, "", warn)
+            t._where = lambda k, i=i, key=key: f"[[{key}]] #{i + 1} key '{k}'"  # type: ignore[method-assign]
+            rot = _matrix3(t, "rotation", t.get("rotation"))
+            if key == "camera":
+                cid = t.string("id")
+                if cid not in cam_ids:
+                    raise t.error("id", f"camera '{cid}' is not defined in session.toml")
+                F = t.number("focal_length_mm", required=False, lo=0, lo_open=True, unit="mm")
+                sink.append(TruthCamera(cid, rot, F, t.vector("principal_point_px", 2, required=False),
+                                        t.vector("radial_distortion", 2, required=False)))
+            else:
+                f = t.get("frame")
+                if isinstance(f, bool) or not isinstance(f, int) or f not in frame_ids:
+                    raise t.error("frame", f"expected a frame number of frames.csv, got {f!r}")
+                sink.append(TruthFrame(f, rot))
+            t.warn_unknown()
+    return Truth(tuple(out_c), tuple(out_f), MappingProxyType(extra))
+
+
+def _index_images(root: Path, cameras, frames: Frames, warn) -> dict[tuple[str, int], Path]:
+    img_root = root / "images"
+    if not img_root.exists():
+        return {}
+    if not img_root.is_dir():
+        raise SessionError(img_root, "", "expected a directory images/<camera>/<frame>.<ext>")
+    cam_ids = {c.id for c in cameras}
+    frame_ids = set(frames.frame.tolist())
+    out: dict[tuple[str, int], Path] = {}
+    for cam_dir in sorted(img_root.iterdir()):
+        if not cam_dir.is_dir():
+            warn(f"{cam_dir}: not a camera directory, ignored")
+            continue
+        if cam_dir.name not in cam_ids:
+            raise SessionError(cam_dir, "", f"camera '{cam_dir.name}' is not defined in session.toml "
+                                            f"(cameras: {', '.join(c.id for c in cameras)})")
+        for f in sorted(cam_dir.iterdir()):
+            stem, ext = f.stem, f.suffix.lower()
+            if ext not in IMAGE_EXTENSIONS or not stem.isdigit() or not stem.isascii():
+                warn(f"{f}: not an image named <frame>.{{fits,fit,png,tif,tiff}}, ignored")
+                continue
+            frame = int(stem)
+            if frame not in frame_ids:
+                raise SessionError(f, "", f"frame {frame} is not in frames.csv")
+            if not f.is_file() or f.stat().st_size == 0:
+                raise SessionError(f, "", "expected a non-empty image file")
+            key = (cam_dir.name, frame)
+            if key in out:
+                raise SessionError(f, "", f"a second image of frame {frame} for camera {cam_dir.name} "
+                                          f"(the first is {out[key].name})")
+            out[key] = f
+    return out
+
+
+# ============================================================================ reading
+
+
+def read_session(path, *, catalog: Catalog | None = None) -> Session:
+    """Read and validate a session directory.
+
+    ``catalog``: the bundled catalog to check star ids against (default: the
+    bundled Hipparcos 2).  Raises :class:`SessionError`; warns
+    :class:`SessionWarning`.
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise SessionError(root, "", "expected a session directory (with session.toml and frames.csv)")
+
+    def warn(message: str):
+        warnings.warn(message, SessionWarning, stacklevel=3)
+
+    manifest = root / "session.toml"
+    if not manifest.is_file():
+        raise SessionError(manifest, "", "required file is missing")
+    name, site, weather, eop, cameras = _parse_manifest(manifest, str(manifest), root.resolve().name, warn)
+    frames = _parse_frames(_load_table(root, "frames", required=True), warn)
+
+    stars_t = _load_table(root, "stars", required=False)
+    stars = _parse_stars(stars_t, warn) if stars_t is not None else None
+
+    det_t = _load_table(root, "detections", required=False)
+    detections = None
+    if det_t is not None:
+        base = catalog if catalog is not None else load_hipparcos()
+        known = _KnownIds(base, stars)
+        detections = _parse_detections(det_t, cameras, frames, known, warn)
+
+    images = _index_images(root, cameras, frames, warn)
+    if (detections is None or len(detections) == 0) and not images:
+        where = det_t.label if det_t is not None else str(root / "detections.csv")
+        raise SessionError(where, "", "the session has no detections and no images; expected detections.csv "
+                                      "rows or images/<camera>/<frame>.<ext>")
+
+    imu_t = _load_table(root, "imu", required=False)
+    imu = _parse_imu(imu_t, warn) if imu_t is not None else None
+    truth_p = root / "truth.toml"
+    truth = _parse_truth(truth_p, str(truth_p), cameras, frames, warn) if truth_p.is_file() else None
+
+    known_entries = {"session.toml", "frames.csv", "frames.parquet", "detections.csv", "detections.parquet",
+                     "stars.csv", "stars.parquet", "images", "imu.csv", "imu.parquet", "truth.toml"}
+    for entry in sorted(root.iterdir()):
+        if entry.name not in known_entries and not entry.name.startswith("."):
+            warn(f"{entry}: not part of the session format, ignored")
+    return Session(name, site, cameras, frames, weather, eop, detections, stars, images, imu, truth, root)
+
+
+class _KnownIds:
+    """Membership in the bundled catalog ∪ stars.csv."""
+
+    def __init__(self, catalog: Catalog, stars: StarTable | None):
+        self.catalog = catalog
+        self.extra = set(stars.star_id) if stars is not None else set()
+
+    def __contains__(self, star_id: str) -> bool:
+        return star_id in self.extra or star_id in self.catalog
+
+
+# ============================================================================ writing
+
+
+def _manifest_dict(s: Session) -> dict:
+    doc: dict = {"format": SESSION_FORMAT, "name": s.name,
+                 "site": {"latitude_deg": float(s.site.latitude_deg), "longitude_deg": float(s.site.longitude_deg),
+                          "height_m": float(s.site.height_m)}}
+    weather = {k: float(v) for k, v in vars(s.weather).items() if v is not None}
+    if weather:
+        doc["weather"] = weather
+    if s.earth_orientation is not None:
+        doc["earth_orientation"] = {k: float(v) for k, v in vars(s.earth_orientation).items()}
+    cams = []
+    for c in s.cameras:
+        d = {"id": c.id}
+        if c.reference:
+            d["reference"] = True
+        d.update({
+            "width_px": int(c.width_px), "height_px": int(c.height_px), "pixel_size_um": float(c.pixel_size_um),
+            "focal_length_mm": float(c.focal_length_mm), "focal_length_sigma_mm": float(c.focal_length_sigma_mm),
+            "principal_point_px": [float(v) for v in c.principal_point_px],
+            "principal_point_sigma_px": [float(v) for v in c.principal_point_sigma_px],
+            "radial_distortion": [float(v) for v in c.radial_distortion],
+            "radial_distortion_sigma": [float(v) for v in c.radial_distortion_sigma],
+        })
+        if c.nominal.form == "rotation":
+            d["rotation"] = [[float(v) for v in row] for row in c.nominal.values]
+        else:
+            d[c.nominal.form] = [float(v) for v in c.nominal.values]
+        d["nominal_sigma_deg"] = float(c.nominal_sigma_deg)
+        if c.centroid_sigma_px is not None:
+            d["centroid_sigma_px"] = float(c.centroid_sigma_px)
+        cams.append(d)
+    doc["camera"] = cams
+    return doc
+
+
+def _truth_dict(t: Truth) -> dict:
+    doc = dict(t.extra)
+    if t.cameras:
+        cams = []
+        for c in t.cameras:
+            d = {"id": c.id, "rotation": [[float(v) for v in row] for row in c.rotation]}
+            if c.focal_length_mm is not None:
+                d["focal_length_mm"] = float(c.focal_length_mm)
+            if c.principal_point_px is not None:
+                d["principal_point_px"] = [float(v) for v in c.principal_point_px]
+            if c.radial_distortion is not None:
+                d["radial_distortion"] = [float(v) for v in c.radial_distortion]
+            cams.append(d)
+        doc["camera"] = cams
+    if t.frames:
+        doc["frame"] = [{"frame": int(f.frame), "rotation": [[float(v) for v in row] for row in f.rotation]}
+                        for f in t.frames]
+    return doc
+
+
+def _table_columns(s: Session) -> dict[str, dict[str, tuple[list, list]]]:
+    """Per table: column → (text cells for CSV, typed values for Parquet)."""
+    ints = lambda a: ([str(int(v)) for v in a], [int(v) for v in a])  # noqa: E731
+    floats = lambda a: ([format_float(v) for v in a], [None if v != v else float(v) for v in a])  # noqa: E731
+    strs = lambda a: ([str(v) for v in a], [str(v) if str(v) else None for v in a])  # noqa: E731
+    out = {}
+    f = s.frames
+    cols = {"frame": ints(f.frame), "time_utc": strs(f.time_utc)}
+    if f.exposure_s is not None:
+        cols["exposure_s"] = floats(f.exposure_s)
+    if f.position is not None:
+        cols["position"] = ints(f.position)
+    out["frames"] = cols
+    if s.detections is not None:
+        d = s.detections
+        cols = {"frame": ints(d.frame), "camera": strs(d.camera), "x_px": floats(d.x_px), "y_px": floats(d.y_px)}
+        if d.flux is not None:
+            cols["flux"] = floats(d.flux)
+        if d.star_id is not None:
+            cols["star_id"] = strs(d.star_id)
+        out["detections"] = cols
+    if s.stars is not None:
+        st = s.stars
+        cols = {"star_id": strs(st.star_id), "ra_deg": floats(st.ra_deg), "dec_deg": floats(st.dec_deg),
+                "pmra_mas_per_yr": floats(st.pmra_mas_per_yr), "pmdec_mas_per_yr": floats(st.pmdec_mas_per_yr),
+                "parallax_mas": floats(st.parallax_mas)}
+        if st.radial_velocity_km_s is not None:
+            cols["radial_velocity_km_s"] = floats(st.radial_velocity_km_s)
+        cols["epoch_jyear"] = floats(st.epoch_jyear)
+        cols["mag"] = floats(st.mag)
+        out["stars"] = cols
+    if s.imu is not None:
+        m = s.imu
+        cols = {"time_utc": strs(m.time_utc)}
+        for j, c in enumerate(_IMU_COLUMNS[:3]):
+            cols[c] = floats(m.gyro_rad_s[:, j])
+        for j, c in enumerate(_IMU_COLUMNS[3:]):
+            cols[c] = floats(m.acc_m_s2[:, j])
+        out["imu"] = cols
+    return out
+
+
+def write_session(session: Session, out_dir, *, overwrite: bool = False, table_format: str = "csv",
+                  image_arrays: Mapping[tuple[str, int], np.ndarray] | None = None) -> Path:
+    """Write ``session`` to ``out_dir`` in the session format, atomically.
+
+    The session is assembled in a temporary sibling directory and renamed into
+    place, so a failure leaves nothing half-written.  An existing ``out_dir``
+    is an error unless ``overwrite``.  Images: ``session.images`` (paths) are
+    copied; ``image_arrays`` (2-D uint8/uint16 arrays) are written as FITS.
+    Files are named canonically (``images/<camera>/<frame:06d>.<ext>``).
+    """
+    import tomlkit
+
+    if table_format not in ("csv", "parquet"):
+        raise ValueError(f"table_format: expected 'csv' or 'parquet', got {table_format!r}")
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: already exists; refusing to overwrite it (choose another output)")
+    if session.path is not None and out.exists() and out.resolve() == Path(session.path).resolve():
+        raise ValueError(f"{out}: is the session's own directory; a session is never written over its input")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    try:
+        (tmp / "session.toml").write_bytes(tomlkit.dumps(_manifest_dict(session)).encode("utf-8"))
+        for stem, cols in _table_columns(session).items():
+            if table_format == "csv":
+                write_csv(tmp / f"{stem}.csv", {k: v[0] for k, v in cols.items()})
+            else:
+                write_parquet(tmp / f"{stem}.parquet", {k: v[1] for k, v in cols.items()})
+        if session.truth is not None:
+            (tmp / "truth.toml").write_bytes(tomlkit.dumps(_truth_dict(session.truth)).encode("utf-8"))
+        for (cam, frame), src in sorted(session.images.items()):
+            dst = tmp / "images" / cam / f"{frame:06d}{Path(src).suffix.lower()}"
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
+        for (cam, frame), arr in sorted((image_arrays or {}).items()):
+            dst = tmp / "images" / cam / f"{frame:06d}.fits"
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            _write_fits(dst, arr)
+        if out.exists():
+            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
+            os.replace(out, old / "x")
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+# ============================================================================ images
+
+
+def _write_fits(path: Path, image: np.ndarray):
+    from astropy.io import fits
+
+    img = np.asarray(image)
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"{path}: expected a 2-D uint8 or uint16 image, got {img.dtype} {img.shape}")
+    fits.PrimaryHDU(img).writeto(path)
+
+
+def read_image(path) -> np.ndarray:
+    """A raw frame as a 2-D ``uint8`` or ``uint16`` array (rows = raster y).
+
+    FITS (via astropy; BZERO-offset 16-bit is read as uint16), PNG and TIFF
+    (via OpenCV, unchanged depth).  Anything else — colour, float, 32-bit, an
+    unreadable file — is a :class:`SessionError` naming the file.
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    try:
+        if ext in (".fits", ".fit"):
+            from astropy.io import fits
+
+            with fits.open(p, memmap=False) as hdul:
+                hdu = next((h for h in hdul if getattr(h, "data", None) is not None), None)
+                if hdu is None:
+                    raise SessionError(p, "", "expected a FITS file with image data, found none")
+                img = np.array(hdu.data)
+        elif ext in (".png", ".tif", ".tiff"):
+            import cv2
+
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise SessionError(p, "", "expected a readable PNG or TIFF image")
+        else:
+            raise SessionError(p, "", f"expected one of {', '.join(IMAGE_EXTENSIONS)}")
+    except SessionError:
+        raise
+    except Exception as exc:
+        raise SessionError(p, "", f"expected a readable image: {exc}") from None
+    if img.ndim != 2:
+        raise SessionError(p, "", f"expected a mono (2-D) image, got shape {img.shape}")
+    if img.dtype == np.int16 and img.size and img.min() >= 0:
+        img = img.astype(np.uint16)  # BITPIX = 16 without BZERO: signed, but camera data are >= 0
+    if img.dtype not in (np.uint8, np.uint16):
+        raise SessionError(p, "", f"expected an 8- or 16-bit image, got {img.dtype}")
+    return img
+
+
+def with_detections(session: Session, detections: Detections) -> Session:
+    """A copy of ``session`` with other detections (for ``fgcal detect``)."""
+    return replace(session, detections=detections)

@@ -1,0 +1,95 @@
+"""Shared test helpers: a small valid session built in code, and paths."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from factorgraph_cal import rotations
+from factorgraph_cal.session import (
+    Camera,
+    Detections,
+    EarthOrientation,
+    Frames,
+    Imu,
+    NominalOrientation,
+    Session,
+    Site,
+    StarTable,
+    Truth,
+    TruthCamera,
+    TruthFrame,
+    Weather,
+)
+
+TESTS = Path(__file__).resolve().parent
+DATA = TESTS / "data"
+VALID_SESSION = DATA / "valid_session"
+INVALID_CORPUS = DATA / "invalid_sessions"
+REPO = TESTS.parent
+SHARED = REPO.parent / "shared"
+
+
+def make_camera(cid: str, form: str, values, **kw) -> Camera:
+    base = dict(width_px=2048, height_px=2048, pixel_size_um=6.9, focal_length_mm=106.0,
+                focal_length_sigma_mm=0.05, principal_point_px=(1023.5, 1023.5),
+                principal_point_sigma_px=(1.0, 1.0), radial_distortion=(0.0, 0.0),
+                radial_distortion_sigma=(0.05, 5.0), nominal_sigma_deg=1.0)
+    base.update(kw)
+    return Camera(cid, nominal=NominalOrientation(form, values), **base)
+
+
+def make_small_session() -> Session:
+    """3 cameras (one nominal orientation in each form), 4 frames, every optional table."""
+    R3 = rotations.matrix_from_ypr_deg([-30.0, 5.0, 20.0])
+    q2 = tuple(float(v) for v in rotations.quaternion_wxyz_from_matrix(rotations.matrix_from_ypr_deg([40.0, 0.0, -20.0])))
+    cams = (
+        make_camera("cam1", "ypr_deg", (0.0, 0.0, 0.0), reference=True, centroid_sigma_px=0.1),
+        make_camera("cam2", "quaternion_wxyz", q2, principal_point_px=(1020.25, 1030.75), radial_distortion=(1e-3, 0.0)),
+        make_camera("cam_3", "rotation", tuple(tuple(float(v) for v in r) for r in R3)),
+    )
+    frames = Frames(
+        frame=[0, 1, 2, 10],
+        time_utc=("2023-10-03T20:15:07.25Z", "2023-10-03T20:15:08.25Z", "2023-10-03T20:15:09.25Z",
+                  "2023-10-03T20:20:00Z"),
+        exposure_s=[0.2, 0.2, 0.2, 0.2],
+        position=[0, 0, 0, 1],
+    )
+    star_ids = ["HIP 32349", "HIP 30438", "", "HIP 27989", "MY-STAR-1", "HIP 24436"]
+    rows = []
+    for f in (0, 1, 2, 10):
+        for j, cam in enumerate(("cam1", "cam2", "cam_3")):
+            for k in range(2):
+                sid = star_ids[(j * 2 + k + f) % len(star_ids)]
+                rows.append((f, cam, 100.5 + 300 * k + 10 * j + f, 1800.25 - 250 * k - 7 * j, 1000.0 * (k + 1), sid))
+    det = Detections(
+        frame=[r[0] for r in rows], camera=[r[1] for r in rows], x_px=[r[2] for r in rows],
+        y_px=[r[3] for r in rows], flux=[r[4] for r in rows], star_id=[r[5] for r in rows],
+    )
+    stars = StarTable(
+        star_id=("HIP 32349", "MY-STAR-1"), ra_deg=[101.28715533, 10.5], dec_deg=[-16.71611586, 45.25],
+        pmra_mas_per_yr=[-546.01, 1.5], pmdec_mas_per_yr=[-1223.07, -2.25], parallax_mas=[379.21, 0.0],
+        epoch_jyear=[1991.25, 2016.0], mag=[-1.46, 9.5], radial_velocity_km_s=[-5.5, 0.0],
+    )
+    imu = Imu(
+        time_utc=("2023-10-03T20:15:07.25Z", "2023-10-03T20:15:07.26Z", "2023-10-03T20:15:07.27Z"),
+        gyro_rad_s=[[1e-5, -2e-5, 7.29e-5]] * 3, acc_m_s2=[[0.01, -0.02, 9.81]] * 3,
+    )
+    truth = Truth(
+        cameras=tuple(TruthCamera(c.id, tuple(tuple(float(v) for v in r) for r in c.R_vf_cam_nominal),
+                                  c.focal_length_mm + 0.01, (1024.0, 1023.0), (1e-3, 0.0)) for c in cams),
+        frames=(TruthFrame(0, tuple(tuple(float(v) for v in r) for r in np.eye(3))),),
+    )
+    return Session(
+        name="small-test-session",
+        site=Site(55.75, 37.62, 180.0),
+        cameras=cams,
+        frames=frames,
+        weather=Weather(995.0, 4.0, 0.7, 0.65),
+        earth_orientation=EarthOrientation(0.0115, 0.3, 0.329),
+        detections=det,
+        stars=stars,
+        imu=imu,
+        truth=truth,
+    )
