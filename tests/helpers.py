@@ -28,6 +28,7 @@ DATA = TESTS / "data"
 VALID_SESSION = DATA / "valid_session"
 INVALID_CORPUS = DATA / "invalid_sessions"
 REPO = TESTS.parent
+SAMPLE_SESSION = REPO / "data" / "sample-session"
 SHARED = REPO.parent / "shared"
 
 

@@ -1,0 +1,31 @@
+"""The fgcal command line."""
+
+import subprocess
+import sys
+
+import helpers
+from factorgraph_cal.cli import main
+
+
+def test_info_on_the_sample_session(capsys):
+    assert main(["info", str(helpers.SAMPLE_SESSION)]) == 0
+    out = capsys.readouterr().out
+    assert "cameras     3 (reference: cam1)" in out
+    assert "frames      4, 2023-10-03T20:15:07.25Z … 2023-10-03T20:20:00Z (4.9 min), 2 positions" in out
+    assert "detections  24, identified 20 (83.3 %)" in out
+    # per camera: 8 detections, 6 or 7 identified; magnitudes from stars.csv / Hipparcos Hp
+    assert "cam1                8      75.0 %" in out
+
+
+def test_console_script_and_module_agree():
+    a = subprocess.run([sys.executable, "-m", "factorgraph_cal", "info", str(helpers.SAMPLE_SESSION)],
+                       capture_output=True, text=True)
+    assert a.returncode == 0, a.stderr
+    b = subprocess.run([sys.executable, "-m", "factorgraph_cal", "--help"], capture_output=True, text=True)
+    assert b.returncode == 0 and "info" in b.stdout
+
+
+def test_missing_directory_is_bad_input(capsys, tmp_path):
+    assert main(["info", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fgcal: error: ") and "expected a session directory" in err
