@@ -12,3 +12,9 @@ os.environ.setdefault("FGCAL_CACHE_DIR", tempfile.mkdtemp(prefix="fgcal-test-cac
 settings.register_profile("default", derandomize=True, database=None, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+# astropy: bundled IERS tables only, never a download (as factorgraph_cal.astrometry itself sets)
+from astropy.utils import iers  # noqa: E402
+
+iers.conf.auto_download = False
+iers.conf.auto_max_age = None
