@@ -53,7 +53,14 @@ def cmd_info(args) -> int:
         e = s.earth_orientation
         p(f"EOP         given in session.toml: UT1−UTC {e.dut1_s:+.4f} s, xp {e.xp_arcsec:.4f}″, yp {e.yp_arcsec:.4f}″")
     else:
-        p("EOP         from the bundled IERS tables")
+        from factorgraph_cal.astrometry import AstrometryError, as_utc_time, earth_orientation
+
+        try:
+            eop = earth_orientation(as_utc_time(list(s.frames.time_utc))).summary()
+            p(f"EOP         {eop['source']}: UT1−UTC {eop['dut1_s'][0]:+.4f} … {eop['dut1_s'][1]:+.4f} s, "
+              f"xp {eop['xp_arcsec'][0]:.4f}″, yp {eop['yp_arcsec'][0]:.4f}″")
+        except AstrometryError as exc:
+            p(f"EOP         NOT AVAILABLE: {exc}")
 
     p(f"cameras     {len(s.cameras)} (reference: {s.reference_camera.id})")
     p(f"  {'id':<10} {'sensor px':>11} {'pixel µm':>8} {'F mm':>9} {'FOV deg':>13} {'nominal ψ, ϑ, γ deg':>26}")

@@ -1,5 +1,7 @@
 """Astrometry against ERFA/SOFA's published test values and astropy, and the size of each correction."""
 
+import zlib
+
 import erfa
 import numpy as np
 import pytest
@@ -88,7 +90,7 @@ def test_full_model_matches_astropy_altaz_to_1_mas(site, date):
     """astropy SkyCoord.apply_space_motion(...).transform_to(AltAz(pressure, temperature, relative_humidity,
     obswl)) with the same bundled IERS table; 1000 random stars with random proper motions and parallaxes."""
     lat, lon, h = site
-    rng = np.random.default_rng(abs(hash((site, date))) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(repr((site, date)).encode()))  # deterministic per case
     n = 1000
     ra = rng.uniform(0, 360, n)
     dec = np.degrees(np.arcsin(rng.uniform(-1, 1, n)))

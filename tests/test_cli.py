@@ -29,3 +29,19 @@ def test_missing_directory_is_bad_input(capsys, tmp_path):
     assert main(["info", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("fgcal: error: ") and "expected a session directory" in err
+
+
+def test_info_reports_eop_from_the_tables_or_why_not(capsys, tmp_path):
+    import shutil
+
+    root = shutil.copytree(helpers.VALID_SESSION, tmp_path / "s")
+    toml = (root / "session.toml").read_text()
+    toml = toml.replace("[earth_orientation]\ndut1_s = 0.0115\nxp_arcsec = 0.3\nyp_arcsec = 0.329\n", "")
+    (root / "session.toml").write_text(toml)
+    assert main(["info", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "EOP         astropy bundled IERS-B (final): UT1−UTC +0.0115" in out  # IERS value for 2023-10-03
+    for name in ("frames.csv", "imu.csv"):
+        (root / name).write_text((root / name).read_text().replace("2023-10-03", "2035-10-03"))
+    assert main(["info", str(root)]) == 0
+    assert "EOP         NOT AVAILABLE: time 2035-10-03" in capsys.readouterr().out
