@@ -29,11 +29,14 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import erfa
 import numpy as np
 from astropy.time import Time
 from astropy.utils import iers
+
+from factorgraph_cal.session import Site
 
 iers.conf.auto_download = False
 iers.conf.auto_max_age = None
@@ -207,13 +210,6 @@ def refract_plane_parallel(s_enu, refractivity: float):
 # ----------------------------------------------------------------------------- the chain
 
 
-@dataclass(frozen=True)
-class Site:
-    latitude_deg: float
-    longitude_deg: float
-    height_m: float
-
-
 def space_motion(ra_rad, dec_rad, pmra_mas_per_yr, pmdec_mas_per_yr, parallax_mas, rv_km_s, epoch_jyear,
                  tt1, tt2):
     """Catalog place at ``epoch_jyear`` → ``(ra, dec, pmr, pmd, parallax_arcsec, rv)`` at TT ``tt1 + tt2``
@@ -320,14 +316,12 @@ def observed_enu(ra_deg, dec_deg, pmra_mas_per_yr, pmdec_mas_per_yr, parallax_ma
     uniq, frame_index = np.unique(jd, axis=0, return_inverse=True)
     times = Time(uniq[:, 0], uniq[:, 1], format="jd", scale="utc")
 
-    class _Stars:
-        ra_rad, dec_rad = np.radians(ra), np.radians(dec)
-        pmra_mas_per_yr, pmdec_mas_per_yr, parallax_mas = pmra, pmdec, px
-        radial_velocity_km_s, epoch_jyear = rv, ep
+    stars = SimpleNamespace(ra_rad=np.radians(ra), dec_rad=np.radians(dec), pmra_mas_per_yr=pmra,
+                            pmdec_mas_per_yr=pmdec, parallax_mas=px, radial_velocity_km_s=rv, epoch_jyear=ep)
 
     atm = Atmosphere.at_site(height_m, pressure_hpa, temperature_c, relative_humidity, wavelength_um)
     eop = earth_orientation(times, earth_orientation_override)
-    return apparent_enu_pairs(_Stars, np.arange(ra.size), times, frame_index.ravel(),
+    return apparent_enu_pairs(stars, np.arange(ra.size), times, frame_index.ravel(),
                               Site(latitude_deg, longitude_deg, height_m), atm, eop, model)
 
 
@@ -373,7 +367,6 @@ def session_star_directions(session, model: str = "full", zenith_limit_deg: floa
         raise AstrometryError(f"star '{bad}' is not in the catalog")
     frame_pos = {f: i for i, f in enumerate(session.frames.frame.tolist())}
     frame_index = np.array([frame_pos[f] for f in det.frame[rows].tolist()], dtype=np.int64)
-    site = Site(session.site.latitude_deg, session.site.longitude_deg, session.site.height_m)
-    s_enu = apparent_enu_pairs(cat, star_index, times, frame_index, site, atm, eop, model)
+    s_enu = apparent_enu_pairs(cat, star_index, times, frame_index, session.site, atm, eop, model)
     z = zenith_deg_of(s_enu)
     return StarDirections(rows, frame_index, s_enu, z, z > limit, model, limit, atm, eop)

@@ -18,7 +18,7 @@ import tempfile
 import tomllib
 import warnings
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
@@ -369,21 +369,17 @@ class _Toml:
             raise self.error(key, f"expected an array of {n} numbers{unit and ' (' + unit + ')'}, got {v!r}")
         return tuple(_check_number(self, key, x, lo, hi, False, unit, None) for x in v)
 
-    def string(self, key, required=True):
+    def _typed(self, key, required, kind, what):
         v = self.get(key, required)
-        if v is None:
-            return None
-        if not isinstance(v, str):
-            raise self.error(key, f"expected a string, got {v!r}")
+        if v is not None and not isinstance(v, kind):
+            raise self.error(key, f"expected {what}, got {v!r}")
         return v
 
+    def string(self, key, required=True):
+        return self._typed(key, required, str, "a string")
+
     def table_of(self, key, required=True):
-        v = self.get(key, required)
-        if v is None:
-            return None
-        if not isinstance(v, dict):
-            raise self.error(key, f"expected a table [{self.prefix}{key}], got {v!r}")
-        return v
+        return self._typed(key, required, dict, f"a table [{self.prefix}{key}]")
 
     def warn_unknown(self):
         for k in self.table:
@@ -981,8 +977,3 @@ def read_image(path) -> np.ndarray:
     if img.dtype not in (np.uint8, np.uint16):
         raise SessionError(p, "", f"expected an 8- or 16-bit image, got {img.dtype}")
     return img
-
-
-def with_detections(session: Session, detections: Detections) -> Session:
-    """A copy of ``session`` with other detections (for ``fgcal detect``)."""
-    return replace(session, detections=detections)
