@@ -255,6 +255,13 @@ def paper_frame_terms(tt1, tt2, ut11, ut12, eop: EarthOrientationUsed) -> PaperF
     return PaperFrameTerms(v_c, np.linalg.norm(pvh["p"], axis=-1), np.sqrt(1.0 - np.sum(v_c * v_c, axis=-1)), rc2t)
 
 
+def annual_aberration(p_bcrs, terms: PaperFrameTerms, frame_index) -> np.ndarray:
+    """Relativistic annual aberration (ERFA ``ab``): natural BCRS direction → proper GCRS
+    direction, with each pair's frame velocity ``terms.v_c[frame_index]``."""
+    fi = np.asarray(frame_index, dtype=np.int64)
+    return erfa.ab(p_bcrs, terms.v_c[fi], terms.sun_distance_au[fi], terms.bm1[fi])
+
+
 def apparent_enu_pairs(stars, star_index, times: Time, frame_index, site: Site, atmosphere: Atmosphere,
                        eop: EarthOrientationUsed, model: str = "full"):
     """ENU unit vectors for pairs ``(star_index[k], frame_index[k])``.
@@ -288,7 +295,7 @@ def apparent_enu_pairs(stars, star_index, times: Time, frame_index, site: Site, 
         warnings.simplefilter("ignore", erfa.ErfaWarning)
         ut11, ut12 = erfa.utcut1(utc1, utc2, eop.dut1_s)
     f = paper_frame_terms(tt1, tt2, ut11, ut12, eop)
-    p_gcrs = erfa.ab(erfa.s2c(ra2, dec2), f.v_c[frame_index], f.sun_distance_au[frame_index], f.bm1[frame_index])
+    p_gcrs = annual_aberration(erfa.s2c(ra2, dec2), f, frame_index)
     R_enu_gcrs = R_enu_itrs(site.latitude_deg, site.longitude_deg) @ f.R_itrs_gcrs
     s_enu = np.einsum("kij,kj->ki", R_enu_gcrs[frame_index], p_gcrs)
     return refract_plane_parallel(s_enu, atmosphere.refractivity_paper())

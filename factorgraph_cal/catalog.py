@@ -115,8 +115,8 @@ class Catalog:
         if len(other) == 0:
             return self
         lookup = self._lookup()
-        replaced = {lookup[s] for s in other.star_id if s in lookup}
-        keep = np.array([i for i in range(len(self)) if i not in replaced], dtype=np.int64)
+        replaced = [lookup[s] for s in other.star_id if s in lookup]
+        keep = np.setdiff1d(np.arange(len(self)), np.array(replaced, dtype=np.int64))
         base = self.subset(keep)
         cat = lambda a, b: np.concatenate([a, b])  # noqa: E731
         return Catalog(

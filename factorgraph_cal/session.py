@@ -32,7 +32,6 @@ from factorgraph_cal.tables import (
     RawTable,
     SessionError,
     SessionWarning,
-    atomic_write_bytes,
     decode_utf8,
     float_column,
     format_float,
@@ -584,14 +583,14 @@ def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, 
                                        f"(cameras: {', '.join(by_id)})")
     x = float_column(t, "x_px", what="a finite raster coordinate in px")
     y = float_column(t, "y_px", what="a finite raster coordinate in px")
-    for i, (c, xi, yi) in enumerate(zip(cam, x.tolist(), y.tolist())):
-        cc = by_id[c]
-        if not (-0.5 <= xi <= cc.width_px - 0.5):
-            raise t.error(i, "x_px", f"expected a centroid on the sensor of {c} (x in [-0.5, {cc.width_px - 0.5}]), "
-                                     f"got {xi!r}")
-        if not (-0.5 <= yi <= cc.height_px - 0.5):
-            raise t.error(i, "y_px", f"expected a centroid on the sensor of {c} (y in [-0.5, {cc.height_px - 0.5}]), "
-                                     f"got {yi!r}")
+    width = np.array([by_id[c].width_px for c in cam], dtype=float)
+    height = np.array([by_id[c].height_px for c in cam], dtype=float)
+    for name, v, size, axis in (("x_px", x, width, "x"), ("y_px", y, height, "y")):
+        off = np.flatnonzero((v < -0.5) | (v > size - 0.5))
+        if off.size:
+            i = int(off[0])
+            raise t.error(i, name, f"expected a centroid on the sensor of {cam[i]} ({axis} in [-0.5, {size[i] - 0.5:g}]), "
+                                   f"got {float(v[i])!r}")
     flux = float_column(t, "flux", what="a finite flux", allow_empty=True) if "flux" in t.columns else None
     star_id = None
     if "star_id" in t.columns:

@@ -70,10 +70,12 @@ def test_paper_terms_reproduce_erfa_t_epv00():
 
 
 def test_paper_aberration_reproduces_erfa_t_ab():
-    """t_ab: the relativistic aberration step the paper model applies (ERFA ab)."""
+    """t_ab: the relativistic aberration step the paper model applies (am.annual_aberration)."""
     pnat = np.array([-0.76321968546737951, -0.60869453983060384, -0.21676408580639883])
     v = np.array([2.1044018893653786e-5, -8.9108923304429319e-5, -3.8633714797716569e-5])
-    ppr = erfa.ab(pnat, v, 0.99980921395708788, 0.99999999506209258)
+    terms = am.PaperFrameTerms(v[None], np.array([0.99980921395708788]), np.array([0.99999999506209258]),
+                               np.eye(3)[None])
+    ppr = am.annual_aberration(pnat[None], terms, [0])[0]
     np.testing.assert_allclose(ppr, [-0.7631631094219556269, -0.6087553082505590832, -0.2167926269368471279],
                                atol=1e-12)
 
@@ -122,7 +124,7 @@ def test_annual_aberration_is_20_5_arcsec_over_a_year():
     eop = am.EarthOrientationUsed(np.zeros(len(times)), np.zeros(len(times)), np.zeros(len(times)), "test")
     f = am.paper_frame_terms(tt1, tt2, tt1, tt2, eop)
     pole = erfa.s2c(np.radians(270.0), np.radians(66.5607))
-    shifted = erfa.ab(np.broadcast_to(pole, (len(times), 3)), f.v_c, f.sun_distance_au, f.bm1)
+    shifted = am.annual_aberration(np.broadcast_to(pole, (len(times), 3)), f, np.arange(len(times)))
     shift_arcsec = angle_rad(shifted, pole) / ARCSEC
     assert np.mean(shift_arcsec) == pytest.approx(20.496, abs=0.05)
     assert 20.0 < shift_arcsec.min() and shift_arcsec.max() < 20.9
@@ -143,14 +145,13 @@ def test_diurnal_aberration_is_0_32_arcsec_cos_latitude(lat):
 
 def test_refraction_at_45_degrees_in_the_standard_atmosphere_is_58_arcsec():
     t = "2023-10-03T20:15:07Z"
-    vacuum = am.observed_enu(30.0, 40.0, 0, 0, 0, 2000.0, t, 55.75, 37.62, 0.0, pressure_hpa=0.0)[0]
     # pick the direction at true zenith distance 45° by aiming the site: search over declinations
     decs = np.linspace(-30, 89, 2000)
     s_vac = am.observed_enu(30.0, decs, 0, 0, 0, 2000.0, t, 55.75, 37.62, 0.0, pressure_hpa=0.0)
     s_std = am.observed_enu(30.0, decs, 0, 0, 0, 2000.0, t, 55.75, 37.62, 0.0)  # standard atmosphere
     z_vac = np.degrees(az_zd(s_vac)[1])
     k = np.argmin(np.abs(z_vac - 45.0))
-    assert abs(z_vac[k] - 45.0) < 0.1 and vacuum.shape == (3,)
+    assert abs(z_vac[k] - 45.0) < 0.1
     refraction_arcsec = (az_zd(s_vac[k])[1] - az_zd(s_std[k])[1]) / ARCSEC
     assert refraction_arcsec == pytest.approx(58.0, abs=1.0)
     # and the paper model's Snell refraction agrees at this zenith distance to about an arc-second
