@@ -164,7 +164,7 @@ def _undistort_radius_px(r_ideal_px, cam: Intrinsics):
             )
         step = f / fp
         r = r - step
-        if np.all(np.abs(step) < _INVERSE_TOL_PX):
+        if not np.any(np.abs(step) >= _INVERSE_TOL_PX):  # NaN rows (behind the camera) stay NaN
             break
     else:
         raise ValueError("direction_to_raster: Newton iteration did not converge")
@@ -173,7 +173,7 @@ def _undistort_radius_px(r_ideal_px, cam: Intrinsics):
 
 def direction_to_raster(s_cam, cam: Intrinsics):
     """Direction → *measured* raster coordinates (x, y): ideal projection, then the
-    inverse of the radial correction, solved by Newton to ≪ 1e-6 px.
+    inverse of the radial correction, solved by Newton to ≪ 1e-6 px.  NaN behind the camera.
     """
     q = project_ideal_px(s_cam, cam)
     r_ideal = np.linalg.norm(q, axis=-1)

@@ -105,7 +105,31 @@ def cmd_info(args) -> int:
         p(f"imu         {len(s.imu)} samples")
     if s.truth is not None:
         p(f"truth       {len(s.truth.cameras)} cameras, {len(s.truth.frames)} frames (simulated session)")
+        if s.truth.frames and s.truth.cameras:
+            p("  optical axis zenith angle over the frames (true attitudes):")
+            R_enu_vf = np.array([f.R_enu_vf for f in s.truth.frames])
+            for tc in s.truth.cameras:
+                up = (R_enu_vf @ tc.R_vf_cam)[:, 2, 2]  # ENU up-component of the boresight
+                z = np.degrees(np.arccos(np.clip(up, -1, 1)))
+                p(f"  {tc.id:<10} {z.min():6.2f}° … {z.max():6.2f}°")
     print("\n".join(out))
+    return EXIT_OK
+
+
+def cmd_simulate(args) -> int:
+    """Simulate a session with known truth and write it."""
+    from factorgraph_cal.simulate import load_config, simulate, write_simulation
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    cfg = load_config(args.preset, args.config)
+    if args.output.exists():
+        raise FileExistsError(f"{args.output}: already exists; choose a new output directory")
+    say(f"simulating preset {args.preset!r}" + (f" with {args.config}" if args.config else "") + f", seed {args.seed}")
+    sim = simulate(cfg, seed=args.seed, images=args.images, progress=say)
+    out = write_simulation(sim, args.output)
+    s = sim.session
+    print(f"wrote {out}: {len(s.cameras)} cameras, {len(s.frames)} frames, {len(s.detections)} detections"
+          f" ({len(sim.wrong_rows)} wrong identifications)" + (f", {len(sim.image_arrays)} images" if args.images else ""))
     return EXIT_OK
 
 
@@ -121,10 +145,26 @@ def build_parser() -> argparse.ArgumentParser:
                                       "cameras, frames, time span, detections and identified fraction per camera.")
     info.add_argument("session", type=Path, help="the session directory")
     info.set_defaults(func=cmd_info)
+
+    from factorgraph_cal.simulate import preset_names
+
+    sim = sub.add_parser("simulate", help="simulate a session with known truth",
+                         description="Simulate a calibration session of the real sky (Hipparcos, full astrometry) "
+                                     "with known truth (truth.toml), and write it in the session format.")
+    sim.add_argument("output", type=Path, help="the new session directory (must not exist)")
+    sim.add_argument("--preset", default="paper", choices=preset_names(),
+                     help="named configuration (default: paper, the published experiment)")
+    sim.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0); same seed, same bytes")
+    sim.add_argument("--images", action="store_true", help="also render 16-bit FITS frames")
+    sim.add_argument("--quiet", action="store_true", help="no progress messages")
+    sim.set_defaults(func=cmd_simulate)
     return parser
 
 
 def main(argv=None) -> int:
+    from factorgraph_cal.astrometry import AstrometryError
+    from factorgraph_cal.simulate import ConfigError
     from factorgraph_cal.tables import SessionError
 
     parser = build_parser()
@@ -132,7 +172,7 @@ def main(argv=None) -> int:
     warnings.showwarning = _print_warning
     try:
         return args.func(args)
-    except SessionError as exc:
+    except (SessionError, ConfigError, AstrometryError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (FileExistsError, FileNotFoundError, PermissionError) as exc:

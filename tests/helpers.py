@@ -29,6 +29,7 @@ VALID_SESSION = DATA / "valid_session"
 INVALID_CORPUS = DATA / "invalid_sessions"
 REPO = TESTS.parent
 SAMPLE_SESSION = REPO / "data" / "sample-session"
+SAMPLE_IMAGES = REPO / "data" / "sample-images"
 SHARED = REPO.parent / "shared"
 
 

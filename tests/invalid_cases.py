@@ -1,9 +1,8 @@
 """The corpus of invalid sessions: each case breaks exactly one rule of
 session-format.md in a copy of ``tests/data/valid_session``.
 
-``python tests/invalid_cases.py`` regenerates ``tests/data/valid_session``,
-``tests/data/invalid_sessions/<case>/`` and the format example
-``data/sample-session`` (the same valid session); ``test_invalid_corpus.py`` checks that
+``python tests/invalid_cases.py`` regenerates ``tests/data/valid_session`` and
+``tests/data/invalid_sessions/<case>/``; ``test_invalid_corpus.py`` checks that
 the committed corpus equals a fresh generation and that every case is rejected
 with the expected file, location and reason.
 """
@@ -178,18 +177,16 @@ CASES = [
     Case("session_toml_missing", remove(T), T, "", "required file is missing"),
 ]
 
-def generate(dest: Path, sample: Path | None = None):
-    """Write the valid session and every invalid case under ``dest`` (and the valid one to ``sample``)."""
+def generate(dest: Path):
+    """Write the valid session and every invalid case under ``dest``."""
     from factorgraph_cal.session import write_session
 
     valid = dest / "valid_session"
     corpus = dest / "invalid_sessions"
-    for d in (valid, corpus, sample):
-        if d is not None and d.exists():
+    for d in (valid, corpus):
+        if d.exists():
             shutil.rmtree(d)
     write_session(helpers.make_small_session(), valid)
-    if sample is not None:
-        shutil.copytree(valid, sample)
     corpus.mkdir(parents=True)
     for case in CASES:
         target = corpus / case.name
@@ -199,5 +196,5 @@ def generate(dest: Path, sample: Path | None = None):
 
 if __name__ == "__main__":
     warnings.simplefilter("error")
-    generate(helpers.DATA, helpers.SAMPLE_SESSION)
+    generate(helpers.DATA)
     print(f"wrote {helpers.VALID_SESSION} and {len(CASES)} invalid sessions in {helpers.INVALID_CORPUS}")

@@ -7,8 +7,8 @@ import helpers
 from factorgraph_cal.cli import main
 
 
-def test_info_on_the_sample_session(capsys):
-    assert main(["info", str(helpers.SAMPLE_SESSION)]) == 0
+def test_info_on_the_format_example(capsys):
+    assert main(["info", str(helpers.VALID_SESSION)]) == 0
     out = capsys.readouterr().out
     assert "cameras     3 (reference: cam1)" in out
     assert "frames      4, 2023-10-03T20:15:07.25Z … 2023-10-03T20:20:00Z (4.9 min), 2 positions" in out
@@ -18,7 +18,7 @@ def test_info_on_the_sample_session(capsys):
 
 
 def test_console_script_and_module_agree():
-    a = subprocess.run([sys.executable, "-m", "factorgraph_cal", "info", str(helpers.SAMPLE_SESSION)],
+    a = subprocess.run([sys.executable, "-m", "factorgraph_cal", "info", str(helpers.VALID_SESSION)],
                        capture_output=True, text=True)
     assert a.returncode == 0, a.stderr
     b = subprocess.run([sys.executable, "-m", "factorgraph_cal", "--help"], capture_output=True, text=True)
@@ -45,3 +45,20 @@ def test_info_reports_eop_from_the_tables_or_why_not(capsys, tmp_path):
         (root / name).write_text((root / name).read_text().replace("2023-10-03", "2035-10-03"))
     assert main(["info", str(root)]) == 0
     assert "EOP         NOT AVAILABLE: time 2035-10-03" in capsys.readouterr().out
+
+
+def test_info_on_the_sample_session_shows_the_paper_preset(capsys):
+    """fgcal info on data/sample-session: 3 cameras, 138 frames over 29 min, stars per camera, Hp ≤ 6.8,
+    all optical axes within 50° of the zenith (the paper preset's promises)."""
+    import re
+
+    assert main(["info", str(helpers.SAMPLE_SESSION)]) == 0
+    out = capsys.readouterr().out
+    assert "cameras     3 (reference: cam1)" in out
+    assert "frames      138, 2023-10-03T19:00:00Z … 2023-10-03T19:29:00Z (29.0 min), 3 positions" in out
+    per_cam = re.findall(r"^  (cam\d)\s+(\d+)\s+100\.0 %\s+([\d.]+)\s+138\s+(-?[\d.]+) … ([\d.]+)$", out, re.M)
+    assert [c[0] for c in per_cam] == ["cam1", "cam2", "cam3"]
+    assert sum(int(c[1]) for c in per_cam) == 7836
+    assert all(float(c[4]) <= 6.8 for c in per_cam)  # the preset's magnitude limit
+    axes = re.findall(r"^  (cam\d)\s+([\d.]+)° …\s+([\d.]+)°$", out, re.M)
+    assert len(axes) == 3 and all(float(hi) < 50.0 for _, _, hi in axes)

@@ -23,9 +23,8 @@ def test_corpus_is_large_enough_and_committed():
 
 def test_committed_corpus_equals_a_fresh_generation(tmp_path):
     """Keeps tests/data in step with invalid_cases.py and helpers.make_small_session()."""
-    invalid_cases.generate(tmp_path, tmp_path / "sample-session")
-    pairs = [(tmp_path / "valid_session", helpers.DATA / "valid_session"),
-             (tmp_path / "sample-session", helpers.SAMPLE_SESSION)]
+    invalid_cases.generate(tmp_path)
+    pairs = [(tmp_path / "valid_session", helpers.DATA / "valid_session")]
     pairs += [(tmp_path / "invalid_sessions" / c.name, helpers.INVALID_CORPUS / c.name) for c in invalid_cases.CASES]
     for fresh, committed in pairs:
         rel = committed.name

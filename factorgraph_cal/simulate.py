@@ -1,0 +1,369 @@
+"""Calibration sessions with known truth, written through the same session types.
+
+The sky is the bundled Hipparcos catalog to ``scene.mag_limit``, carried to each
+frame by the ``full`` astrometry (method.md §4), which is the truth here.  The
+mount holds the sensor static in P positions (``R_enu_vf = ypr(heading, tilt, 0)``);
+frames are lost while it turns.  For each frame and camera:
+
+    s_cam = R_vf_camᵀ R_enu_vfᵀ s_enu                            (true direction)
+    s_cam' = Exp([δ_c + δ_r, 0]) s_cam                            (image motion: δ_c common to the
+                                                                  (frame, camera), δ_r per star; rad)
+    (x, y) = direction_to_raster(s_cam'; true intrinsics) + ε     (ε: centroid noise,
+                                                                  σ = √(σ_floor² + (σ_ref 10^(0.2 (m − m_ref)))²))
+
+Stars behind the camera, off the sensor or beyond ``zenith_limit_deg`` are
+dropped.  A fraction ``wrong_id_fraction`` of the detections gets the id of a
+random other star.  The session's factory intrinsics are drawn around the true
+ones with their sigmas, its nominal orientations around the true ones with
+``nominal_sigma_deg`` (right perturbation ``R Exp(δ)``); the reference camera
+(the first) is VF itself.  Everything is drawn from one ``numpy`` generator in
+a fixed order, so a seed gives a byte-identical session.
+
+With ``images``, 16-bit FITS frames are rendered (Gaussian PSF, sky background,
+shot and read noise); detections.csv then holds the positions at which the
+stars were rendered, before any centroid noise (the image supplies that).
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from astropy import units as u
+
+from factorgraph_cal import astrometry as am
+from factorgraph_cal import camera as cm
+from factorgraph_cal import rotations
+from factorgraph_cal.catalog import load_hipparcos
+from factorgraph_cal.session import (
+    Camera,
+    Detections,
+    Frames,
+    NominalOrientation,
+    Session,
+    Site,
+    Truth,
+    TruthCamera,
+    TruthFrame,
+    Weather,
+    write_session,
+)
+from factorgraph_cal.tables import parse_utc
+
+ARCSEC_RAD = np.pi / (180.0 * 3600.0)
+EARTH_RATE_DEG_PER_S = 360.0 / 86164.0905
+
+
+class ConfigError(ValueError):
+    """A simulation configuration is incomplete or inconsistent (names the key)."""
+
+
+# ============================================================================ configuration
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("factorgraph_cal.presets").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def load_preset(name: str) -> dict:
+    if name not in preset_names():
+        raise ConfigError(f"unknown preset {name!r} (presets: {', '.join(preset_names())})")
+    return tomllib.loads(resources.files("factorgraph_cal.presets").joinpath(f"{name}.toml").read_text("utf-8"))
+
+
+def merge_config(base: dict, override: dict) -> dict:
+    """Tables merge key by key; everything else (arrays of tables included) is replaced."""
+    out = copy.deepcopy(base)
+    for k, v in override.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge_config(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_config(preset: str = "paper", config_file: Path | None = None) -> dict:
+    cfg = load_preset(preset)
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            user = tomllib.loads(path.read_text("utf-8"))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{path}: expected a readable TOML file: {exc}") from None
+        cfg = merge_config(cfg, user)
+    return cfg
+
+
+def _get(cfg: dict, dotted: str):
+    node = cfg
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise ConfigError(f"simulation config: missing key '{dotted}'")
+        node = node[part]
+    return node
+
+
+def _num(cfg: dict, dotted: str, lo=None) -> float:
+    v = _get(cfg, dotted)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (lo is not None and v < lo):
+        raise ConfigError(f"simulation config: key '{dotted}' expected a finite number"
+                          f"{'' if lo is None else f' >= {lo}'}, got {v!r}")
+    return float(v)
+
+
+# ============================================================================ the scene
+
+
+@dataclass(frozen=True)
+class TrueCamera:
+    id: str
+    width_px: int
+    height_px: int
+    intrinsics: cm.Intrinsics
+    R_vf_cam: np.ndarray
+
+
+def _timeline(cfg: dict):
+    """Frames ``(frame number, UTC seconds offset, position)``; numbering runs through the turns."""
+    period = _num(cfg, "scene.frame_period_s", lo=1e-3)
+    turn = _num(cfg, "scene.turn_s", lo=0)
+    positions = _get(cfg, "position")
+    if not isinstance(positions, list) or not positions:
+        raise ConfigError("simulation config: expected one or more [[position]] tables")
+    out, t0 = [], 0.0
+    for p, pos in enumerate(positions):
+        dur = _num({"p": pos}, "p.duration_s", lo=0)
+        n = int(np.floor(dur / period + 1e-9)) + 1
+        for k in range(n):
+            t = t0 + k * period
+            out.append((int(round(t / period)), t, p))
+        t0 += dur + turn
+    return out
+
+
+def _true_cameras(cfg: dict) -> list[TrueCamera]:
+    cams = _get(cfg, "camera")
+    if not isinstance(cams, list) or not cams:
+        raise ConfigError("simulation config: expected one or more [[camera]] tables")
+    out = []
+    for i, c in enumerate(cams):
+        w = {"c": c}
+        k = _get(w, "c.radial_distortion")
+        pp = _get(w, "c.principal_point_px")
+        R = rotations.matrix_from_ypr_deg(_get(w, "c.ypr_deg")) if i > 0 else np.eye(3)
+        out.append(TrueCamera(str(_get(w, "c.id")), int(_get(w, "c.width_px")), int(_get(w, "c.height_px")),
+                              cm.Intrinsics(_num(w, "c.focal_length_mm", lo=0), float(pp[0]), float(pp[1]),
+                                            float(k[0]), float(k[1]), _num(w, "c.pixel_size_um", lo=0) * 1e-3), R))
+    return out
+
+
+def _session_cameras(cfg: dict, truth: list[TrueCamera], rng) -> tuple[Camera, ...]:
+    """Factory values and nominal orientations drawn around the truth."""
+    out = []
+    for i, (c, t) in enumerate(zip(_get(cfg, "camera"), truth)):
+        sF = float(c["focal_length_sigma_mm"])
+        spp = np.asarray(c["principal_point_sigma_px"], dtype=float)
+        sk = np.asarray(c["radial_distortion_sigma"], dtype=float)
+        sig_nom = float(c["nominal_sigma_deg"])
+        p = t.intrinsics
+        F = p.focal_length_mm + sF * rng.standard_normal()
+        pp = np.array([p.x0_px, p.y0_px]) + spp * rng.standard_normal(2)
+        pp = np.clip(pp, -0.5, np.array([t.width_px, t.height_px]) - 0.5)
+        k = np.array([p.k1, p.k2]) + sk * rng.standard_normal(2)
+        if i == 0:
+            R_nom = np.eye(3)  # VF is the reference camera's frame: its orientation is I by definition
+        else:
+            R_nom = t.R_vf_cam @ rotations.exp_so3(np.radians(sig_nom) * rng.standard_normal(3))
+        ypr = tuple(float(v) for v in rotations.ypr_deg_from_matrix(R_nom))
+        out.append(Camera(
+            t.id, t.width_px, t.height_px, p.pixel_size_mm * 1e3, float(F), sF, (float(pp[0]), float(pp[1])),
+            tuple(float(v) for v in spp), (float(k[0]), float(k[1])), tuple(float(v) for v in sk),
+            NominalOrientation("ypr_deg", ypr), sig_nom,
+            float(c["centroid_sigma_px"]) if "centroid_sigma_px" in c else None,
+        ))
+    return tuple(out)
+
+
+def _boresight_enu(R_enu_vf, cam: TrueCamera):
+    return R_enu_vf @ cam.R_vf_cam @ np.array([0.0, 0.0, 1.0])
+
+
+def _half_diagonal_deg(cam: TrueCamera) -> float:
+    f_px = cam.intrinsics.focal_length_px
+    return float(np.degrees(np.arctan(0.5 * np.hypot(cam.width_px, cam.height_px) / f_px)))
+
+
+# ============================================================================ simulation
+
+
+@dataclass(frozen=True, eq=False)
+class Simulation:
+    session: Session
+    image_arrays: dict
+    truth_cameras: list[TrueCamera]
+    wrong_rows: np.ndarray  # detection rows with a wrong star id
+
+
+def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> Simulation:
+    """Simulate a session from a configuration (see ``presets/paper.toml``)."""
+    rng = np.random.default_rng(seed)
+    scene_t = _get(cfg, "scene.start_utc")
+    try:
+        start_iso, _ = parse_utc(str(scene_t))
+    except ValueError as exc:
+        raise ConfigError(f"simulation config: key 'scene.start_utc': {exc}") from None
+    site = Site(_num(cfg, "scene.site.latitude_deg"), _num(cfg, "scene.site.longitude_deg"),
+                _num(cfg, "scene.site.height_m"))
+    wcfg = _get(cfg, "scene.weather")
+    weather = Weather(*(float(wcfg[k]) if k in wcfg else None
+                        for k in ("pressure_hpa", "temperature_c", "relative_humidity", "wavelength_um")))
+    atm = am.Atmosphere.at_site(site.height_m, *vars(weather).values())
+    mag_limit = _num(cfg, "scene.mag_limit")
+    zlimit = _num(cfg, "scene.zenith_limit_deg", lo=0)
+    noise = {k: _num(cfg, f"noise.{k}", lo=0) for k in (
+        "image_motion_independent_arcsec", "image_motion_common_arcsec", "centroid_sigma_px", "centroid_mag_ref",
+        "centroid_sigma_floor_px", "wrong_id_fraction", "flux_at_mag0")}
+
+    truth_cams = _true_cameras(cfg)
+    session_cams = _session_cameras(cfg, truth_cams, rng)
+    timeline = _timeline(cfg)
+    t_start = am.as_utc_time(start_iso)
+    offsets = np.array([t for _, t, _ in timeline])
+    times = t_start + offsets * u.s
+    frame_numbers = np.array([f for f, _, _ in timeline], dtype=np.int64)
+    frame_position = np.array([p for _, _, p in timeline], dtype=np.int64)
+    eop = am.earth_orientation(times)
+    cat = load_hipparcos().brighter_than(mag_limit)
+    positions = _get(cfg, "position")
+    R_enu_vf_pos = [rotations.matrix_from_ypr_deg([float(p["heading_deg"]), float(p["tilt_deg"]), 0.0])
+                    for p in positions]
+
+    rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": [], "x_true": [], "y_true": []}
+    for p, R_enu_vf in enumerate(R_enu_vf_pos):
+        fidx = np.flatnonzero(frame_position == p)
+        if fidx.size == 0:
+            continue
+        if progress:
+            progress(f"position {p + 1}/{len(R_enu_vf_pos)}: {fidx.size} frames")
+        # candidates: stars near a boresight at the position's middle time (the sky turns ω·Δt meanwhile)
+        mid = fidx[fidx.size // 2]
+        s_mid = am.apparent_enu_pairs(cat, np.arange(len(cat)), times[mid:mid + 1], np.zeros(len(cat), int), site,
+                                      atm, am.EarthOrientationUsed(eop.dut1_s[mid:mid + 1], eop.xp_arcsec[mid:mid + 1],
+                                                                   eop.yp_arcsec[mid:mid + 1], eop.source), "full")
+        span_s = offsets[fidx[-1]] - offsets[fidx[0]]
+        near = np.zeros(len(cat), dtype=bool)
+        for c in truth_cams:
+            radius = _half_diagonal_deg(c) + EARTH_RATE_DEG_PER_S * span_s / 2 + 0.5
+            near |= s_mid @ _boresight_enu(R_enu_vf, c) > np.cos(np.radians(radius))
+        cand = np.flatnonzero(near)
+        star_index = np.tile(cand, fidx.size)
+        frame_index = np.repeat(fidx, cand.size)
+        s_enu = am.apparent_enu_pairs(cat, star_index, times, frame_index, site, atm, eop, "full")
+        z_ok = am.zenith_deg_of(s_enu) <= zlimit
+        for fi in fidx:
+            sel = frame_index == fi
+            s_f, stars_f, zok_f = s_enu[sel], star_index[sel], z_ok[sel]
+            for c in truth_cams:
+                s_cam = s_f @ (R_enu_vf @ c.R_vf_cam)  # rows: (R_enu_vf R_vf_cam)ᵀ s_enu
+                keep = (s_cam[:, 2] > 0) & zok_f
+                s_cam, stars = s_cam[keep], stars_f[keep]
+                common = noise["image_motion_common_arcsec"] * ARCSEC_RAD * rng.standard_normal(2)
+                indep = noise["image_motion_independent_arcsec"] * ARCSEC_RAD * rng.standard_normal((len(stars), 2))
+                delta = np.zeros((len(stars), 3))
+                delta[:, :2] = common + indep
+                s_obs = np.einsum("kij,kj->ki", rotations.exp_so3(delta), s_cam)
+                xy_true = cm.direction_to_raster(s_obs, c.intrinsics)
+                mag = cat.mag[stars]
+                sig = np.hypot(noise["centroid_sigma_floor_px"],
+                               noise["centroid_sigma_px"] * 10 ** (0.2 * (mag - noise["centroid_mag_ref"])))
+                xy = xy_true + sig[:, None] * rng.standard_normal((len(stars), 2))
+                flux = noise["flux_at_mag0"] * 10 ** (-0.4 * mag) * (1 + 0.02 * rng.standard_normal(len(stars)))
+                on = ((xy_true[:, 0] >= -0.5) & (xy_true[:, 0] <= c.width_px - 0.5) & (xy_true[:, 1] >= -0.5)
+                      & (xy_true[:, 1] <= c.height_px - 0.5) & (xy[:, 0] >= -0.5) & (xy[:, 0] <= c.width_px - 0.5)
+                      & (xy[:, 1] >= -0.5) & (xy[:, 1] <= c.height_px - 0.5))
+                n = int(on.sum())
+                rows["frame"] += [int(frame_numbers[fi])] * n
+                rows["camera"] += [c.id] * n
+                rows["x"].append(xy[on, 0])
+                rows["y"].append(xy[on, 1])
+                rows["x_true"].append(xy_true[on, 0])
+                rows["y_true"].append(xy_true[on, 1])
+                rows["flux"].append(flux[on])
+                rows["star"].append(stars[on])
+    cat_rows = np.concatenate(rows["star"])
+    star_id = np.array([cat.star_id[i] for i in cat_rows], dtype=object)
+    n_wrong = int(round(noise["wrong_id_fraction"] * len(star_id)))
+    wrong = np.sort(rng.choice(len(star_id), size=n_wrong, replace=False)) if n_wrong else np.zeros(0, np.int64)
+    for r in wrong:
+        other = int(rng.integers(0, len(cat) - 1))
+        other += other >= cat_rows[r]  # any star but the true one
+        star_id[r] = cat.star_id[other]
+
+    use_true = images  # rendered frames carry their own centroid noise
+    x = np.concatenate(rows["x_true"] if use_true else rows["x"])
+    y = np.concatenate(rows["y_true"] if use_true else rows["y"])
+    flux = np.concatenate(rows["flux"])
+    detections = Detections(rows["frame"], rows["camera"], x, y, flux, star_id.astype(str))
+    frames = Frames(frame_numbers, tuple(f"{t.isot}Z" for t in times),
+                    np.full(len(timeline), _num(cfg, "scene.exposure_s", lo=0)), frame_position)
+    # canonical time strings, as the reader would produce them
+    frames = Frames(frames.frame, tuple(parse_utc(t)[0] for t in frames.time_utc), frames.exposure_s, frames.position)
+    truth = Truth(
+        cameras=tuple(TruthCamera(c.id, _rows(c.R_vf_cam), float(c.intrinsics.focal_length_mm),
+                                  (float(c.intrinsics.x0_px), float(c.intrinsics.y0_px)),
+                                  (float(c.intrinsics.k1), float(c.intrinsics.k2))) for c in truth_cams),
+        frames=tuple(TruthFrame(int(frame_numbers[i]), _rows(R_enu_vf_pos[frame_position[i]]))
+                     for i in range(len(timeline))),
+        extra={"simulation": {"seed": int(seed), "preset_name": str(_get(cfg, "scene.name")),
+                              "images": bool(images), "noise": {k: float(v) for k, v in noise.items()}},
+               "wrong_identifications": [[int(detections.frame[r]), str(detections.camera[r]), str(star_id[r])]
+                                         for r in wrong]},
+    )
+    session = Session(str(_get(cfg, "scene.name")), site, session_cams, frames, weather, None, detections,
+                      truth=truth)
+    image_arrays = render_images(session, truth_cams, cfg, rng) if images else {}
+    return Simulation(session, image_arrays, truth_cams, wrong)
+
+
+def _rows(R) -> tuple:
+    return tuple(tuple(float(v) for v in row) for row in np.asarray(R))
+
+
+# ============================================================================ images
+
+
+def render_images(session: Session, truth_cams: list[TrueCamera], cfg: dict, rng) -> dict:
+    """16-bit frames: background + Gaussian PSFs of the detections' fluxes, Poisson shot noise
+    (``gain`` e⁻/ADU) and Gaussian read noise, clipped at saturation."""
+    r = {k: _num(cfg, f"render.{k}", lo=0) for k in ("psf_sigma_px", "background_adu", "read_noise_adu",
+                                                      "gain_e_per_adu", "saturation_adu")}
+    det = session.detections
+    out = {}
+    sig = r["psf_sigma_px"]
+    half = int(np.ceil(5 * sig))
+    for frame in session.frames.frame.tolist():
+        for c in truth_cams:
+            m = (det.frame == frame) & (det.camera == c.id)
+            img = np.full((c.height_px, c.width_px), r["background_adu"])
+            for x, y, f in zip(det.x_px[m], det.y_px[m], det.flux[m]):
+                x0, y0 = int(np.floor(x)) - half, int(np.floor(y)) - half
+                xs = np.arange(max(x0, 0), min(x0 + 2 * half + 2, c.width_px))
+                ys = np.arange(max(y0, 0), min(y0 + 2 * half + 2, c.height_px))
+                if xs.size == 0 or ys.size == 0:
+                    continue
+                gx = np.exp(-0.5 * ((xs - x) / sig) ** 2)
+                gy = np.exp(-0.5 * ((ys - y) / sig) ** 2)
+                img[np.ix_(ys, xs)] += f * np.outer(gy, gx) / (2 * np.pi * sig * sig)
+            electrons = rng.poisson(np.maximum(img, 0) * r["gain_e_per_adu"])
+            adu = electrons / r["gain_e_per_adu"] + r["read_noise_adu"] * rng.standard_normal(img.shape)
+            out[(c.id, int(frame))] = np.clip(np.round(adu), 0, r["saturation_adu"]).astype(np.uint16)
+    return out
+
+
+def write_simulation(sim: Simulation, out_dir, overwrite: bool = False) -> Path:
+    return write_session(sim.session, out_dir, overwrite=overwrite, image_arrays=sim.image_arrays)

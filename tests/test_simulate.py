@@ -1,0 +1,239 @@
+"""The simulator: truth reproduces the detections within the injected noise (an exact χ² test),
+determinism, prior draws, rendered images, the committed sample sessions."""
+
+import filecmp
+import warnings
+
+import numpy as np
+import pytest
+
+import helpers
+from factorgraph_cal import astrometry as am
+from factorgraph_cal import camera as cm
+from factorgraph_cal import rotations
+from factorgraph_cal import simulate as sim_mod
+from factorgraph_cal.cli import main
+from factorgraph_cal.session import read_image, read_session
+
+ARCSEC = np.pi / (180 * 3600)
+
+
+def small_paper_config(**noise):
+    """The paper preset cut to two 2-minute positions (22 frames, ≈ 1300 detections)."""
+    cfg = sim_mod.load_config("paper")
+    cfg["position"] = cfg["position"][:2]
+    for p in cfg["position"]:
+        p["duration_s"] = 120.0
+    cfg["noise"].update(noise)
+    return cfg
+
+
+def same_tree(a, b):
+    stack = [filecmp.dircmp(a, b)]
+    while stack:
+        d = stack.pop()
+        if d.left_only or d.right_only:
+            return False
+        _, mismatch, errors = filecmp.cmpfiles(d.left, d.right, d.common_files, shallow=False)
+        if mismatch or errors:
+            return False
+        stack.extend(d.subdirs.values())
+    return True
+
+
+def chi2_of_session(session, noise):
+    """rᵀ C⁻¹ r over all correctly identified detections, with the exact covariance of the injected noise:
+    per (frame, camera), C = σ_c² A Aᵀ + blockdiag(σ_r² A_j A_jᵀ + σ_j² I), A_j = ∂(raster)/∂δ for a small
+    rotation δ = (δx, δy, 0) of the camera-frame direction, σ_j the magnitude-dependent centroid sigma."""
+    det = session.detections
+    wrong = {tuple(w) for w in session.truth.extra["wrong_identifications"]}
+    d = am.session_star_directions(session)
+    cat = session.catalog()
+    R_enu_vf = {f.frame: f.R_enu_vf for f in session.truth.frames}
+    tcam = {c.id: c for c in session.truth.cameras}
+    chi2, n, outliers_chi2 = 0.0, 0, []  # outliers: offset (″) between centroid and claimed star
+    groups = {}
+    for k, row in enumerate(d.detection_index):
+        groups.setdefault((int(det.frame[row]), str(det.camera[row])), []).append(k)
+    for (frame, cid), ks in groups.items():
+        c = session.camera(cid)
+        tc = tcam[cid]
+        intr = cm.Intrinsics(tc.focal_length_mm, *tc.principal_point_px, *tc.radial_distortion, c.pixel_size_um * 1e-3)
+        rows = d.detection_index[ks]
+        s_cam = d.s_enu[ks] @ (R_enu_vf[frame] @ tc.R_vf_cam)
+        is_wrong = np.array([(frame, cid, str(det.star_id[row])) in wrong for row in rows])
+        good = ~is_wrong
+        if is_wrong.any():  # a wrong id's catalog star is elsewhere in the sky: compare directions instead
+            e_meas = cm.raster_to_direction(det.x_px[rows[is_wrong]], det.y_px[rows[is_wrong]], intr)
+            outliers_chi2 += list(np.degrees(np.arccos(np.clip(np.sum(e_meas * s_cam[is_wrong], 1), -1, 1))) * 3600)
+        if not good.any():
+            continue
+        rows, s_cam = rows[good], s_cam[good]
+        r = (np.c_[det.x_px[rows], det.y_px[rows]] - cm.direction_to_raster(s_cam, intr))
+        J_s, _ = cm.project_ideal_px_jacobians(s_cam, intr)
+        A = np.einsum("kij,kjl->kil", J_s, -rotations.skew(s_cam))[:, :, :2]  # (k, 2, 2)
+        mag = cat.mag[cat.index_of(det.star_id[rows])]
+        sig = np.hypot(noise["centroid_sigma_floor_px"],
+                       noise["centroid_sigma_px"] * 10 ** (0.2 * (mag - noise["centroid_mag_ref"])))
+        Ag, rg = A.reshape(-1, 2), r.ravel()
+        C = (noise["image_motion_common_arcsec"] * ARCSEC) ** 2 * Ag @ Ag.T
+        for j, (Aj, sj) in enumerate(zip(A, sig)):
+            C[2 * j:2 * j + 2, 2 * j:2 * j + 2] += (noise["image_motion_independent_arcsec"] * ARCSEC) ** 2 * Aj @ Aj.T
+            C[2 * j:2 * j + 2, 2 * j:2 * j + 2] += sj**2 * np.eye(2)
+        chi2 += float(rg @ np.linalg.solve(C, rg))
+        n += len(rows)
+    return chi2, n, outliers_chi2
+
+
+@pytest.mark.parametrize("noise", [
+    dict(wrong_id_fraction=0.02),  # the preset's noise, with 2 % wrong ids (excluded through truth.toml)
+    dict(image_motion_common_arcsec=3.0, image_motion_independent_arcsec=0.3, centroid_sigma_px=0.1),
+])
+def test_truth_reproduces_detections_within_the_injected_noise(tmp_path, noise):
+    cfg = small_paper_config(**noise)
+    out = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=5), tmp_path / "s")
+    session = read_session(out)
+    injected = {k: float(v) for k, v in cfg["noise"].items()}
+    chi2, n, outlier_offsets_arcsec = chi2_of_session(session, injected)
+    dof = 2 * n
+    assert n > 1000
+    # χ²_dof has mean dof and sd √(2 dof): 4 sd is a 6e-5 two-sided false-alarm rate
+    assert abs(chi2 - dof) < 4 * np.sqrt(2 * dof), (chi2, dof)
+    if noise.get("wrong_id_fraction"):
+        assert len(outlier_offsets_arcsec) == round(0.02 * len(session.detections))
+        assert min(outlier_offsets_arcsec) > 60  # a wrong id points at another star, far from the centroid
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+    cfg = small_paper_config()
+    a = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=3), tmp_path / "a")
+    b = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=3), tmp_path / "b")
+    c = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=4), tmp_path / "c")
+    assert same_tree(a, b)
+    assert (a / "detections.csv").read_bytes() != (c / "detections.csv").read_bytes()
+    assert (a / "session.toml").read_bytes() != (c / "session.toml").read_bytes()
+
+
+def test_factory_priors_and_nominal_orientations_are_drawn_with_their_sigmas():
+    """Over 300 seeds, (prior − truth)/σ has unit spread for F, x0, y0, k1 and each nominal rotation axis."""
+    cfg = sim_mod.load_config("paper")
+    truth = sim_mod._true_cameras(cfg)
+    z = {"F": [], "pp": [], "k1": [], "rot": []}
+    for seed in range(300):
+        cams = sim_mod._session_cameras(cfg, truth, np.random.default_rng(seed))
+        for c, t in zip(cams, truth):
+            z["F"].append((c.focal_length_mm - t.intrinsics.focal_length_mm) / c.focal_length_sigma_mm)
+            z["pp"] += list((np.array(c.principal_point_px) - [t.intrinsics.x0_px, t.intrinsics.y0_px])
+                            / c.principal_point_sigma_px)
+            z["k1"].append((c.radial_distortion[0] - t.intrinsics.k1) / c.radial_distortion_sigma[0])
+            if c.id != "cam1":
+                z["rot"] += list(rotations.log_so3(t.R_vf_cam.T @ c.R_vf_cam_nominal) / np.radians(c.nominal_sigma_deg))
+            else:
+                assert np.array_equal(c.R_vf_cam_nominal, np.eye(3))
+    for name, values in z.items():
+        v = np.array(values)
+        # the sample sd of ≥ 900 unit normals lies within ±0.1 of 1 (over 4 standard errors)
+        assert abs(np.std(v) - 1.0) < 0.1, name
+        assert abs(np.mean(v)) < 4 / np.sqrt(len(v)), name
+
+
+def test_paper_preset_geometry_is_the_published_one():
+    """3 identical cameras, F = 106 mm, 6.9 µm, 2048², ≈ 30 min near Moscow in early October 2023, axes within
+    50° of the zenith, non-overlapping fields, non-coplanar axes."""
+    s = read_session(helpers.SAMPLE_SESSION)
+    assert [c.id for c in s.cameras] == ["cam1", "cam2", "cam3"]
+    assert all(c.width_px == c.height_px == 2048 and c.pixel_size_um == 6.9 for c in s.cameras)
+    assert all(abs(c.focal_length_mm - 106.0) < 0.3 for c in s.cameras)
+    assert s.frames.time_utc[0].startswith("2023-10-03") and abs(s.site.latitude_deg - 55.75) < 0.1
+    t0, t1 = (helpers_seconds(t) for t in (s.frames.time_utc[0], s.frames.time_utc[-1]))
+    assert 25 * 60 <= t1 - t0 <= 35 * 60
+    R_enu_vf = np.array([f.R_enu_vf for f in s.truth.frames])
+    axes_vf = np.array([c.R_vf_cam[:, 2] for c in s.truth.cameras])
+    zenith = np.degrees(np.arccos((R_enu_vf @ axes_vf.T)[:, 2, :]))
+    assert zenith.max() < 50.0
+    fov_diag = np.degrees(2 * np.arctan(np.hypot(2048, 2048) / 2 * 6.9e-3 / 106.0))
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert np.degrees(np.arccos(axes_vf[i] @ axes_vf[j])) > fov_diag  # fields cannot overlap
+    assert abs(np.linalg.det(axes_vf)) > 0.05  # not coplanar
+    n = len(s.detections)
+    assert 7000 <= n <= 8000  # ≈ 7–8 k identified stars (the publication: 7677)
+
+
+def helpers_seconds(t):
+    from factorgraph_cal.tables import parse_utc
+
+    days, ns = parse_utc(t)[1]
+    return days * 86400 + ns * 1e-9
+
+
+def test_sample_session_is_the_paper_preset_seed_1(tmp_path):
+    out = sim_mod.write_simulation(sim_mod.simulate(sim_mod.load_config("paper"), seed=1), tmp_path / "s")
+    assert same_tree(out, helpers.SAMPLE_SESSION)
+
+
+def test_sample_images_are_the_images_preset_seed_1(tmp_path):
+    out = sim_mod.write_simulation(sim_mod.simulate(sim_mod.load_config("images"), seed=1, images=True),
+                                   tmp_path / "s")
+    assert same_tree(out, helpers.SAMPLE_IMAGES)
+
+
+def test_rendered_images_have_the_configured_background_noise_and_fluxes():
+    s = read_session(helpers.SAMPLE_IMAGES)
+    cfg = sim_mod.load_config("images")["render"]
+    det = s.detections
+    for (cam, frame), path in s.images.items():
+        img = read_image(path).astype(float)
+        assert img.shape == (384, 512) and read_image(path).dtype == np.uint16
+        m = (det.camera == cam) & (det.frame == frame)
+        yy, xx = np.mgrid[:img.shape[0], :img.shape[1]]
+        star_free = np.ones(img.shape, bool)
+        for x, y in zip(det.x_px[m], det.y_px[m]):
+            star_free &= (xx - x) ** 2 + (yy - y) ** 2 > 12**2
+        bg = img[star_free]
+        assert np.median(bg) == pytest.approx(cfg["background_adu"], abs=1.0)
+        expected_sd = np.sqrt(cfg["background_adu"] / cfg["gain_e_per_adu"] + cfg["read_noise_adu"] ** 2)
+        assert np.std(bg) == pytest.approx(expected_sd, rel=0.05)
+        # the integrated flux of unblended, unclipped stars matches the catalogue-derived flux
+        for x, y, f in zip(det.x_px[m], det.y_px[m], det.flux[m]):
+            others = m & ((det.x_px - x) ** 2 + (det.y_px - y) ** 2 < 20**2)
+            if others.sum() > 1 or not (8 < x < 503 and 8 < y < 375) or f > 2e5:
+                continue
+            win = (np.abs(xx - x) <= 7) & (np.abs(yy - y) <= 7)
+            total = np.sum(img[win] - cfg["background_adu"])
+            noise = expected_sd * np.sqrt(win.sum())
+            assert abs(total - f) < 5 * noise + 0.01 * f
+
+
+def test_cli_simulate_with_a_config_file(tmp_path, capsys):
+    cfg = tmp_path / "mine.toml"
+    cfg.write_text('[scene]\nname = "mine"\n\n[[position]]\nheading_deg = 10.0\ntilt_deg = 5.0\nduration_s = 24.0\n'
+                   '\n[noise]\nwrong_id_fraction = 0.1\n')
+    out = tmp_path / "s"
+    assert main(["simulate", str(out), "--config", str(cfg), "--seed", "2", "--quiet"]) == 0
+    assert "wrong identifications" in capsys.readouterr().out
+    s = read_session(out)
+    assert s.name == "mine" and len(s.frames) == 3
+    assert len(s.truth.extra["wrong_identifications"]) == round(0.1 * len(s.detections))
+    assert main(["simulate", str(out), "--quiet"]) == 2  # never over an existing directory
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_config_errors_name_the_key(tmp_path, capsys):
+    cfg = sim_mod.load_config("paper")
+    del cfg["scene"]["frame_period_s"]
+    with pytest.raises(sim_mod.ConfigError, match="scene.frame_period_s"):
+        sim_mod.simulate(cfg)
+    with pytest.raises(sim_mod.ConfigError, match="unknown preset 'nope'"):
+        sim_mod.load_preset("nope")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[noise\n")
+    assert main(["simulate", str(tmp_path / "x"), "--config", str(bad)]) == 2
+    assert "bad.toml: expected a readable TOML file" in capsys.readouterr().err
+
+
+def test_sample_session_reads_cleanly():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = read_session(helpers.SAMPLE_SESSION)
+    assert len(s.truth.frames) == len(s.frames)
