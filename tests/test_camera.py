@@ -108,8 +108,10 @@ def test_pixel_scale_matches_a_over_F():
 
 
 def test_behind_the_camera_is_nan():
-    c = cm.Intrinsics(106.0, 1023.5, 1023.5, 0.0, 0.0, 6.9e-3)
+    c = cm.Intrinsics(106.0, 1023.5, 1023.5, 0.003, 0.0, 6.9e-3)
     assert np.all(np.isnan(cm.project_ideal_px(np.array([[0.1, 0.0, -1.0]]), c)))
+    xy = cm.direction_to_raster(np.array([[0.1, 0.0, -1.0], [0.01, 0.02, 1.0]]), c)
+    assert np.all(np.isnan(xy[0])) and np.all(np.isfinite(xy[1]))  # one bad row does not spoil the rest
 
 
 # ------------------------------------------------------------------ OpenCV cross-checks
