@@ -219,8 +219,9 @@ def _sample_radii_norm(cam: Intrinsics, width_px: int, height_px: int, n: int = 
     return np.linspace(0.0, r_max_px / cam.focal_length_px, n)
 
 
-def to_opencv(cam: Intrinsics, width_px: int, height_px: int):
-    """OpenCV ``(K, dist, max_error_px)`` for this camera.
+def to_opencv(cam: Intrinsics, width_px: int, height_px: int, n_radial: int = 3):
+    """OpenCV ``(K, dist, max_error_px)`` for this camera (``n_radial`` = 2 for k1, k2 only,
+    e.g. Kalibr's ``radtan``).
 
     The two radial models are inverses of each other in form: ours maps the
     *measured* normalized radius ρ to the ideal one, ``ρ_i = ρ (1 + k1ρ² + k2ρ⁴)``;
@@ -238,11 +239,11 @@ def to_opencv(cam: Intrinsics, width_px: int, height_px: int):
     if cam.k1 != 0.0 or cam.k2 != 0.0:
         # ρ/ρ_i − 1 = c1 ρ_i² + c2 ρ_i⁴ + c3 ρ_i⁶   (ρ_i > 0)
         sel = rho_i > 0
-        A = np.stack([rho_i[sel] ** 2, rho_i[sel] ** 4, rho_i[sel] ** 6], axis=1)
+        A = np.stack([rho_i[sel] ** 2, rho_i[sel] ** 4, rho_i[sel] ** 6], axis=1)[:, :n_radial]
         b = rho[sel] / rho_i[sel] - 1.0
         w = rho_i[sel]  # weight by radius: we fit ρ, not the ratio
         c, *_ = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)
-        dist[[0, 1, 4]] = c
+        dist[[0, 1, 4][:n_radial]] = c
     rho_cv = rho_i * (1.0 + dist[0] * rho_i**2 + dist[1] * rho_i**4 + dist[4] * rho_i**6)
     max_error_px = float(np.max(np.abs(rho_cv - rho)) * cam.focal_length_px)
     return opencv_camera_matrix(cam), dist, max_error_px

@@ -196,3 +196,25 @@ def solve_wahba(e_b, e_a, weights=None) -> np.ndarray:
     if S[1] <= 1e-12 * max(S[0], 1e-300):
         raise ValueError("solve_wahba: the directions are all parallel; the rotation about them is undetermined")
     return U @ np.diag([1.0, 1.0, d]) @ Vt
+
+
+def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, iterations: int = 5):
+    """Wahba with gross outliers removed: solve, drop pairs whose angle after rotation exceeds
+    ``max(k × median angle, min_gate_rad)``, and solve again (a few rounds).
+
+    For initial values: a misidentified star points somewhere else entirely and
+    would drag the least-squares rotation with it.  Returns ``(R_a_b, inlier mask)``.
+    """
+    e_b = np.asarray(e_b, dtype=float)
+    e_a = np.asarray(e_a, dtype=float)
+    keep = np.ones(len(e_a), dtype=bool)
+    R = solve_wahba(e_b, e_a)
+    for _ in range(iterations):
+        angle = np.arccos(np.clip(np.sum((e_b @ R.T) * e_a, axis=1), -1.0, 1.0))
+        gate = max(k * float(np.median(angle[keep])), min_gate_rad)
+        new_keep = angle <= gate
+        if new_keep.sum() < 2 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+        R = solve_wahba(e_b[keep], e_a[keep])
+    return R, keep

@@ -1,0 +1,516 @@
+"""Calibration: session → problem → graph → solve → results (method.md §5–6).
+
+Steps of :func:`calibrate`:
+
+1. apparent directions of the identified stars (astrometry, model ``full`` or ``paper``);
+2. exclusions, each counted and reported: stars beyond the zenith limit, the
+   same star twice in one (frame, camera) (both), frames with fewer than 3
+   stars, cameras with no stars;
+3. pre-flight: every non-reference camera shares frames with the reference
+   camera and its stars are not degenerate;
+4. initial values by Wahba (graph.py), then Levenberg–Marquardt (solve.py) inside
+   an outer loop that re-estimates, until stable:
+   * per-star Huber weights (IRLS on each star's 2-D residual; threshold
+     ``robust_px``, default 4 × the robust residual sigma after the first solve);
+   * the star-noise scale (variance factor) and the image-motion sigma σ_c by
+     variance-component estimation: ``σ_c² ← mean_g (|t̂_g|² + tr P_t,g) / 2`` and
+     ``scale² ← scale² · χ²_stars / r_stars`` with the stars' redundancy
+     ``r_stars = 2R − M − Σ_g (2 − tr P_t,g / σ_c²)``;
+5. the joint marginal covariance of all cameras' [rotation, intrinsics], times
+   the final variance factor ``σ̂² = (χ²_stars + χ²_t) / (2R − M)``.
+
+The sequential mode first calibrates each camera's intrinsics alone (the same
+equations with I = 1, its own per-frame attitudes), then the orientations with
+the intrinsics held.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal import astrometry as am
+from factorgraph_cal import camera as cm
+from factorgraph_cal import graph as gr
+from factorgraph_cal import rotations
+from factorgraph_cal.factors import StarBlock, star_residuals
+from factorgraph_cal.solve import joint_covariance, levenberg_marquardt
+
+ARCSEC_RAD = np.pi / (180 * 3600)
+DEFAULT_CENTROID_SIGMA_PX = 0.1
+DEFAULT_IMAGE_MOTION_ARCSEC = 1.0  # starting value of σ_c; then estimated
+MIN_STARS_PER_FRAME = 3
+
+
+class CalibrationError(ValueError):
+    """The session cannot be calibrated as asked (names the camera or frame and why)."""
+
+
+@dataclass
+class Options:
+    mode: str = "joint"  # "joint" | "sequential"
+    model: str = "full"  # astrometry model
+    fix_intrinsics: bool = False
+    robust: bool = True
+    robust_px: float | None = None  # Huber threshold on a star's 2-D residual; None: 4 × robust sigma
+    image_motion: bool = True
+    zenith_limit_deg: float | None = None
+    max_outer: int = 15
+    families: tuple = ()  # extra factor families (e.g. IMU alignment)
+
+
+@dataclass
+class Exclusions:
+    beyond_zenith: list = field(default_factory=list)  # (frame, camera, star_id)
+    duplicate_ids: list = field(default_factory=list)
+    frames_too_few_stars: list = field(default_factory=list)  # frame numbers
+    cameras_without_stars: list = field(default_factory=list)
+    unidentified: int = 0
+
+    def lines(self) -> list[str]:
+        out = []
+        if self.unidentified:
+            out.append(f"{self.unidentified} detections without star_id (not used; run fgcal detect to identify)")
+        if self.beyond_zenith:
+            out.append(f"{len(self.beyond_zenith)} stars beyond the zenith limit excluded")
+        if self.duplicate_ids:
+            out.append(f"{len(self.duplicate_ids)} stars excluded: the same id twice in one (frame, camera)")
+        if self.frames_too_few_stars:
+            out.append(f"{len(self.frames_too_few_stars)} frames with fewer than {MIN_STARS_PER_FRAME} stars "
+                       f"excluded: {', '.join(map(str, self.frames_too_few_stars[:10]))}"
+                       f"{' …' if len(self.frames_too_few_stars) > 10 else ''}")
+        if self.cameras_without_stars:
+            out.append(f"cameras without identified stars excluded: {', '.join(self.cameras_without_stars)}")
+        return out
+
+
+# ============================================================================ problem
+
+
+def build_problem(session, directions: am.StarDirections, zenith_excluded_ok=True):
+    """Star blocks per (frame, camera) from the identified detections, and the exclusions."""
+    det = session.detections
+    ex = Exclusions()
+    if det is None or len(det) == 0:
+        raise CalibrationError(f"session {session.name!r} has no detections; run fgcal detect first")
+    ex.unidentified = int((~det.identified).sum())
+    rows = directions.detection_index
+    keep = ~directions.beyond_limit
+    for k in np.flatnonzero(directions.beyond_limit):
+        r = rows[k]
+        ex.beyond_zenith.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
+    # the same id twice in one (frame, camera): both out
+    seen: dict = {}
+    for k in np.flatnonzero(keep):
+        r = rows[k]
+        seen.setdefault((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])), []).append(k)
+    for key, ks in seen.items():
+        if len(ks) > 1:
+            keep[ks] = False
+            ex.duplicate_ids.extend([key] * len(ks))
+    cam_ids = list(session.camera_ids)
+    ref_id = session.reference_camera.id
+    per_cam = {c: int(np.sum(keep & (det.camera[rows] == c))) for c in cam_ids}
+    ex.cameras_without_stars = [c for c in cam_ids if per_cam[c] == 0]
+    if ref_id in ex.cameras_without_stars:
+        raise CalibrationError(f"the reference camera {ref_id} has no identified stars: VF is defined by it")
+    used_cams = [c for c in cam_ids if per_cam[c] > 0]
+    # frames with too few stars (over all used cameras)
+    frame_of = det.frame[rows]
+    counts = {}
+    for k in np.flatnonzero(keep):
+        counts[int(frame_of[k])] = counts.get(int(frame_of[k]), 0) + 1
+    frames_sorted = [int(f) for f in session.frames.frame.tolist()]
+    used_frames = [f for f in frames_sorted if counts.get(f, 0) >= MIN_STARS_PER_FRAME]
+    ex.frames_too_few_stars = [f for f in frames_sorted if 0 < counts.get(f, 0) < MIN_STARS_PER_FRAME]
+    fpos = {f: n for n, f in enumerate(used_frames)}
+    cpos = {c: i for i, c in enumerate(used_cams)}
+    cams = [session.camera(c) for c in used_cams]
+    sig = np.array([c.centroid_sigma_px or DEFAULT_CENTROID_SIGMA_PX for c in cams])
+    groups: dict = {}
+    for k in np.flatnonzero(keep):
+        r = rows[k]
+        f, c = int(det.frame[r]), str(det.camera[r])
+        if f in fpos and c in cpos:
+            groups.setdefault((fpos[f], cpos[c]), []).append(k)
+    blocks, block_rows = {}, {}
+    for key in sorted(groups):
+        ks = np.array(groups[key])
+        i = key[1]
+        r = rows[ks]
+        blocks[key] = StarBlock(det.x_px[r].copy(), det.y_px[r].copy(), directions.s_enu[ks].copy(),
+                                np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
+        block_rows[key] = r
+    problem = gr.Problem(
+        camera_ids=tuple(used_cams), reference=cpos[ref_id], frame_numbers=np.array(used_frames, dtype=np.int64),
+        blocks=blocks, block_rows=block_rows,
+        pixel_size_mm=np.array([c.pixel_size_um * 1e-3 for c in cams]),
+        prior_p=np.array([c.intrinsics_prior.vector for c in cams]),
+        prior_p_sigma=np.array([c.intrinsics_sigma for c in cams]),
+        nominal_R_vf_cam=np.array([c.R_vf_cam_nominal for c in cams]),
+        nominal_sigma_rad=np.radians([c.nominal_sigma_deg for c in cams]),
+        sensor_px=np.array([[c.width_px, c.height_px] for c in cams], dtype=float),
+    )
+    return problem, ex
+
+
+def preflight(problem: gr.Problem) -> None:
+    """Every non-reference camera must share frames with the reference camera, and see stars that
+    fix all three axes of its orientation (not a single direction)."""
+    ref = problem.reference
+    ref_frames = {n for (n, i) in problem.blocks if i == ref}
+    for i, cid in enumerate(problem.camera_ids):
+        mine = {n for (n, j) in problem.blocks if j == i}
+        if i != ref and not (mine & ref_frames):
+            raise CalibrationError(
+                f"camera {cid} shares no frame with the reference camera {problem.camera_ids[ref]} "
+                "(no synchronized identified stars): its orientation relative to VF is not observable")
+        e = np.concatenate([cm.raster_to_direction(problem.blocks[(n, i)].x_px, problem.blocks[(n, i)].y_px,
+                                                   cm.Intrinsics.from_vector(problem.prior_p[i],
+                                                                             problem.pixel_size_mm[i]))
+                            for n in sorted(mine)])
+        if len(e) < 3:
+            raise CalibrationError(f"camera {cid} has only {len(e)} identified stars; at least 3 are needed")
+        sv = np.linalg.svd(e - e.mean(axis=0), compute_uv=False)
+        if sv[1] < 1e-6 * max(sv[0], 1e-300):
+            raise CalibrationError(f"camera {cid}: all its stars lie on one line in the image; the geometry "
+                                   "does not determine its orientation")
+
+
+# ============================================================================ residuals
+
+
+def block_residuals(problem: gr.Problem, values: gtsam.Values, options: gr.GraphOptions) -> dict:
+    """Unwhitened residuals (k, 2) px per block at ``values``."""
+    out = {}
+    I = problem.n_cameras
+    for (n, i), b in problem.blocks.items():
+        R = values.atRot3(gr.A(n)).matrix()
+        C = np.eye(3) if i == problem.reference else values.atRot3(gr.C(i)).matrix()
+        p = values.atVector(gr.K(i)) if options.free_intrinsics else options.fixed_p[i]
+        t = values.atVector(gr.T(n * I + i)) if options.image_motion_sigma_rad is not None else None
+        out[(n, i)] = star_residuals(b, R, C, p, t)[0]
+    return out
+
+
+def _rms_px(res: dict, problem: gr.Problem, camera: int | None = None) -> float:
+    """RMS per axis (px) over the full-weight stars (the outliers' residuals would swamp it)."""
+    parts = [r[problem.blocks[key].weight >= 1.0] for key, r in res.items() if camera is None or key[1] == camera]
+    if not parts:
+        return float("nan")
+    r = np.concatenate(parts)
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1) / 2))) if len(r) else float("nan")
+
+
+# ============================================================================ the solve
+
+
+@dataclass
+class Fit:
+    problem: gr.Problem
+    options: gr.GraphOptions
+    values: gtsam.Values
+    graph: gtsam.NonlinearFactorGraph
+    scale: float  # star-noise scale relative to the centroid sigmas
+    sigma_c_rad: float | None
+    variance_factor: float
+    n_parameters: int
+    residuals_before: dict
+    residuals_after: dict
+    iterations: int
+    outer_iterations: int
+    robust_threshold_px: float | None
+    log: list
+
+
+def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
+    return 3 * problem.n_frames + 3 * (problem.n_cameras - 1) + (5 * problem.n_cameras if options.free_intrinsics
+                                                                 else 0)
+
+
+GROSS_OUTLIER_FACTOR = 10.0  # residuals beyond this × the Huber threshold get weight 0
+
+
+def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
+    """IRLS weights of Huber's loss on a star's 2-D residual norm: 1 inside, threshold/|r| outside;
+    0 beyond ``GROSS_OUTLIER_FACTOR`` × threshold.  Huber's bounded influence is not zero: a few
+    misidentified stars hundreds of pixels off would still pull, along the weak principal-point/tilt
+    direction, harder than the priors hold."""
+    w = np.where(norms <= threshold, 1.0, threshold / np.maximum(norms, 1e-300))
+    return np.where((norms > GROSS_OUTLIER_FACTOR * threshold) | ~np.isfinite(norms), 0.0, w)
+
+
+def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
+        init_values=None, max_outer=15, say=None) -> Fit:
+    say = say or (lambda m: None)
+    log: list = []
+    base_sigma = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}
+    for b in problem.blocks.values():
+        b.weight = np.ones(len(b))
+    values = init_values if init_values is not None else gr.initial_values(problem, gopt)
+    residuals_before = block_residuals(problem, values, gopt)
+    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
+    M = _n_parameters(problem, gopt)
+    total_iter, threshold = 0, None
+    all_families = gr.DEFAULT_FAMILIES + tuple(families)
+    resid = residuals_before
+
+    def reweight(resid):
+        nonlocal threshold
+        if not robust:
+            return 0.0
+        if robust_px is None:  # 4 × the robust (MAD) sigma of the residuals per axis
+            threshold = 4.0 * 1.4826 * float(np.nanmedian(np.abs(np.concatenate(list(resid.values())))))
+        else:
+            threshold = float(robust_px)
+        change = 0.0
+        for key, b in problem.blocks.items():
+            w = _huber_weights(np.linalg.norm(resid[key], axis=1), threshold)
+            change = max(change, float(np.max(np.abs(w - b.weight))))
+            b.weight = w
+        return change
+
+    def solve(sigma_c):
+        for key, b in problem.blocks.items():
+            b.sigma_px = base_sigma[key] * scale
+        opts = gr.GraphOptions(gopt.free_intrinsics, sigma_c, gopt.fixed_p)
+        graph = gr.build_graph(problem, opts, values, all_families)
+        res = levenberg_marquardt(graph, values, scale=lambda k, d: gr.key_scale_rad(problem, k, d), log=log.append)
+        return graph, opts, res
+
+    for outer in range(1, max_outer + 1):
+        w_change = reweight(resid)
+        graph, opts, res = solve(sigma_c)
+        values, total_iter = res.values, total_iter + res.n_iterations
+        resid = block_residuals(problem, values, opts)
+        # variance components from the full-weight stars (down-weighted ones are outliers)
+        chi2_in, n_in = 0.0, 0
+        for key, b in problem.blocks.items():
+            inl = b.weight >= 1.0
+            chi2_in += float(np.sum(np.sum(resid[key][inl] ** 2, axis=1) / b.sigma_px[inl] ** 2))
+            n_in += int(inl.sum())
+        new_sigma_c = sigma_c
+        absorbed = 0.0
+        if sigma_c is not None:
+            marg = gtsam.Marginals(graph, values)
+            I = problem.n_cameras
+            t_sq, tr_p = [], []
+            for (n, i) in problem.blocks:
+                key = gr.T(n * I + i)
+                t_sq.append(float(np.sum(values.atVector(key) ** 2)))
+                tr_p.append(float(np.trace(marg.marginalCovariance(key))))
+            t_sq, tr_p = np.array(t_sq), np.array(tr_p)
+            absorbed = float(np.sum(2 - tr_p / sigma_c**2))  # parameters the data gave the image motion
+            new_sigma_c = float(np.sqrt(np.mean(t_sq + tr_p) / 2))
+        r_stars = max(2 * n_in - M - absorbed, 1.0)
+        new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+        msg = (f"outer {outer}: {res.n_iterations} LM iterations, noise scale {new_scale:.4f}"
+               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″" if new_sigma_c is not None else "")
+               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}" if robust else ""))
+        log.append(msg)
+        say(msg)
+        done = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
+                and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
+        scale, sigma_c = new_scale, new_sigma_c
+        if done and outer > 1:
+            break
+    # the final solve at the final weights and noise levels gives the covariance and σ̂²
+    reweight(resid)
+    graph, opts, res = solve(sigma_c)
+    values, total_iter = res.values, total_iter + res.n_iterations
+    resid = block_residuals(problem, values, opts)
+    chi2, n_in = 0.0, 0
+    for key, b in problem.blocks.items():
+        inl = b.weight >= 1.0
+        chi2 += float(np.sum(np.sum(resid[key][inl] ** 2, axis=1) / b.sigma_px[inl] ** 2))
+        n_in += int(inl.sum())
+    if sigma_c is not None:
+        I = problem.n_cameras
+        chi2 += sum(float(np.sum(values.atVector(gr.T(n * I + i)) ** 2)) for (n, i) in problem.blocks) / sigma_c**2
+    variance_factor = chi2 / max(2 * n_in - M, 1)
+    return Fit(problem, opts, values, graph, scale, sigma_c, variance_factor, M, residuals_before, resid,
+               total_iter, outer, threshold if robust else None, log)
+
+
+# ============================================================================ results
+
+
+@dataclass
+class CameraResult:
+    id: str
+    R_vf_cam: np.ndarray
+    intrinsics: np.ndarray  # [F, x0, y0, k1, k2]
+    covariance: np.ndarray  # 8×8 [rot(3), p(5)], scaled
+    residual_rms_px: float
+    residual_rms_before_px: float
+    n_stars: int
+    reference: bool
+    pixel_size_mm: float
+    width_px: int
+    height_px: int
+
+    @property
+    def camera_model(self) -> cm.Intrinsics:
+        return cm.Intrinsics.from_vector(self.intrinsics, self.pixel_size_mm)
+
+
+@dataclass
+class Calibration:
+    session_name: str
+    options: Options
+    cameras: list  # CameraResult
+    joint_parameters: list
+    joint_covariance: np.ndarray
+    frames: list  # (frame number, R_enu_vf, n_stars)
+    sigma0: float
+    variance_factor: float
+    image_motion_sigma_arcsec: float | None
+    n_observations: int
+    outliers: list  # (frame, camera, star_id)
+    exclusions: Exclusions
+    eop: dict
+    iterations: int
+    robust_threshold_px: float | None
+    residual_rms_before_px: float
+    residual_rms_after_px: float
+    log: list
+    seconds: float
+    intrinsic_step_rms_px: dict | None = None  # sequential mode: per camera RMS after step 1
+
+
+def _covariances(fit_: Fit, intr_cov: dict | None = None):
+    """Per-camera 8×8 blocks and the joint matrix of all cameras' parameters (results order)."""
+    problem, opts = fit_.problem, fit_.options
+    keys = gr.camera_keys(problem, opts)
+    P = joint_covariance(fit_.graph, fit_.values, [k for _, _, k in keys]) * fit_.variance_factor
+    names, slices, pos = [], {}, 0
+    for i, kind, _ in keys:
+        d = 3 if kind == "rot" else 5
+        slices[(i, kind)] = slice(pos, pos + d)
+        pos += d
+    # the joint matrix in the order of the results: per camera [rot (non-ref)], then p
+    order, full_names = [], []
+    cid = problem.camera_ids
+    for i in range(problem.n_cameras):
+        if (i, "rot") in slices:
+            order.extend(range(slices[(i, "rot")].start, slices[(i, "rot")].stop))
+            full_names += [f"{cid[i]}.rot_x", f"{cid[i]}.rot_y", f"{cid[i]}.rot_z"]
+        if (i, "p") in slices:
+            order.extend(range(slices[(i, "p")].start, slices[(i, "p")].stop))
+            full_names += [f"{cid[i]}.{n}" for n in cm.INTRINSICS_NAMES]
+    order = np.array(order, dtype=int)
+    P_joint = P[np.ix_(order, order)] if order.size else np.zeros((0, 0))
+    per_cam = []
+    for i in range(problem.n_cameras):
+        B = np.zeros((8, 8))
+        idx = []
+        if (i, "rot") in slices:
+            idx += [(list(range(3)), slices[(i, "rot")])]
+        if (i, "p") in slices:
+            idx += [(list(range(3, 8)), slices[(i, "p")])]
+        for a_dst, a_src in idx:
+            for b_dst, b_src in idx:
+                B[np.ix_(a_dst, b_dst)] = P[a_src, b_src]
+        if intr_cov is not None and i in intr_cov:
+            B[3:, 3:] = intr_cov[i]
+        per_cam.append(B)
+    return per_cam, full_names, P_joint
+
+
+def calibrate(session, options: Options = Options(), say=None) -> Calibration:
+    say = say or (lambda m: None)
+    t0 = time.perf_counter()
+    if options.mode not in ("joint", "sequential"):
+        raise ValueError(f"mode: expected 'joint' or 'sequential', got {options.mode!r}")
+    say(f"astrometry ({options.model} model) for {int(session.detections.identified.sum()) if session.detections is not None else 0} identified detections")
+    directions = am.session_star_directions(session, options.model, options.zenith_limit_deg)
+    problem, ex = build_problem(session, directions)
+    for line in ex.lines():
+        say(line)
+    preflight(problem)
+    say(f"graph: {problem.n_frames} frames, {problem.n_cameras} cameras, {problem.n_stars()} stars, "
+        f"{len(problem.blocks)} (frame, camera) factors")
+    sigma_c = DEFAULT_IMAGE_MOTION_ARCSEC * ARCSEC_RAD if options.image_motion else None
+    intr_cov, step1_rms = None, None
+    if options.mode == "sequential" and not options.fix_intrinsics:
+        fixed_p, intr_cov, step1_rms = _intrinsics_first(problem, options, say)
+        gopt = gr.GraphOptions(False, sigma_c, fixed_p)
+    elif options.fix_intrinsics:
+        gopt = gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
+    else:
+        gopt = gr.GraphOptions(True, sigma_c, None)
+    f = fit(problem, gopt, robust=options.robust, robust_px=options.robust_px, families=options.families,
+            max_outer=options.max_outer, say=say)
+    per_cam_cov, names, P_joint = _covariances(f, intr_cov)
+    cams = []
+    for i, cid in enumerate(problem.camera_ids):
+        R = np.eye(3) if i == problem.reference else f.values.atRot3(gr.C(i)).matrix()
+        p = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
+        n_i = sum(len(b) for (n, j), b in problem.blocks.items() if j == i)
+        cam = session.camera(cid)
+        cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, problem, i),
+                                 _rms_px(f.residuals_before, problem, i), n_i, i == problem.reference,
+                                 problem.pixel_size_mm[i], cam.width_px, cam.height_px))
+    frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
+               sum(len(b) for (m, i), b in problem.blocks.items() if m == n)) for n in range(problem.n_frames)]
+    outliers = []
+    det = session.detections
+    if f.robust_threshold_px is not None:
+        for key, b in problem.blocks.items():
+            for r in problem.block_rows[key][b.weight < 1.0]:
+                outliers.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
+    outliers.sort()
+    return Calibration(
+        session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
+        frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
+        image_motion_sigma_arcsec=None if f.sigma_c_rad is None else f.sigma_c_rad / ARCSEC_RAD,
+        n_observations=problem.n_stars(), outliers=outliers, exclusions=ex,
+        eop={**directions.eop.summary()}, iterations=f.iterations, robust_threshold_px=f.robust_threshold_px,
+        residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
+                                                                                                   problem),
+        log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms,
+    )
+
+
+def _intrinsics_first(problem: gr.Problem, options: Options, say):
+    """Sequential mode, step 1: each camera alone (I = 1): its intrinsics and its own per-frame attitudes."""
+    fixed_p = problem.prior_p.copy()
+    covs, rms = {}, {}
+    for i, cid in enumerate(problem.camera_ids):
+        frames_i = sorted(n for (n, j), b in problem.blocks.items() if j == i and len(b) >= MIN_STARS_PER_FRAME)
+        if not frames_i:
+            say(f"sequential: camera {cid} has no frame with {MIN_STARS_PER_FRAME} stars; factory intrinsics kept")
+            continue
+        sub = gr.Problem(
+            camera_ids=(cid,), reference=0, frame_numbers=problem.frame_numbers[frames_i],
+            blocks={(k, 0): problem.blocks[(n, i)] for k, n in enumerate(frames_i)},
+            block_rows={(k, 0): problem.block_rows[(n, i)] for k, n in enumerate(frames_i)},
+            pixel_size_mm=problem.pixel_size_mm[i:i + 1], prior_p=problem.prior_p[i:i + 1],
+            prior_p_sigma=problem.prior_p_sigma[i:i + 1], nominal_R_vf_cam=np.eye(3)[None],
+            nominal_sigma_rad=problem.nominal_sigma_rad[i:i + 1], sensor_px=problem.sensor_px[i:i + 1])
+        # image motion of a lone camera is its frame attitude: no separate variable in this step
+        f = fit(sub, gr.GraphOptions(True, None, None), robust=options.robust, robust_px=options.robust_px,
+                max_outer=options.max_outer)
+        fixed_p[i] = f.values.atVector(gr.K(0))
+        covs[i] = joint_covariance(f.graph, f.values, [gr.K(0)]) * f.variance_factor
+        rms[cid] = _rms_px(f.residuals_after, sub)
+        say(f"sequential: {cid} intrinsics from {len(frames_i)} frames, residual RMS {rms[cid]:.4f} px")
+        for b in problem.blocks.values():  # step 2 starts from full weights again
+            b.weight = np.ones(len(b))
+    return fixed_p, covs, rms
+
+
+def ypr_sigma_arcsec(R_vf_cam: np.ndarray, cov_rot: np.ndarray) -> np.ndarray:
+    """1σ of (ψ, ϑ, γ) in arcsec from the right-perturbation covariance of R_vf_cam."""
+    J = np.zeros((3, 3))
+    h = 1e-7
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        plus = rotations.ypr_rad_from_matrix(R_vf_cam @ rotations.exp_so3(d))
+        minus = rotations.ypr_rad_from_matrix(R_vf_cam @ rotations.exp_so3(-d))
+        J[:, k] = np.angle(np.exp(1j * (plus - minus))) / (2 * h)
+    return np.sqrt(np.maximum(np.diag(J @ cov_rot @ J.T), 0)) / ARCSEC_RAD

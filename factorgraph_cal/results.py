@@ -1,0 +1,203 @@
+"""The results of a calibration and their writers: results.json, summary.txt, camchain.yaml.
+
+``results.json`` (``factorgraph-cal-results/1``) is read by other tools; its
+covariances are in the tangent space of the right perturbation,
+``R_true = R · Exp(d)`` (rad), then F (mm), x0, y0 (px), k1, k2, scaled by the
+a-posteriori variance factor.  All files of an output directory are written
+into a temporary sibling and renamed into place together.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from factorgraph_cal import __version__
+from factorgraph_cal import camera as cm
+from factorgraph_cal import evaluate, rotations
+
+RESULTS_FORMAT = "factorgraph-cal-results/1"
+ARCSEC_RAD = np.pi / (180 * 3600)
+
+
+def _mapping_items(cal) -> list[dict]:
+    return [{"id": c.id, "R_vf_cam": c.R_vf_cam, "p": c.intrinsics, "pixel_size_mm": c.pixel_size_mm,
+             "width_px": c.width_px, "height_px": c.height_px} for c in cal.cameras]
+
+
+def results_dict(cal) -> dict:
+    from factorgraph_cal.calibrate import ypr_sigma_arcsec
+
+    mapping = (evaluate.predicted_mapping_sigma_arcsec(_mapping_items(cal), cal.joint_parameters, cal.joint_covariance)
+               if cal.joint_parameters else {c.id: 0.0 for c in cal.cameras})
+    cams = []
+    for c in cal.cameras:
+        cams.append({
+            "id": c.id,
+            "rotation": c.R_vf_cam.tolist(),
+            "ypr_deg": [float(v) + 0.0 for v in rotations.ypr_deg_from_matrix(c.R_vf_cam)],
+            "ypr_sigma_arcsec": ypr_sigma_arcsec(c.R_vf_cam, c.covariance[:3, :3]).tolist(),
+            "focal_length_mm": float(c.intrinsics[0]),
+            "principal_point_px": [float(c.intrinsics[1]), float(c.intrinsics[2])],
+            "radial_distortion": [float(c.intrinsics[3]), float(c.intrinsics[4])],
+            "covariance": c.covariance.tolist(),
+            "residual_rms_px": c.residual_rms_px,
+            "residual_rms_before_px": c.residual_rms_before_px,
+            "n_stars": c.n_stars,
+            "mapping_sigma_arcsec": mapping[c.id],
+            "width_px": c.width_px,
+            "height_px": c.height_px,
+            "pixel_size_um": c.pixel_size_mm * 1e3,
+        })
+    o = cal.options
+    return {
+        "format": RESULTS_FORMAT,
+        "software": f"factorgraph_cal {__version__}",
+        "session": cal.session_name,
+        "reference_camera": next(c.id for c in cal.cameras if c.reference),
+        "mode": o.mode,
+        "model": o.model,
+        "intrinsics": "fixed" if o.fix_intrinsics else "estimated",
+        "robust_threshold_px": cal.robust_threshold_px,
+        "image_motion_sigma_arcsec": cal.image_motion_sigma_arcsec,
+        "sigma0": cal.sigma0,
+        "variance_factor": cal.variance_factor,
+        "n_observations": cal.n_observations,
+        "n_outliers": len(cal.outliers),
+        "outliers": [list(t) for t in cal.outliers],
+        "excluded": {
+            "beyond_zenith_limit": [list(t) for t in cal.exclusions.beyond_zenith],
+            "duplicate_star_ids": [list(t) for t in cal.exclusions.duplicate_ids],
+            "frames_with_too_few_stars": cal.exclusions.frames_too_few_stars,
+            "cameras_without_stars": cal.exclusions.cameras_without_stars,
+            "unidentified_detections": cal.exclusions.unidentified,
+        },
+        "earth_orientation": cal.eop,
+        "iterations": cal.iterations,
+        "residual_rms_before_px": cal.residual_rms_before_px,
+        "residual_rms_after_px": cal.residual_rms_after_px,
+        "intrinsic_step_rms_px": cal.intrinsic_step_rms_px,
+        "cameras": cams,
+        "covariance": {"parameters": cal.joint_parameters, "matrix": cal.joint_covariance.tolist()},
+        "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n} for f, R, n in cal.frames],
+        "seconds": cal.seconds,
+    }
+
+
+def summary_text(res: dict) -> str:
+    """The published table's form: per camera ψ, ϑ, γ ± 1σ, intrinsics ± 1σ, residuals, outliers, EOP."""
+    L = []
+    L.append(f"factorgraph_cal calibration of session {res['session']!r}")
+    L.append(f"mode {res['mode']}, astrometry model {res['model']}, intrinsics {res['intrinsics']}, "
+             f"reference camera {res['reference_camera']}")
+    thr = "off" if res["robust_threshold_px"] is None else f"{res['robust_threshold_px']:.4f} px"
+    sc = res["image_motion_sigma_arcsec"]
+    motion = "not modelled" if sc is None else f"{sc:.3f}″"
+    L.append(f"{res['n_observations']} stars, {res['n_outliers']} down-weighted (robust threshold {thr}), "
+             f"sigma0 {res['sigma0']:.4f}, image motion σ_c {motion}, {res['iterations']} LM iterations")
+    L.append(f"residual RMS per axis: {res['residual_rms_before_px']:.4f} px before, "
+             f"{res['residual_rms_after_px']:.4f} px after")
+    L.append("")
+    L.append(f"{'camera':<8} {'ψ (deg)':>13} {'±″':>7} {'ϑ (deg)':>13} {'±″':>7} {'γ (deg)':>13} {'±″':>7} "
+             f"{'mapping ±″':>11} {'stars':>6} {'RMS px':>8}")
+    for c in res["cameras"]:
+        y, s = c["ypr_deg"], c["ypr_sigma_arcsec"]
+        L.append(f"{c['id']:<8} {y[0]:>13.6f} {s[0]:>7.2f} {y[1]:>13.6f} {s[1]:>7.2f} {y[2]:>13.6f} {s[2]:>7.2f} "
+                 f"{c['mapping_sigma_arcsec']:>11.3f} {c['n_stars']:>6} {c['residual_rms_px']:>8.4f}")
+    L.append("")
+    L.append(f"{'camera':<8} {'F (mm)':>12} {'±':>8} {'x0 (px)':>10} {'±':>6} {'y0 (px)':>10} {'±':>6} "
+             f"{'k1':>10} {'±':>8} {'k2':>9} {'±':>7}")
+    for c in res["cameras"]:
+        sd = np.sqrt(np.maximum(np.diag(np.array(c["covariance"]))[3:], 0))
+        L.append(f"{c['id']:<8} {c['focal_length_mm']:>12.5f} {sd[0]:>8.5f} {c['principal_point_px'][0]:>10.3f} "
+                 f"{sd[1]:>6.3f} {c['principal_point_px'][1]:>10.3f} {sd[2]:>6.3f} {c['radial_distortion'][0]:>10.6f} "
+                 f"{sd[3]:>8.6f} {c['radial_distortion'][1]:>9.4f} {sd[4]:>7.4f}")
+    if res.get("intrinsic_step_rms_px"):
+        L.append("")
+        L.append("sequential mode, residual RMS after the intrinsic step: " + ", ".join(
+            f"{k} {v:.4f} px" for k, v in res["intrinsic_step_rms_px"].items()))
+    ex = res["excluded"]
+    L.append("")
+    L.append(f"excluded: {len(ex['beyond_zenith_limit'])} stars beyond the zenith limit, "
+             f"{len(ex['duplicate_star_ids'])} duplicate ids, {len(ex['frames_with_too_few_stars'])} frames with too "
+             f"few stars, cameras without stars: {', '.join(ex['cameras_without_stars']) or 'none'}")
+    if res["outliers"]:
+        shown = "; ".join(f"frame {f} {c} {s}" for f, c, s in res["outliers"][:20])
+        L.append(f"down-weighted stars: {shown}{' …' if len(res['outliers']) > 20 else ''}")
+    e = res["earth_orientation"]
+    L.append(f"Earth orientation: {e['source']}; UT1−UTC {e['dut1_s'][0]:+.5f} … {e['dut1_s'][1]:+.5f} s, "
+             f"xp {e['xp_arcsec'][0]:.4f} … {e['xp_arcsec'][1]:.4f}″, yp {e['yp_arcsec'][0]:.4f} … "
+             f"{e['yp_arcsec'][1]:.4f}″")
+    L.append("mapping ±″: RMS over the sensor of the direction error that the joint covariance implies, "
+             "with the rotation common to all cameras (VF) removed")
+    return "\n".join(L) + "\n"
+
+
+def camchain_dict(res: dict) -> dict:
+    """Kalibr-style camchain: pinhole + radtan (k1, k2 fitted to our model; max error recorded)."""
+    out = {}
+    prev = None
+    for n, c in enumerate(res["cameras"]):
+        a = c["pixel_size_um"] * 1e-3
+        cam = cm.Intrinsics(c["focal_length_mm"], *c["principal_point_px"], *c["radial_distortion"], a)
+        K, dist, err = cm.to_opencv(cam, c["width_px"], c["height_px"], n_radial=2)
+        R = np.array(c["rotation"])
+        T_vf_cn = np.eye(4)
+        T_vf_cn[:3, :3] = R
+        entry = {
+            "fgcal_id": c["id"],
+            "camera_model": "pinhole",
+            "intrinsics": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
+            "distortion_model": "radtan",
+            "distortion_coeffs": [float(dist[0]), float(dist[1]), 0.0, 0.0],
+            "fgcal_radtan_max_error_px": err,
+            "resolution": [c["width_px"], c["height_px"]],
+            "T_vf_cn": T_vf_cn.tolist(),
+        }
+        if prev is not None:
+            T = np.eye(4)
+            T[:3, :3] = R.T @ prev  # R_cn_cnm1 = R_vf_cnᵀ R_vf_cnm1
+            entry["T_cn_cnm1"] = T.tolist()
+        prev = R
+        out[f"cam{n}"] = entry
+    return out
+
+
+def write_outputs(out_dir, files: dict[str, str | bytes]) -> Path:
+    """Write ``files`` (name → text) into ``out_dir`` atomically: a temporary sibling directory,
+    renamed into place. An existing ``out_dir`` is replaced only if it is an earlier fgcal output
+    (it holds results.json) or empty; otherwise it is an error."""
+    out = Path(out_dir)
+    if out.exists():
+        if not out.is_dir() or (any(out.iterdir()) and not (out / "results.json").is_file()):
+            raise FileExistsError(f"{out}: exists and is not an fgcal output directory; choose another -o")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    try:
+        for name, data in files.items():
+            (tmp / name).write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+        if out.exists():
+            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
+            os.replace(out, old / "previous")
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def calibration_files(cal) -> dict[str, str]:
+    import yaml
+
+    res = results_dict(cal)
+    camchain = yaml.safe_dump(camchain_dict(res), sort_keys=False, default_flow_style=None)
+    return {"results.json": json.dumps(res, indent=1) + "\n", "summary.txt": summary_text(res),
+            "camchain.yaml": camchain}
