@@ -260,8 +260,13 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
 
     def reweight(resid):
         nonlocal threshold
-        if not robust:
-            return 0.0
+        if not robust:  # least squares; only a star behind the camera (no residual at all) drops out
+            change = 0.0
+            for key, b in problem.blocks.items():
+                w = np.isfinite(resid[key]).all(axis=1).astype(float)
+                change = max(change, float(np.max(np.abs(w - b.weight))))
+                b.weight = w
+            return change
         if robust_px is None:  # 4 × the robust (MAD) sigma of the residuals per axis
             threshold = 4.0 * 1.4826 * float(np.nanmedian(np.abs(np.concatenate(list(resid.values())))))
         else:

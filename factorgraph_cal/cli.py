@@ -133,6 +133,38 @@ def cmd_simulate(args) -> int:
     return EXIT_OK
 
 
+def default_output(session_dir: Path) -> Path:
+    p = Path(session_dir).resolve()
+    return p.parent / f"{p.name}-calibration"
+
+
+def cmd_calibrate(args) -> int:
+    """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
+    from factorgraph_cal.calibrate import Options, calibrate
+    from factorgraph_cal.results import calibration_files, write_outputs
+    from factorgraph_cal.session import read_session
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    out = args.output or default_output(args.session)
+    session = read_session(args.session)
+    if session.detections is None or not session.detections.identified.any():
+        from factorgraph_cal.tables import SessionError
+
+        raise SessionError(args.session, "", "no identified detections to calibrate with "
+                                             "(detections.csv with star_id); identify the stars first")
+    opts = Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
+                   robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
+                   zenith_limit_deg=args.zenith_limit)
+    say(f"calibrating {session.name!r}: {len(session.cameras)} cameras, {len(session.frames)} frames "
+        f"({opts.mode}, {opts.model} model)")
+    cal = calibrate(session, opts, say=say)
+    files = calibration_files(cal)
+    write_outputs(out, files)
+    print(files["summary.txt"], end="")
+    print(f"wrote {out}/results.json, summary.txt, camchain.yaml ({cal.seconds:.1f} s)")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fgcal",
@@ -159,11 +191,33 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--images", action="store_true", help="also render 16-bit FITS frames")
     sim.add_argument("--quiet", action="store_true", help="no progress messages")
     sim.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("calibrate", help="calibrate the cameras' orientations and intrinsics",
+                       description="Estimate every camera's orientation relative to the reference camera (VF) and "
+                                   "its intrinsics from the identified stars of a session, with a GTSAM factor graph "
+                                   "solved by Levenberg–Marquardt, and their joint covariance.")
+    c.add_argument("session", type=Path, help="the session directory")
+    c.add_argument("-o", "--output", type=Path, help="output directory (default: SESSION-calibration/ beside it)")
+    c.add_argument("--mode", choices=("joint", "sequential"), default="joint",
+                   help="joint: one graph (default); sequential: intrinsics per camera first, then orientations")
+    c.add_argument("--model", choices=("full", "paper"), default="full", help="astrometry model (default full)")
+    rob = c.add_mutually_exclusive_group()
+    rob.add_argument("--robust", type=float, metavar="THRESH_PX",
+                     help="Huber threshold on a star's 2-D residual in px (default: 4 × the robust residual sigma)")
+    rob.add_argument("--no-robust", action="store_true", help="plain least squares")
+    c.add_argument("--fix-intrinsics", action="store_true", help="hold the factory intrinsics of session.toml")
+    c.add_argument("--no-image-motion", action="store_true",
+                   help="treat every star as independent (no per-(frame, camera) image-motion variable)")
+    c.add_argument("--zenith-limit", type=float, metavar="DEG",
+                   help="exclude stars farther from the zenith (default 70° full, 50° paper)")
+    c.add_argument("--quiet", action="store_true", help="no progress messages")
+    c.set_defaults(func=cmd_calibrate)
     return parser
 
 
 def main(argv=None) -> int:
     from factorgraph_cal.astrometry import AstrometryError
+    from factorgraph_cal.calibrate import CalibrationError
     from factorgraph_cal.simulate import ConfigError
     from factorgraph_cal.tables import SessionError
 
@@ -172,7 +226,7 @@ def main(argv=None) -> int:
     warnings.showwarning = _print_warning
     try:
         return args.func(args)
-    except (SessionError, ConfigError, AstrometryError) as exc:
+    except (SessionError, ConfigError, AstrometryError, CalibrationError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (FileExistsError, FileNotFoundError, PermissionError) as exc:

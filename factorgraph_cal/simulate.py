@@ -163,7 +163,12 @@ def _true_cameras(cfg: dict) -> list[TrueCamera]:
 
 
 def _session_cameras(cfg: dict, truth: list[TrueCamera], rng) -> tuple[Camera, ...]:
-    """Factory values and nominal orientations drawn around the truth."""
+    """Factory values and nominal orientations drawn around the truth (``scene.factory_values =
+    "truth"``: the factory intrinsics are the true ones; the draws are still made, so that the rest
+    of the session is the same as with drawn values)."""
+    factory = cfg.get("scene", {}).get("factory_values", "drawn")
+    if factory not in ("drawn", "truth"):
+        raise ConfigError(f"simulation config: key 'scene.factory_values' expected 'drawn' or 'truth', got {factory!r}")
     out = []
     for i, (c, t) in enumerate(zip(_get(cfg, "camera"), truth)):
         sF = float(c["focal_length_sigma_mm"])
@@ -175,6 +180,8 @@ def _session_cameras(cfg: dict, truth: list[TrueCamera], rng) -> tuple[Camera, .
         pp = np.array([p.x0_px, p.y0_px]) + spp * rng.standard_normal(2)
         pp = np.clip(pp, -0.5, np.array([t.width_px, t.height_px]) - 0.5)
         k = np.array([p.k1, p.k2]) + sk * rng.standard_normal(2)
+        if factory == "truth":
+            F, pp, k = p.focal_length_mm, np.array([p.x0_px, p.y0_px]), np.array([p.k1, p.k2])
         if i == 0:
             R_nom = np.eye(3)  # VF is the reference camera's frame: its orientation is I by definition
         else:

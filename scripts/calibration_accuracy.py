@@ -34,7 +34,10 @@ def set_key(cfg, assignment):
     parts = key.split(".")
     for p in parts[:-1]:
         node = node.setdefault(p, {})
-    node[parts[-1]] = json.loads(value) if value[:1] in "[{\"0123456789-tf" else value
+    try:
+        node[parts[-1]] = json.loads(value)
+    except json.JSONDecodeError:
+        node[parts[-1]] = value  # a bare string
 
 
 def run_one(cfg, seed, options, workdir):

@@ -1,0 +1,272 @@
+"""Calibration against simulations with known truth, and the fgcal calibrate command."""
+
+import json
+import shutil
+
+import gtsam
+import numpy as np
+import pytest
+import yaml
+
+import helpers
+from factorgraph_cal import calibrate as cal
+from factorgraph_cal import evaluate
+from factorgraph_cal import graph as gr
+from factorgraph_cal import rotations as ro
+from factorgraph_cal import simulate as sim
+from factorgraph_cal.cli import main
+from factorgraph_cal.session import read_session
+
+ARCSEC = np.pi / (180 * 3600)
+MAPPING_LIMIT_ARCSEC = 1.0  # issue 5's acceptance limit for the raster → VF mapping
+
+
+def short_paper(**changes):
+    """The paper preset with 2-minute positions (33 frames, ≈ 1900 stars): seconds, not minutes, to calibrate."""
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 120.0
+    for dotted, value in changes.items():
+        node = cfg
+        *head, last = dotted.split("__")
+        for h in head:
+            node = node.setdefault(h, {})
+        node[last] = value
+    return cfg
+
+
+def session_of(tmp_path, cfg, seed, name="s"):
+    return read_session(sim.write_simulation(sim.simulate(cfg, seed=seed), tmp_path / name))
+
+
+def mapping(c, s):
+    truth = {t.id: t for t in s.truth.cameras}
+    est = [{"id": r.id, "R_vf_cam": r.R_vf_cam, "p": r.intrinsics, "pixel_size_mm": r.pixel_size_mm,
+            "width_px": r.width_px, "height_px": r.height_px} for r in c.cameras]
+    tru = [dict(e, R_vf_cam=truth[e["id"]].R_vf_cam, p=np.array([truth[e["id"]].focal_length_mm,
+                                                                 *truth[e["id"]].principal_point_px,
+                                                                 *truth[e["id"]].radial_distortion])) for e in est]
+    return (evaluate.mapping_error_arcsec(est, tru),
+            evaluate.predicted_mapping_sigma_arcsec(est, c.joint_parameters, c.joint_covariance))
+
+
+def test_mapping_within_one_arcsec_and_honest_over_seeds(tmp_path):
+    ratios = []
+    for seed in (21, 22, 23):
+        s = session_of(tmp_path, short_paper(), seed, f"s{seed}")
+        c = cal.calibrate(s)
+        actual, predicted = mapping(c, s)
+        assert max(actual.values()) <= MAPPING_LIMIT_ARCSEC
+        ratios += [actual[k] / predicted[k] for k in actual]
+        # the common image-motion sigma (1″ injected) is estimated, not assumed
+        assert c.image_motion_sigma_arcsec == pytest.approx(1.0, abs=0.35)
+    # 9 ratios of a |N(0, σ)|-like error to its σ: their RMS is near 1 if the covariance is honest
+    assert 0.5 <= np.sqrt(np.mean(np.square(ratios))) <= 1.6
+
+
+def test_fixed_true_intrinsics_rotation_errors_within_3_sigma(tmp_path):
+    for seed in (31, 32):
+        s = session_of(tmp_path, short_paper(scene__factory_values="truth"), seed, f"s{seed}")
+        c = cal.calibrate(s, cal.Options(fix_intrinsics=True))
+        truth = {t.id: t for t in s.truth.cameras}
+        for r in c.cameras:
+            if r.reference:
+                assert not r.covariance.any()
+                continue
+            err = ro.log_so3(truth[r.id].R_vf_cam.T @ r.R_vf_cam)
+            sd = np.sqrt(np.diag(r.covariance[:3, :3]))
+            assert np.all(np.abs(err) <= 3 * sd), (r.id, err / ARCSEC, sd / ARCSEC)
+            assert np.all(r.covariance[3:, 3:] == 0)  # intrinsics held: no intrinsics uncertainty
+
+
+def test_two_percent_wrong_ids_robust_vs_not(tmp_path):
+    clean = session_of(tmp_path, short_paper(noise__wrong_id_fraction=0.0), 41, "clean")
+    dirty = session_of(tmp_path, short_paper(noise__wrong_id_fraction=0.02), 41, "dirty")
+    e_clean = max(mapping(cal.calibrate(clean), clean)[0].values())
+    c_robust = cal.calibrate(dirty)
+    e_robust = max(mapping(c_robust, dirty)[0].values())
+    e_plain = max(mapping(cal.calibrate(dirty, cal.Options(robust=False)), dirty)[0].values())
+    assert e_robust <= 1.2 * e_clean + 0.02  # 0.02″: the 2 % fewer stars alone change the realization
+    assert e_plain > 3 * e_robust  # least squares is dragged by the misidentifications
+    wrong = {tuple(w) for w in dirty.truth.extra["wrong_identifications"]}
+    flagged = {tuple(o) for o in c_robust.outliers}
+    in_graph = wrong - {tuple(b) for b in c_robust.exclusions.beyond_zenith}
+    assert in_graph <= flagged  # every misidentification that reached the graph is reported
+
+
+@pytest.mark.parametrize("n_cameras", [2, 4])
+def test_two_and_four_cameras_calibrate_as_well(tmp_path, n_cameras):
+    cfg = short_paper()
+    if n_cameras == 2:
+        cfg["camera"] = cfg["camera"][:2]
+    else:
+        cam4 = dict(cfg["camera"][1], id="cam4", ypr_deg=[0.0, -25.0, 0.0], focal_length_mm=106.01)
+        cfg["camera"] = cfg["camera"] + [cam4]
+    s = session_of(tmp_path, cfg, 51)
+    c = cal.calibrate(s)
+    actual, predicted = mapping(c, s)
+    assert len(actual) == n_cameras
+    assert max(actual.values()) <= MAPPING_LIMIT_ARCSEC
+    assert all(actual[k] < 3.5 * predicted[k] for k in actual)
+
+
+def test_sequential_mode_residuals_bounded_by_the_intrinsic_step(tmp_path):
+    s = session_of(tmp_path, short_paper(), 61)
+    c = cal.calibrate(s, cal.Options(mode="sequential"))
+    assert set(c.intrinsic_step_rms_px) == {"cam1", "cam2", "cam3"}
+    for r in c.cameras:
+        step1 = c.intrinsic_step_rms_px[r.id]
+        # the second step has fewer freedoms (one attitude per frame for all cameras): a little more residual,
+        # and not more than 5 % (the source's claim: bounded by the first step's)
+        assert step1 * 0.999 <= r.residual_rms_px <= 1.05 * step1
+    assert max(mapping(c, s)[0].values()) <= MAPPING_LIMIT_ARCSEC
+
+
+def test_exclusions_are_reported(tmp_path):
+    s = session_of(tmp_path, short_paper(), 71)
+    root = tmp_path / "s"
+    det = (root / "detections.csv").read_text().splitlines()
+    frame0 = [l for l in det[1:] if l.startswith("0,")]
+    keep = [det[0]] + [l for l in det[1:] if not l.startswith("0,")] + frame0[:2]  # frame 0: 2 stars left
+    keep = [l for l in keep if ",cam3," not in l]  # cam3 loses all its stars
+    (root / "detections.csv").write_text("\n".join(keep) + "\n")
+    c = cal.calibrate(read_session(root))
+    assert c.exclusions.frames_too_few_stars == [0]
+    assert c.exclusions.cameras_without_stars == ["cam3"]
+    assert [r.id for r in c.cameras] == ["cam1", "cam2"]
+    assert s.frames.frame[0] == 0 and 0 not in [f for f, _, _ in c.frames]
+
+
+def test_preflight_names_the_camera(tmp_path):
+    session_of(tmp_path, short_paper(), 72)
+    root = tmp_path / "s"
+    det = (root / "detections.csv").read_text().splitlines()
+    # cam2 keeps only frames where cam1 has no stars: no shared frame
+    frames_cam1 = {l.split(",")[0] for l in det[1:] if ",cam1," in l}
+    keep = [det[0]] + [l for l in det[1:] if ",cam2," not in l or l.split(",")[0] not in frames_cam1]
+    keep = [l for l in keep if not (",cam1," in l and l.split(",")[0] in {"0", "1", "2"})]
+    keep += [l for l in det[1:] if ",cam2," in l and l.split(",")[0] in {"0", "1", "2"}]
+    (root / "detections.csv").write_text("\n".join(keep) + "\n")
+    with pytest.raises(cal.CalibrationError, match="camera cam2 shares no frame with the reference camera cam1"):
+        cal.calibrate(read_session(root))
+    no_ref = [det[0]] + [l for l in det[1:] if ",cam1," not in l]
+    (root / "detections.csv").write_text("\n".join(no_ref) + "\n")
+    with pytest.raises(cal.CalibrationError, match="reference camera cam1 has no identified stars"):
+        cal.calibrate(read_session(root))
+
+
+class ImuStandIn(gr.FactorFamily):
+    """A later step's own variable (R_vf_mf, key M(0)) and factors, added without touching the star
+    factors: per frame an 'IMU attitude' Z_n = R_enu_mf, with error Log(Z_nᵀ R_enu_vf R_vf_mf)."""
+
+    name = "imu stand-in"
+
+    def __init__(self, Z, sigma_rad, start):
+        self.Z, self.sigma, self.start = Z, sigma_rad, start
+
+    def add(self, graph, values, problem, options):
+        M = gtsam.symbol_shorthand.M(0)
+        if not values.exists(M):
+            values.insert(M, gtsam.Rot3(self.start))
+        for n in range(problem.n_frames):
+            Z = self.Z[int(problem.frame_numbers[n])]
+
+            def error(this, v, H, Z=Z, n=n):
+                A_, M_ = v.atRot3(gr.A(n)).matrix(), v.atRot3(M).matrix()
+                if H is not None:  # first order about a small residual: δ ≈ M_ᵀ a + m
+                    H[0], H[1] = M_.T.copy(), np.eye(3)
+                return ro.log_so3(Z.T @ A_ @ M_)
+
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, self.sigma),
+                                         gtsam.KeyVector([gr.A(n), M]), error))
+
+
+def test_graph_takes_an_extra_factor_family(tmp_path):
+    s = session_of(tmp_path, short_paper(), 81)
+    R_vf_mf = ro.matrix_from_ypr_deg([1.0, -2.0, 0.5])
+    rng = np.random.default_rng(0)
+    Z = {f.frame: f.R_enu_vf @ R_vf_mf @ ro.exp_so3(rng.normal(scale=20 * ARCSEC, size=3)) for f in s.truth.frames}
+    family = ImuStandIn(Z, 20 * ARCSEC, np.eye(3))
+    c = cal.calibrate(s, cal.Options(families=(family,)))
+    assert max(mapping(c, s)[0].values()) <= MAPPING_LIMIT_ARCSEC  # the star part is unchanged in quality
+    assert any("imu" in str(line).lower() or "LM" in str(line) for line in c.log)
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cal") / "out"
+    assert main(["calibrate", str(helpers.SAMPLE_SESSION), "-o", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_cli_outputs_and_schema(sample_run):
+    res = json.loads((sample_run / "results.json").read_text())
+    assert res["format"] == "factorgraph-cal-results/1" and res["reference_camera"] == "cam1"
+    assert res["mode"] == "joint" and res["model"] == "full"
+    for key in ("sigma0", "n_observations", "n_outliers", "outliers", "earth_orientation", "cameras", "covariance",
+                "frames"):
+        assert key in res
+    assert set(res["earth_orientation"]) >= {"dut1_s", "xp_arcsec", "yp_arcsec", "source"}
+    names, P = res["covariance"]["parameters"], np.array(res["covariance"]["matrix"])
+    assert names[:5] == ["cam1.F_mm", "cam1.x0_px", "cam1.y0_px", "cam1.k1", "cam1.k2"]
+    assert names[5:8] == ["cam2.rot_x", "cam2.rot_y", "cam2.rot_z"] and P.shape == (len(names), len(names))
+    for cam in res["cameras"]:
+        B = np.array(cam["covariance"])
+        assert B.shape == (8, 8)
+        idx = [names.index(f"{cam['id']}.{n}") for n in ("rot_x", "rot_y", "rot_z", "F_mm", "x0_px", "y0_px", "k1",
+                                                           "k2") if f"{cam['id']}.{n}" in names]
+        sub = B if cam["id"] != "cam1" else B[3:, 3:]
+        np.testing.assert_allclose(sub, P[np.ix_(idx, idx)], rtol=1e-12, atol=0)
+        if cam["id"] == "cam1":
+            assert not B[:3].any() and not B[:, :3].any()
+        R = np.array(cam["rotation"])
+        np.testing.assert_allclose(ro.matrix_from_ypr_deg(cam["ypr_deg"]), R, atol=1e-12)
+    assert len(res["frames"]) == 138 and res["n_observations"] == sum(f["n_stars"] for f in res["frames"])
+    # against the truth of the sample session
+    s = read_session(helpers.SAMPLE_SESSION)
+    truth = {t.id: t for t in s.truth.cameras}
+    est = [{"id": c["id"], "R_vf_cam": np.array(c["rotation"]),
+            "p": np.array([c["focal_length_mm"], *c["principal_point_px"], *c["radial_distortion"]]),
+            "pixel_size_mm": 6.9e-3, "width_px": 2048, "height_px": 2048} for c in res["cameras"]]
+    tru = [dict(e, R_vf_cam=truth[e["id"]].R_vf_cam, p=np.array([truth[e["id"]].focal_length_mm,
+                                                                 *truth[e["id"]].principal_point_px,
+                                                                 *truth[e["id"]].radial_distortion])) for e in est]
+    assert max(evaluate.mapping_error_arcsec(est, tru).values()) <= MAPPING_LIMIT_ARCSEC
+
+
+def test_cli_summary_and_camchain(sample_run):
+    text = (sample_run / "summary.txt").read_text()
+    assert "residual RMS per axis" in text and "Earth orientation: astropy bundled IERS-B (final)" in text
+    assert "cam3" in text and "down-weighted" in text
+    chain = yaml.safe_load((sample_run / "camchain.yaml").read_text())
+    assert list(chain) == ["cam0", "cam1", "cam2"]
+    c1 = chain["cam1"]
+    assert c1["camera_model"] == "pinhole" and c1["distortion_model"] == "radtan"
+    T = np.array(c1["T_cn_cnm1"])
+    R_prev, R_this = np.array(chain["cam0"]["T_vf_cn"])[:3, :3], np.array(c1["T_vf_cn"])[:3, :3]
+    np.testing.assert_allclose(T[:3, :3], R_this.T @ R_prev, atol=1e-12)
+    assert np.all(T[:3, 3] == 0) and c1["fgcal_radtan_max_error_px"] < 1e-3
+
+
+def test_cli_failure_leaves_no_output(tmp_path, capsys):
+    root = shutil.copytree(helpers.SAMPLE_SESSION, tmp_path / "s")
+    det = (root / "detections.csv").read_text().splitlines()
+    (root / "detections.csv").write_text("\n".join([det[0]] + [l for l in det[1:] if ",cam1," not in l]) + "\n")
+    out = tmp_path / "out"
+    assert main(["calibrate", str(root), "-o", str(out), "--quiet"]) == 2
+    assert "reference camera cam1 has no identified stars" in capsys.readouterr().err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["s"]
+
+
+def test_cli_refuses_to_replace_a_foreign_directory(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    s = session_of(tmp_path, short_paper(), 91)
+    assert main(["calibrate", str(tmp_path / "s"), "-o", str(out), "--quiet", "--model", "paper"]) == 2
+    assert (out / "precious.txt").read_text() == "keep me"
+    assert "not an fgcal output directory" in capsys.readouterr().err
+    assert s is not None
