@@ -243,6 +243,16 @@ def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
     return np.where((norms > GROSS_OUTLIER_FACTOR * threshold) | ~np.isfinite(norms), 0.0, w)
 
 
+def _chi2_full_weight(problem: gr.Problem, resid: dict) -> tuple[float, int]:
+    """Σ |e_j|²/σ_j² and the count over the full-weight stars."""
+    chi2, n = 0.0, 0
+    for key, b in problem.blocks.items():
+        inl = b.weight >= 1.0
+        chi2 += float(np.sum(np.sum(resid[key][inl] ** 2, axis=1) / b.sigma_px[inl] ** 2))
+        n += int(inl.sum())
+    return chi2, n
+
+
 def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
         init_values=None, max_outer=15, say=None) -> Fit:
     say = say or (lambda m: None)
@@ -291,12 +301,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         graph, opts, res = solve(sigma_c)
         values, total_iter = res.values, total_iter + res.n_iterations
         resid = block_residuals(problem, values, opts)
-        # variance components from the full-weight stars (down-weighted ones are outliers)
-        chi2_in, n_in = 0.0, 0
-        for key, b in problem.blocks.items():
-            inl = b.weight >= 1.0
-            chi2_in += float(np.sum(np.sum(resid[key][inl] ** 2, axis=1) / b.sigma_px[inl] ** 2))
-            n_in += int(inl.sum())
+        chi2_in, n_in = _chi2_full_weight(problem, resid)  # down-weighted stars are outliers
         new_sigma_c = sigma_c
         absorbed = 0.0
         if sigma_c is not None:
@@ -327,11 +332,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
     graph, opts, res = solve(sigma_c)
     values, total_iter = res.values, total_iter + res.n_iterations
     resid = block_residuals(problem, values, opts)
-    chi2, n_in = 0.0, 0
-    for key, b in problem.blocks.items():
-        inl = b.weight >= 1.0
-        chi2 += float(np.sum(np.sum(resid[key][inl] ** 2, axis=1) / b.sigma_px[inl] ** 2))
-        n_in += int(inl.sum())
+    chi2, n_in = _chi2_full_weight(problem, resid)
     if sigma_c is not None:
         I = problem.n_cameras
         chi2 += sum(float(np.sum(values.atVector(gr.T(n * I + i)) ** 2)) for (n, i) in problem.blocks) / sigma_c**2

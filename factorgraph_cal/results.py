@@ -10,9 +10,6 @@ into a temporary sibling and renamed into place together.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +17,7 @@ import numpy as np
 from factorgraph_cal import __version__
 from factorgraph_cal import camera as cm
 from factorgraph_cal import evaluate, rotations
+from factorgraph_cal.atomic import staged_directory
 
 RESULTS_FORMAT = "factorgraph-cal-results/1"
 ARCSEC_RAD = np.pi / (180 * 3600)
@@ -176,21 +174,9 @@ def write_outputs(out_dir, files: dict[str, str | bytes]) -> Path:
     if out.exists():
         if not out.is_dir() or (any(out.iterdir()) and not (out / "results.json").is_file()):
             raise FileExistsError(f"{out}: exists and is not an fgcal output directory; choose another -o")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
-    try:
+    with staged_directory(out, replace=True) as tmp:
         for name, data in files.items():
             (tmp / name).write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
-        if out.exists():
-            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
-            os.replace(out, old / "previous")
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

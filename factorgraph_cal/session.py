@@ -11,10 +11,8 @@ format atomically; write → read → write is byte-identical.
 from __future__ import annotations
 
 import math
-import os
 import re
 import shutil
-import tempfile
 import tomllib
 import warnings
 from collections import Counter
@@ -26,6 +24,7 @@ from typing import Mapping
 import numpy as np
 
 from factorgraph_cal import rotations
+from factorgraph_cal.atomic import staged_directory
 from factorgraph_cal.camera import Intrinsics
 from factorgraph_cal.catalog import Catalog, canonical_star_id, load_hipparcos
 from factorgraph_cal.tables import (
@@ -891,13 +890,9 @@ def write_session(session: Session, out_dir, *, overwrite: bool = False, table_f
     if table_format not in ("csv", "parquet"):
         raise ValueError(f"table_format: expected 'csv' or 'parquet', got {table_format!r}")
     out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: already exists; refusing to overwrite it (choose another output)")
     if session.path is not None and out.exists() and out.resolve() == Path(session.path).resolve():
         raise ValueError(f"{out}: is the session's own directory; a session is never written over its input")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
-    try:
+    with staged_directory(out, replace=overwrite) as tmp:
         (tmp / "session.toml").write_bytes(tomlkit.dumps(_manifest_dict(session)).encode("utf-8"))
         for stem, cols in _table_columns(session).items():
             if table_format == "csv":
@@ -914,16 +909,6 @@ def write_session(session: Session, out_dir, *, overwrite: bool = False, table_f
             dst = tmp / "images" / cam / f"{frame:06d}.fits"
             dst.parent.mkdir(parents=True, exist_ok=True)
             _write_fits(dst, arr)
-        if out.exists():
-            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
-            os.replace(out, old / "x")
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

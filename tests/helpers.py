@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import filecmp
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,20 @@ REPO = TESTS.parent
 SAMPLE_SESSION = REPO / "data" / "sample-session"
 SAMPLE_IMAGES = REPO / "data" / "sample-images"
 SHARED = REPO.parent / "shared"
+
+
+def same_tree(a, b) -> bool:
+    """Two directory trees with the same files, byte for byte."""
+    stack = [filecmp.dircmp(a, b)]
+    while stack:
+        d = stack.pop()
+        if d.left_only or d.right_only:
+            return False
+        _, mismatch, errors = filecmp.cmpfiles(d.left, d.right, d.common_files, shallow=False)
+        if mismatch or errors:
+            return False
+        stack.extend(d.subdirs.values())
+    return True
 
 
 def make_camera(cid: str, form: str, values, **kw) -> Camera:

@@ -78,7 +78,8 @@ def test_analytic_jacobians_match_numerical_derivatives(scene, away):
                       cam.vector + [0.05, 2.0, -1.5, 0.002, 0.1], [2e-5, -3e-5])
     else:
         v = values_at(R, C, cam.vector, [0.0, 0.0])
-    J = f.linearize(v).getA()
+    linear = f.linearize(v)  # keep it alive: getA() views its memory
+    J = np.array(linear.getA())
     J_num = numerical_jacobian(f, v)
     # the image-motion tilt enters to first order (|t| ~ 1e-5 rad), as do ∂o/∂s ≈ I: 1e-4 relative covers it
     scale = np.max(np.abs(J_num), axis=0)

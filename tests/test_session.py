@@ -1,6 +1,5 @@
 """Session reader and writer: contents, round trips, Parquet, warnings, times, images."""
 
-import filecmp
 import shutil
 import warnings
 
@@ -17,20 +16,6 @@ from factorgraph_cal.session import (
     write_session,
 )
 from factorgraph_cal.tables import parse_utc
-
-
-def _same_tree(a, b):
-    cmp = filecmp.dircmp(a, b)
-    stack = [cmp]
-    while stack:
-        d = stack.pop()
-        if d.left_only or d.right_only:
-            return False
-        _, mismatch, errors = filecmp.cmpfiles(d.left, d.right, d.common_files, shallow=False)
-        if mismatch or errors:
-            return False
-        stack.extend(d.subdirs.values())
-    return True
 
 
 def test_valid_session_contents():
@@ -78,7 +63,7 @@ def test_stars_csv_overrides_and_extends_the_catalog():
 def test_write_read_write_is_byte_identical(tmp_path, table_format):
     first = write_session(helpers.make_small_session(), tmp_path / "a", table_format=table_format)
     second = write_session(read_session(first), tmp_path / "b", table_format=table_format)
-    assert _same_tree(first, second)
+    assert helpers.same_tree(first, second)
 
 
 def test_parquet_session_reads_the_same_as_csv(tmp_path):

@@ -1,7 +1,6 @@
 """The simulator: truth reproduces the detections within the injected noise (an exact χ² test),
 determinism, prior draws, rendered images, the committed sample sessions."""
 
-import filecmp
 import warnings
 
 import numpy as np
@@ -26,19 +25,6 @@ def small_paper_config(**noise):
         p["duration_s"] = 120.0
     cfg["noise"].update(noise)
     return cfg
-
-
-def same_tree(a, b):
-    stack = [filecmp.dircmp(a, b)]
-    while stack:
-        d = stack.pop()
-        if d.left_only or d.right_only:
-            return False
-        _, mismatch, errors = filecmp.cmpfiles(d.left, d.right, d.common_files, shallow=False)
-        if mismatch or errors:
-            return False
-        stack.extend(d.subdirs.values())
-    return True
 
 
 def chi2_of_session(session, noise):
@@ -109,7 +95,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     a = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=3), tmp_path / "a")
     b = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=3), tmp_path / "b")
     c = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=4), tmp_path / "c")
-    assert same_tree(a, b)
+    assert helpers.same_tree(a, b)
     assert (a / "detections.csv").read_bytes() != (c / "detections.csv").read_bytes()
     assert (a / "session.toml").read_bytes() != (c / "session.toml").read_bytes()
 
@@ -169,13 +155,13 @@ def helpers_seconds(t):
 
 def test_sample_session_is_the_paper_preset_seed_1(tmp_path):
     out = sim_mod.write_simulation(sim_mod.simulate(sim_mod.load_config("paper"), seed=1), tmp_path / "s")
-    assert same_tree(out, helpers.SAMPLE_SESSION)
+    assert helpers.same_tree(out, helpers.SAMPLE_SESSION)
 
 
 def test_sample_images_are_the_images_preset_seed_1(tmp_path):
     out = sim_mod.write_simulation(sim_mod.simulate(sim_mod.load_config("images"), seed=1, images=True),
                                    tmp_path / "s")
-    assert same_tree(out, helpers.SAMPLE_IMAGES)
+    assert helpers.same_tree(out, helpers.SAMPLE_IMAGES)
 
 
 def test_rendered_images_have_the_configured_background_noise_and_fluxes():

@@ -1,0 +1,35 @@
+"""Outputs appear whole or not at all: a directory is staged under a temporary sibling name and
+renamed into place (an existing one is swapped out only when the caller allows it)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def staged_directory(out, replace: bool = False):
+    """``with staged_directory(out) as tmp:`` fill ``tmp``; on leaving, ``tmp`` becomes ``out``.
+
+    On an exception the staged directory is removed and ``out`` is untouched.
+    """
+    out = Path(out)
+    if out.exists() and not replace:
+        raise FileExistsError(f"{out}: already exists; refusing to overwrite it (choose another output)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    try:
+        yield tmp
+        if out.exists():
+            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
+            os.replace(out, old / "previous")
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
