@@ -90,7 +90,7 @@ class Exclusions:
 # ============================================================================ problem
 
 
-def build_problem(session, directions: am.StarDirections, zenith_excluded_ok=True):
+def build_problem(session, directions: am.StarDirections):
     """Star blocks per (frame, camera) from the identified detections, and the exclusions."""
     det = session.detections
     ex = Exclusions()
@@ -385,6 +385,7 @@ class Calibration:
     log: list
     seconds: float
     intrinsic_step_rms_px: dict | None = None  # sequential mode: per camera RMS after step 1
+    values: gtsam.Values | None = None  # the solution, for factor families that add variables of their own
 
 
 def _covariances(fit_: Fit, intr_cov: dict | None = None):
@@ -477,7 +478,7 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
         eop={**directions.eop.summary()}, iterations=f.iterations, robust_threshold_px=f.robust_threshold_px,
         residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
                                                                                                    problem),
-        log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms,
+        log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
     )
 
 

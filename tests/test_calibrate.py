@@ -189,7 +189,15 @@ def test_graph_takes_an_extra_factor_family(tmp_path):
     family = ImuStandIn(Z, 20 * ARCSEC, np.eye(3))
     c = cal.calibrate(s, cal.Options(families=(family,)))
     assert max(mapping(c, s)[0].values()) <= MAPPING_LIMIT_ARCSEC  # the star part is unchanged in quality
-    assert any("imu" in str(line).lower() or "LM" in str(line) for line in c.log)
+    # the family's own variable is estimated jointly: it is the mean of A_nᵀ Z_n over the frames (the star
+    # attitudes are sub-arcsecond, the 'IMU' 20″): 33 frames → ≈ 3.5″ per axis; and far from its start (2.3°)
+    R_est = c.values.atRot3(gtsam.symbol_shorthand.M(0)).matrix()
+    rel = [R.T @ Z[f] for f, R, _ in c.frames]
+    R_mean = ro.exp_so3(np.mean([ro.log_so3(R_est.T @ r) for r in rel], axis=0))
+    assert ro.angle_rad(R_mean) < 0.5 * ARCSEC  # R_est is the least-squares mean
+    # against the truth: the VF of the estimate differs from the true VF by the principal-point error of
+    # the reference camera (≈ 0.7 px × 13.4″); 60″ is far below the 2.3° it started from
+    assert ro.angle_rad(R_vf_mf.T @ R_est) < 60 * ARCSEC
 
 
 # ----------------------------------------------------------------------------- the command
