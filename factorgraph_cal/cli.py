@@ -161,7 +161,7 @@ def cmd_calibrate(args) -> int:
     files = calibration_files(cal)
     write_outputs(out, files)
     print(files["summary.txt"], end="")
-    print(f"wrote {out}/results.json, summary.txt, camchain.yaml ({cal.seconds:.1f} s)")
+    print(f"wrote {out}/results.json, summary.txt, camchain.yaml, log.txt ({cal.seconds:.1f} s)")
     return EXIT_OK
 
 

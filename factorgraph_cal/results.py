@@ -186,4 +186,4 @@ def calibration_files(cal) -> dict[str, str]:
     res = results_dict(cal)
     camchain = yaml.safe_dump(camchain_dict(res), sort_keys=False, default_flow_style=None)
     return {"results.json": json.dumps(res, indent=1) + "\n", "summary.txt": summary_text(res),
-            "camchain.yaml": camchain}
+            "camchain.yaml": camchain, "log.txt": "\n".join(str(line) for line in cal.log) + "\n"}

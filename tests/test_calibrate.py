@@ -249,6 +249,8 @@ def test_cli_summary_and_camchain(sample_run):
     text = (sample_run / "summary.txt").read_text()
     assert "residual RMS per axis" in text and "Earth orientation: astropy bundled IERS-B (final)" in text
     assert "cam3" in text and "down-weighted" in text
+    log = (sample_run / "log.txt").read_text()  # the iteration log: every LM step and every outer round
+    assert "LM   1:" in log and "outer 1:" in log and "accepted" in log
     chain = yaml.safe_load((sample_run / "camchain.yaml").read_text())
     assert list(chain) == ["cam0", "cam1", "cam2"]
     c1 = chain["cam1"]
