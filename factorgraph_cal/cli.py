@@ -165,6 +165,91 @@ def cmd_calibrate(args) -> int:
     return EXIT_OK
 
 
+def _virtual_camera(args):
+    from factorgraph_cal.session import read_session
+    from factorgraph_cal.virtual_camera import VirtualCamera
+
+    session = read_session(args.session)
+    try:
+        vc = VirtualCamera.from_results(args.calibration, session)
+    except (OSError, ValueError, KeyError) as exc:
+        from factorgraph_cal.tables import SessionError
+
+        raise SessionError(args.calibration, "", f"expected the results.json of a calibration of this session: "
+                                                 f"{exc}") from None
+    return session, vc
+
+
+def cmd_attitude(args) -> int:
+    """Per-frame attitude of the virtual camera, with its 1σ from P_θ, to CSV."""
+    import csv
+    import io
+
+    from factorgraph_cal import rotations
+    from factorgraph_cal.atomic import staged_file
+    from factorgraph_cal.calibrate import ypr_sigma_arcsec
+    from factorgraph_cal.virtual_camera import attitude_of, frame_stars, sigma_arcsec
+
+    session, vc = _virtual_camera(args)
+    cams = args.cameras.split(",") if args.cameras else list(vc.cameras)
+    unknown = [c for c in cams if c not in vc.cameras]
+    if unknown:
+        raise FileNotFoundError(f"--cameras: {', '.join(unknown)} not in the calibration "
+                                f"(cameras: {', '.join(vc.cameras)})")
+    stars = frame_stars(session, vc)
+    times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame", "time_utc", "psi_deg", "theta_deg", "gamma_deg", "psi_sigma_arcsec", "theta_sigma_arcsec",
+                "gamma_sigma_arcsec", "sigma_arcsec", "n_stars"])
+    n_ok = 0
+    for f in sorted(stars):
+        a = attitude_of(vc, stars[f], cams, args.brightest)
+        if a is None:
+            continue
+        R, parts, n = a
+        ypr = rotations.ypr_deg_from_matrix(R)
+        sig = ypr_sigma_arcsec(R, parts["total"])
+        w.writerow([f, times[f], *(f"{v:.8f}" for v in ypr), *(f"{v:.3f}" for v in sig),
+                    f"{sigma_arcsec(parts['total']):.3f}", n])
+        n_ok += 1
+    out = args.output or Path(args.calibration).parent / "attitude.csv"
+    with staged_file(out) as tmp:
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+    print(f"wrote {out}: {n_ok} of {len(session.frames)} frames with an attitude from {'+'.join(cams)}"
+          + (f", {args.brightest} brightest stars" if args.brightest else ""))
+    return EXIT_OK
+
+
+def cmd_study(args) -> int:
+    """The published configuration study: σ_X(R) per camera subset, study.csv and figures."""
+    from factorgraph_cal import study
+    from factorgraph_cal.atomic import staged_directory
+    from factorgraph_cal.virtual_camera import frame_stars
+
+    session, vc = _virtual_camera(args)
+    out = args.output or Path(args.calibration).parent / "study"
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over {len(session.frames)} frames")
+    stars = frame_stars(session, vc)
+    rows, theta = study.run_study(vc, stars)
+    residuals = study.star_residuals_arcsec(vc, stars)
+    with staged_directory(out, replace=Path(out).is_dir() and (Path(out) / "study.csv").is_file()) as tmp:
+        (tmp / "study.csv").write_text(study.study_csv(rows), encoding="utf-8")
+        study.figures(rows, theta, residuals, tmp)
+    table = {(r["configuration"], r["R"]): r for r in rows}
+    confs = list(dict.fromkeys(r["configuration"] for r in rows))
+    print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>9}" for R in (5, 10, 17)) + "   (σ_X ″, predicted)")
+    for c in confs:
+        cells = []
+        for R in (5, 10, 17):
+            r = table.get((c, R))
+            cells.append(f"{r['sigma_arcsec']:5.2f}/{r['predicted_sigma_arcsec']:<4.1f}" if r else f"{'—':>9}")
+        print(f"{c:<18}" + "".join(f"{x:>9}" for x in cells))
+    print(f"wrote {out}/study.csv, figure2.png, figure3.png")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fgcal",
@@ -212,6 +297,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.set_defaults(func=cmd_calibrate)
+
+    a = sub.add_parser("attitude", help="per-frame attitude of the calibrated virtual camera",
+                       description="Attitude R_enu_vf of every frame from the pooled stars of the calibrated cameras "
+                                   "(Wahba), with its 1σ from the error model P_θ, to CSV.")
+    a.add_argument("session", type=Path)
+    a.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
+    a.add_argument("--cameras", help="comma-separated camera ids (default: all calibrated cameras)")
+    a.add_argument("--brightest", type=int, metavar="R", help="use the R brightest stars of the cameras together")
+    a.add_argument("-o", "--output", type=Path, help="CSV file (default: attitude.csv beside results.json)")
+    a.set_defaults(func=cmd_attitude)
+
+    st = sub.add_parser("study", help="the published camera-configuration study",
+                        description="For every non-empty subset of cameras and R = 4 … 17 brightest stars: the "
+                                    "attitude error against the calibrated per-frame attitude, study.csv and the "
+                                    "figures 2 and 3 of the source.")
+    st.add_argument("session", type=Path)
+    st.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
+    st.add_argument("-o", "--output", type=Path, help="output directory (default: study/ beside results.json)")
+    st.add_argument("--quiet", action="store_true")
+    st.set_defaults(func=cmd_study)
     return parser
 
 

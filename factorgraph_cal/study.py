@@ -1,0 +1,150 @@
+"""The published configuration study (method.md §7, the source's figures 2 and 3).
+
+For every non-empty subset of cameras and R = 4 … 17, in every frame: the
+Wahba attitude from the R brightest stars of the subset *together*, against the
+calibrated per-frame attitude ψ_n; ``θ_X`` = angle of ``R̂ᵀ R_ψ`` per frame and
+``σ_X(R) = sqrt(mean θ_X²)``.  The prediction of that difference from the same
+calibration: the subset's and the all-star attitudes share stars and
+calibration, so
+
+    P(θ_sub − θ_all) ≈ (P_fl + P_im)_sub − (P_fl + P_im)_all + (J_sub − J_all) P_cal (J_sub − J_all)ᵀ
+
+(nested weighted least squares; J the calibration Jacobians of virtual_camera.error_model).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+
+import numpy as np
+
+from factorgraph_cal import rotations
+from factorgraph_cal import virtual_camera as vcm
+
+R_RANGE = range(4, 18)
+
+
+def configurations(camera_ids) -> list[tuple[str, ...]]:
+    ids = list(camera_ids)
+    return [c for k in range(1, len(ids) + 1) for c in itertools.combinations(ids, k)]
+
+
+def _difference_variance(vc, sub_parts, all_parts) -> float:
+    P = (sub_parts["fluctuation"] + sub_parts["image_motion"] - all_parts["fluctuation"] - all_parts["image_motion"])
+    dJ = sub_parts["calibration_jacobian"] - all_parts["calibration_jacobian"]
+    P = P + dJ @ vc.covariance @ dJ.T
+    return max(float(np.trace(P)), 0.0)
+
+
+def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_for=5):
+    """Rows ``{configuration, R, n_frames, sigma_arcsec, predicted_sigma_arcsec}`` and, for
+    ``R = keep_theta_for``, θ_X per frame and configuration (figure 3b)."""
+    rows, theta_series = [], {}
+    all_parts = {}
+    for f, fs in stars.items():
+        a = vcm.attitude_of(vc, fs)
+        if a is not None:
+            all_parts[f] = a[1]
+    for conf in configurations(vc.cameras):
+        for R in r_range:
+            th, pred, frames = [], [], []
+            for f, fs in stars.items():
+                if f not in vc.frames or f not in all_parts:
+                    continue
+                a = vcm.attitude_of(vc, fs, conf, R)
+                if a is None:
+                    continue
+                R_hat, parts, _ = a
+                th.append(rotations.angle_rad(R_hat.T @ vc.frames[f]))
+                pred.append(_difference_variance(vc, parts, all_parts[f]))
+                frames.append(f)
+            if not th:
+                continue
+            th = np.array(th)
+            rows.append({"configuration": "+".join(conf), "R": R, "n_frames": len(th),
+                         "sigma_arcsec": float(np.sqrt(np.mean(th**2))) / vcm.ARCSEC_RAD,
+                         "predicted_sigma_arcsec": float(np.sqrt(np.mean(pred))) / vcm.ARCSEC_RAD})
+            if R == keep_theta_for:
+                theta_series["+".join(conf)] = (np.array(frames), th / vcm.ARCSEC_RAD)
+    return rows, theta_series
+
+
+def study_csv(rows) -> str:
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, ["configuration", "R", "n_frames", "sigma_arcsec", "predicted_sigma_arcsec"],
+                       lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({**r, "sigma_arcsec": f"{r['sigma_arcsec']:.4f}",
+                    "predicted_sigma_arcsec": f"{r['predicted_sigma_arcsec']:.4f}"})
+    return buf.getvalue()
+
+
+def star_residuals_arcsec(vc: vcm.VirtualCamera, stars: dict):
+    """Figure 2: per-star residual angles (″) after the intrinsic calibration (each camera with its
+    own per-frame Wahba attitude) and after the relative orientation (the common calibrated ψ_n)."""
+    own, common = [], []
+    for f, fs in stars.items():
+        if f not in vc.frames:
+            continue
+        for cid in np.unique(fs.camera):
+            m = fs.camera == cid
+            if m.sum() < 3:
+                continue
+            e_cam = vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ vc.cameras[cid].R_vf_cam  # camera frame
+            R_own = rotations.solve_wahba(e_cam, fs.s_enu[m])  # R_enu_cam of this camera alone
+            own.append(_angles(e_cam @ R_own.T, fs.s_enu[m]))
+            common.append(_angles(vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ vc.frames[f].T, fs.s_enu[m]))
+    return np.concatenate(own) / vcm.ARCSEC_RAD, np.concatenate(common) / vcm.ARCSEC_RAD
+
+
+def _angles(a, b):
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+
+def figures(rows, theta_series, residuals, out_dir) -> list:
+    """figure3.png (a: σ_X(R) per configuration; b: θ_X per frame at R = 5) and figure2.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for conf in dict.fromkeys(r["configuration"] for r in rows):
+        rr = [r for r in rows if r["configuration"] == conf]
+        style = "-o" if "+" in conf else "--s"
+        ax_a.semilogy([r["R"] for r in rr], [r["sigma_arcsec"] for r in rr], style, ms=3, label=conf)
+    ax_a.set_xlabel("R (brightest stars of the configuration)")
+    ax_a.set_ylabel("σ_X (″)")
+    ax_a.set_title("a) attitude error against the calibrated ψ_n")
+    ax_a.grid(True, which="both", alpha=0.3)
+    ax_a.legend(fontsize=8)
+    for conf, (frames, th) in theta_series.items():
+        ax_b.plot(frames, th, ".", ms=3, label=conf)
+    ax_b.set_xlabel("frame")
+    ax_b.set_ylabel("θ_X (″), R = 5")
+    ax_b.set_title("b) per-frame error at R = 5")
+    ax_b.grid(True, alpha=0.3)
+    fig.tight_layout()
+    p3 = out_dir / "figure3.png"
+    fig.savefig(p3, dpi=110)
+    plt.close(fig)
+    written.append(p3)
+    own, common = residuals
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
+    for a, data, title in ((ax[0], own, "after the intrinsic calibration (own attitudes)"),
+                           (ax[1], common, "after the relative orientation (common ψ_n)")):
+        a.plot(data, ".", ms=1.5)
+        a.set_title(f"{title}: RMS {np.sqrt(np.mean(data**2)):.2f}″")
+        a.set_xlabel("star")
+        a.grid(True, alpha=0.3)
+    ax[0].set_ylabel("residual angle (″)")
+    fig.tight_layout()
+    p2 = out_dir / "figure2.png"
+    fig.savefig(p2, dpi=110)
+    plt.close(fig)
+    written.append(p2)
+    return written
