@@ -1,0 +1,203 @@
+"""The virtual camera: each part of P_θ against a known answer or a Monte Carlo of the same
+perturbation; P_θ against the empirical error with true attitudes; the two commands."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import helpers
+from factorgraph_cal import camera as cm
+from factorgraph_cal import rotations as ro
+from factorgraph_cal import simulate as sim
+from factorgraph_cal import virtual_camera as vcm
+from factorgraph_cal.calibrate import Options, calibrate
+from factorgraph_cal.cli import main
+from factorgraph_cal.results import calibration_files, write_outputs
+from factorgraph_cal.session import read_session
+
+ARCSEC = vcm.ARCSEC_RAD
+
+
+def synthetic_vc(cov=None, params=(), sigma_px=0.1, sigma_c_rad=0.0):
+    a = 6.9e-3
+    cams = {
+        "cam1": vcm.CalibratedCamera("cam1", np.eye(3), cm.Intrinsics(106.0, 1023.5, 1023.5, 0.004, 0.0, a), sigma_px),
+        "cam2": vcm.CalibratedCamera("cam2", ro.matrix_from_ypr_deg([0, 25, 0]),
+                                     cm.Intrinsics(106.0, 1023.0, 1024.0, -0.003, 0.0, a), sigma_px),
+    }
+    cov = np.zeros((0, 0)) if cov is None else cov
+    return vcm.VirtualCamera(cams, list(params), cov, sigma_c_rad, "full", "cam1", {}, frozenset())
+
+
+def stars(rng, vc, counts):
+    cam, x, y = [], [], []
+    for cid, k in counts.items():
+        cam += [cid] * k
+        x += list(rng.uniform(0, 2047, k))
+        y += list(rng.uniform(0, 2047, k))
+    return np.array(cam), np.array(x), np.array(y)
+
+
+def monte_carlo(vc, cam, x, y, perturb, n=3000, seed=0):
+    """Empirical covariance of the Wahba attitude error (VF axes) under a perturbation of the directions."""
+    rng = np.random.default_rng(seed)
+    R_true = ro.exp_so3([0.3, -0.2, 1.0])
+    e = np.empty((len(x), 3))
+    for cid in np.unique(cam):
+        m = cam == cid
+        e[m] = vc.directions_vf(cid, x[m], y[m])
+    s_enu = e @ R_true.T
+    sig = np.array([vc.sigma_rad(c) for c in cam])
+    th = []
+    for _ in range(n):
+        R = vcm.pooled_attitude(perturb(rng, e), s_enu, sig)
+        th.append(ro.log_so3(R_true.T @ R))
+    th = np.array(th)
+    return th.T @ th / n
+
+
+def test_fluctuation_part_equals_K_and_a_monte_carlo():
+    vc = synthetic_vc()
+    rng = np.random.default_rng(1)
+    cam, x, y = stars(rng, vc, {"cam1": 6, "cam2": 5})
+    P = vcm.error_model(vc, cam, x, y)
+    for part in ("image_motion", "intrinsics", "orientation", "cross"):
+        assert not P[part].any()
+    sig = np.array([vc.sigma_rad(c) for c in cam])
+
+    def noise(rng, e):
+        d = e + rng.normal(size=e.shape) * sig[:, None]
+        return d / np.linalg.norm(d, axis=1, keepdims=True)  # isotropic 3-D noise, normalized: σ per tangent axis
+
+    emp = monte_carlo(vc, cam, x, y, noise)
+    # 3000 draws: each element of the covariance to ≈ 3 %·scale; 10 % tolerance on the diagonal
+    np.testing.assert_allclose(np.diag(emp), np.diag(P["fluctuation"]), rtol=0.1)
+
+
+def test_orientation_part_is_the_cameras_covariance_rotated_into_vf():
+    """All stars in one camera: P_θ's orientation part = R_vf_cam P_α R_vf_camᵀ (issue 6's known answer)."""
+    P_alpha = np.diag([4.0, 1.0, 9.0]) * ARCSEC**2
+    P_alpha[0, 2] = P_alpha[2, 0] = 1.5 * ARCSEC**2
+    vc = synthetic_vc(P_alpha, ["cam2.rot_x", "cam2.rot_y", "cam2.rot_z"])
+    rng = np.random.default_rng(2)
+    cam, x, y = stars(rng, vc, {"cam2": 8})
+    P = vcm.error_model(vc, cam, x, y)
+    R = vc.cameras["cam2"].R_vf_cam
+    np.testing.assert_allclose(P["orientation"], R @ P_alpha @ R.T, rtol=1e-9, atol=1e-24)
+
+
+def test_intrinsics_part_matches_a_monte_carlo_of_the_intrinsics():
+    names = ["cam1.F_mm", "cam1.x0_px", "cam1.y0_px", "cam1.k1", "cam1.k2"]
+    P_p = np.diag([0.01, 0.5, 0.5, 0.003, 0.3]) ** 2
+    vc = synthetic_vc(P_p, names)
+    rng = np.random.default_rng(3)
+    cam, x, y = stars(rng, vc, {"cam1": 7, "cam2": 6})
+    P = vcm.error_model(vc, cam, x, y)
+    c1 = vc.cameras["cam1"]
+    m = cam == "cam1"
+    L = np.linalg.cholesky(P_p)
+
+    def perturb(rng, e):
+        p = c1.intrinsics.vector + L @ rng.standard_normal(5)
+        out = e.copy()
+        out[m] = cm.raster_to_direction(x[m], y[m], cm.Intrinsics.from_vector(p, c1.intrinsics.pixel_size_mm))
+        return out
+
+    emp = monte_carlo(vc, cam, x, y, perturb)
+    np.testing.assert_allclose(np.diag(emp), np.diag(P["intrinsics"]), rtol=0.1)
+
+
+def test_image_motion_part_matches_a_monte_carlo_of_common_tilts():
+    vc = synthetic_vc(sigma_c_rad=1.0 * ARCSEC)
+    rng = np.random.default_rng(4)
+    cam, x, y = stars(rng, vc, {"cam1": 6, "cam2": 6})
+    P = vcm.error_model(vc, cam, x, y)
+
+    def tilt(rng, e):
+        out = e.copy()
+        for cid in ("cam1", "cam2"):
+            mm = cam == cid
+            t = np.r_[rng.normal(scale=vc.image_motion_sigma_rad, size=2), 0.0]
+            out[mm] = e[mm] @ ro.exp_so3(vc.cameras[cid].R_vf_cam @ t).T
+        return out
+
+    emp = monte_carlo(vc, cam, x, y, tilt)
+    np.testing.assert_allclose(np.diag(emp), np.diag(P["image_motion"]), rtol=0.1)
+
+
+def test_predicted_sigma_matches_the_error_against_true_attitudes(tmp_path):
+    """Held true intrinsics (so that VF is the true VF): P_θ's total against the empirical error versus the
+    true attitudes, pooled over the frames of two sessions, within ±25 % for every configuration at R = 5,
+    10, 17 (configurations with fewer than 40 pooled frames are not judged)."""
+    cfg = sim.load_config("paper")
+    cfg["scene"]["factory_values"] = "truth"
+    pooled = {}
+    for seed in (201, 202):
+        s = read_session(sim.write_simulation(sim.simulate(cfg, seed=seed), tmp_path / f"s{seed}"))
+        cal = calibrate(s, Options(fix_intrinsics=True))
+        out = write_outputs(tmp_path / f"c{seed}", calibration_files(cal))
+        vc = vcm.VirtualCamera.from_results(out / "results.json", s)
+        truth = {f.frame: f.R_enu_vf for f in s.truth.frames}
+        fs = vcm.frame_stars(s, vc)
+        from factorgraph_cal.study import configurations
+
+        for conf in configurations(vc.cameras):
+            for R in (5, 10, 17):
+                for f, st in fs.items():
+                    a = vcm.attitude_of(vc, st, conf, R)
+                    if a is None:
+                        continue
+                    th2 = ro.angle_rad(truth[f].T @ a[0]) ** 2
+                    pooled.setdefault((conf, R), []).append((th2, np.trace(a[1]["total"])))
+    judged = 0
+    for key, v in pooled.items():
+        if len(v) < 40:
+            continue
+        v = np.array(v)
+        ratio = np.sqrt(v[:, 0].mean() / v[:, 1].mean())
+        assert 0.75 <= ratio <= 1.25, (key, ratio)
+        judged += 1
+    assert judged >= 18  # of the 21 (configuration, R) cells
+
+
+@pytest.fixture(scope="module")
+def sample_calibration(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vc") / "cal"
+    assert main(["calibrate", str(helpers.SAMPLE_SESSION), "-o", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_attitude_command(sample_calibration, capsys):
+    out = sample_calibration / "att.csv"
+    assert main(["attitude", str(helpers.SAMPLE_SESSION), "--calibration", str(sample_calibration / "results.json"),
+                 "--cameras", "cam1,cam3", "--brightest", "10", "-o", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 138 and all(r["n_stars"] == "10" for r in rows)
+    res = json.loads((sample_calibration / "results.json").read_text())
+    R_cal = {f["frame"]: np.array(f["rotation"]) for f in res["frames"]}
+    for r in rows[:20]:
+        R = ro.matrix_from_ypr_deg([float(r["psi_deg"]), float(r["theta_deg"]), float(r["gamma_deg"])])
+        # within 5σ of the calibrated attitude (the 10 stars' attitude is the noisier of the two)
+        assert ro.angle_rad(R_cal[int(r["frame"])].T @ R) / ARCSEC < 5 * float(r["sigma_arcsec"])
+    assert main(["attitude", str(helpers.SAMPLE_SESSION), "--calibration", str(sample_calibration / "results.json"),
+                 "--cameras", "cam9"]) == 2
+    assert "cam9" in capsys.readouterr().err
+
+
+def test_study_command(sample_calibration):
+    out = sample_calibration / "study"
+    assert main(["study", str(helpers.SAMPLE_SESSION), "--calibration", str(sample_calibration / "results.json"),
+                 "-o", str(out), "--quiet"]) == 0
+    rows = list(csv.DictReader((out / "study.csv").open()))
+    assert list(rows[0]) == ["configuration", "R", "n_frames", "sigma_arcsec", "predicted_sigma_arcsec"]
+    confs = {r["configuration"] for r in rows}
+    assert confs == {"cam1", "cam2", "cam3", "cam1+cam2", "cam1+cam3", "cam2+cam3", "cam1+cam2+cam3"}
+    assert {int(r["R"]) for r in rows} == set(range(4, 18))
+    for name in ("figure2.png", "figure3.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    # the qualitative result on the sample: at R = 17 every camera pair and the triple beat every single camera
+    s17 = {r["configuration"]: float(r["sigma_arcsec"]) for r in rows if r["R"] == "17"}
+    assert max(v for k, v in s17.items() if "+" in k) * 2 < min(v for k, v in s17.items() if "+" not in k)
