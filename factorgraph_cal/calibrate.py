@@ -378,6 +378,7 @@ class Calibration:
     outliers: list  # (frame, camera, star_id)
     exclusions: Exclusions
     eop: dict
+    zenith_limit_deg: float
     iterations: int
     robust_threshold_px: float | None
     residual_rms_before_px: float
@@ -475,7 +476,7 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
         frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
         image_motion_sigma_arcsec=None if f.sigma_c_rad is None else f.sigma_c_rad / ARCSEC_RAD,
         n_observations=problem.n_stars(), outliers=outliers, exclusions=ex,
-        eop={**directions.eop.summary()}, iterations=f.iterations, robust_threshold_px=f.robust_threshold_px,
+        eop={**directions.eop.summary()}, zenith_limit_deg=directions.zenith_limit_deg, iterations=f.iterations, robust_threshold_px=f.robust_threshold_px,
         residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
                                                                                                    problem),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
@@ -486,6 +487,7 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
     """Sequential mode, step 1: each camera alone (I = 1): its intrinsics and its own per-frame attitudes."""
     fixed_p = problem.prior_p.copy()
     covs, rms = {}, {}
+    sigma_in = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}  # fit() rescales them
     for i, cid in enumerate(problem.camera_ids):
         frames_i = sorted(n for (n, j), b in problem.blocks.items() if j == i and len(b) >= MIN_STARS_PER_FRAME)
         if not frames_i:
@@ -505,8 +507,9 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
         covs[i] = joint_covariance(f.graph, f.values, [gr.K(0)]) * f.variance_factor
         rms[cid] = _rms_px(f.residuals_after, sub)
         say(f"sequential: {cid} intrinsics from {len(frames_i)} frames, residual RMS {rms[cid]:.4f} px")
-        for b in problem.blocks.values():  # step 2 starts from full weights again
+        for key, b in problem.blocks.items():  # step 2 starts from full weights and the session's sigmas
             b.weight = np.ones(len(b))
+            b.sigma_px = sigma_in[key].copy()
     return fixed_p, covs, rms
 
 

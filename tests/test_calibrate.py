@@ -120,6 +120,10 @@ def test_sequential_mode_residuals_bounded_by_the_intrinsic_step(tmp_path):
         # and not more than 5 % (the source's claim: bounded by the first step's)
         assert step1 * 0.999 <= r.residual_rms_px <= 1.05 * step1
     assert max(mapping(c, s)[0].values()) <= MAPPING_LIMIT_ARCSEC
+    # sigma0 is relative to the session's centroid sigmas in both modes (the first step must not leave
+    # its rescaled sigmas behind for the second)
+    joint = cal.calibrate(s)
+    assert c.sigma0 == pytest.approx(joint.sigma0, rel=0.1)
 
 
 def test_exclusions_are_reported(tmp_path):
