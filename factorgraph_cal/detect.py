@@ -1,0 +1,133 @@
+"""Star detection in a raw frame: background, threshold, connected components, centroids.
+
+1. Background: the median of each ``mesh_px`` × ``mesh_px`` block (robust to stars), smoothed
+   over 3 × 3 blocks and interpolated bilinearly back to full resolution (OpenCV).
+2. Noise: σ = 1.4826 × MAD of the background-subtracted image.
+3. Candidates: 8-connected components of pixels above ``k_sigma`` · σ (OpenCV).
+4. Centroid: brightness-weighted mean of the background-subtracted pixels in a
+   (2·half + 1)² window about the component's peak, iterated once about the new centre;
+   raster convention of session-format.md (x along a row, origin at the first pixel's centre).
+   Flux: the sum over the window.
+5. Rejection (each counted): saturated peaks, hot pixels (fewer than ``min_area`` pixels, or a
+   peak more than ``hot_ratio`` × its brightest neighbour), blends (a component with a second
+   local maximum above half the threshold level — two stars in one blob centroid between them),
+   elongated blobs (ratio of the second moments' axes above ``max_elongation``), and windows that
+   leave the image (edge).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    x_px: np.ndarray
+    y_px: np.ndarray
+    flux: np.ndarray
+    peak: np.ndarray  # background-subtracted peak value
+    snr: np.ndarray  # flux / its noise (background and shot noise in the window)
+    background: float  # median background level
+    noise: float  # σ of the background
+    rejected: dict = field(default_factory=dict)  # reason → count
+
+    def __len__(self):
+        return len(self.x_px)
+
+
+def background_map(image: np.ndarray, mesh_px: int = 32) -> np.ndarray:
+    """Mesh-median background, smoothed and bilinearly interpolated to the image size."""
+    img = image.astype(np.float32)
+    h, w = img.shape
+    ny, nx = max(1, h // mesh_px), max(1, w // mesh_px)
+    cropped = img[: ny * mesh_px, : nx * mesh_px].reshape(ny, mesh_px, nx, mesh_px)
+    meds = np.median(cropped.transpose(0, 2, 1, 3).reshape(ny, nx, -1), axis=2).astype(np.float32)
+    if ny >= 3 and nx >= 3:
+        meds = cv2.medianBlur(meds, 3)
+    return cv2.resize(meds, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, half_window: int = 3,
+                 min_area: int = 3, hot_ratio: float = 4.0, max_elongation: float = 2.0,
+                 saturation: float | None = None, gain_e_per_adu: float = 1.0) -> Detection:
+    """Detect stars in a 2-D uint8/uint16 (or float) frame; see the module docstring."""
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"detect_stars: expected a 2-D mono image, got shape {img.shape}")
+    if saturation is None:
+        saturation = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(img.dtype, np.inf)
+    raw = img.astype(np.float64)
+    bg = background_map(img, mesh_px).astype(np.float64)
+    sub = raw - bg
+    noise = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
+    noise = max(noise, 1e-12)
+    mask = (sub > k_sigma * noise).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    h, w = img.shape
+    rejected = {"saturated": 0, "hot_pixel": 0, "blended": 0, "elongated": 0, "edge": 0}
+    local_max = sub >= cv2.dilate(sub.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.float64)
+    out = {"x": [], "y": [], "flux": [], "peak": [], "snr": []}
+    yy, xx = np.mgrid[-half_window:half_window + 1, -half_window:half_window + 1]
+    for lab in range(1, n):
+        x0, y0, bw, bh, area = stats[lab]
+        comp = labels[y0:y0 + bh, x0:x0 + bw] == lab
+        vals = np.where(comp, sub[y0:y0 + bh, x0:x0 + bw], -np.inf)
+        py, px = np.unravel_index(np.argmax(vals), vals.shape)
+        py, px = py + y0, px + x0
+        peak = sub[py, px]
+        if raw[py, px] >= saturation:
+            rejected["saturated"] += 1
+            continue
+        if area < min_area:
+            rejected["hot_pixel"] += 1
+            continue
+        neigh = sub[max(py - 1, 0):py + 2, max(px - 1, 0):px + 2].copy()
+        neigh[min(py, 1), min(px, 1)] = -np.inf
+        if peak > hot_ratio * max(float(np.max(neigh)), noise):
+            rejected["hot_pixel"] += 1
+            continue
+        comp_max = local_max[y0:y0 + bh, x0:x0 + bw] & comp & (sub[y0:y0 + bh, x0:x0 + bw] > 2 * k_sigma * noise)
+        if comp_max.sum() > 1:
+            rejected["blended"] += 1
+            continue
+        cy, cx = float(py), float(px)
+        ok = True
+        for _ in range(2):  # window about the peak, then about the first centroid
+            iy, ix = int(round(cy)), int(round(cx))
+            if iy - half_window < 0 or ix - half_window < 0 or iy + half_window >= h or ix + half_window >= w:
+                ok = False
+                break
+            win = sub[iy - half_window:iy + half_window + 1, ix - half_window:ix + half_window + 1]
+            wpos = np.maximum(win, 0.0)
+            tot = wpos.sum()
+            if tot <= 0:
+                ok = False
+                break
+            cy, cx = iy + float((wpos * yy).sum() / tot), ix + float((wpos * xx).sum() / tot)
+        if not ok:
+            rejected["edge"] += 1
+            continue
+        # shape from the whole component (the centroid window would truncate a trail)
+        cw = np.where(comp, np.maximum(sub[y0:y0 + bh, x0:x0 + bw], 0.0), 0.0)
+        cyy, cxx = np.mgrid[y0:y0 + bh, x0:x0 + bw]
+        ct = cw.sum()
+        mx, my = (cw * cxx).sum() / ct, (cw * cyy).sum() / ct
+        mxx = float((cw * (cxx - mx) ** 2).sum() / ct)
+        myy = float((cw * (cyy - my) ** 2).sum() / ct)
+        mxy = float((cw * (cxx - mx) * (cyy - my)).sum() / ct)
+        ev = np.linalg.eigvalsh([[mxx, mxy], [mxy, myy]])
+        if ev[0] <= 0 or np.sqrt(ev[1] / ev[0]) > max_elongation:
+            rejected["elongated"] += 1
+            continue
+        flux = float(win.sum())
+        var = win.size * noise**2 + max(flux, 0.0) / gain_e_per_adu
+        out["x"].append(cx)
+        out["y"].append(cy)
+        out["flux"].append(flux)
+        out["peak"].append(float(peak))
+        out["snr"].append(flux / np.sqrt(var))
+    return Detection(np.array(out["x"]), np.array(out["y"]), np.array(out["flux"]), np.array(out["peak"]),
+                     np.array(out["snr"]), float(np.median(bg)), noise, rejected)
