@@ -1,0 +1,93 @@
+"""Lost-in-space identification with tetra3rs on a database from the bundled Hipparcos catalog:
+the real ESA frames against cedar-solve's independent solutions, and rendered frames with truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+import helpers
+from factorgraph_cal import identify as idm
+from factorgraph_cal.detect import detect_stars
+from factorgraph_cal.session import read_image, read_session
+
+ESA = helpers.SHARED / "data" / "real-sky" / "esa-tetra3"
+POINTING_LIMIT_ARCSEC = 10.0  # issue 7: within 10″ of the reference solutions
+ESA_FOV_DEG = 11.4  # the README's field of view for the 35 mm lens on 6.9 µm pixels
+
+
+@pytest.fixture(scope="module")
+def esa_db():
+    return idm.solver_database(ESA_FOV_DEG, 2019.6)  # the frames are of 2019-07-29
+
+
+@pytest.mark.skipif(not ESA.is_dir(), reason="../shared/data/real-sky is absent (a fresh clone): real-image tests skipped")
+def test_all_eight_esa_frames_identified_and_pointed(esa_db):
+    ref = json.loads((ESA / "reference_solutions_cedar_solve.json").read_text())
+    assert len(ref) == 8
+    for name, r in ref.items():
+        img = read_image(ESA / name)
+        det = detect_stars(img)
+        h, w = img.shape
+        res = idm.identify(det.x_px, det.y_px, det.flux, w, h, ESA_FOV_DEG, esa_db)
+        assert res.status == "match_found", name
+        assert res.n_matches >= 15, name
+        dec0 = np.radians(float(r["Dec"]))
+        d_ra = (res.ra_deg - float(r["RA"])) * np.cos(dec0) * 3600
+        d_dec = (res.dec_deg - float(r["Dec"])) * 3600
+        assert np.hypot(d_ra, d_dec) <= POINTING_LIMIT_ARCSEC, (name, d_ra, d_dec)
+        assert abs(res.fov_deg - float(r["FOV"])) < 0.02
+        # the star ids we give the centroids cedar matched agree with cedar's (independent database)
+        c = np.array(r["matched_centroids"], dtype=float)
+        D = np.hypot(det.x_px[:, None] - c[None, :, 1], det.y_px[:, None] - c[None, :, 0])
+        k, close = D.argmin(axis=0), D.min(axis=0) < 1.0
+        ours = [res.star_id[k[j]] for j in np.flatnonzero(close) if res.star_id[k[j]]]
+        theirs = [f"HIP {r['matched_catID'][j]}" for j in np.flatnonzero(close) if res.star_id[k[j]]]
+        assert len(ours) >= 15 and ours == theirs
+
+
+def test_rendered_frames_identified_correctly():
+    """data/sample-images: every identification agrees with the simulator's truth (≥ 99.5 % required)."""
+    s = read_session(helpers.SAMPLE_IMAGES)
+    d = s.detections
+    cam = s.cameras[0]
+    fov = float(np.degrees(2 * np.arctan(cam.width_px * cam.pixel_size_um * 1e-3 / 2 / cam.focal_length_mm)))
+    db = idm.solver_database(fov, 2019.6)
+    n_ok = n_all = 0
+    for (cid, frame), path in sorted(s.images.items()):
+        img = read_image(path)
+        det = detect_stars(img)
+        res = idm.identify(det.x_px, det.y_px, det.flux, img.shape[1], img.shape[0], fov, db)
+        assert res.status == "match_found"
+        m = (d.camera == cid) & (d.frame == frame)
+        D = np.hypot(det.x_px[:, None] - d.x_px[m][None], det.y_px[:, None] - d.y_px[m][None])
+        k = D.argmin(axis=1)
+        named = (res.star_id != "") & (D.min(axis=1) < 1.0)
+        n_all += int(named.sum())
+        n_ok += int(np.sum(res.star_id[named] == d.star_id[m][k[named]]))
+    assert n_all >= 100 and n_ok >= 0.995 * n_all
+
+
+def test_too_few_and_no_match_are_statuses(esa_db):
+    res = idm.identify([1.0, 2.0], [3.0, 4.0], [10.0, 5.0], 1024, 768, ESA_FOV_DEG, esa_db)
+    assert res.status == "too_few" and list(res.star_id) == ["", ""]
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(0, 1024, 25), rng.uniform(0, 768, 25)
+    res = idm.identify(x, y, rng.uniform(1, 100, 25), 1024, 768, ESA_FOV_DEG, esa_db)
+    assert res.status == "no_match" and not any(res.star_id)
+
+
+def test_database_is_cached(tmp_path):
+    idm.solver_database(10.0, 2020.0, mag_limit=6.0, cache_dir=tmp_path)
+    files = list(tmp_path.glob("tetra3rs-hip-*.db"))
+    assert len(files) == 1
+    stamp = files[0].stat().st_mtime_ns
+    idm.solver_database(10.0, 2020.0, mag_limit=6.0, cache_dir=tmp_path)
+    assert files[0].stat().st_mtime_ns == stamp and not list(tmp_path.glob("*.bin"))
+
+
+def test_gdr3_layout():
+    raw = idm.hipparcos_gdr3_bytes(3.0)
+    assert raw[:4] == b"GDR3" and np.frombuffer(raw[4:8], "<u4")[0] == 1
+    n = int(np.frombuffer(raw[8:16], "<u8")[0])
+    assert len(raw) == 16 + 36 * n and 150 < n < 250
