@@ -147,11 +147,21 @@ def cmd_calibrate(args) -> int:
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
     out = args.output or default_output(args.session)
     session = read_session(args.session)
+    if (session.detections is None or len(session.detections) == 0) and session.images:
+        from dataclasses import replace
+
+        from factorgraph_cal.identify import detect_session
+
+        say(f"no detections.csv: detecting and identifying the stars of {len(session.images)} images first")
+        dets, report = detect_session(session, say=say)
+        for line in report.lines():
+            say(f"detect: {line}")
+        session = replace(session, detections=dets)
     if session.detections is None or not session.detections.identified.any():
         from factorgraph_cal.tables import SessionError
 
         raise SessionError(args.session, "", "no identified detections to calibrate with "
-                                             "(detections.csv with star_id); identify the stars first")
+                                             "(detections.csv with star_id, or images to detect them in)")
     opts = Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
                    robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
                    zenith_limit_deg=args.zenith_limit)
@@ -162,6 +172,32 @@ def cmd_calibrate(args) -> int:
     write_outputs(out, files)
     print(files["summary.txt"], end="")
     print(f"wrote {out}/results.json, summary.txt, camchain.yaml, log.txt ({cal.seconds:.1f} s)")
+    return EXIT_OK
+
+
+def cmd_detect(args) -> int:
+    """Detect and identify the stars of a session's images; write a new session with detections.csv."""
+    from dataclasses import replace
+
+    from factorgraph_cal.identify import detect_session
+    from factorgraph_cal.session import read_session, write_session
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    session = read_session(args.session)
+    if not session.images:
+        from factorgraph_cal.tables import SessionError
+
+        raise SessionError(args.session, "", "the session has no images/<camera>/<frame> files to detect stars in")
+    src = Path(args.session).resolve()
+    out = args.output or src.parent / f"{src.name}-detected"
+    if Path(out).resolve() == src:
+        raise FileExistsError(f"{out}: is the input session; fgcal detect never overwrites its input")
+    say(f"detecting stars in {len(session.images)} images of {len(session.cameras)} cameras")
+    dets, report = detect_session(session, say=say)
+    write_session(replace(session, detections=dets), out)
+    for line in report.lines():
+        print(line)
+    print(f"wrote {out} (images copied, detections.csv with star_id)")
     return EXIT_OK
 
 
@@ -297,6 +333,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.set_defaults(func=cmd_calibrate)
+
+    d = sub.add_parser("detect", help="detect and identify the stars of a session's images",
+                       description="Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in "
+                                   "space, then tracking frame to frame with the Earth's rotation), and write a new "
+                                   "session whose detections.csv has star_id. The input is never modified.")
+    d.add_argument("session", type=Path)
+    d.add_argument("-o", "--output", type=Path, help="the new session (default: SESSION-detected beside it)")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=cmd_detect)
 
     a = sub.add_parser("attitude", help="per-frame attitude of the calibrated virtual camera",
                        description="Attitude R_enu_vf of every frame from the pooled stars of the calibrated cameras "

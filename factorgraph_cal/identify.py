@@ -110,3 +110,153 @@ def identify(x_px, y_px, flux, width_px: int, height_px: int, fov_deg: float, da
             ids[order[int(c)]] = f"HIP {int(cid)}"
     return Identification("match_found", ids.astype(str), float(res.ra_deg), float(res.dec_deg),
                           float(res.roll_deg), float(res.fov_deg), int(res.num_matches), float(res.rmse_arcsec))
+
+
+# ----------------------------------------------------------------------------- whole sessions
+
+
+@dataclass
+class DetectReport:
+    """Per camera: frames solved by tracking, by lost in space, failed (status → count)."""
+
+    counts: dict  # camera → {"tracking": n, "lost_in_space": n, "no_match": n, "too_few": n}
+    n_detections: int = 0
+    n_identified: int = 0
+
+    def lines(self) -> list[str]:
+        out = [f"{self.n_detections} detections, {self.n_identified} identified"]
+        for cam, c in self.counts.items():
+            out.append(f"{cam}: " + ", ".join(f"{k} {v}" for k, v in c.items()))
+        return out
+
+
+def _R_itrs_icrs(time_utc) -> np.ndarray:
+    """ICRS → ITRS (UT1 ≈ UTC, no polar motion: good to ~15″, enough for a tracking hint)."""
+    from factorgraph_cal.astrometry import _tt_parts, _utc_parts, as_utc_time
+
+    utc1, utc2 = _utc_parts(as_utc_time(time_utc))
+    tt1, tt2 = _tt_parts(utc1, utc2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", erfa.ErfaWarning)
+        return erfa.c2t06a(tt1[0], tt2[0], utc1[0], utc2[0], 0.0, 0.0)
+
+
+def detect_session(session, *, say=None, k_sigma: float = 5.0):
+    """Detect and identify the stars of every image of a session.
+
+    Frames are taken in time order.  A camera solved in its previous frame is tracked: the
+    attitude is carried by the Earth's rotation (``R_cam_icrs(t₂) = R_cam_icrs(t₁) R_itrs_icrs(t₁)ᵀ
+    R_itrs_icrs(t₂)`` for a mount static on the Earth) and given to tetra3rs as a hint; otherwise
+    a camera solved in the same frame predicts the others through the nominal orientations
+    (``R_cam_j,icrs = R_vf_cam,jᵀ R_vf_cam,i R_cam_i,icrs``); else lost in space.  A failed hint
+    falls back to lost in space after a turn of the mount.  Returns ``(Detections, DetectReport)``.
+    """
+    from factorgraph_cal.detect import detect_stars
+    from factorgraph_cal.session import Detections, read_image
+
+    say = say or (lambda m: None)
+    cams = {c.id: c for c in session.cameras}
+    fov = {c.id: float(np.degrees(2 * np.arctan(c.width_px * c.pixel_size_um * 1e-3 / 2 / c.focal_length_mm)))
+           for c in session.cameras}
+    times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
+    year = 2000.0 + (float(np.mean([_jd(t) for t in session.frames.time_utc])) - 2451545.0) / 365.25
+    dbs = {}
+    for cid in cams:
+        key = round(fov[cid], 1)
+        if key not in dbs:
+            say(f"tetra3rs database for a {fov[cid]:.2f}° field (built once, then cached)")
+            dbs[key] = solver_database(fov[cid], year)
+    order = sorted({f for (_, f) in session.images}, key=lambda f: _jd(times[f]))
+    last = {}  # camera → (frame, R_cam_icrs)
+    counts = {cid: {"tracking": 0, "lost_in_space": 0, "no_match": 0, "too_few": 0} for cid in cams}
+    rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": []}
+    for k, f in enumerate(order):
+        R_ei = _R_itrs_icrs(times[f])
+        solved_now = {}
+        for cid in sorted(cams, key=lambda c: (c not in last, c)):  # cameras with a track first
+            path = session.image_path(cid, f)
+            if path is None:
+                continue
+            img = read_image(path)
+            det = detect_stars(img, k_sigma=k_sigma)
+            h, w = img.shape
+            hint, hint_deg = None, 1.0
+            if cid in last:
+                f_prev, R_prev, R_ei_prev = last[cid]
+                hint = R_prev @ R_ei_prev.T @ R_ei
+            elif solved_now:
+                other, R_other = next(iter(solved_now.items()))
+                hint = cams[cid].R_vf_cam_nominal.T @ cams[other].R_vf_cam_nominal @ R_other
+                hint_deg = 3 * (cams[cid].nominal_sigma_deg + cams[other].nominal_sigma_deg) + 0.5
+            res, mode = None, None
+            db = dbs[round(fov[cid], 1)]
+            if hint is not None and len(det) >= 3:
+                res = _solve(det, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg)
+                mode = "tracking" if res is not None else None
+            if res is None:
+                if len(det) < MIN_CENTROIDS:
+                    counts[cid]["too_few"] += 1
+                    last.pop(cid, None)
+                    _append(rows, f, cid, det, np.full(len(det), ""))
+                    continue
+                res = _solve(det, w, h, fov[cid], db)
+                mode = "lost_in_space"
+            if res is None:
+                counts[cid]["no_match"] += 1
+                last.pop(cid, None)
+                _append(rows, f, cid, det, np.full(len(det), ""))
+                continue
+            counts[cid][mode] += 1
+            # refinement: every detection against the catalog stars predicted from the solved attitude
+            # (tetra3rs' tracking mode: nearest neighbours within its gate, then verification)
+            refined = _solve(det, w, h, fov[cid], db, hint=res[1], max_centroids=len(det), hint_deg=0.05)
+            ids, R_ci = refined if refined is not None else res
+            last[cid] = (f, R_ci, R_ei)
+            solved_now[cid] = R_ci
+            _append(rows, f, cid, det, ids)
+        if (k + 1) % 50 == 0:
+            say(f"detect: {k + 1}/{len(order)} frames")
+    star = np.concatenate(rows["star"]) if rows["star"] else np.zeros(0, str)
+    dets = Detections(rows["frame"], rows["camera"], _cat(rows["x"]), _cat(rows["y"]), _cat(rows["flux"]),
+                      star.astype(str))
+    rep = DetectReport(counts, len(dets), int((star != "").sum()))
+    return dets, rep
+
+
+def _jd(t: str) -> float:
+    from factorgraph_cal.astrometry import as_utc_time
+
+    return float(as_utc_time(t).jd)
+
+
+def _cat(parts):
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _append(rows, frame, cid, det, ids):
+    n = len(det)
+    rows["frame"] += [int(frame)] * n
+    rows["camera"] += [cid] * n
+    rows["x"].append(det.x_px)
+    rows["y"].append(det.y_px)
+    rows["flux"].append(det.flux)
+    rows["star"].append(np.asarray(ids, dtype=object))
+
+
+def _solve(det, w, h, fov_deg, db, hint=None, max_centroids: int = 30, hint_deg: float = 1.0):
+    import tetra3rs
+
+    order = np.argsort(-det.flux, kind="stable")[:max_centroids]
+    cents = [tetra3rs.Centroid(float(det.x_px[i] - w / 2), float(det.y_px[i] - h / 2), float(det.flux[i]))
+             for i in order]
+    kw = dict(fov_estimate_deg=fov_deg, image_width=int(w), image_height=int(h), fov_max_error_deg=0.05 * fov_deg)
+    if hint is not None:
+        kw.update(attitude_hint=np.asarray(hint), hint_uncertainty_deg=hint_deg, strict_hint=True)
+    res = db.solve_from_centroids(cents, **kw)
+    if not res:
+        return None
+    ids = np.full(len(det), "", dtype=object)
+    for c, cid in zip(np.asarray(res.matched_centroids), np.asarray(res.matched_catalog_ids)):
+        if cid > 0:
+            ids[order[int(c)]] = f"HIP {int(cid)}"
+    return ids, np.asarray(res.rotation_matrix_icrs_to_camera)

@@ -91,3 +91,31 @@ def test_gdr3_layout():
     assert raw[:4] == b"GDR3" and np.frombuffer(raw[4:8], "<u4")[0] == 1
     n = int(np.frombuffer(raw[8:16], "<u8")[0])
     assert len(raw) == 16 + 36 * n and 150 < n < 250
+
+
+def test_detect_session_tracks_and_identifies(tmp_path, capsys):
+    """fgcal detect on the rendered sample: a new session, ≥ 97 % of detections identified (the rest are
+    blends and edge stars), every id the true one, the second frame of each camera tracked."""
+    import shutil
+
+    from factorgraph_cal.cli import main
+
+    out = tmp_path / "detected"
+    assert main(["detect", str(helpers.SAMPLE_IMAGES), "-o", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "cam1: tracking 1, lost_in_space 1" in text and "cam2: tracking 1, lost_in_space 1" in text
+    new, truth = read_session(out), read_session(helpers.SAMPLE_IMAGES)
+    assert set(new.images) == set(truth.images)
+    det, d = new.detections, truth.detections
+    ident = det.identified
+    assert ident.mean() >= 0.97
+    for i in np.flatnonzero(ident):
+        m = (d.camera == det.camera[i]) & (d.frame == det.frame[i])
+        k = np.argmin(np.hypot(d.x_px[m] - det.x_px[i], d.y_px[m] - det.y_px[i]))
+        assert d.star_id[m][k] == det.star_id[i]
+    # calibrate runs detection itself on a session with images but no detections.csv
+    bare = shutil.copytree(helpers.SAMPLE_IMAGES, tmp_path / "bare")
+    (bare / "detections.csv").unlink()
+    assert main(["calibrate", str(bare), "-o", str(tmp_path / "cal"), "--quiet", "--fix-intrinsics"]) == 0
+    assert (tmp_path / "cal" / "results.json").is_file()
+    assert main(["detect", str(bare), "-o", str(bare), "--quiet"]) == 2  # never over its input
