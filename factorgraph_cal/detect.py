@@ -2,7 +2,8 @@
 
 1. Background: the median of each ``mesh_px`` × ``mesh_px`` block (robust to stars), smoothed
    over 3 × 3 blocks and interpolated bilinearly back to full resolution (OpenCV).
-2. Noise: σ = 1.4826 × MAD of the background-subtracted image.
+2. Noise: σ = 1.4826 × MAD of the background-subtracted image (a 3σ-clipped standard deviation
+   where the MAD is 0, as in very faint 8-bit frames).
 3. Candidates: 8-connected components of pixels above ``k_sigma`` · σ (OpenCV).
 4. Centroid: brightness-weighted mean of the background-subtracted pixels in a
    (2·half + 1)² window about the component's peak, iterated once about the new centre;
@@ -50,6 +51,22 @@ def background_map(image: np.ndarray, mesh_px: int = 32) -> np.ndarray:
     return cv2.resize(meds, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
+def background_noise(sub: np.ndarray) -> float:
+    """σ of the background: 1.4826 × MAD; for faint quantized frames whose MAD is 0 (most pixels
+    equal), the standard deviation clipped at 3σ (three rounds) instead."""
+    mad = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
+    if mad > 0:
+        return mad
+    v = sub.ravel()
+    sd = float(np.std(v))
+    for _ in range(3):
+        kept = v[np.abs(v - np.median(v)) <= 3 * sd]
+        if kept.size == 0 or np.std(kept) == 0:
+            break
+        sd = float(np.std(kept))
+    return max(sd, 1e-12)
+
+
 def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, half_window: int = 3,
                  min_area: int = 3, hot_ratio: float = 4.0, max_elongation: float = 2.0,
                  saturation: float | None = None, gain_e_per_adu: float = 1.0) -> Detection:
@@ -62,8 +79,7 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
     raw = img.astype(np.float64)
     bg = background_map(img, mesh_px).astype(np.float64)
     sub = raw - bg
-    noise = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
-    noise = max(noise, 1e-12)
+    noise = background_noise(sub)
     mask = (sub > k_sigma * noise).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     h, w = img.shape

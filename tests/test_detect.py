@@ -99,3 +99,15 @@ def test_8_bit_frames():
     _star(img, 70.6, 50.2, 2000)
     det = detect_stars(np.clip(img, 0, 255).astype(np.uint8))
     assert len(det) == 1 and abs(det.x_px[0] - 70.6) < 0.1 and abs(det.y_px[0] - 50.2) < 0.1
+
+
+def test_faint_quantized_frame_uses_a_clipped_noise_estimate():
+    """Most pixels 0 (a 50 ms 8-bit exposure): the MAD is 0, the clipped σ is used, the star is found."""
+    rng = np.random.default_rng(5)
+    img = rng.poisson(0.3, (100, 140)).astype(float)
+    _star(img, 70.4, 40.6, 800)
+    det = detect_stars(np.clip(img, 0, 255).astype(np.uint8))
+    assert 0.3 < det.noise < 1.5  # ≈ √0.3 for Poisson(0.3) counts
+    assert len(det) >= 1
+    k = np.argmax(det.flux)
+    assert abs(det.x_px[k] - 70.4) < 0.2 and abs(det.y_px[k] - 40.6) < 0.2
