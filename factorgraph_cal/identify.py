@@ -90,26 +90,38 @@ class Identification:
 def identify(x_px, y_px, flux, width_px: int, height_px: int, fov_deg: float, database, *,
              max_centroids: int = 30, fov_max_error_deg: float | None = None) -> Identification:
     """Lost-in-space identification of one frame's detections (brightest ``max_centroids`` used)."""
+    x_px, y_px, flux = (np.asarray(v, dtype=float) for v in (x_px, y_px, flux))
+    if len(x_px) < MIN_CENTROIDS:
+        return Identification("too_few", np.full(len(x_px), ""))
+    solved = _solve(x_px, y_px, flux, width_px, height_px, fov_deg, database, max_centroids=max_centroids,
+                    fov_max_error_deg=fov_max_error_deg)
+    if solved is None:
+        return Identification("no_match", np.full(len(x_px), ""))
+    ids, _, res = solved
+    return Identification("match_found", ids.astype(str), float(res.ra_deg), float(res.dec_deg),
+                          float(res.roll_deg), float(res.fov_deg), int(res.num_matches), float(res.rmse_arcsec))
+
+
+def _solve(x_px, y_px, flux, w, h, fov_deg, db, *, hint=None, max_centroids: int = 30, hint_deg: float = 1.0,
+           fov_max_error_deg: float | None = None):
+    """One tetra3rs solve (lost in space, or tracking from ``hint`` = R_cam_icrs with ``strict_hint``):
+    ``(star ids per detection, R_cam_icrs, result)`` or ``None``."""
     import tetra3rs
 
-    x_px, y_px, flux = (np.asarray(v, dtype=float) for v in (x_px, y_px, flux))
-    none = np.full(len(x_px), "", dtype=object)
-    if len(x_px) < MIN_CENTROIDS:
-        return Identification("too_few", none.astype(str))
-    order = np.argsort(-flux, kind="stable")[:max_centroids]
-    cents = [tetra3rs.Centroid(float(x_px[i] - width_px / 2), float(y_px[i] - height_px / 2), float(flux[i]))
-             for i in order]
-    res = database.solve_from_centroids(cents, fov_estimate_deg=fov_deg, image_width=int(width_px),
-                                        image_height=int(height_px),
-                                        fov_max_error_deg=fov_max_error_deg if fov_max_error_deg else 0.05 * fov_deg)
+    order = np.argsort(-np.asarray(flux), kind="stable")[:max_centroids]
+    cents = [tetra3rs.Centroid(float(x_px[i] - w / 2), float(y_px[i] - h / 2), float(flux[i])) for i in order]
+    kw = dict(fov_estimate_deg=fov_deg, image_width=int(w), image_height=int(h),
+              fov_max_error_deg=fov_max_error_deg if fov_max_error_deg else 0.05 * fov_deg)
+    if hint is not None:
+        kw.update(attitude_hint=np.asarray(hint), hint_uncertainty_deg=hint_deg, strict_hint=True)
+    res = db.solve_from_centroids(cents, **kw)
     if not res:
-        return Identification("no_match", none.astype(str))
-    ids = none.copy()
+        return None
+    ids = np.full(len(x_px), "", dtype=object)
     for c, cid in zip(np.asarray(res.matched_centroids), np.asarray(res.matched_catalog_ids)):
         if cid > 0:
             ids[order[int(c)]] = f"HIP {int(cid)}"
-    return Identification("match_found", ids.astype(str), float(res.ra_deg), float(res.dec_deg),
-                          float(res.roll_deg), float(res.fov_deg), int(res.num_matches), float(res.rmse_arcsec))
+    return ids, np.asarray(res.rotation_matrix_icrs_to_camera), res
 
 
 # ----------------------------------------------------------------------------- whole sessions
@@ -191,7 +203,7 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
             res, mode = None, None
             db = dbs[round(fov[cid], 1)]
             if hint is not None and len(det) >= 3:
-                res = _solve(det, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg)
+                res = _solve(det.x_px, det.y_px, det.flux, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg)
                 mode = "tracking" if res is not None else None
             if res is None:
                 if len(det) < MIN_CENTROIDS:
@@ -199,7 +211,7 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
                     last.pop(cid, None)
                     _append(rows, f, cid, det, np.full(len(det), ""))
                     continue
-                res = _solve(det, w, h, fov[cid], db)
+                res = _solve(det.x_px, det.y_px, det.flux, w, h, fov[cid], db)
                 mode = "lost_in_space"
             if res is None:
                 counts[cid]["no_match"] += 1
@@ -209,8 +221,9 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
             counts[cid][mode] += 1
             # refinement: every detection against the catalog stars predicted from the solved attitude
             # (tetra3rs' tracking mode: nearest neighbours within its gate, then verification)
-            refined = _solve(det, w, h, fov[cid], db, hint=res[1], max_centroids=len(det), hint_deg=0.05)
-            ids, R_ci = refined if refined is not None else res
+            refined = _solve(det.x_px, det.y_px, det.flux, w, h, fov[cid], db, hint=res[1],
+                             max_centroids=len(det), hint_deg=0.05)
+            ids, R_ci, _ = refined if refined is not None else res
             last[cid] = (f, R_ci, R_ei)
             solved_now[cid] = R_ci
             _append(rows, f, cid, det, ids)
@@ -241,22 +254,3 @@ def _append(rows, frame, cid, det, ids):
     rows["y"].append(det.y_px)
     rows["flux"].append(det.flux)
     rows["star"].append(np.asarray(ids, dtype=object))
-
-
-def _solve(det, w, h, fov_deg, db, hint=None, max_centroids: int = 30, hint_deg: float = 1.0):
-    import tetra3rs
-
-    order = np.argsort(-det.flux, kind="stable")[:max_centroids]
-    cents = [tetra3rs.Centroid(float(det.x_px[i] - w / 2), float(det.y_px[i] - h / 2), float(det.flux[i]))
-             for i in order]
-    kw = dict(fov_estimate_deg=fov_deg, image_width=int(w), image_height=int(h), fov_max_error_deg=0.05 * fov_deg)
-    if hint is not None:
-        kw.update(attitude_hint=np.asarray(hint), hint_uncertainty_deg=hint_deg, strict_hint=True)
-    res = db.solve_from_centroids(cents, **kw)
-    if not res:
-        return None
-    ids = np.full(len(det), "", dtype=object)
-    for c, cid in zip(np.asarray(res.matched_centroids), np.asarray(res.matched_catalog_ids)):
-        if cid > 0:
-            ids[order[int(c)]] = f"HIP {int(cid)}"
-    return ids, np.asarray(res.rotation_matrix_icrs_to_camera)
