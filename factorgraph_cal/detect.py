@@ -6,7 +6,10 @@
    where the MAD is 0, as in very faint 8-bit frames).
 3. Candidates: 8-connected components of pixels above ``k_sigma`` · σ (OpenCV).
 4. Centroid: brightness-weighted mean of the background-subtracted pixels in a
-   (2·half + 1)² window about the component's peak, iterated once about the new centre;
+   (2·half + 1)² window about the component's peak, iterated once about the new centre; by default
+   ``half = round(2.5 σ_psf)`` (2 … 6 px) with σ_psf from the brightest stars' flux/peak ratio (a
+   wider window only adds background noise: on the sharp real ESA frames 5 × 5 gives 0.12 px
+   residuals where 7 × 7 gives 0.16 and 9 × 9 0.21);
    raster convention of session-format.md (x along a row, origin at the first pixel's centre).
    Flux: the sum over the window.
 5. Rejection (each counted): saturated peaks, hot pixels (fewer than ``min_area`` pixels, or a
@@ -67,7 +70,21 @@ def background_noise(sub: np.ndarray) -> float:
     return max(sd, 1e-12)
 
 
-def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, half_window: int = 3,
+def psf_sigma_px(sub: np.ndarray, peaks, n_brightest: int = 15, half: int = 4) -> float:
+    """PSF σ (px) of a Gaussian with the brightest candidates' flux/peak ratio,
+    ``σ = sqrt(F / (2π · peak))`` (F summed over a 9 × 9 window); the median over the stars."""
+    h, w = sub.shape
+    sig = []
+    for py, px, peak in sorted(peaks, key=lambda t: -t[2])[:n_brightest]:
+        if py - half < 0 or px - half < 0 or py + half >= h or px + half >= w or peak <= 0:
+            continue
+        flux = sub[py - half:py + half + 1, px - half:px + half + 1].sum()
+        if flux > 0:
+            sig.append(np.sqrt(flux / (2 * np.pi * peak)))
+    return float(np.median(sig)) if sig else 1.2
+
+
+def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, half_window: int | None = None,
                  min_area: int = 3, hot_ratio: float = 4.0, max_elongation: float = 2.0,
                  saturation: float | None = None, gain_e_per_adu: float = 1.0) -> Detection:
     """Detect stars in a 2-D uint8/uint16 (or float) frame; see the module docstring."""
@@ -86,7 +103,7 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
     rejected = {"saturated": 0, "hot_pixel": 0, "blended": 0, "elongated": 0, "edge": 0}
     local_max = sub >= cv2.dilate(sub.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.float64)
     out = {"x": [], "y": [], "flux": [], "peak": [], "snr": []}
-    yy, xx = np.mgrid[-half_window:half_window + 1, -half_window:half_window + 1]
+    candidates = []
     for lab in range(1, n):
         x0, y0, bw, bh, area = stats[lab]
         comp = labels[y0:y0 + bh, x0:x0 + bw] == lab
@@ -109,6 +126,11 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
         if comp_max.sum() > 1:
             rejected["blended"] += 1
             continue
+        candidates.append((x0, y0, bw, bh, comp, py, px, peak))
+    if half_window is None:  # the window follows the PSF
+        half_window = int(np.clip(np.round(2.5 * psf_sigma_px(sub, [(c[5], c[6], c[7]) for c in candidates])), 2, 6))
+    yy, xx = np.mgrid[-half_window:half_window + 1, -half_window:half_window + 1]
+    for x0, y0, bw, bh, comp, py, px, peak in candidates:
         cy, cx = float(py), float(px)
         ok = True
         for _ in range(2):  # window about the peak, then about the first centroid

@@ -119,3 +119,54 @@ def test_detect_session_tracks_and_identifies(tmp_path, capsys):
     assert main(["calibrate", str(bare), "-o", str(tmp_path / "cal"), "--quiet", "--fix-intrinsics"]) == 0
     assert (tmp_path / "cal" / "results.json").is_file()
     assert main(["detect", str(bare), "-o", str(bare), "--quiet"]) == 2  # never over its input
+
+
+ESA_SESSION_TOML = """format = "factorgraph-cal-session/1"
+name = "esa-tetra3"
+[site]            # not documented: fitted to the mount's nominal Alt/Az (±0.3°, the data README)
+latitude_deg = 52.08
+longitude_deg = 4.37
+height_m = 0.0
+[[camera]]        # FLIR BFS-U3-31S4M, 2 × 2 binned (6.9 µm), Fujifilm 35 mm lens: loose factory priors
+id = "cam1"
+width_px = 1024
+height_px = 768
+pixel_size_um = 6.9
+focal_length_mm = 35.0
+focal_length_sigma_mm = 1.0
+principal_point_px = [511.5, 383.5]
+principal_point_sigma_px = [30.0, 30.0]
+radial_distortion = [0.0, 0.0]
+radial_distortion_sigma = [0.5, 5.0]
+ypr_deg = [0.0, 0.0, 0.0]
+nominal_sigma_deg = 1.0
+"""
+
+
+@pytest.mark.skipif(not ESA.is_dir(), reason="../shared/data/real-sky is absent (a fresh clone): real-image tests skipped")
+def test_esa_single_camera_intrinsic_calibration(tmp_path):
+    """The eight real ESA frames as a one-camera session (images only): fgcal calibrate detects, identifies
+    and calibrates. All eight share one timestamp in their names; they get 1 s apart here — each frame has
+    its own attitude, which absorbs the time. Focal length within 1 % of the 35.3 mm the reference FOV
+    implies; residual RMS per axis ≤ 5″; principal point and k1 estimated with their sigmas."""
+    import shutil
+
+    from factorgraph_cal.cli import main
+
+    root = tmp_path / "esa"
+    (root / "images" / "cam1").mkdir(parents=True)
+    for k, f in enumerate(sorted(ESA.glob("*.tiff"))):
+        shutil.copyfile(f, root / "images" / "cam1" / f"{k}.tiff")
+    (root / "session.toml").write_text(ESA_SESSION_TOML)
+    (root / "frames.csv").write_text("frame,time_utc\n" + "".join(f"{k},2019-07-29T20:47:{26 + k:02d}Z\n"
+                                                                  for k in range(8)))
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(root), "-o", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    cam = res["cameras"][0]
+    assert abs(cam["focal_length_mm"] - 35.3) <= 0.01 * 35.3
+    arcsec_per_px = 6.9e-3 / cam["focal_length_mm"] * 180 / np.pi * 3600
+    assert cam["residual_rms_px"] * arcsec_per_px <= 5.0
+    sd = np.sqrt(np.diag(np.array(cam["covariance"])))
+    assert np.all(sd[4:7] > 0) and sd[5] < 5.0 and sd[6] < 0.1  # x0, y0 [px]; k1
+    assert len(res["frames"]) == 8 and res["n_observations"] >= 8 * 15
