@@ -351,8 +351,9 @@ class StarDirections:
 
 
 def session_star_directions(session, model: str = "full", zenith_limit_deg: float | None = None,
-                            catalog=None) -> StarDirections:
-    """All identified (star, frame) pairs of a session at once, the frame part once per frame."""
+                            catalog=None, refraction: bool = True) -> StarDirections:
+    """All identified (star, frame) pairs of a session at once, the frame part once per frame.
+    ``refraction=False`` (a site not known precisely): no refraction (pressure 0)."""
     if model not in MODELS:
         raise ValueError(f"model: expected one of {', '.join(MODELS)}, got {model!r}")
     limit = DEFAULT_ZENITH_LIMIT_DEG[model] if zenith_limit_deg is None else float(zenith_limit_deg)
@@ -361,8 +362,8 @@ def session_star_directions(session, model: str = "full", zenith_limit_deg: floa
     times = as_utc_time(list(session.frames.time_utc))
     eop = earth_orientation(times, session.earth_orientation)
     w = session.weather
-    atm = Atmosphere.at_site(session.site.height_m, w.pressure_hpa, w.temperature_c, w.relative_humidity,
-                             w.wavelength_um)
+    atm = Atmosphere.at_site(session.site.height_m, w.pressure_hpa if refraction else 0.0, w.temperature_c,
+                             w.relative_humidity, w.wavelength_um)
     if det is None or not det.identified.any():
         empty = np.zeros(0, dtype=np.int64)
         return StarDirections(empty, empty, np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=bool), model, limit,

@@ -58,6 +58,7 @@ class Options:
     robust_px: float | None = None  # Huber threshold on a star's 2-D residual; None: 4 × robust sigma
     image_motion: bool = True
     zenith_limit_deg: float | None = None
+    refraction: bool = True  # False: the site is not known precisely; refraction is skipped
     max_outer: int = 15
     families: tuple = ()  # extra factor families (e.g. IMU alignment)
 
@@ -434,7 +435,10 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
     if options.mode not in ("joint", "sequential"):
         raise ValueError(f"mode: expected 'joint' or 'sequential', got {options.mode!r}")
     say(f"astrometry ({options.model} model) for {int(session.detections.identified.sum()) if session.detections is not None else 0} identified detections")
-    directions = am.session_star_directions(session, options.model, options.zenith_limit_deg)
+    if not options.refraction:
+        say("warning: refraction skipped (site not known precisely); the per-frame attitudes absorb the rest")
+    directions = am.session_star_directions(session, options.model, options.zenith_limit_deg,
+                                            refraction=options.refraction)
     problem, ex = build_problem(session, directions)
     for line in ex.lines():
         say(line)

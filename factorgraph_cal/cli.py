@@ -164,7 +164,7 @@ def cmd_calibrate(args) -> int:
                                              "(detections.csv with star_id, or images to detect them in)")
     opts = Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
                    robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
-                   zenith_limit_deg=args.zenith_limit)
+                   zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
     say(f"calibrating {session.name!r}: {len(session.cameras)} cameras, {len(session.frames)} frames "
         f"({opts.mode}, {opts.model} model)")
     cal = calibrate(session, opts, say=say)
@@ -331,6 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="treat every star as independent (no per-(frame, camera) image-motion variable)")
     c.add_argument("--zenith-limit", type=float, metavar="DEG",
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
+    c.add_argument("--no-refraction", action="store_true",
+                   help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.set_defaults(func=cmd_calibrate)
 

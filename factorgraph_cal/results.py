@@ -62,6 +62,7 @@ def results_dict(cal) -> dict:
         "model": o.model,
         "intrinsics": "fixed" if o.fix_intrinsics else "estimated",
         "zenith_limit_deg": cal.zenith_limit_deg,
+        "refraction": o.refraction,
         "robust_threshold_px": cal.robust_threshold_px,
         "image_motion_sigma_arcsec": cal.image_motion_sigma_arcsec,
         "sigma0": cal.sigma0,

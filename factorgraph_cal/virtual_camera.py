@@ -56,6 +56,7 @@ class VirtualCamera:
     image_motion_sigma_rad: float  # 0 when the calibration did not model it
     model: str  # astrometry model of the calibration
     zenith_limit_deg: float | None
+    refraction: bool
     reference: str
     frames: dict  # frame number → calibrated R_enu_vf
     outliers: frozenset  # (frame, camera, star_id) down-weighted in the calibration
@@ -75,7 +76,8 @@ class VirtualCamera:
             cams[c["id"]] = CalibratedCamera(c["id"], np.array(c["rotation"]), intr, float(res["sigma0"]) * base)
         sc_arcsec = res.get("image_motion_sigma_arcsec") or 0.0
         return cls(cams, list(res["covariance"]["parameters"]), np.array(res["covariance"]["matrix"]),
-                   sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res["reference_camera"],
+                   sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res.get("refraction", True),
+                   res["reference_camera"],
                    {f["frame"]: np.array(f["rotation"]) for f in res["frames"]},
                    frozenset(tuple(o) for o in res["outliers"]))
 
@@ -185,7 +187,7 @@ def frame_stars(session, vc: VirtualCamera) -> dict:
     from factorgraph_cal import astrometry as am
 
     det = session.detections
-    d = am.session_star_directions(session, vc.model, vc.zenith_limit_deg)
+    d = am.session_star_directions(session, vc.model, vc.zenith_limit_deg, refraction=vc.refraction)
     cat = session.catalog()
     rows = d.detection_index
     mag = cat.mag[cat.index_of(det.star_id[rows])]

@@ -144,7 +144,7 @@ nominal_sigma_deg = 1.0
 
 
 @pytest.mark.skipif(not ESA.is_dir(), reason="../shared/data/real-sky is absent (a fresh clone): real-image tests skipped")
-def test_esa_single_camera_intrinsic_calibration(tmp_path):
+def test_esa_single_camera_intrinsic_calibration(tmp_path, capsys):
     """The eight real ESA frames as a one-camera session (images only): fgcal calibrate detects, identifies
     and calibrates. All eight share one timestamp in their names; they get 1 s apart here — each frame has
     its own attitude, which absorbs the time. Focal length within 1 % of the 35.3 mm the reference FOV
@@ -170,3 +170,11 @@ def test_esa_single_camera_intrinsic_calibration(tmp_path):
     sd = np.sqrt(np.diag(np.array(cam["covariance"])))
     assert np.all(sd[4:7] > 0) and sd[5] < 5.0 and sd[6] < 0.1  # x0, y0 [px]; k1
     assert len(res["frames"]) == 8 and res["n_observations"] >= 8 * 15
+    # an archive whose site is not known precisely: refraction skipped (with a warning), attitudes still
+    # estimated; at these altitudes (40°–60°) refraction's differential across 11° is ~1″, so F hardly moves
+    out2 = tmp_path / "cal-no-refraction"
+    assert main(["calibrate", str(root), "-o", str(out2), "--no-refraction"]) == 0
+    res2 = json.loads((out2 / "results.json").read_text())
+    assert res2["refraction"] is False and len(res2["frames"]) == 8
+    assert abs(res2["cameras"][0]["focal_length_mm"] - cam["focal_length_mm"]) < 0.005 * 35.3
+    assert "warning: refraction skipped" in capsys.readouterr().err

@@ -28,7 +28,7 @@ def synthetic_vc(cov=None, params=(), sigma_px=0.1, sigma_c_rad=0.0):
                                      cm.Intrinsics(106.0, 1023.0, 1024.0, -0.003, 0.0, a), sigma_px),
     }
     cov = np.zeros((0, 0)) if cov is None else cov
-    return vcm.VirtualCamera(cams, list(params), cov, sigma_c_rad, "full", None, "cam1", {}, frozenset())
+    return vcm.VirtualCamera(cams, list(params), cov, sigma_c_rad, "full", None, True, "cam1", {}, frozenset())
 
 
 def stars(rng, vc, counts):
