@@ -13,9 +13,10 @@ Steps of :func:`calibrate`:
    * per-star Huber weights (IRLS on each star's 2-D residual; threshold
      ``robust_px``, default 4 × the robust residual sigma after the first solve);
    * the star-noise scale (variance factor) and the image-motion sigma σ_c by
-     variance-component estimation: ``σ_c² ← mean_g (|t̂_g|² + tr P_t,g) / 2`` and
+     variance-component estimation (Förstner): ``σ_c² ← Σ_g |t̂_g|² / r_t`` with the
+     priors' redundancy ``r_t = Σ_g (2 − tr P_t,g / σ_c²)``, and
      ``scale² ← scale² · χ²_stars / r_stars`` with the stars' redundancy
-     ``r_stars = 2R − M − Σ_g (2 − tr P_t,g / σ_c²)``;
+     ``r_stars = 2R − M − r_t``;
 5. the joint marginal covariance of all cameras' [rotation, intrinsics], times
    the final variance factor ``σ̂² = (χ²_stars + χ²_t) / (2R − M)``.
 
@@ -254,6 +255,36 @@ def _chi2_full_weight(problem: gr.Problem, resid: dict) -> tuple[float, int]:
     return chi2, n
 
 
+def _check_every_frame_has_weight(problem: gr.Problem) -> None:
+    """A frame whose stars were all rejected (weight 0) leaves its attitude undetermined: say which."""
+    weight = np.zeros(problem.n_frames)
+    for (n, _), b in problem.blocks.items():
+        weight[n] += float(np.sum(b.weight))
+    dead = problem.frame_numbers[weight == 0]
+    if len(dead):
+        raise CalibrationError(
+            f"frame(s) {', '.join(str(int(f)) for f in dead[:10])}{' …' if len(dead) > 10 else ''}: every "
+            "star was rejected as a gross outlier (residual beyond 10 × the robust threshold), so the frame's "
+            "attitude is undetermined; check those frames' time stamps and identifications")
+
+
+def _aitken_sigma(history):
+    """Aitken's Δ² on the last three σ_c iterates, in log σ_c: the variance-component fixed point
+    converges linearly, slowly when the (frame, camera) tilts are weakly determined by their stars;
+    for a linear rate ρ, ``x* = x₂ − (Δx₂)² / (Δx₂ − Δx₁)``.  Only for a steady, monotone approach
+    (0 < ρ < 0.95) and a jump of at most a factor 2; otherwise ``None``."""
+    if len(history) < 3:
+        return None
+    x0, x1, x2 = np.log(history[-3:])
+    d1, d2 = x1 - x0, x2 - x1
+    if d1 == 0 or not 0 < d2 / d1 < 0.95:
+        return None
+    x_star = x2 - d2 * d2 / (d2 - d1)
+    if abs(x_star - x2) > np.log(2.0):
+        return None
+    return float(np.exp(x_star))
+
+
 def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
         init_values=None, max_outer=15, say=None) -> Fit:
     say = say or (lambda m: None)
@@ -297,8 +328,10 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         res = levenberg_marquardt(graph, values, scale=lambda k, d: gr.key_scale_rad(problem, k, d), log=log.append)
         return graph, opts, res
 
+    sigma_c_history = [sigma_c] if sigma_c is not None else []
     for outer in range(1, max_outer + 1):
         w_change = reweight(resid)
+        _check_every_frame_has_weight(problem)
         graph, opts, res = solve(sigma_c)
         values, total_iter = res.values, total_iter + res.n_iterations
         resid = block_residuals(problem, values, opts)
@@ -314,12 +347,23 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
                 t_sq.append(float(np.sum(values.atVector(key) ** 2)))
                 tr_p.append(float(np.trace(marg.marginalCovariance(key))))
             t_sq, tr_p = np.array(t_sq), np.array(tr_p)
-            absorbed = float(np.sum(2 - tr_p / sigma_c**2))  # parameters the data gave the image motion
-            new_sigma_c = float(np.sqrt(np.mean(t_sq + tr_p) / 2))
+            absorbed = float(np.sum(2 - tr_p / sigma_c**2))  # the priors' redundancy (Förstner 1979)
+            # σ_c² = Σ|t̂|² / Σ r_t, r_t = 2 − tr P_t / σ_c²: the same fixed point as the EM step
+            # σ_c² ← mean(|t̂|² + tr P_t)/2, but it does not crawl when σ_c is small against the star noise
+            new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
+                           else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
         r_stars = max(2 * n_in - M - absorbed, 1.0)
         new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+        accelerated = ""
+        if sigma_c is not None:
+            sigma_c_history.append(new_sigma_c)
+            jump = _aitken_sigma(sigma_c_history)
+            if jump is not None:
+                new_sigma_c, accelerated = jump, " (Aitken Δ²)"
+                sigma_c_history.clear()
+                sigma_c_history.append(new_sigma_c)
         msg = (f"outer {outer}: {res.n_iterations} LM iterations, noise scale {new_scale:.4f}"
-               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″" if new_sigma_c is not None else "")
+               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
                + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}" if robust else ""))
         log.append(msg)
         say(msg)

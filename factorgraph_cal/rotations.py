@@ -198,23 +198,58 @@ def solve_wahba(e_b, e_a, weights=None) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, d]) @ Vt
 
 
-def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, iterations: int = 5):
-    """Wahba with gross outliers removed: solve, drop pairs whose angle after rotation exceeds
-    ``max(k × median angle, min_gate_rad)``, and solve again (a few rounds).
+def _wahba_from_pairs(e_b, e_a, i, j) -> np.ndarray:
+    """Rotations ``R_a_b`` (m, 3, 3) from the star pairs ``(i[k], j[k])`` (Wahba on two directions)."""
+    B = np.einsum("mk,ml->mkl", e_a[i], e_b[i]) + np.einsum("mk,ml->mkl", e_a[j], e_b[j])
+    U, S, Vt = np.linalg.svd(B)
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    D = np.zeros((len(i), 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    return U @ D @ Vt, S[:, 1] > 1e-6 * S[:, 0]
 
-    For initial values: a misidentified star points somewhere else entirely and
-    would drag the least-squares rotation with it.  Returns ``(R_a_b, inlier mask)``.
+
+def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, iterations: int = 5,
+                       max_hypotheses: int = 400):
+    """Wahba with gross outliers removed, for initial values: a misidentified star points somewhere
+    else entirely, and with all other stars in one narrow field it can even take over the roll about
+    the boresight (a least-squares start then never recovers).
+
+    1. Least median of squares over two-star hypotheses: the rotation of every star pair (all pairs,
+       or ``max_hypotheses`` drawn with a fixed seed), and the least-squares one, scored by the
+       median angle ``|e_a − R e_b|`` over all stars (up to half the stars may be outliers);
+    2. drop pairs whose angle exceeds ``max(k × median angle, min_gate_rad)`` and solve again (a few
+       rounds).  Returns ``(R_a_b, inlier mask)``.
     """
     e_b = np.asarray(e_b, dtype=float)
     e_a = np.asarray(e_a, dtype=float)
-    keep = np.ones(len(e_a), dtype=bool)
+    n = len(e_a)
     R = solve_wahba(e_b, e_a)
+
+    def angles(R_):
+        return np.arccos(np.clip(np.sum((e_b @ R_.T) * e_a, axis=1), -1.0, 1.0))
+
+    if n >= 4:
+        i, j = np.triu_indices(n, 1)
+        if len(i) > max_hypotheses:
+            pick = np.random.default_rng(0).choice(len(i), max_hypotheses, replace=False)
+            i, j = i[pick], j[pick]
+        R_h, ok = _wahba_from_pairs(e_b, e_a, i, j)
+        R_h = R_h[ok]
+        if len(R_h):
+            med_h = np.median(np.arccos(np.clip(np.einsum("mnk,nk->mn", e_b @ R_h.transpose(0, 2, 1), e_a),
+                                                -1.0, 1.0)), axis=1)
+            best = int(np.argmin(med_h))
+            if med_h[best] < np.median(angles(R)):
+                R = R_h[best]
+    keep = np.ones(n, dtype=bool)
+    first = True
     for _ in range(iterations):
-        angle = np.arccos(np.clip(np.sum((e_b @ R.T) * e_a, axis=1), -1.0, 1.0))
-        gate = max(k * float(np.median(angle[keep])), min_gate_rad)
+        angle = angles(R)
+        gate = max(k * float(np.median(angle if first else angle[keep])), min_gate_rad)
         new_keep = angle <= gate
-        if new_keep.sum() < 2 or np.array_equal(new_keep, keep):
+        if new_keep.sum() < 2 or (np.array_equal(new_keep, keep) and not first):
             break
-        keep = new_keep
+        keep, first = new_keep, False
         R = solve_wahba(e_b[keep], e_a[keep])
     return R, keep

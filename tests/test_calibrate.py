@@ -53,7 +53,9 @@ def mapping(c, s):
 def test_mapping_within_one_arcsec_and_honest_over_seeds(tmp_path):
     ratios = []
     for seed in (21, 22, 23):
-        s = session_of(tmp_path, short_paper(), seed, f"s{seed}")
+        # 1″ of common image motion (the preset has 0.3″), so that σ_c is well above the star noise
+        # that each (frame, camera) averages (≈ 2″/√17 ≈ 0.5″) and its estimate can be checked
+        s = session_of(tmp_path, short_paper(noise__image_motion_common_arcsec=1.0), seed, f"s{seed}")
         c = cal.calibrate(s)
         actual, predicted = mapping(c, s)
         assert max(actual.values()) <= MAPPING_LIMIT_ARCSEC
@@ -284,3 +286,21 @@ def test_cli_refuses_to_replace_a_foreign_directory(tmp_path, capsys):
     assert (out / "precious.txt").read_text() == "keep me"
     assert "not an fgcal output directory" in capsys.readouterr().err
     assert s is not None
+
+
+def test_a_frame_with_every_star_rejected_is_named(tmp_path):
+    """If every star of a frame ends with weight 0, its attitude is undetermined: a CalibrationError that
+    names the session frame number, not GTSAM's indeterminate-system exception."""
+    from factorgraph_cal import astrometry as am
+
+    s = session_of(tmp_path, short_paper(), 41)
+    problem, _ = cal.build_problem(s, am.session_star_directions(s))
+    for b in problem.blocks.values():
+        b.weight = np.ones(len(b))
+    cal._check_every_frame_has_weight(problem)  # all weights 1: silent
+    n = 5
+    for (m, _), b in problem.blocks.items():
+        if m == n:
+            b.weight = np.zeros(len(b))
+    with pytest.raises(cal.CalibrationError, match=rf"frame\(s\) {problem.frame_numbers[n]}: every star was rejected"):
+        cal._check_every_frame_has_weight(problem)

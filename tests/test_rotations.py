@@ -1,5 +1,7 @@
 """Rotations: the spec's Euler convention, Exp/Log and quaternions against GTSAM, Wahba."""
 
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
@@ -139,3 +141,58 @@ def test_nearest_rotation_of_a_perturbed_matrix():
     P = rot.nearest_rotation(M)
     assert rot.orthonormality_error(P) < 1e-15 * 10 and np.linalg.det(P) > 0
     assert rot.angle_rad(P.T @ R) < 1e-6
+
+
+def _narrow_field(rng, n, radius_rad):
+    """n unit vectors within ``radius_rad`` of +z (one star camera's field)."""
+    r = radius_rad * np.sqrt(rng.uniform(size=n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    e = np.column_stack([r * np.cos(phi), r * np.sin(phi), np.ones(n)])
+    return e / np.linalg.norm(e, axis=1, keepdims=True)
+
+
+def test_robust_wahba_survives_a_misidentified_star_in_one_narrow_field():
+    """12 stars within 4.5° (one paper camera) and one of them given a star 10–60° away, 200 cases: the
+    outlier can take over the roll about the boresight of a least-squares start (it did in ≈ 1 % of
+    these cases with the plain gated iteration); the least-median start must find the rotation every
+    time.  Noise 10 µrad per star; 11 inliers over 4.5° give a roll to ≈ 1e-4 rad: tolerance 1e-3 rad
+    (3.4′), far below the degrees of a wrong start."""
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        R_a_b = random_rotation(rng)
+        e_b = _narrow_field(rng, 12, np.radians(4.5))
+        e_a = e_b @ R_a_b.T + rng.normal(scale=1e-5, size=(12, 3))
+        axis = rng.normal(size=3)
+        e_a[3] = rot.exp_so3(np.radians(rng.uniform(10, 60)) * axis / np.linalg.norm(axis)) @ e_a[3]
+        e_a /= np.linalg.norm(e_a, axis=1, keepdims=True)
+        R, keep = rot.solve_wahba_robust(e_b, e_a)
+        assert rot.angle_rad(R.T @ R_a_b) < 1e-3, seed
+        assert not keep[3] and keep.sum() == 11, seed
+
+
+def test_robust_wahba_on_the_frame_that_broke_the_gated_iteration():
+    """tests/data/wahba_frame84_cam1.npz: frame 84 of data/sample-session, cam1's 12 stars through the
+    factory intrinsics (e_vf) and their catalog directions (s_enu), one of them misidentified (truth.toml
+    lists HIP 111797), 28.9° from where the star is.  The gated least-squares iteration converged to a
+    rotation 120° off with all 12 kept; the frame's stars were then all rejected as gross outliers and its
+    attitude left unconstrained.  The answer must fit the 11 others to the factory-intrinsics level
+    (≤ 0.01°, i.e. 36″: the intrinsics and image motion, not an outlier)."""
+    d = np.load(Path(__file__).parent / "data" / "wahba_frame84_cam1.npz")
+    R, keep = rot.solve_wahba_robust(d["e_vf"], d["s_enu"])
+    angle = np.degrees(np.arccos(np.clip(np.sum((d["e_vf"] @ R.T) * d["s_enu"], axis=1), -1, 1)))
+    assert keep.sum() == 11 and angle[keep].max() < 0.01 and angle[~keep].min() > 20
+
+
+def test_robust_wahba_with_forty_percent_outliers():
+    """40 % of the pairs random (below the least median's breakdown point of 50 %); noise 1e-5 rad."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        R_a_b = random_rotation(rng)
+        e_b = _narrow_field(rng, 30, np.radians(10.0))
+        e_a = e_b @ R_a_b.T + rng.normal(scale=1e-5, size=(30, 3))
+        bad = rng.choice(30, 12, replace=False)
+        e_a[bad] = rng.normal(size=(12, 3))
+        e_a /= np.linalg.norm(e_a, axis=1, keepdims=True)
+        R, keep = rot.solve_wahba_robust(e_b, e_a)
+        assert rot.angle_rad(R.T @ R_a_b) < 5e-5  # 18 inliers over 10°: ≈ 1e-5 rad roll
+        assert not keep[bad].any()

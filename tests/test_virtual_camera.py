@@ -130,7 +130,12 @@ def test_image_motion_part_matches_a_monte_carlo_of_common_tilts():
 def test_predicted_sigma_matches_the_error_against_true_attitudes(tmp_path):
     """Held true intrinsics (so that VF is the true VF): P_θ's total against the empirical error versus the
     true attitudes, pooled over the frames of two sessions, within ±25 % for every configuration at R = 5,
-    10, 17 (configurations with fewer than 40 pooled frames are not judged)."""
+    10, 17 (configurations with fewer than 40 pooled frames are not judged).
+
+    Pooled as ``sqrt(mean_frames(θ² / tr P_θ))``: the predicted σ varies by 5× between frames (at small R
+    the brightest stars of a pair may all lie in one camera), and a ratio of means would rest on those few
+    frames (its spread ≈ 25 % on two sessions); normalized per frame, ≈ 270 frames × 3 axes give a
+    statistic whose sampling spread is ≈ 5 %, so ±25 % judges the model, not the luck of the draw."""
     cfg = sim.load_config("paper")
     cfg["scene"]["factory_values"] = "truth"
     pooled = {}
@@ -156,7 +161,7 @@ def test_predicted_sigma_matches_the_error_against_true_attitudes(tmp_path):
         if len(v) < 40:
             continue
         v = np.array(v)
-        ratio = np.sqrt(v[:, 0].mean() / v[:, 1].mean())
+        ratio = np.sqrt(np.mean(v[:, 0] / v[:, 1]))
         assert 0.75 <= ratio <= 1.25, (key, ratio)
         judged += 1
     assert judged >= 18  # of the 21 (configuration, R) cells
