@@ -17,6 +17,22 @@
    local maximum above half the threshold level — two stars in one blob centroid between them),
    elongated blobs (ratio of the second moments' axes above ``max_elongation``), and windows that
    leave the image (edge).
+
+Options for faint frames (off by default; measured on the openstartracker frames, README):
+
+* ``background_frame``: a frame subtracted before step 1 — typically :func:`median_frame` of a
+  stack from the same camera pointed at different fields, which removes what stays in place
+  (hot pixels, fixed-pattern offsets, amplifier glow) while the stars, which move, drop out of the
+  median.
+* ``matched_filter_sigma_px``: candidates (step 3) are found on the frame convolved with a
+  Gaussian of this σ (the matched filter of a Gaussian PSF; noise σ re-measured on the filtered
+  frame); centroid and flux are still measured on the unfiltered frame, the elongation test on the
+  filtered one (second moments of single noisy pixels would reject faint stars). The detection's
+  ``snr`` is then the filtered peak over the filtered noise, the statistic the threshold was
+  applied to.
+* ``keep_saturated``: a saturated peak is kept (flagged in ``saturated``) instead of rejected;
+  in short exposures the few bright stars are often the saturated ones and are needed to solve.
+* :func:`to_mono`: colour frames (H × W × 3 or 4, e.g. RGBA PNG) → the mean of the colour channels.
 """
 
 from __future__ import annotations
@@ -33,13 +49,33 @@ class Detection:
     y_px: np.ndarray
     flux: np.ndarray
     peak: np.ndarray  # background-subtracted peak value
-    snr: np.ndarray  # flux / its noise (background and shot noise in the window)
+    snr: np.ndarray  # flux / its noise (background and shot noise in the window); matched filter: see module
     background: float  # median background level
     noise: float  # σ of the background
     rejected: dict = field(default_factory=dict)  # reason → count
+    saturated: np.ndarray | None = None  # per detection: peak at saturation (only with keep_saturated)
 
     def __len__(self):
         return len(self.x_px)
+
+
+def to_mono(image: np.ndarray) -> np.ndarray:
+    """A frame as 2-D: mono unchanged; colour H × W × 3 or 4 (alpha dropped) → float mean of the
+    colour channels (saturated where all of them are, at the input dtype's maximum)."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        return img
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        return img[..., :3].astype(np.float64).mean(axis=2)
+    raise ValueError(f"to_mono: expected a mono or 3/4-channel colour image, got shape {img.shape}")
+
+
+def median_frame(frames) -> np.ndarray:
+    """The per-pixel median of a stack of equally sized frames (float), for ``background_frame``."""
+    stack = np.array([np.asarray(f, dtype=np.float64) for f in frames])
+    if stack.ndim != 3 or len(stack) < 3:
+        raise ValueError("median_frame: expected at least three 2-D frames of one size")
+    return np.median(stack, axis=0)
 
 
 def background_map(image: np.ndarray, mesh_px: int = 32) -> np.ndarray:
@@ -86,32 +122,48 @@ def psf_sigma_px(sub: np.ndarray, peaks, n_brightest: int = 15, half: int = 4) -
 
 def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, half_window: int | None = None,
                  min_area: int = 3, hot_ratio: float = 4.0, max_elongation: float = 2.0,
-                 saturation: float | None = None, gain_e_per_adu: float = 1.0) -> Detection:
-    """Detect stars in a 2-D uint8/uint16 (or float) frame; see the module docstring."""
+                 saturation: float | None = None, gain_e_per_adu: float = 1.0,
+                 background_frame: np.ndarray | None = None, matched_filter_sigma_px: float | None = None,
+                 keep_saturated: bool = False) -> Detection:
+    """Detect stars in a 2-D uint8/uint16 (or float) frame; see the module docstring.
+
+    ``saturation`` defaults to the dtype's maximum (255, 65535; none for float frames)."""
     img = np.asarray(image)
     if img.ndim != 2:
         raise ValueError(f"detect_stars: expected a 2-D mono image, got shape {img.shape}")
     if saturation is None:
         saturation = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(img.dtype, np.inf)
     raw = img.astype(np.float64)
-    bg = background_map(img, mesh_px).astype(np.float64)
-    sub = raw - bg
+    flat = raw
+    if background_frame is not None:
+        background_frame = np.asarray(background_frame, dtype=np.float64)
+        if background_frame.shape != raw.shape:
+            raise ValueError(f"detect_stars: background_frame {background_frame.shape} ≠ image {raw.shape}")
+        flat = raw - background_frame
+    bg = background_map(flat, mesh_px).astype(np.float64)
+    sub = flat - bg
     noise = background_noise(sub)
-    mask = (sub > k_sigma * noise).astype(np.uint8)
+    if matched_filter_sigma_px:
+        det_img = cv2.GaussianBlur(sub, (0, 0), float(matched_filter_sigma_px))
+        det_noise = background_noise(det_img)
+    else:
+        det_img, det_noise = sub, noise
+    mask = (det_img > k_sigma * det_noise).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     h, w = img.shape
     rejected = {"saturated": 0, "hot_pixel": 0, "blended": 0, "elongated": 0, "edge": 0}
-    local_max = sub >= cv2.dilate(sub.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.float64)
-    out = {"x": [], "y": [], "flux": [], "peak": [], "snr": []}
+    local_max = det_img >= cv2.dilate(det_img.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.float64)
+    out = {"x": [], "y": [], "flux": [], "peak": [], "snr": [], "sat": []}
     candidates = []
     for lab in range(1, n):
         x0, y0, bw, bh, area = stats[lab]
         comp = labels[y0:y0 + bh, x0:x0 + bw] == lab
-        vals = np.where(comp, sub[y0:y0 + bh, x0:x0 + bw], -np.inf)
+        vals = np.where(comp, det_img[y0:y0 + bh, x0:x0 + bw], -np.inf)
         py, px = np.unravel_index(np.argmax(vals), vals.shape)
         py, px = py + y0, px + x0
         peak = sub[py, px]
-        if raw[py, px] >= saturation:
+        sat = bool(raw[py, px] >= saturation)
+        if sat and not keep_saturated:
             rejected["saturated"] += 1
             continue
         if area < min_area:
@@ -122,15 +174,17 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
         if peak > hot_ratio * max(float(np.max(neigh)), noise):
             rejected["hot_pixel"] += 1
             continue
-        comp_max = local_max[y0:y0 + bh, x0:x0 + bw] & comp & (sub[y0:y0 + bh, x0:x0 + bw] > 2 * k_sigma * noise)
+        comp_max = (local_max[y0:y0 + bh, x0:x0 + bw] & comp
+                    & (det_img[y0:y0 + bh, x0:x0 + bw] > 2 * k_sigma * det_noise))
         if comp_max.sum() > 1:
             rejected["blended"] += 1
             continue
-        candidates.append((x0, y0, bw, bh, comp, py, px, peak))
+        candidates.append((x0, y0, bw, bh, comp, py, px, peak, sat))
     if half_window is None:  # the window follows the PSF
         half_window = int(np.clip(np.round(2.5 * psf_sigma_px(sub, [(c[5], c[6], c[7]) for c in candidates])), 2, 6))
     yy, xx = np.mgrid[-half_window:half_window + 1, -half_window:half_window + 1]
-    for x0, y0, bw, bh, comp, py, px, peak in candidates:
+    shape_floor = k_sigma * det_noise if matched_filter_sigma_px else 0.0
+    for x0, y0, bw, bh, comp, py, px, peak, sat in candidates:
         cy, cx = float(py), float(px)
         ok = True
         for _ in range(2):  # window about the peak, then about the first centroid
@@ -148,8 +202,10 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
         if not ok:
             rejected["edge"] += 1
             continue
-        # shape from the whole component (the centroid window would truncate a trail)
-        cw = np.where(comp, np.maximum(sub[y0:y0 + bh, x0:x0 + bw], 0.0), 0.0)
+        # shape from the whole component (the centroid window would truncate a trail), on the filtered
+        # frame when there is one (the raw pixels of a faint star are too noisy for second moments)
+        # (weights: the part above the threshold, so that noise bumps at the isophote hardly count)
+        cw = np.where(comp, np.maximum(det_img[y0:y0 + bh, x0:x0 + bw] - shape_floor, 0.0), 0.0)
         cyy, cxx = np.mgrid[y0:y0 + bh, x0:x0 + bw]
         ct = cw.sum()
         mx, my = (cw * cxx).sum() / ct, (cw * cyy).sum() / ct
@@ -166,6 +222,8 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
         out["y"].append(cy)
         out["flux"].append(flux)
         out["peak"].append(float(peak))
-        out["snr"].append(flux / np.sqrt(var))
+        out["snr"].append(det_img[py, px] / det_noise if matched_filter_sigma_px else flux / np.sqrt(var))
+        out["sat"].append(sat)
     return Detection(np.array(out["x"]), np.array(out["y"]), np.array(out["flux"]), np.array(out["peak"]),
-                     np.array(out["snr"]), float(np.median(bg)), noise, rejected)
+                     np.array(out["snr"]), float(np.median(bg)), noise, rejected,
+                     np.array(out["sat"], dtype=bool) if keep_saturated else None)
