@@ -15,6 +15,7 @@ bundled Hipparcos catalog.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import warnings
 from dataclasses import dataclass
@@ -30,16 +31,32 @@ _DB_PARAMS = dict(patterns_per_lattice_field=200, verification_stars_per_fov=300
 MIN_CENTROIDS = 4
 
 
-def hipparcos_gdr3_bytes(mag_limit: float = 9.0) -> bytes:
-    """The bundled catalog to ``mag_limit`` at J2016.0, in tetra3rs' GDR3 binary layout."""
+def _hipparcos_at(epoch_jyear: float, mag_limit: float):
+    """(catalog, RA, Dec [rad]) of the bundled catalog to ``mag_limit`` carried to ``epoch_jyear``."""
     cat = load_hipparcos().brighter_than(mag_limit)
     ep1, ep2 = erfa.epj2jd(cat.epoch_jyear)
-    e1, e2 = erfa.epj2jd(2016.0)
+    e1, e2 = erfa.epj2jd(float(epoch_jyear))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", erfa.ErfaWarning)
         ra, dec, *_ = erfa.pmsafe(cat.ra_rad, cat.dec_rad, cat.pmra_mas_per_yr * _MAS_RAD / np.cos(cat.dec_rad),
                                   cat.pmdec_mas_per_yr * _MAS_RAD, cat.parallax_mas * 1e-3, cat.radial_velocity_km_s,
                                   ep1, ep2, e1, e2)
+    return cat, ra, dec
+
+
+@functools.lru_cache(maxsize=4)
+def catalog_vectors(year: float, mag_limit: float = 9.0):
+    """ICRS unit vectors (n × 3) and ids ("HIP n") of the bundled catalog to ``mag_limit`` at ``year``
+    (rounded to 0.1 yr), for the refinement."""
+    cat, ra, dec = _hipparcos_at(round(float(year), 1), mag_limit)
+    xyz = np.stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)], axis=1)
+    xyz.setflags(write=False)
+    return xyz, np.array(cat.star_id)
+
+
+def hipparcos_gdr3_bytes(mag_limit: float = 9.0) -> bytes:
+    """The bundled catalog to ``mag_limit`` at J2016.0, in tetra3rs' GDR3 binary layout."""
+    cat, ra, dec = _hipparcos_at(2016.0, mag_limit)
     rec = np.zeros(len(cat), dtype=np.dtype([("id", "<i8"), ("ra", "<f8"), ("dec", "<f8"), ("mag", "<f4"),
                                              ("pmra", "<f4"), ("pmdec", "<f4")]))
     rec["id"] = [int(s.split()[1]) for s in cat.star_id]
@@ -79,31 +96,55 @@ def solver_database(fov_deg: float, year: float, *, mag_limit: float = 9.0, cach
 class Identification:
     status: str  # "match_found" | "no_match" | "too_few"
     star_id: np.ndarray  # per detection: "HIP n" or ""
-    ra_deg: float = float("nan")  # the image centre's direction
+    ra_deg: float = float("nan")  # the image centre's direction (x − w/2 = y − h/2 = 0)
     dec_deg: float = float("nan")
     roll_deg: float = float("nan")
     fov_deg: float = float("nan")
     n_matches: int = 0
     rmse_arcsec: float = float("nan")
+    false_match_probability: float = float("nan")  # tetra3rs' probability that the match is chance
+    refined: bool = False  # star ids, centre, FOV and RMSE from :func:`refine_attitude`
+    R_cam_icrs: np.ndarray | None = None
+    centre_sigma_arcsec: float = float("nan")  # refined: 1σ of the centre's direction (per axis, the larger)
 
 
 def identify(x_px, y_px, flux, width_px: int, height_px: int, fov_deg: float, database, *,
-             max_centroids: int = 30, fov_max_error_deg: float | None = None) -> Identification:
-    """Lost-in-space identification of one frame's detections (brightest ``max_centroids`` used)."""
+             max_centroids: int = 30, fov_max_error_deg: float | None = None,
+             pattern_checking_stars: int | None = None, year: float | None = None, snr=None,
+             refine_mag_limit: float = 9.0) -> Identification:
+    """Lost-in-space identification of one frame's detections (brightest ``max_centroids`` by
+    ``flux`` used — any brightness ranking, e.g. a matched filter's SNR).
+
+    With ``year`` the tetra3rs solution is refined by :func:`refine_attitude` against every catalog
+    star in the field (all detections, weighted by their ``snr`` if given); without, tetra3rs' own
+    matches and centre are returned."""
     x_px, y_px, flux = (np.asarray(v, dtype=float) for v in (x_px, y_px, flux))
     if len(x_px) < MIN_CENTROIDS:
         return Identification("too_few", np.full(len(x_px), ""))
     solved = _solve(x_px, y_px, flux, width_px, height_px, fov_deg, database, max_centroids=max_centroids,
-                    fov_max_error_deg=fov_max_error_deg)
+                    fov_max_error_deg=fov_max_error_deg, pattern_checking_stars=pattern_checking_stars)
     if solved is None:
         return Identification("no_match", np.full(len(x_px), ""))
-    ids, _, res = solved
-    return Identification("match_found", ids.astype(str), float(res.ra_deg), float(res.dec_deg),
-                          float(res.roll_deg), float(res.fov_deg), int(res.num_matches), float(res.rmse_arcsec))
+    ids, R, res = solved
+    out = Identification("match_found", ids.astype(str), float(res.ra_deg), float(res.dec_deg),
+                         float(res.roll_deg), float(res.fov_deg), int(res.num_matches), float(res.rmse_arcsec),
+                         float(res.probability), False, R)
+    if year is None:
+        return out
+    ref = refine_attitude(x_px, y_px, width_px, height_px, R, float(res.camera_model.focal_length_px), year,
+                          snr=snr, mag_limit=refine_mag_limit)
+    if ref is None:
+        return out
+    ids, R, f, rms_px, n, centre_sigma_px = ref
+    ra, dec = np.degrees(np.arctan2(R[2, 1], R[2, 0])) % 360.0, np.degrees(np.arcsin(np.clip(R[2, 2], -1, 1)))
+    return Identification("match_found", ids.astype(str), float(ra), float(dec), out.roll_deg,
+                          float(np.degrees(2 * np.arctan(width_px / 2 / f))), n,
+                          float(np.degrees(rms_px / f) * 3600), out.false_match_probability, True, R,
+                          float(np.degrees(centre_sigma_px / f) * 3600))
 
 
 def _solve(x_px, y_px, flux, w, h, fov_deg, db, *, hint=None, max_centroids: int = 30, hint_deg: float = 1.0,
-           fov_max_error_deg: float | None = None):
+           fov_max_error_deg: float | None = None, pattern_checking_stars: int | None = None):
     """One tetra3rs solve (lost in space, or tracking from ``hint`` = R_cam_icrs with ``strict_hint``):
     ``(star ids per detection, R_cam_icrs, result)`` or ``None``."""
     import tetra3rs
@@ -112,6 +153,8 @@ def _solve(x_px, y_px, flux, w, h, fov_deg, db, *, hint=None, max_centroids: int
     cents = [tetra3rs.Centroid(float(x_px[i] - w / 2), float(y_px[i] - h / 2), float(flux[i])) for i in order]
     kw = dict(fov_estimate_deg=fov_deg, image_width=int(w), image_height=int(h),
               fov_max_error_deg=fov_max_error_deg if fov_max_error_deg else 0.05 * fov_deg)
+    if pattern_checking_stars:
+        kw["pattern_checking_stars"] = int(pattern_checking_stars)
     if hint is not None:
         kw.update(attitude_hint=np.asarray(hint), hint_uncertainty_deg=hint_deg, strict_hint=True)
     res = db.solve_from_centroids(cents, **kw)
@@ -122,6 +165,84 @@ def _solve(x_px, y_px, flux, w, h, fov_deg, db, *, hint=None, max_centroids: int
         if cid > 0:
             ids[order[int(c)]] = f"HIP {int(cid)}"
     return ids, np.asarray(res.rotation_matrix_icrs_to_camera), res
+
+
+def refine_attitude(x_px, y_px, width_px: int, height_px: int, R_cam_icrs, focal_length_px: float, year: float, *,
+                    snr=None, gates_px=(3.0, 2.0, 2.0), mag_limit: float = 9.0, fit_focal_length: bool = True):
+    """Nearest-neighbour refinement of a solved frame against every catalog star in the field.
+
+    From the attitude ``R_cam_icrs`` (tetra3rs' camera frame: +z the boresight through the image
+    centre ``x − w/2 = y − h/2 = 0``, x right, y down) and ``focal_length_px`` (pinhole), every
+    catalog star to ``mag_limit`` is projected; each detection is paired with its nearest projected
+    star within the gate, pairs sharing a star dropped; then the rotation (and, with at least six
+    pairs, the focal length) is fitted by least squares of the pixel residuals (Gauss-Newton),
+    weighted by the inverse centroid variance ``1 / ((1/SNR)² + 0.05²)`` [px⁻²] when ``snr`` is given
+    (centroid error ≈ σ_psf / SNR for a PSF σ of about a pixel, with a 0.05 px floor for bright and
+    saturated stars), else equally.  Repeated once per gate.
+
+    Returns ``(star ids per detection, R_cam_icrs, focal_length_px, rms_px, n_pairs, centre_sigma_px)``
+    or ``None`` when fewer than three pairs are found.  The image centre's direction is
+    ``R_cam_icrs[2]``; ``centre_sigma_px`` is its 1σ uncertainty (per axis, the larger one) from the
+    fit's covariance scaled by the weighted residuals.
+    """
+    X = np.stack([np.asarray(x_px, float) - width_px / 2, np.asarray(y_px, float) - height_px / 2], axis=1)
+    wts = np.ones(len(X)) if snr is None else 1.0 / ((1.0 / np.maximum(np.asarray(snr, float), 1e-3)) ** 2 + 0.05**2)
+    U, ids = catalog_vectors(year, mag_limit)
+    R, f = np.asarray(R_cam_icrs, dtype=float).copy(), float(focal_length_px)
+    half_diag = 0.5 * np.hypot(width_px, height_px)
+    a = b = np.zeros(0, int)
+    for gate in gates_px:
+        c = U @ R.T
+        near = np.flatnonzero(c[:, 2] > np.cos(np.arctan(1.2 * half_diag / f)))
+        p = f * c[near, :2] / c[near, 2:3]
+        inside = (np.abs(p[:, 0]) <= width_px / 2 + gate) & (np.abs(p[:, 1]) <= height_px / 2 + gate)
+        near, p = near[inside], p[inside]
+        if len(near) == 0 or len(X) == 0:
+            return None
+        D = np.hypot(X[:, None, 0] - p[None, :, 0], X[:, None, 1] - p[None, :, 1])
+        j = D.argmin(axis=1)
+        ok = D[np.arange(len(X)), j] < gate
+        ok &= np.bincount(j[ok], minlength=len(near))[j] == 1  # a star claimed by one detection only
+        a, b = np.flatnonzero(ok), near[j[ok]]
+        if len(a) < 3:
+            return None
+        fit_f = fit_focal_length and len(a) >= 6
+        for _ in range(4):
+            c = U[b] @ R.T
+            xp, yp = f * c[:, 0] / c[:, 2], f * c[:, 1] / c[:, 2]
+            r = np.concatenate([X[a, 0] - xp, X[a, 1] - yp])
+            # d(camera vector)/dω = −[c]×  for R ← exp([ω]×) R
+            zero = np.zeros(len(a))
+            dcx = np.stack([zero, c[:, 2], -c[:, 1]], axis=1)  # rows of −[c]×
+            dcy = np.stack([-c[:, 2], zero, c[:, 0]], axis=1)
+            dcz = np.stack([c[:, 1], -c[:, 0], zero], axis=1)
+            Jx = f / c[:, 2:3] * (dcx - c[:, 0:1] / c[:, 2:3] * dcz)
+            Jy = f / c[:, 2:3] * (dcy - c[:, 1:2] / c[:, 2:3] * dcz)
+            J = np.concatenate([Jx, Jy])
+            if fit_f:
+                J = np.concatenate([J, np.concatenate([xp, yp])[:, None] / f], axis=1)
+            sw = np.sqrt(np.concatenate([wts[a], wts[a]]))
+            Jw, rw = J * sw[:, None], r * sw
+            step = np.linalg.lstsq(Jw, rw, rcond=None)[0]
+            R = _rodrigues(step[:3]) @ R
+            if fit_f:
+                f += step[3]
+    c = U[b] @ R.T
+    res = np.hypot(X[a, 0] - f * c[:, 0] / c[:, 2], X[a, 1] - f * c[:, 1] / c[:, 2])
+    dof = max(len(rw) - Jw.shape[1], 1)
+    cov = np.linalg.pinv(Jw.T @ Jw) * float(np.sum((rw - Jw @ step) ** 2)) / dof
+    centre_sigma_px = f * float(np.sqrt(max(cov[0, 0], cov[1, 1])))  # rotation about x, y moves the centre
+    out = np.full(len(X), "", dtype=object)
+    out[a] = ids[b]
+    return out, R, f, float(np.sqrt(np.mean(res**2))), len(a), centre_sigma_px
+
+
+def _rodrigues(w) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
 
 
 # ----------------------------------------------------------------------------- whole sessions
