@@ -70,6 +70,21 @@ def to_mono(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"to_mono: expected a mono or 3/4-channel colour image, got shape {img.shape}")
 
 
+def read_frame(path):
+    """``(2-D frame, saturation level)`` of an image file: mono via the session reader
+    (:func:`factorgraph_cal.session.read_image`), colour PNG/TIFF through :func:`to_mono`."""
+    from factorgraph_cal.session import SessionError, read_image
+
+    try:
+        img = read_image(path)
+        return img, {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(img.dtype, np.inf)
+    except SessionError:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 3 or raw.dtype not in (np.uint8, np.uint16):
+            raise
+        return to_mono(raw), float(np.iinfo(raw.dtype).max)
+
+
 def median_frame(frames) -> np.ndarray:
     """The per-pixel median of a stack of equally sized frames (float), for ``background_frame``."""
     stack = np.array([np.asarray(f, dtype=np.float64) for f in frames])

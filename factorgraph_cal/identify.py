@@ -274,8 +274,15 @@ def _R_itrs_icrs(time_utc) -> np.ndarray:
         return erfa.c2t06a(tt1[0], tt2[0], utc1[0], utc2[0], 0.0, 0.0)
 
 
-def detect_session(session, *, say=None, k_sigma: float = 5.0):
+def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_sigma_px: float | None = None,
+                   median_background: bool = False, keep_saturated: bool = False, max_centroids: int = 30):
     """Detect and identify the stars of every image of a session.
+
+    Faint frames (README): ``median_background`` subtracts from each image the per-pixel median of
+    all its camera's images (at least three; the mount must move between them);
+    ``matched_filter_sigma_px`` and ``keep_saturated`` go to :func:`detect_stars`; with the matched
+    filter the candidates are ranked by its SNR (else by flux) and the brightest ``max_centroids``
+    go to tetra3rs.  Colour images are averaged to mono (:func:`read_frame`).
 
     Frames are taken in time order.  A camera solved in its previous frame is tracked: the
     attitude is carried by the Earth's rotation (``R_cam_icrs(t₂) = R_cam_icrs(t₁) R_itrs_icrs(t₁)ᵀ
@@ -284,8 +291,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
     (``R_cam_j,icrs = R_vf_cam,jᵀ R_vf_cam,i R_cam_i,icrs``); else lost in space.  A failed hint
     falls back to lost in space after a turn of the mount.  Returns ``(Detections, DetectReport)``.
     """
-    from factorgraph_cal.detect import detect_stars
-    from factorgraph_cal.session import Detections, read_image
+    from factorgraph_cal.detect import detect_stars, median_frame, read_frame
+    from factorgraph_cal.session import Detections
 
     say = say or (lambda m: None)
     cams = {c.id: c for c in session.cameras}
@@ -300,6 +307,15 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
             say(f"tetra3rs database for a {fov[cid]:.2f}° field (built once, then cached)")
             dbs[key] = solver_database(fov[cid], year)
     order = sorted({f for (_, f) in session.images}, key=lambda f: _jd(times[f]))
+    background = {}
+    if median_background:
+        for cid in cams:
+            paths = [p for (c, _), p in sorted(session.images.items()) if c == cid]
+            if len(paths) >= 3:
+                say(f"{cid}: median of {len(paths)} images subtracted from each")
+                background[cid] = median_frame([read_frame(p)[0] for p in paths])
+            else:
+                say(f"{cid}: only {len(paths)} images, no median background (at least 3 needed)")
     last = {}  # camera → (frame, R_cam_icrs)
     counts = {cid: {"tracking": 0, "lost_in_space": 0, "no_match": 0, "too_few": 0} for cid in cams}
     rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": []}
@@ -310,8 +326,10 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
             path = session.image_path(cid, f)
             if path is None:
                 continue
-            img = read_image(path)
-            det = detect_stars(img, k_sigma=k_sigma)
+            img, saturation = read_frame(path)
+            det = detect_stars(img, k_sigma=k_sigma, saturation=saturation, background_frame=background.get(cid),
+                               matched_filter_sigma_px=matched_filter_sigma_px, keep_saturated=keep_saturated)
+            rank = det.snr if matched_filter_sigma_px else det.flux
             h, w = img.shape
             hint, hint_deg = None, 1.0
             if cid in last:
@@ -324,7 +342,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
             res, mode = None, None
             db = dbs[round(fov[cid], 1)]
             if hint is not None and len(det) >= 3:
-                res = _solve(det.x_px, det.y_px, det.flux, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg)
+                res = _solve(det.x_px, det.y_px, rank, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg,
+                             max_centroids=max_centroids)
                 mode = "tracking" if res is not None else None
             if res is None:
                 if len(det) < MIN_CENTROIDS:
@@ -332,7 +351,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
                     last.pop(cid, None)
                     _append(rows, f, cid, det, np.full(len(det), ""))
                     continue
-                res = _solve(det.x_px, det.y_px, det.flux, w, h, fov[cid], db)
+                res = _solve(det.x_px, det.y_px, rank, w, h, fov[cid], db, max_centroids=max_centroids,
+                             pattern_checking_stars=min(max_centroids, 24))
                 mode = "lost_in_space"
             if res is None:
                 counts[cid]["no_match"] += 1
@@ -341,10 +361,10 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0):
                 continue
             counts[cid][mode] += 1
             # refinement: every detection against the catalog stars predicted from the solved attitude
-            # (tetra3rs' tracking mode: nearest neighbours within its gate, then verification)
-            refined = _solve(det.x_px, det.y_px, det.flux, w, h, fov[cid], db, hint=res[1],
-                             max_centroids=len(det), hint_deg=0.05)
-            ids, R_ci, _ = refined if refined is not None else res
+            # (nearest neighbour within a gate, SNR-weighted fit of rotation and focal length)
+            refined = refine_attitude(det.x_px, det.y_px, w, h, res[1], float(res[2].camera_model.focal_length_px),
+                                      year, snr=det.snr)
+            ids, R_ci = (refined[0], refined[1]) if refined is not None else (res[0], res[1])
             last[cid] = (f, R_ci, R_ei)
             solved_now[cid] = R_ci
             _append(rows, f, cid, det, ids)
