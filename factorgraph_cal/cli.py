@@ -193,7 +193,10 @@ def cmd_detect(args) -> int:
     if Path(out).resolve() == src:
         raise FileExistsError(f"{out}: is the input session; fgcal detect never overwrites its input")
     say(f"detecting stars in {len(session.images)} images of {len(session.cameras)} cameras")
-    dets, report = detect_session(session, say=say)
+    dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
+                                  matched_filter_sigma_px=args.matched_filter_sigma_px,
+                                  median_background=args.median_background, keep_saturated=args.keep_saturated,
+                                  max_centroids=args.max_centroids)
     write_session(replace(session, detections=dets), out)
     for line in report.lines():
         print(line)
@@ -342,6 +345,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "session whose detections.csv has star_id. The input is never modified.")
     d.add_argument("session", type=Path)
     d.add_argument("-o", "--output", type=Path, help="the new session (default: SESSION-detected beside it)")
+    d.add_argument("--k-sigma", type=float, default=5.0, help="detection threshold in σ of the noise (default 5)")
+    d.add_argument("--matched-filter-sigma-px", type=float, default=None, metavar="SIGMA_PX",
+                   help="faint frames: detect on the frame convolved with a Gaussian of this σ (the PSF's), "
+                        "rank candidates by its SNR")
+    d.add_argument("--median-background", action="store_true",
+                   help="faint frames: subtract from each image the per-pixel median of its camera's images "
+                        "(hot pixels, fixed pattern; the mount must move between frames)")
+    d.add_argument("--keep-saturated", action="store_true",
+                   help="keep saturated stars (short exposures: the few bright stars are often saturated)")
+    d.add_argument("--max-centroids", type=int, default=30,
+                   help="brightest detections given to the lost-in-space solver (default 30)")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_detect)
 

@@ -44,6 +44,13 @@ def test_all_eight_esa_frames_identified_and_pointed(esa_db):
         ours = [res.star_id[k[j]] for j in np.flatnonzero(close) if res.star_id[k[j]]]
         theirs = [f"HIP {r['matched_catID'][j]}" for j in np.flatnonzero(close) if res.star_id[k[j]]]
         assert len(ours) >= 15 and ours == theirs
+        # refined against every catalog star in the field (SNR-weighted): as close to cedar, ids unchanged
+        ref_ = idm.identify(det.x_px, det.y_px, det.flux, w, h, ESA_FOV_DEG, esa_db, year=2019.6, snr=det.snr)
+        assert ref_.refined and ref_.n_matches >= res.n_matches, name
+        d_ra = (ref_.ra_deg - float(r["RA"])) * np.cos(dec0) * 3600
+        assert np.hypot(d_ra, (ref_.dec_deg - float(r["Dec"])) * 3600) <= POINTING_LIMIT_ARCSEC, name
+        assert abs(ref_.fov_deg - float(r["FOV"])) < 0.02
+        assert [ref_.star_id[k[j]] for j in np.flatnonzero(close) if res.star_id[k[j]]] == ours
 
 
 def test_rendered_frames_identified_correctly():

@@ -28,9 +28,9 @@ CENTRE_LIMIT_ARCSEC = 5.0  # issue 7: image centres within 5″ of the astrometr
 # a few years of proper motion move these stars by < 1″ (all but a handful of nearby ones).
 YEAR = 2018.35
 MATCHED_FILTER_SIGMA_PX = 1.0
-IMG7_REASON = ("img7: astrometry.net's WCS for img7 is a TAN-SIP fit to 7 stars whose SIP terms (order 2, "
-               "CRPIX 400 px from the centre) move the image centre by 33″; on the stars it did not use it is "
-               "off by 1–2 px where our pinhole fit is within 0.8 px. Our centre is ~27″ from it.")
+IMG7_REASON = ("img7: astrometry.net's WCS is a TAN-SIP fit (12 parameters) to 7 stars; its SIP terms alone move "
+               "the image centre by 33″; fitted to the 6 of them we detect, our pinhole predicts the 3 others we identify "
+               "to 0.5–1.0 px, its WCS misses them by 1.1–2.3 px. Our centre is 27″ from it (σ 1.7″).")
 
 
 def _calibration():
@@ -42,7 +42,8 @@ def _calibration():
 def solved():
     """Per frame 0, 3, 7, 9: (detections, identification)."""
     w, h, pixscale_arcsec = _calibration()
-    fov_deg = w * pixscale_arcsec / 3600  # openstartracker's calibration.txt: the nominal focal length
+    # openstartracker's calibration.txt gives the nominal focal length: f = 1 / PIXSCALE [px]; pinhole FOV
+    fov_deg = float(np.degrees(2 * np.arctan(w / 2 * np.radians(pixscale_arcsec / 3600))))
     frames = [to_mono(cv2.imread(str(OST / "samples" / f"img{i}.png"), cv2.IMREAD_UNCHANGED)) for i in range(10)]
     assert all(f.shape == (h, w) for f in frames)
     med = median_frame(frames)
@@ -135,7 +136,93 @@ def test_image_centre_within_5_arcsec_of_astrometry_net(solved, i):
     assert _sep_arcsec(res.ra_deg, res.dec_deg, ra, dec) <= CENTRE_LIMIT_ARCSEC
 
 
-def test_img7_reference_centre_rests_on_extrapolated_distortion():
-    """Why img7 misses: its WCS's SIP terms alone move its image centre by > 20″ (on img0, 3, 9 by < 3″)."""
+def test_img7_reference_is_poorly_constrained(solved):
+    """Why img7 misses: its WCS's SIP terms alone move its image centre by > 20″ (on img0, 3, 9 by < 3″); and
+    with both models fitted to the same stars — our pinhole (rotation + focal length) refined from only the
+    detections astrometry.net used — ours predicts the stars it did not use to < 1.2 px, its WCS misses them
+    by > 1.5 px RMS: the reference, not our solution, extrapolates poorly across this frame."""
+    from astropy.wcs import WCS
+
     moves = {i: _sep_arcsec(*_wcs_centre_deg(_wcs(i)), *_wcs_centre_deg(_wcs(i), tan_only=True)) for i in (0, 3, 7, 9)}
     assert moves[7] > 20.0 and all(moves[i] < 3.0 for i in (0, 3, 9)), moves
+    det, res = solved[7]
+    w_px, h_px, _ = _calibration()
+    corr = _corr(7)
+    used = np.array([np.min(np.hypot(corr["field_x"] - 1 - x, corr["field_y"] - 1 - y)) < 1.5
+                     for x, y in zip(det.x_px, det.y_px)])
+    f0_px = w_px / 2 / np.tan(np.radians(res.fov_deg) / 2)
+    _, R, f_px, *_ = idm.refine_attitude(det.x_px[used], det.y_px[used], w_px, h_px, res.R_cam_icrs, f0_px, YEAR,
+                                         snr=det.snr[used])
+    U, ids = idm.catalog_vectors(YEAR)
+    row = {s: k for k, s in enumerate(ids)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        wcs = WCS(_wcs(7))
+    ours, theirs = [], []
+    for k in np.flatnonzero((res.star_id != "") & ~used):
+        u = U[row[res.star_id[k]]]
+        c = R @ u
+        ours.append(np.hypot(det.x_px[k] - w_px / 2 - f_px * c[0] / c[2], det.y_px[k] - h_px / 2 - f_px * c[1] / c[2]))
+        wx, wy = wcs.world_to_pixel_values(np.degrees(np.arctan2(u[1], u[0])) % 360, np.degrees(np.arcsin(u[2])))
+        theirs.append(np.hypot(det.x_px[k] - wx, det.y_px[k] - wy))
+    assert len(ours) >= 3 and max(ours) < 1.2 and np.sqrt(np.mean(np.square(theirs))) > 1.5, (ours, theirs)
+
+
+OST_SESSION_TOML = """format = "factorgraph-cal-session/1"
+name = "openstartracker"
+[site]            # not documented (UB Nanosatellite Laboratory, Buffalo NY assumed); detection uses only the times
+latitude_deg = 43.0
+longitude_deg = -78.8
+height_m = 200.0
+[[camera]]        # 1392 × 1040; pixel size and lens not documented: 6.45 µm and the focal length that gives
+id = "cam1"       # calibration.txt's 15.7768″/px
+width_px = 1392
+height_px = 1040
+pixel_size_um = 6.45
+focal_length_mm = 84.327
+focal_length_sigma_mm = 1.0
+principal_point_px = [695.5, 519.5]
+principal_point_sigma_px = [30.0, 30.0]
+radial_distortion = [0.0, 0.0]
+radial_distortion_sigma = [0.5, 5.0]
+ypr_deg = [0.0, 0.0, 0.0]
+nominal_sigma_deg = 1.0
+"""
+
+
+def test_fgcal_detect_with_the_faint_frame_options(tmp_path, capsys):
+    """fgcal detect on the ten RGBA frames as a one-camera session, with --median-background,
+    --matched-filter-sigma-px 1.0, --keep-saturated and --max-centroids 20: img0, 3, 7, 9 identified, and
+    every star id on a star astrometry.net matched (within 1 px) is astrometry.net's."""
+    import shutil
+
+    from factorgraph_cal.cli import main
+    from factorgraph_cal.session import read_session
+
+    root = tmp_path / "ost"
+    (root / "images" / "cam1").mkdir(parents=True)
+    for i in range(10):
+        shutil.copyfile(OST / "samples" / f"img{i}.png", root / "images" / "cam1" / f"{i}.png")
+    (root / "session.toml").write_text(OST_SESSION_TOML)
+    (root / "frames.csv").write_text("frame,time_utc\n" + "".join(f"{i},2018-05-08T04:00:{i:02d}Z\n"
+                                                                  for i in range(10)))
+    out = tmp_path / "detected"
+    assert main(["detect", str(root), "-o", str(out), "--quiet", "--median-background",
+                 "--matched-filter-sigma-px", "1.0", "--keep-saturated", "--max-centroids", "20"]) == 0
+    text = capsys.readouterr().out
+    det = read_session(out).detections
+    U, ids = idm.catalog_vectors(2000.0)
+    for i in (0, 3, 7, 9):
+        m = det.frame == i
+        assert det.identified[m].sum() >= 7, (i, text)
+        corr, agree = _corr(i), 0
+        for fx, fy, ra, dec in zip(corr["field_x"], corr["field_y"], corr["index_ra"], corr["index_dec"]):
+            d = np.hypot(det.x_px[m] - (fx - 1), det.y_px[m] - (fy - 1))
+            k = int(np.argmin(d))
+            if d[k] > 1.0 or not det.star_id[m][k]:
+                continue
+            a, b = np.radians([ra, dec])
+            j = int(np.argmax(U @ np.array([np.cos(b) * np.cos(a), np.cos(b) * np.sin(a), np.sin(b)])))
+            assert det.star_id[m][k] == ids[j], (i, fx, fy)
+            agree += 1
+        assert agree >= min(6, len(corr) - 1), i
