@@ -191,7 +191,9 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
             continue
         comp_max = (local_max[y0:y0 + bh, x0:x0 + bw] & comp
                     & (det_img[y0:y0 + bh, x0:x0 + bw] > 2 * k_sigma * det_noise))
-        if comp_max.sum() > 1:
+        if sat:  # a saturated plateau is one maximum, not a blend of equal ones
+            comp_max &= raw[y0:y0 + bh, x0:x0 + bw] < saturation
+        if comp_max.sum() + int(sat) > 1:
             rejected["blended"] += 1
             continue
         candidates.append((x0, y0, bw, bh, comp, py, px, peak, sat))

@@ -111,3 +111,44 @@ def test_faint_quantized_frame_uses_a_clipped_noise_estimate():
     assert len(det) >= 1
     k = np.argmax(det.flux)
     assert abs(det.x_px[k] - 70.4) < 0.2 and abs(det.y_px[k] - 40.6) < 0.2
+
+
+def test_faint_frame_options_on_a_constructed_stack():
+    """background_frame = median of a stack removes a fixed hot pixel and a fixed-pattern bump while the
+    moving star survives; the matched filter (σ = the PSF's) finds a star too faint per pixel for the plain
+    threshold; keep_saturated keeps and flags a saturated star; colour frames average to mono."""
+    from factorgraph_cal.detect import median_frame, to_mono
+
+    rng = np.random.default_rng(11)
+    pattern = np.zeros((120, 160))
+    pattern[30:34, 100:104] += 6.0  # a fixed-pattern bump (amplifier glow, a warm cluster)
+    pattern[90, 20] += 60.0  # a hot pixel
+    stack = []
+    for k in range(5):
+        img = rng.normal(10.0, 1.0, (120, 160)) + pattern
+        _star(img, 40.0 + 15 * k, 60.3, 150.0)  # the star moves between frames, the pattern does not
+        stack.append(img)
+    med = median_frame(stack)
+    frame = stack[2]  # its star at (70.0, 60.3)
+    plain = detect_stars(frame, k_sigma=5.0)
+    faint = detect_stars(frame, k_sigma=5.0, background_frame=med, matched_filter_sigma_px=1.2)
+    near = lambda d, x, y: np.hypot(d.x_px - x, d.y_px - y).min() if len(d) else np.inf  # noqa: E731
+    assert near(faint, 70.0, 60.3) < 0.3 and len(faint) == 1  # neither the bump nor the hot pixel
+    assert near(plain, 101.5, 31.5) < 2.0  # without the median the bump is a detection
+    # a star whose peak is only ~3σ per pixel: the plain threshold misses it, the matched filter does not
+    img = rng.normal(10.0, 1.0, (120, 160))
+    _star(img, 80.4, 50.6, 25.0)
+    assert near(detect_stars(img, k_sigma=5.0), 80.4, 50.6) > 1.0
+    mf = detect_stars(img, k_sigma=5.0, matched_filter_sigma_px=1.2)
+    assert len(mf) == 1 and near(mf, 80.4, 50.6) < 0.5 and mf.snr[0] > 5.0
+    # saturation: rejected by default, kept and flagged on request
+    img8 = np.clip(rng.normal(20.0, 2.0, (120, 160)), 0, 255)
+    _star(img8, 50.2, 40.7, 6000)
+    img8 = np.clip(img8, 0, 255).astype(np.uint8)
+    assert len(detect_stars(img8)) == 0
+    kept = detect_stars(img8, keep_saturated=True)
+    assert len(kept) == 1 and kept.saturated[0] and near(kept, 50.2, 40.7) < 0.2
+    rgba = np.dstack([img8, img8, img8, np.full_like(img8, 255)])
+    assert np.array_equal(to_mono(rgba), img8.astype(float))
+    with pytest.raises(ValueError):
+        median_frame(stack[:2])
