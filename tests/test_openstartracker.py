@@ -60,7 +60,6 @@ def solved():
 
 def _wcs(i):
     from astropy.io import fits
-    from astropy.wcs import WCS
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
