@@ -7,6 +7,7 @@ Exit status: 0 success, 2 invalid input (one line on stderr, no traceback),
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -169,10 +170,71 @@ def cmd_calibrate(args) -> int:
         f"({opts.mode}, {opts.model} model)")
     cal = calibrate(session, opts, say=say)
     files = calibration_files(cal)
-    write_outputs(out, files)
+    files.update(_inspection_files(session, cal, files, out, args, say))  # issue 8: residuals, report, rerun
+    try:
+        write_outputs(out, files)
+    finally:
+        for v in files.values():  # a recording staged beside OUT that was not moved in
+            if isinstance(v, Path) and v.exists():
+                v.unlink()
     print(files["summary.txt"], end="")
-    print(f"wrote {out}/results.json, summary.txt, camchain.yaml, log.txt ({cal.seconds:.1f} s)")
+    print(f"wrote {out}/{', '.join(files)} ({cal.seconds:.1f} s)")
+    if args.rrd is not None and Path(args.rrd).resolve().parent != Path(out).resolve():
+        print(f"wrote {args.rrd}")
     return EXIT_OK
+
+
+def _inspection_files(session, cal, files: dict, out: Path, args, say) -> dict:
+    """residuals.csv (what fgcal report needs beyond results.json), report.html unless --no-report,
+    and the rerun recording of --rrd: inside OUT it is staged beside OUT and moved in with the rest,
+    elsewhere written atomically on its own."""
+    import json
+    import tempfile
+
+    from factorgraph_cal import report, viz
+    from factorgraph_cal.residuals import RESIDUALS_FILE, residual_table
+
+    say("residuals of every identified star")
+    table = residual_table(session, cal)
+    extra: dict = {RESIDUALS_FILE: table.to_csv()}
+    res = json.loads(files["results.json"])
+    if not args.no_report:
+        say("report.html")
+        extra[report.REPORT_FILE] = report.build_html(res, table, say=say)
+    if args.rrd is not None:
+        rrd = Path(args.rrd)
+        if rrd.resolve().parent == Path(out).resolve():
+            Path(out).resolve().parent.mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(dir=Path(out).resolve().parent, prefix=f".{rrd.name}.", suffix=".tmp")
+            os.close(fd)
+            tmp = Path(name)
+            try:
+                viz.record(tmp, res, table, session, say=say)
+                tmp.chmod(0o644)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            extra[rrd.name] = tmp
+        else:
+            viz.write_recording(rrd, res, table, session, say=say)
+    return extra
+
+
+def cmd_report(args) -> int:
+    """report.html of a calibration output directory (results.json, residuals.csv, study figures)."""
+    from factorgraph_cal import report
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    path = report.write_report(args.output_dir, say=say)
+    print(f"wrote {path}")
+    return EXIT_OK
+
+
+def cmd_view(args) -> int:
+    """Open a calibration's rerun recording (native viewer, or served on localhost without a display)."""
+    from factorgraph_cal import viz
+
+    return viz.view(args.target, web=args.web, web_port=args.port)
 
 
 def cmd_detect(args) -> int:
@@ -333,8 +395,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--no-refraction", action="store_true",
                    help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
+    c.add_argument("--no-report", action="store_true", help="do not write OUT/report.html (fgcal report OUT later)")
+    c.add_argument("--rrd", type=Path, metavar="FILE",
+                   help="also save a rerun recording of the residuals (e.g. OUT/session.rrd; fgcal view OUT)")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.set_defaults(func=cmd_calibrate)
+
+    rp = sub.add_parser("report", help="write report.html of a calibration output directory",
+                        description="Plots and tables of a calibration (results.json and residuals.csv of fgcal "
+                                    "calibrate; figures 2 and 3 of fgcal study when OUT/study/ holds them) into "
+                                    "OUT/report.html, self-contained.")
+    rp.add_argument("output_dir", type=Path, metavar="OUT", help="output directory of fgcal calibrate")
+    rp.add_argument("--quiet", action="store_true", help="no progress messages")
+    rp.set_defaults(func=cmd_report)
+
+    v = sub.add_parser("view", help="open the rerun recording of a calibration",
+                       description="Open OUT/session.rrd (or an .rrd file) in the rerun viewer where a display "
+                                   "exists; otherwise serve it on localhost and print the address to open.")
+    v.add_argument("target", type=Path, metavar="OUT|FILE.rrd")
+    v.add_argument("--web", action="store_true", help="serve to a web browser even where a display exists")
+    v.add_argument("--port", type=int, help="web viewer port (default: a free one)")
+    v.set_defaults(func=cmd_view)
 
     d = sub.add_parser("detect", help="detect and identify the stars of a session's images",
                        description="Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in "
@@ -371,6 +452,7 @@ def main(argv=None) -> int:
     from factorgraph_cal.astrometry import AstrometryError
     from factorgraph_cal.calibrate import CalibrationError
     from factorgraph_cal.simulate import ConfigError
+    from factorgraph_cal.residuals import OutputError
     from factorgraph_cal.tables import SessionError
 
     parser = build_parser()
@@ -381,7 +463,7 @@ def main(argv=None) -> int:
     except (SessionError, ConfigError, AstrometryError, CalibrationError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (FileExistsError, FileNotFoundError, PermissionError) as exc:
+    except (FileExistsError, FileNotFoundError, PermissionError, OutputError) as exc:
         print(f"fgcal: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
