@@ -337,6 +337,9 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
         lambda: against_png(cams, table, "t_s", "time since the first frame (s)"))
     add("frame-rms", "Per-frame residual RMS per camera against UTC.", lambda: frame_rms_png(cams, table))
     for cam in cams:
+        if not correlation(cam)[1]:
+            say(f"report: {cam['id']} has no estimated parameter: no correlation plot")
+            continue
         add(f"correlation-{cam['id']}", f"{cam['id']}: correlations of the rotation (right perturbation, rad) and "
             f"intrinsics [F, x0, y0, k1, k2] from the joint covariance; parameters held or defining VF are left out.",
             lambda c=cam: correlation_png(c))
@@ -396,6 +399,10 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
                          "OUT/results.json</code>, then <code>fgcal report OUT</code>.</p>")
             continue
         H.append(f"<h2>{e(title)}</h2>")
+        if title == "Correlations":
+            held = [c["id"] for c in cams if not correlation(c)[1]]
+            if held:
+                H.append(f"<p>No estimated parameter (reference camera with held intrinsics): {e(', '.join(held))}.</p>")
         for pid, caption, png in chosen:
             H.append(f'<figure id="plot-{e(pid)}"><img alt="{e(pid)}" src="data:image/png;base64,'
                      f'{base64.b64encode(png).decode("ascii")}"><figcaption>{e(caption)}</figcaption></figure>')

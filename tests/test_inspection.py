@@ -1,0 +1,364 @@
+"""Issue 8: residuals.csv, report.html and the rerun recording, on a small simulated session (no
+images) and on the rendered sample (images), all headless."""
+
+import base64
+import csv
+import io
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections import defaultdict
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+
+import helpers
+from factorgraph_cal import simulate as sim
+from factorgraph_cal.cli import main
+from factorgraph_cal.residuals import read_residuals
+from factorgraph_cal.session import read_session
+
+# the quiver/coverage/… plots are 90 dpi figures of ≥ 5 × 3.4 in: anything smaller is a broken figure
+MIN_PLOT_SIDE_PX = 300
+
+
+def tiny_paper():
+    """The paper preset with 36-s positions: 12 frames, ≈ 700 stars, about a second to calibrate."""
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 36.0
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    root = tmp_path_factory.mktemp("inspect")
+    session_dir = sim.write_simulation(sim.simulate(tiny_paper(), seed=5), root / "s")
+    out = root / "out"
+    assert main(["calibrate", str(session_dir), "-o", str(out), "--rrd", str(out / "session.rrd"), "--quiet"]) == 0
+    return read_session(session_dir), out
+
+
+@pytest.fixture(scope="module")
+def with_images(tmp_path_factory):
+    """The rendered sample (2 cameras × 2 frames with FITS images); two frames do not determine free
+    intrinsics, so they are held."""
+    out = tmp_path_factory.mktemp("inspect-img") / "out"
+    rrd = out.parent / "elsewhere" / "img.rrd"  # a recording outside OUT is written on its own
+    assert main(["calibrate", str(helpers.SAMPLE_IMAGES), "-o", str(out), "--fix-intrinsics", "--rrd", str(rrd),
+                 "--quiet"]) == 0
+    return read_session(helpers.SAMPLE_IMAGES), out, rrd
+
+
+# ----------------------------------------------------------------------------- residuals.csv
+
+
+def test_residuals_reproduce_the_solver(small):
+    """The recomputed residuals are the solver's: the used-star RMS per camera equals results.json's
+    residual_rms_px (both float64 from the same equation; CSV floats round-trip exactly, so 1e-12
+    relative is rounding in the sums), and the status counts equal results.json's."""
+    session, out = small
+    res = json.loads((out / "results.json").read_text())
+    t = read_residuals(out / "residuals.csv")
+    assert len(t) == int(session.detections.identified.sum())
+    for cam in res["cameras"]:
+        m = (t.camera == cam["id"]) & (t.status == "used")
+        rms = np.sqrt(np.mean((t.ex_px[m] ** 2 + t.ey_px[m] ** 2) / 2))
+        assert rms == pytest.approx(cam["residual_rms_px"], rel=1e-12)
+        n_cam = int(np.sum((t.camera == cam["id"]) & np.isin(t.status, ["used", "outlier"])))
+        assert n_cam == cam["n_stars"]
+    assert int(np.sum(t.status == "outlier")) == res["n_outliers"] >= 1
+    assert sorted(map(tuple, res["outliers"])) == sorted(
+        (int(f), c, s) for f, c, s in zip(t.frame[t.status == "outlier"], t.camera[t.status == "outlier"],
+                                          t.star_id[t.status == "outlier"]))
+    assert int(np.sum(t.status == "beyond_zenith")) == len(res["excluded"]["beyond_zenith_limit"])
+    # predicted positions: within 1 px of the measured centroid for the used stars (residuals ~0.1 px)
+    used = t.status == "used"
+    assert np.max(np.hypot(t.x_px[used] - t.x_pred_px[used], t.y_px[used] - t.y_pred_px[used])) < 1.0
+
+
+# ----------------------------------------------------------------------------- report.html
+
+
+class _Report(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.figures, self.cells, self._figure, self._cell = {}, {}, None, None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "figure":
+            self._figure = a["id"]
+        elif tag == "img" and self._figure:
+            self.figures[self._figure] = a["src"]
+        elif tag == "td" and "data-key" in a:
+            self._cell = [a["data-key"], a["data-value"], ""]
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell[2] += data
+
+    def handle_endtag(self, tag):
+        if tag == "figure":
+            self._figure = None
+        elif tag == "td" and self._cell is not None:
+            self.cells[self._cell[0]] = (self._cell[1], self._cell[2])
+            self._cell = None
+
+
+def parse_report(path) -> _Report:
+    p = _Report()
+    p.feed(path.read_text(encoding="utf-8"))
+    return p
+
+
+def png_pixels(src: str) -> np.ndarray:
+    import matplotlib.image as mpimg
+
+    assert src.startswith("data:image/png;base64,")
+    data = base64.b64decode(src.split(",", 1)[1], validate=True)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return mpimg.imread(io.BytesIO(data), format="png")
+
+
+def expected_plots(res):
+    """Every camera's quiver and coverage; a correlation matrix for every camera with an estimated
+    parameter (not the reference camera with held intrinsics); the residual and per-frame plots."""
+    per_cam = [f"plot-{k}-{c['id']}" for c in res["cameras"] for k in ("quiver", "coverage")]
+    per_cam += [f"plot-correlation-{c['id']}" for c in res["cameras"] if np.any(np.diag(np.array(c["covariance"])) > 0)]
+    return set(per_cam) | {"plot-histograms", "plot-vs-radius", "plot-vs-magnitude", "plot-vs-time", "plot-frame-rms"}
+
+
+def results_of(out):
+    return json.loads((out / "results.json").read_text())
+
+
+def assert_plots_drawn(report: _Report, ids):
+    assert set(report.figures) == ids, sorted(set(report.figures) ^ ids)
+    for pid in ids:
+        px = png_pixels(report.figures[pid])
+        assert min(px.shape[:2]) >= MIN_PLOT_SIDE_PX, (pid, px.shape)
+        rgb = np.round(px[..., :3].reshape(-1, 3) * 255).astype(np.int64)
+        # drawn, not blank: many distinct colours and a good share of non-white pixels
+        assert len(np.unique(rgb @ np.array([65536, 256, 1]))) > 20, pid
+        assert np.mean(np.all(rgb > 250, axis=1)) < 0.97, pid
+
+
+def test_report_has_every_plot_drawn(small):
+    session, out = small
+    report = parse_report(out / "report.html")
+    assert_plots_drawn(report, expected_plots(results_of(out)))
+    text = (out / "report.html").read_text()
+    assert "src=\"http" not in text and "<script" not in text  # self-contained
+    res = json.loads((out / "results.json").read_text())
+    assert res["earth_orientation"]["source"] in text and f"gtsam</th><td class=\"l\">{res['software_versions']['gtsam']}" in text
+
+
+def _decimals(shown: str) -> int:
+    return len(shown.split(".")[1]) if "." in shown else 0
+
+
+def test_report_table_equals_results_json(small):
+    """Every number of the parameter table: its data-value equals results.json exactly, and the shown
+    text is that value rounded to the shown decimals (half a unit of the last digit)."""
+    _, out = small
+    res = json.loads((out / "results.json").read_text())
+    cells = parse_report(out / "report.html").cells
+    expected = {}
+    for c in res["cameras"]:
+        sd = np.sqrt(np.diag(np.array(c["covariance"]))[3:])
+        y, s = c["ypr_deg"], c["ypr_sigma_arcsec"]
+        for name, v in (("psi_deg", y[0]), ("theta_deg", y[1]), ("gamma_deg", y[2]), ("psi_sigma_arcsec", s[0]),
+                        ("theta_sigma_arcsec", s[1]), ("gamma_sigma_arcsec", s[2]),
+                        ("mapping_sigma_arcsec", c["mapping_sigma_arcsec"]), ("F_mm", c["focal_length_mm"]),
+                        ("x0_px", c["principal_point_px"][0]), ("y0_px", c["principal_point_px"][1]),
+                        ("k1", c["radial_distortion"][0]), ("k2", c["radial_distortion"][1]), ("F_sigma_mm", sd[0]),
+                        ("x0_sigma_px", sd[1]), ("y0_sigma_px", sd[2]), ("k1_sigma", sd[3]), ("k2_sigma", sd[4]),
+                        ("n_stars", c["n_stars"]), ("residual_rms_px", c["residual_rms_px"]),
+                        ("residual_rms_before_px", c["residual_rms_before_px"])):
+            expected[f"{c['id']}.{name}"] = float(v)
+    assert set(cells) == set(expected)
+    for key, v in expected.items():
+        value, shown = cells[key]
+        assert float(value) == v, key
+        assert abs(float(shown) - v) <= 0.5 * 10 ** -_decimals(shown) * (1 + 1e-9), (key, shown, v)
+
+
+def test_report_command_adds_the_study_figures(small, tmp_path):
+    session, out = small
+    out2 = shutil.copytree(out, tmp_path / "out")
+    (out2 / "report.html").unlink()
+    assert main(["study", str(session.path), "--calibration", str(out2 / "results.json"), "--quiet"]) == 0
+    assert main(["report", str(out2), "--quiet"]) == 0
+    report = parse_report(out2 / "report.html")
+    assert_plots_drawn(report, expected_plots(results_of(out2)) | {"plot-figure2", "plot-figure3"})
+    for name in ("figure2", "figure3"):
+        embedded = base64.b64decode(report.figures[f"plot-{name}"].split(",", 1)[1])
+        assert embedded == (out2 / "study" / f"{name}.png").read_bytes()
+
+
+def test_report_errors_name_the_file(small, tmp_path, capsys):
+    _, out = small
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["report", str(empty)]) == 2
+    assert f"{empty / 'results.json'}: not found" in capsys.readouterr().err
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    shutil.copy(out / "results.json", partial)
+    assert main(["report", str(partial)]) == 2
+    err = capsys.readouterr().err
+    assert f"{partial / 'residuals.csv'}: not found" in err and "re-run fgcal calibrate" in err
+    (partial / "results.json").write_text('{"format": "something-else/2"}')
+    assert main(["report", str(partial)]) == 2
+    assert "expected format 'factorgraph-cal-results/1', got 'something-else/2'" in capsys.readouterr().err
+    assert not (partial / "report.html").exists()
+
+
+def test_no_report_flag(small, tmp_path):
+    session, _ = small
+    out = tmp_path / "out"
+    assert main(["calibrate", str(session.path), "-o", str(out), "--no-report", "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["camchain.yaml", "log.txt", "residuals.csv", "results.json",
+                                                     "summary.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # nothing staged is left behind
+
+
+# ----------------------------------------------------------------------------- the rerun recording
+
+
+def read_rrd(path):
+    """Per entity: rows, instances of its main component, time lines, and the frame/utc values seen."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    info = {"rows": defaultdict(int), "instances": defaultdict(int), "timelines": defaultdict(set),
+            "static": set(), "frames": set(), "utc": set(), "columns": defaultdict(set)}
+    main_column = {"Points2D:positions", "Points3D:positions", "Arrows2D:vectors", "Arrows3D:vectors",
+                   "Scalars:scalars", "Transform3D:mat3x3", "EncodedImage:blob", "Boxes2D:half_sizes",
+                   "LineStrips3D:strips", "TextDocument:text"}
+    for chunk in reader.stream():
+        e = chunk.entity_path
+        if e.startswith("/__"):
+            continue
+        rb = chunk.to_record_batch()
+        info["rows"][e] += chunk.num_rows
+        info["timelines"][e] |= set(chunk.timeline_names)
+        info["columns"][e] |= set(rb.schema.names)
+        if chunk.is_static:
+            info["static"].add(e)
+        for name in set(rb.schema.names) & main_column:
+            info["instances"][e] += sum(len(v) if isinstance(v, list) else 1 for v in rb.column(name).to_pylist()
+                                        if v is not None)
+        if "frame" in rb.schema.names:
+            info["frames"] |= set(rb.column("frame").to_pylist())
+            info["utc"] |= {np.datetime64(v, "ns") for v in rb.column("utc").cast("int64").to_pylist()}
+    return reader, info
+
+
+def _expected_entities(camera_ids, images: bool, outlier_cams=()):
+    ents = {"/info", "/world/sphere", "/world/axes", "/world/stars", "/world/vf", "/attitude/psi_deg",
+            "/attitude/theta_deg", "/attitude/gamma_deg"}
+    for c in camera_ids:
+        ents |= {f"/{c}/image/sensor", f"/{c}/image/detected", f"/{c}/image/predicted", f"/{c}/image/residuals",
+                 f"/rms/{c}", f"/world/vf/{c}", f"/world/vf/{c}/boresight", f"/world/vf/{c}/stars"}
+        if images:
+            ents.add(f"/{c}/image")
+    for c in outlier_cams:
+        ents.add(f"/{c}/image/outliers")
+    if outlier_cams:
+        ents.add("/world/outliers")
+    return ents
+
+
+def assert_recording_matches(rrd, session, out, images: bool):
+    res = json.loads((out / "results.json").read_text())
+    t = read_residuals(out / "residuals.csv")
+    reader, info = read_rrd(rrd)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # the default blueprint is embedded
+    outlier_cams = sorted(set(t.camera[t.status == "outlier"].tolist()))
+    assert set(info["rows"]) == _expected_entities(session.camera_ids, images, outlier_cams)
+    static = {"/info", "/world/sphere", "/world/axes"} | {f"/{c}/image/sensor" for c in session.camera_ids} | {
+        f"/world/vf/{c}" for c in session.camera_ids} | {f"/world/vf/{c}/boresight" for c in session.camera_ids}
+    assert info["static"] == static
+    for e in set(info["rows"]) - static:
+        assert info["timelines"][e] == {"frame", "utc"}, e  # no log_time / log_tick: only our two time lines
+    frames = session.frames.frame.tolist()
+    assert info["frames"] == set(frames)
+    assert info["utc"] == {np.datetime64(v.rstrip("Z"), "ns") for v in session.frames.time_utc}
+    n_cal = len(res["frames"])
+    assert info["rows"]["/world/vf"] == n_cal and info["rows"]["/attitude/psi_deg"] == n_cal
+    det = session.detections
+    for c in session.camera_ids:
+        mc = t.camera == c
+        has = mc & np.isfinite(t.ex_px)
+        assert info["instances"][f"/{c}/image/detected"] == int(np.sum(det.camera == c))  # identified or not
+        assert info["instances"][f"/{c}/image/predicted"] == int(has.sum())
+        assert info["instances"][f"/{c}/image/residuals"] == int(has.sum())
+        assert info["instances"][f"/world/vf/{c}/stars"] == int(has.sum())
+        assert info["rows"][f"/rms/{c}"] == len(np.unique(t.frame[mc & (t.status == "used")]))
+        if c in outlier_cams:
+            assert info["instances"][f"/{c}/image/outliers"] == int(np.sum(mc & (t.status == "outlier")))
+        if images:
+            assert info["rows"][f"/{c}/image"] == sum(1 for k in session.images if k[0] == c)
+    assert info["instances"]["/world/stars"] == len(t)
+
+
+def test_recording_of_a_session_without_images(small):
+    session, out = small
+    assert not session.images
+    assert_recording_matches(out / "session.rrd", session, out, images=False)
+
+
+def test_recording_and_report_of_a_session_with_images(with_images):
+    session, out, rrd = with_images
+    assert session.images and rrd.is_file() and not (out / "img.rrd").exists()
+    assert_recording_matches(rrd, session, out, images=True)
+    report = parse_report(out / "report.html")
+    assert_plots_drawn(report, expected_plots(results_of(out)))
+
+
+# ----------------------------------------------------------------------------- fgcal view
+
+
+def test_view_errors_name_the_file(tmp_path, capsys):
+    assert main(["view", str(tmp_path)]) == 2
+    assert f"{tmp_path / 'session.rrd'}: not found; record one with fgcal calibrate" in capsys.readouterr().err
+    bad = tmp_path / "x.rrd"
+    bad.write_text("not a recording")
+    assert main(["view", str(bad)]) == 2
+    assert "not a rerun recording" in capsys.readouterr().err
+
+
+def test_view_serves_on_localhost_without_a_display(small):
+    """No DISPLAY: fgcal view serves the recording and prints the address; the web viewer answers there."""
+    _, out = small
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal", "view", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env=env, start_new_session=True)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"open (http://127\.0\.0\.1:(\d+)/\?url=\S+)", line)
+        assert m, line
+        deadline, status = time.monotonic() + 30, None
+        while time.monotonic() < deadline and status is None:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{m.group(2)}/", timeout=2) as r:
+                    status = r.status
+            except OSError:
+                time.sleep(0.3)
+        assert status == 200
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)  # the group of the process we started: fgcal and its server
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
