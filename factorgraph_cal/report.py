@@ -196,12 +196,14 @@ def against_png(cams: list[dict], t: ResidualTable, column: str, xlabel: str) ->
         ax.plot(x, t.norm_px[m], ".", ms=1.5, alpha=0.25, color=color)
         bx, br = _binned_rms(x, t.ex_px[m], t.ey_px[m])
         ax.plot(bx, br, "-o", ms=3, color=color, label=f"{cam['id']} RMS per axis")
-    out = t.status == "outlier"
-    if out.any():
-        ax.plot(getattr(t, column)[out], t.norm_px[out], "x", color="red", ms=4, label="outliers")
     used_norm = t.norm_px[t.status == "used"]
-    if len(used_norm):
-        ax.set_ylim(0, 1.2 * float(np.percentile(used_norm, 99.5)))
+    top = 1.2 * float(np.percentile(used_norm, 99.5)) if len(used_norm) else 1.0
+    ax.set_ylim(0, top)
+    out = t.status == "outlier"
+    if out.any():  # misidentified stars lie far off: those beyond the axis are drawn at its top
+        above = int(np.sum(t.norm_px[out] > top))
+        ax.plot(getattr(t, column)[out], np.minimum(t.norm_px[out], 0.97 * top), "^", color="red", ms=4,
+                label=f"outliers ({int(out.sum())}; {above} beyond the axis, at its top)")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("|residual| (px)")
     ax.grid(True, alpha=0.3)
@@ -225,7 +227,11 @@ def frame_rms_png(cams: list[dict], t: ResidualTable) -> bytes:
     for k, cam in enumerate(cams):
         frames, ts, rms = per_frame_rms_px(t, cam["id"])
         if len(frames):
-            ax.plot(_datetimes(start, ts - t.t_s.min()), rms, ".-", ms=3, lw=0.7, color=f"C{k}",
+            # no line across a gap (a turn of the mount, excluded frames): NaN where the step is > 2 × the median
+            step = np.diff(ts)
+            gap = np.flatnonzero(step > 2 * np.median(step)) + 1 if len(step) else np.zeros(0, dtype=int)
+            ts_l, rms_l = np.insert(ts, gap, ts[gap - 1]), np.insert(rms, gap, np.nan)
+            ax.plot(_datetimes(start, ts_l - t.t_s.min()), rms_l, ".-", ms=3, lw=0.7, color=f"C{k}",
                     label=f"{cam['id']} ({len(frames)} frames)")
     ax.xaxis.set_major_formatter(mdates.DateFormatter("%H:%M"))
     ax.set_xlabel(f"UTC on {start[:10]}" if start else "UTC")
