@@ -309,6 +309,20 @@ def assert_recording_matches(rrd, session, out, images: bool):
         if images:
             assert info["rows"][f"/{c}/image"] == sum(1 for k in session.images if k[0] == c)
     assert info["instances"]["/world/stars"] == len(t)
+    # the embedded blueprint: one 2-D view per camera image, the 3-D sky and the two time series
+    views = set()
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            kind = rb.column("ViewBlueprint:class_identifier").to_pylist()[0][0]
+            views.add((kind, rb.column("ViewBlueprint:space_origin").to_pylist()[0][0]))
+    assert views == {("2D", f"/{c}/image") for c in session.camera_ids} | {
+        ("3D", "/world"), ("TimeSeries", "/rms"), ("TimeSeries", "/attitude")}
+    # and rerun itself can load and interpret every chunk
+    from factorgraph_cal.viz import rerun_command
+
+    check = subprocess.run(rerun_command() + ["rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert check.returncode == 0 and "verified without error" in check.stdout + check.stderr, check.stderr[-2000:]
 
 
 def test_recording_of_a_session_without_images(small):
