@@ -335,6 +335,25 @@ def test_recording_and_report_of_a_session_with_images(with_images):
     session, out, rrd = with_images
     assert session.images and rrd.is_file() and not (out / "img.rrd").exists()
     assert_recording_matches(rrd, session, out, images=True)
+    # the logged frames are the session's images, not transposed: the detected points (logged at
+    # raster + 0.5, rerun's pixel centres) sit on bright pixels of the decoded JPEG
+    import cv2
+    from rerun.chunk import RrdReader
+
+    blobs = {}
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path == "/cam1/image":
+            rb = chunk.to_record_batch()
+            for f, blob in zip(rb.column("frame").to_pylist(), rb.column("EncodedImage:blob").to_pylist()):
+                blobs[f] = bytes(blob[0])
+    det = session.detections
+    for f, blob in blobs.items():
+        img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_GRAYSCALE)
+        m = (det.frame == f) & (det.camera == "cam1")
+        assert img.shape == (session.camera("cam1").height_px, session.camera("cam1").width_px)
+        at_stars = img[np.floor(det.y_px[m] + 0.5).astype(int), np.floor(det.x_px[m] + 0.5).astype(int)]
+        # the stretch maps the sky background (the median) far below the stars' peaks
+        assert np.median(at_stars) > np.median(img) + 40, (np.median(at_stars), np.median(img))
     report = parse_report(out / "report.html")
     assert_plots_drawn(report, expected_plots(results_of(out)))
 
