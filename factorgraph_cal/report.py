@@ -408,7 +408,8 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
         if title == "Correlations":
             held = [c["id"] for c in cams if not correlation(c)[1]]
             if held:
-                H.append(f"<p>No estimated parameter (reference camera with held intrinsics): {e(', '.join(held))}.</p>")
+                H.append("<p>No estimated parameter (reference camera with held intrinsics): "
+                         f"{e(', '.join(held))}.</p>")
         for pid, caption, png in chosen:
             H.append(f'<figure id="plot-{e(pid)}"><img alt="{e(pid)}" src="data:image/png;base64,'
                      f'{base64.b64encode(png).decode("ascii")}"><figcaption>{e(caption)}</figcaption></figure>')

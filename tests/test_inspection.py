@@ -158,7 +158,8 @@ def test_report_has_every_plot_drawn(small):
     text = (out / "report.html").read_text()
     assert "src=\"http" not in text and "<script" not in text  # self-contained
     res = json.loads((out / "results.json").read_text())
-    assert res["earth_orientation"]["source"] in text and f"gtsam</th><td class=\"l\">{res['software_versions']['gtsam']}" in text
+    assert res["earth_orientation"]["source"] in text
+    assert f"gtsam</th><td class=\"l\">{res['software_versions']['gtsam']}" in text  # the versions recorded
 
 
 def _decimals(shown: str) -> int:
@@ -368,6 +369,20 @@ def test_view_errors_name_the_file(tmp_path, capsys):
     bad.write_text("not a recording")
     assert main(["view", str(bad)]) == 2
     assert "not a rerun recording" in capsys.readouterr().err
+
+
+def test_view_opens_the_native_viewer_where_there_is_a_display(small, monkeypatch, capsys):
+    """With a display the rerun viewer of this environment is started on the recording (the call is
+    intercepted: no window in CI)."""
+    from factorgraph_cal import viz
+
+    _, out = small
+    calls = []
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(viz.subprocess, "call", lambda cmd: calls.append(cmd) or 0)
+    assert main(["view", str(out)]) == 0
+    assert calls == [viz.rerun_command() + [str(out / "session.rrd")]]
+    assert "opening" in capsys.readouterr().out
 
 
 def test_view_serves_on_localhost_without_a_display(small):
