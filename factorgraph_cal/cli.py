@@ -7,7 +7,6 @@ Exit status: 0 success, 2 invalid input (one line on stderr, no traceback),
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import warnings
 from pathlib import Path
@@ -141,6 +140,7 @@ def default_output(session_dir: Path) -> Path:
 
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
+    from factorgraph_cal import inspection  # issue 8: residuals.csv, report.html, the --rrd recording
     from factorgraph_cal.calibrate import Options, calibrate
     from factorgraph_cal.results import calibration_files, write_outputs
     from factorgraph_cal.session import read_session
@@ -170,54 +170,19 @@ def cmd_calibrate(args) -> int:
         f"({opts.mode}, {opts.model} model)")
     cal = calibrate(session, opts, say=say)
     files = calibration_files(cal)
-    files.update(_inspection_files(session, cal, files, out, args, say))  # issue 8: residuals, report, rerun
+    extra = inspection.outputs(session, cal, files["results.json"], out, report=not args.no_report, rrd=args.rrd,
+                               say=say)
+    files.update(extra.files)
     try:
         write_outputs(out, files)
+        extra.commit()
     finally:
-        for v in files.values():  # a recording staged beside OUT that was not moved in
-            if isinstance(v, Path) and v.exists():
-                v.unlink()
+        extra.discard()
     print(files["summary.txt"], end="")
     print(f"wrote {out}/{', '.join(files)} ({cal.seconds:.1f} s)")
-    if args.rrd is not None and Path(args.rrd).resolve().parent != Path(out).resolve():
-        print(f"wrote {args.rrd}")
+    for _, final in extra.external:
+        print(f"wrote {final}")
     return EXIT_OK
-
-
-def _inspection_files(session, cal, files: dict, out: Path, args, say) -> dict:
-    """residuals.csv (what fgcal report needs beyond results.json), report.html unless --no-report,
-    and the rerun recording of --rrd: inside OUT it is staged beside OUT and moved in with the rest,
-    elsewhere written atomically on its own."""
-    import json
-    import tempfile
-
-    from factorgraph_cal import report, viz
-    from factorgraph_cal.residuals import RESIDUALS_FILE, residual_table
-
-    say("residuals of every identified star")
-    table = residual_table(session, cal)
-    extra: dict = {RESIDUALS_FILE: table.to_csv()}
-    res = json.loads(files["results.json"])
-    if not args.no_report:
-        say("report.html")
-        extra[report.REPORT_FILE] = report.build_html(res, table, say=say)
-    if args.rrd is not None:
-        rrd = Path(args.rrd)
-        if rrd.resolve().parent == Path(out).resolve():
-            Path(out).resolve().parent.mkdir(parents=True, exist_ok=True)
-            fd, name = tempfile.mkstemp(dir=Path(out).resolve().parent, prefix=f".{rrd.name}.", suffix=".tmp")
-            os.close(fd)
-            tmp = Path(name)
-            try:
-                viz.record(tmp, res, table, session, say=say)
-                tmp.chmod(0o644)
-            except BaseException:
-                tmp.unlink(missing_ok=True)
-                raise
-            extra[rrd.name] = tmp
-        else:
-            viz.write_recording(rrd, res, table, session, say=say)
-    return extra
 
 
 def cmd_report(args) -> int:

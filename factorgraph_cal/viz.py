@@ -133,7 +133,7 @@ def blueprint(camera_ids):
 
 def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: float | None = None,
            say=None) -> RecordingSummary:
-    """Write the recording to ``path`` (the caller makes it atomic); see the module docstring."""
+    """Write the recording to ``path`` (the caller makes it atomic: inspection.py); see the module docstring."""
     import rerun as rr
 
     say = say or (lambda m: None)
@@ -260,18 +260,6 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
                         int(has.sum()))
     rec.flush()
     rec.disconnect()
-    return summary
-
-
-def write_recording(path, res: dict, table: ResidualTable, session=None, say=None) -> RecordingSummary:
-    """:func:`record` into a temporary file beside ``path``, renamed into place when complete."""
-    from factorgraph_cal.atomic import staged_file
-
-    path = Path(path)
-    with staged_file(path) as tmp:
-        summary = record(tmp, res, table, session, say=say)
-        tmp.chmod(0o644)
-    summary.path = path
     return summary
 
 

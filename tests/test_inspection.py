@@ -232,6 +232,21 @@ def test_no_report_flag(small, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # nothing staged is left behind
 
 
+def test_a_failed_run_leaves_no_recording_behind(small, tmp_path, capsys):
+    """OUT is someone else's directory: the run fails, and the --rrd recording outside OUT, staged
+    beside its target, is removed rather than left half-way."""
+    session, _ = small
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "precious.txt").write_text("keep me")
+    elsewhere = tmp_path / "elsewhere"
+    assert main(["calibrate", str(session.path), "-o", str(foreign), "--rrd", str(elsewhere / "x.rrd"),
+                 "--no-report", "--quiet"]) == 2
+    assert "not an fgcal output directory" in capsys.readouterr().err
+    assert [p.name for p in foreign.iterdir()] == ["precious.txt"]
+    assert list(elsewhere.iterdir()) == []
+
+
 # ----------------------------------------------------------------------------- the rerun recording
 
 
