@@ -75,7 +75,8 @@ def default_arrow_scale(res: dict, table: ResidualTable) -> float:
 
 @dataclass
 class RecordingSummary:
-    """What :func:`record` logged (the tests compare the .rrd read back with this)."""
+    """What :func:`record` logged, for callers (the tests check the .rrd read back against the session
+    and residuals.csv instead, independently of this bookkeeping)."""
 
     path: Path
     arrow_scale: float
