@@ -11,7 +11,8 @@ with the measurement equation of factors.py (method.md §5), star by star:
 Every identified detection of the session is a row, with a ``status``: ``used`` (full weight),
 ``outlier`` (down-weighted by the robust loss), ``beyond_zenith``, ``duplicate_id``,
 ``frame_excluded`` (its frame was not calibrated), ``camera_excluded``.  Rows whose frame and
-camera were calibrated carry a residual even when excluded; the others have NaN there.
+camera were calibrated carry a residual even when excluded; the others have NaN there (so does the
+predicted position of a star whose ideal point lies beyond the sensor diagonal, e.g. a misidentified one).
 
 Written by ``fgcal calibrate`` as ``residuals.csv`` beside results.json, so ``fgcal report OUT``
 works later without the session.
@@ -188,8 +189,13 @@ def residual_table(session, cal) -> ResidualTable:
         x, y = det.x_px[rows[ks]], det.y_px[rows[ks]]
         e = cm.residual_px(x, y, s_cam, model)
         ex[ks], ey[ks] = e[:, 0], e[:, 1]
-        pred = cm.direction_to_raster(s_cam, model)
-        x_pred[ks], y_pred[ks] = pred[:, 0], pred[:, 1]
+        # the predicted position only where the ideal point is near the sensor: a misidentified star's
+        # direction may lie far outside, where the distortion polynomial need not be invertible
+        q = cm.project_ideal_px(s_cam, model)
+        near = np.linalg.norm(q, axis=1) <= np.hypot(c.width_px, c.height_px)
+        if near.any():
+            pred = cm.direction_to_raster(s_cam[near], model)
+            x_pred[ks[near]], y_pred[ks[near]] = pred[:, 0], pred[:, 1]
         radius[ks] = np.hypot(x - model.x0_px, y - model.y0_px)
     for k in range(n):
         key = (int(frame[k]), camera[k], star_id[k])

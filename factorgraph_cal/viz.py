@@ -235,6 +235,11 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
             if det is None and m.any():  # no session: the identified detections are what we have
                 log(_path(cid, "image", "detected"), rr.Points2D(np.stack([t.x_px[m], t.y_px[m]], 1) + 0.5,
                                                                  radii=3.0, colors=COLORS["detected"]), int(m.sum()))
+            out = m & (t.status == "outlier")  # at the measured centroid: a misidentified star may have no
+            if out.any():                      # residual at all (its catalog direction behind the camera)
+                log(_path(cid, "image", "outliers"), rr.Points2D(
+                    np.stack([t.x_px[out], t.y_px[out]], 1) + 0.5, radii=8.0, colors=COLORS["outlier"],
+                    labels=t.star_id[out].tolist()), int(out.sum()))
             if has.any():
                 pred = np.stack([t.x_pred_px[has], t.y_pred_px[has]], 1) + 0.5
                 log(_path(cid, "image", "predicted"), rr.Points2D(pred, radii=2.0, colors=COLORS["predicted"]),
@@ -249,11 +254,6 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
                 if used.any():
                     log(_path("rms", cid), rr.Scalars(float(np.sqrt(np.mean((t.ex_px[used] ** 2 +
                                                                               t.ey_px[used] ** 2) / 2)))), 1)
-                out = has & (t.status == "outlier")
-                if out.any():
-                    log(_path(cid, "image", "outliers"), rr.Points2D(
-                        np.stack([t.x_px[out], t.y_px[out]], 1) + 0.5, radii=8.0, colors=COLORS["outlier"],
-                        labels=t.star_id[out].tolist()), int(out.sum()))
                 if cid in intr:
                     e_cam = cm.raster_to_direction(t.x_px[has], t.y_px[has], intr[cid])
                     log(_path("world", "vf", cid, "stars"), rr.Points3D(e_cam, radii=0.003,

@@ -30,10 +30,12 @@ MIN_PLOT_SIDE_PX = 300
 
 
 def tiny_paper():
-    """The paper preset with 36-s positions: 12 frames, ≈ 700 stars, about a second to calibrate."""
+    """The paper preset with 36-s positions: 12 frames, ≈ 700 stars, about a second to calibrate; 2 %
+    misidentified stars (the preset's 0.5 % would leave ≈ 3, perhaps none) so that outliers are drawn."""
     cfg = sim.load_config("paper")
     for p in cfg["position"]:
         p["duration_s"] = 36.0
+    cfg["noise"]["wrong_id_fraction"] = 0.02
     return cfg
 
 
