@@ -223,7 +223,7 @@ def cmd_detect(args) -> int:
     dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
                                   matched_filter_sigma_px=args.matched_filter_sigma_px,
                                   median_background=args.median_background, keep_saturated=args.keep_saturated,
-                                  max_centroids=args.max_centroids)
+                                  max_centroids=args.max_centroids, deblend=not args.no_deblend)
     write_session(replace(session, detections=dets), out)
     for line in report.lines():
         print(line)
@@ -400,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(hot pixels, fixed pattern; the mount must move between frames)")
     d.add_argument("--keep-saturated", action="store_true",
                    help="keep saturated stars (short exposures: the few bright stars are often saturated)")
+    d.add_argument("--no-deblend", action="store_true",
+                   help="do not split blends of close stars by a Gaussian PSF fit (they are then rejected or "
+                        "measured as one)")
     d.add_argument("--max-centroids", type=int, default=30,
                    help="brightest detections given to the lost-in-space solver (default 30)")
     d.add_argument("--quiet", action="store_true")

@@ -275,12 +275,14 @@ def _R_itrs_icrs(time_utc) -> np.ndarray:
 
 
 def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_sigma_px: float | None = None,
-                   median_background: bool = False, keep_saturated: bool = False, max_centroids: int = 30):
+                   median_background: bool = False, keep_saturated: bool = False, max_centroids: int = 30,
+                   deblend: bool = True):
     """Detect and identify the stars of every image of a session.
 
     Faint frames (README): ``median_background`` subtracts from each image the per-pixel median of
     all its camera's images (at least three; the mount must move between them);
-    ``matched_filter_sigma_px`` and ``keep_saturated`` go to :func:`detect_stars`; with the matched
+    ``matched_filter_sigma_px``, ``keep_saturated`` and ``deblend`` go to :func:`detect_stars` (deblended
+    stars of close pairs are identified and written like the others); with the matched
     filter the candidates are ranked by its SNR (else by flux) and the brightest ``max_centroids``
     go to tetra3rs.  Colour images are averaged to mono (:func:`read_frame`).
 
@@ -328,7 +330,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
                 continue
             img, saturation = read_frame(path)
             det = detect_stars(img, k_sigma=k_sigma, saturation=saturation, background_frame=background.get(cid),
-                               matched_filter_sigma_px=matched_filter_sigma_px, keep_saturated=keep_saturated)
+                               matched_filter_sigma_px=matched_filter_sigma_px, keep_saturated=keep_saturated,
+                               deblend=deblend)
             rank = det.snr if matched_filter_sigma_px else det.flux
             h, w = img.shape
             hint, hint_deg = None, 1.0

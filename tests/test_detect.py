@@ -18,15 +18,23 @@ def _pairs(det, tx, ty):
     return D
 
 
+def _rms(e):
+    return float(np.sqrt(np.mean(np.square(e))))
+
+
 def test_rendered_frames_completeness_false_detections_and_centroids():
-    """data/sample-images (simulator, Gaussian PSF σ = 1.2 px, shot + read noise): stars that are isolated
-    (no other rendered star within 6 px — closer pairs merge into one blob) and 5 px inside the edge must
-    all be found; detections not within 1.5 px of a rendered star are false; the centroid error of stars
-    with SNR ≥ 50 must be ≤ 0.05 px RMS (radial)."""
+    """data/sample-images (simulator, Gaussian PSF σ = 1.2 px, shot + read noise, every catalog star to the
+    scene's magnitude limit 7.5 rendered): ALL rendered stars 5 px inside the edge, close pairs included
+    (2.35, 3.07 and 4.32 px apart, deblended), must be found within 1 px (≥ 99 %, issue 7); detections not within
+    1.5 px of a rendered star are false (≤ 1 %); the radial centroid error of stars with SNR ≥ 50 must be
+    ≤ 0.05 px RMS over all of them (issue 7) and over the isolated ones. The deblended ones are held to
+    0.10 px RMS: in a pair 2–3 px apart the Cramér–Rao bound of a position is up to ~2× that of the same star
+    alone (the Fisher matrices of test_deblending_two_gaussians_at_2_to_5_px), so twice the isolated limit.
+    Measured (README): 174/174 found, 0 false of 181, RMS 0.031 px all, 0.032 isolated, 0.022 deblended."""
     s = read_session(helpers.SAMPLE_IMAGES)
     d = s.detections
-    n_iso = n_found = n_det = n_false = 0
-    errs = []
+    n_all = n_found = n_det = n_false = n_pair = n_pair_found = 0
+    err_iso, err_bl = [], []
     for (cam, frame), path in sorted(s.images.items()):
         img = read_image(path)
         det = detect_stars(img)
@@ -35,19 +43,87 @@ def test_rendered_frames_completeness_false_detections_and_centroids():
         dd = np.hypot(tx[:, None] - tx[None], ty[:, None] - ty[None])
         np.fill_diagonal(dd, np.inf)
         h, w = img.shape
-        iso = (dd.min(axis=1) > 6) & (tx > 4) & (tx < w - 5) & (ty > 4) & (ty < h - 5)
+        inside = (tx > 4) & (tx < w - 5) & (ty > 4) & (ty < h - 5)
+        pair = inside & (dd.min(axis=1) <= 6)  # closer pairs merge into one blob
         D = _pairs(det, tx, ty)
-        n_iso += int(iso.sum())
-        n_found += int((iso & (D.min(axis=0) < 1.0)).sum())
+        found = D.min(axis=0) < 1.0
+        n_all += int(inside.sum())
+        n_found += int((inside & found).sum())
+        n_pair += int(pair.sum())
+        n_pair_found += int((pair & found).sum())
         n_det += len(det)
         n_false += int((D.min(axis=1) > 1.5).sum())
         j = D.argmin(axis=1)
-        ok = (D.min(axis=1) < 1.0) & iso[j] & (det.snr >= 50)
-        errs += list(np.hypot(det.x_px[ok] - tx[j[ok]], det.y_px[ok] - ty[j[ok]]))
-    assert n_iso > 150
-    assert n_found >= 0.99 * n_iso
+        ok = (D.min(axis=1) < 1.0) & inside[j] & (det.snr >= 50)
+        e = np.hypot(det.x_px - tx[j], det.y_px - ty[j])
+        err_iso += list(e[ok & ~det.blended])
+        err_bl += list(e[ok & det.blended])
+    assert n_all > 170 and n_pair >= 12
+    assert n_found >= 0.99 * n_all
+    assert n_pair_found == n_pair  # the close pairs themselves, not only the total
     assert n_false <= 0.01 * n_det
-    assert len(errs) > 40 and np.sqrt(np.mean(np.square(errs))) <= 0.05
+    assert len(err_iso) > 40 and len(err_bl) >= 4
+    assert _rms(err_iso + err_bl) <= 0.05 and _rms(err_iso) <= 0.05
+    assert _rms(err_bl) <= 0.10
+
+
+def _crb_px(x, y, flux, shape, bg_var, sigma):
+    """Cramér–Rao bound (1σ per axis, px) of each star's position in a point-sampled Gaussian model of
+    ``len(x)`` stars plus a constant, pixel variance ``bg_var + signal`` (Poisson, gain 1): rows (σ_x, σ_y)."""
+    yy, xx = np.mgrid[: shape[0], : shape[1]].astype(float)
+    m = np.zeros(shape)
+    cols = [np.ones(shape)]
+    for xk, yk, fk in zip(x, y, flux):
+        g = np.exp(-0.5 * ((xx - xk) ** 2 + (yy - yk) ** 2) / sigma**2) / (2 * np.pi * sigma**2)
+        m += fk * g
+        cols += [fk * g * (xx - xk) / sigma**2, fk * g * (yy - yk) / sigma**2, g]
+    J = np.stack([c.ravel() for c in cols], axis=1)
+    wgt = 1.0 / (bg_var + m.ravel())
+    sd = np.sqrt(np.diag(np.linalg.inv(J.T @ (J * wgt[:, None]))))
+    return np.stack([sd[1::3], sd[2::3]], axis=1)
+
+
+def test_deblending_two_gaussians_at_2_to_5_px():
+    """Two Gaussian stars (σ = 1.2 px, fluxes 6000 and 3000 or 6000 ADU, i.e. SNR ≈ 40–80, on 300 ADU of
+    sky with Poisson and 4 ADU read noise, as the simulator renders) 2, 2.5, 3, 4 and 5 px apart in four
+    directions, with four isolated stars in the frame (from which σ is measured): both found, flagged
+    ``blended``, and nothing else. Each position within 4σ per axis of its Cramér–Rao bound (computed here
+    from the Fisher matrix: 0.03 px at 5 px, 0.04–0.12 px at 2 px, so 0.12–0.48 px) and within 0.25 px
+    radially, and the errors over all 80 stars ≤ 1.5 × the bound RMS (the fit is near-efficient).
+    Without deblending the 3 px pairs are not both found."""
+    rng = np.random.default_rng(3)
+    h, w, sig = 120, 160, 1.2
+    yy, xx = np.mgrid[:h, :w]
+    iso = [(25.2, 20.3, 8000.0), (135.7, 25.8, 6000.0), (30.4, 100.6, 10000.0), (130.1, 95.2, 5000.0)]
+    z, errs, n_missed_plain = [], [], 0
+    for sep_px in (2.0, 2.5, 3.0, 4.0, 5.0):
+        for ang in (0.3, 1.1, 2.0, 2.7):
+            for f2 in (3000.0, 6000.0):
+                x1, y1 = 80.3 + rng.uniform(-0.5, 0.5), 60.6 + rng.uniform(-0.5, 0.5)
+                x = np.array([x1, x1 + sep_px * np.cos(ang)])
+                y = np.array([y1, y1 + sep_px * np.sin(ang)])
+                flux = np.array([6000.0, f2])
+                img = np.full((h, w), 300.0)
+                for a, b, f in list(zip(x, y, flux)) + iso:
+                    img += f * np.exp(-0.5 * ((xx - a) ** 2 + (yy - b) ** 2) / sig**2) / (2 * np.pi * sig**2)
+                img = np.clip(np.round(rng.poisson(img) + 4.0 * rng.standard_normal(img.shape)), 0, 65535)
+                img = img.astype(np.uint16)
+                det = detect_stars(img)
+                D = _pairs(det, x, y)
+                assert len(det) == 6 and np.all(D.min(axis=1)[det.blended] < 1.0), (sep_px, ang, f2)
+                j = D.argmin(axis=0)
+                assert D[j, [0, 1]].max() < 1.0 and det.blended[j].all() and det.blended.sum() == 2
+                crb = _crb_px(x, y, flux, (h, w), 300.0 + 16.0, sig)
+                e = np.stack([det.x_px[j] - x, det.y_px[j] - y], axis=1)
+                assert np.all(np.abs(e) <= 4 * crb), (sep_px, ang, f2, e, crb)
+                z += list((e / crb).ravel())
+                errs += list(np.hypot(e[:, 0], e[:, 1]))
+                if sep_px == 3.0:
+                    plain = detect_stars(img, deblend=False)
+                    n_missed_plain += int((_pairs(plain, x, y).min(axis=0) >= 0.5).sum()) if len(plain) else 2
+    assert max(errs) <= 0.25
+    assert _rms(z) <= 1.5
+    assert n_missed_plain >= 8  # of the 16 stars of the 3 px pairs
 
 
 @pytest.mark.skipif(not ESA.is_dir(), reason="../shared/data/real-sky is absent (a fresh clone): real-image tests skipped")
