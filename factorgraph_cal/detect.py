@@ -17,13 +17,15 @@
    resolve (a component with a second local maximum above twice the threshold level — two stars in
    one blob centroid between them), elongated blobs (ratio of the second moments' axes above
    ``max_elongation``), and windows that leave the image (edge).
-6. Deblending (``deblend=True``, the default): a component with more than one such local maximum,
-   or a single-peaked one whose second moments' axis ratio exceeds ``deblend_min_axis_ratio``
-   (1.15; a round PSF has 1, two equal stars 2σ apart √2), is fitted with 1, 2, … up to
-   ``deblend_max_stars`` (2) Gaussian PSFs plus a local constant (:func:`fit_gaussian_stars`,
-   Levenberg–Marquardt in numpy, on the component's box grown by ⌈2σ⌉ + 1 px without other
-   components' pixels; weights from the noise, the shot noise ``signal/gain_e_per_adu`` and the PSF
-   model error ε below), started at the peaks, then at the residual's maximum. A star is added when
+6. Deblending (``deblend=True``, the default): a component with more than one such local maximum
+   is fitted with 1, 2, … up to ``deblend_max_stars`` (2) Gaussian PSFs plus a local constant
+   (:func:`fit_gaussian_stars`, Levenberg–Marquardt in numpy, on the component's box grown by
+   ⌈2σ⌉ + 1 px without other components' pixels; weights from the noise, the shot noise
+   ``signal/gain_e_per_adu`` and the PSF model error ε below), started at the peaks, then at the
+   smoothed residual's maximum. So is a single-peaked component when the PSF model holds on this
+   frame (ε ≤ ``deblend_max_psf_error``, 0) and either its second moments' axis ratio exceeds
+   ``deblend_min_axis_ratio`` (1.15; a round PSF has 1, two equal stars 2σ apart √2) or one star
+   does not fit it (reduced χ² beyond the limit below). A star is added when
 
    * χ² drops by at least ``deblend_delta_chi2`` (25: the added star at 5σ, the detection
      threshold's significance),
@@ -33,18 +35,18 @@
      degenerate with one wider star),
 
    and the result is kept when its reduced χ² is within ``deblend_max_chi2_excess`` (5) standard
-   deviations of the χ² distribution (``1 + 5·√(2/dof)``); otherwise the component goes the
-   single-star way (or is rejected as a blend). Each star of a kept model is a detection with its
-   fitted centroid and flux, ``peak = F / 2πσ²``, the SNR it would have alone (the formula of an
-   isolated star with the fitted flux), and ``blended = True`` so that identification or
-   calibration can use or drop it; single stars keep step 4 (their centroids are already good to
-   0.03 px RMS on the rendered frames). The PSF model: σ fitted (:func:`fitted_psf_sigma_px`) and
-   ε (:func:`psf_model_error`, the fractional model error at which the one-star fits' summed χ²
-   is within 2σ of its degrees of freedom) from the 15 brightest round single-peaked components.
-   When ε exceeds ``deblend_max_psf_error`` (0.02) the Gaussian is not a model of this frame's PSF
-   (0 on the rendered frames; 0.05–0.46 on the real ESA frames, whose σ ≈ 0.65 px PSF is
-   undersampled) and only components with separate peaks are deblended — single-peaked ones would
-   be split by the PSF's shape, not by a second star.
+   deviations of the χ² distribution (``1 + 5·√(2/dof)``); otherwise the component goes the way it
+   went without deblending (one star, or rejected as a blend or as elongated). Each star of a kept
+   model is a detection with its fitted centroid and flux, ``peak = F / 2πσ²``, the SNR it would
+   have alone (the isolated-star formula of step 4, or of the matched filter, with the fitted
+   flux), and ``blended = True`` so that identification or calibration can use or drop it. Single
+   stars keep step 4 (0.034 px RMS on the rendered frames). The PSF model: σ fitted
+   (:func:`fitted_psf_sigma_px`) and ε (:func:`psf_model_error`: the fractional model error at
+   which the one-star fits' summed χ² is within 2σ of its degrees of freedom) from the 15 brightest
+   round single-peaked components. ε = 0 on the rendered frames; 0.014–0.24 on the real ESA frames,
+   whose σ ≈ 0.65 px PSF is undersampled and not a point-sampled Gaussian: there single-peaked
+   blobs would be split by the PSF's shape rather than by a second star, so only components with
+   separate peaks are deblended (none on those frames).
 
 Options for faint frames (off by default; measured on the openstartracker frames, README):
 
@@ -268,23 +270,26 @@ def fitted_psf_sigma_px(sub, labels, comps, sigma_px, noise, gain, n_brightest: 
 
 def psf_model_error(sub, labels, comps, sigma_px, noise, gain, n_brightest: int = 15) -> float:
     """The Gaussian PSF's fractional model error ε on this frame, from one-star fits to the
-    ``n_brightest`` round single-peaked components ``(lab, box, py, px, peak)``: the ε at which their
-    summed χ², with per-pixel variance ``noise² + signal/gain + (ε·signal)²``, comes down to its
+    ``n_brightest`` round single-peaked components ``(lab, box, py, px, peak)``: the ε at which the
+    summed χ² of the best-fitting two thirds of them (by reduced χ²: an unresolved blend among them is
+    left out), with per-pixel variance ``noise² + signal/gain + (ε·signal)²``, comes down to its
     degrees of freedom plus 2σ of the χ² distribution (0 if it is there already). Pooled, so that the
     bright stars, where a wrong PSF shape shows, dominate. 0 on frames rendered with a Gaussian PSF;
-    0.1–0.2 on the real ESA frames, whose sharp (σ ≈ 0.65 px) optical PSF is not a point-sampled
+    0.014–0.24 on the real ESA frames, whose sharp (σ ≈ 0.65 px) optical PSF is not a point-sampled
     Gaussian."""
     amp = 2 * np.pi * sigma_px**2
-    r2s, valss, dof = [], [], 0
+    fits = []
     for lab, box, py, px, peak in sorted(comps, key=lambda c: -c[4])[:n_brightest]:
         *_, vals, xs, ys = _fit_pixels(sub, labels, lab, box, sigma_px)
-        p, _, _ = fit_gaussian_stars(vals, xs, ys, [(px, py, peak * amp)], sigma_px, _variance(vals, noise, gain, 0.0))
-        r2s.append((vals - _stars_model(p, xs, ys, sigma_px)) ** 2)
-        valss.append(vals)
-        dof += max(vals.size - 4, 1)
-    if not r2s:
+        var0 = _variance(vals, noise, gain, 0.0)
+        p, _, chi2_0 = fit_gaussian_stars(vals, xs, ys, [(px, py, peak * amp)], sigma_px, var0)
+        dof = max(vals.size - 4, 1)
+        fits.append((chi2_0 / dof, (vals - _stars_model(p, xs, ys, sigma_px)) ** 2, vals, dof))
+    if not fits:
         return 0.0
-    r2, vals = np.concatenate(r2s), np.concatenate(valss)
+    fits = sorted(fits, key=lambda f: f[0])[:max(1, int(np.ceil(2 * len(fits) / 3)))]
+    r2, vals = np.concatenate([f[1] for f in fits]), np.concatenate([f[2] for f in fits])
+    dof = sum(f[3] for f in fits)
     limit = dof + 2 * np.sqrt(2.0 * dof)  # χ² beyond 2σ of its distribution is model error
     chi2 = lambda e: float(np.sum(r2 / _variance(vals, noise, gain, e)))  # noqa: E731
     if chi2(0.0) <= limit:
@@ -299,14 +304,18 @@ def psf_model_error(sub, labels, comps, sigma_px, noise, gain, n_brightest: int 
 
 
 def _deblend(sub, labels, lab, box, peaks, sigma_px, noise, gain, k_sigma, max_stars, delta_chi2_min,
-             min_separation_px, max_chi2_excess, psf_error):
+             min_separation_px, max_chi2_excess, psf_error, require_misfit=False):
     """Fit 1 … ``max_stars`` Gaussian PSFs to a component (see :func:`detect_stars`); the accepted
-    stars ``[(x, y, flux, σ_x, σ_y)]`` when the best model has at least two, else ``None``."""
+    stars ``[(x, y, flux, σ_x, σ_y)]`` when the best model has at least two, else ``None`` (also,
+    with ``require_misfit``, when one star already fits)."""
     (xa, xb, ya, yb), lab_win, use, yy, xx, vals, xs, ys = _fit_pixels(sub, labels, lab, box, sigma_px)
     var = _variance(vals, noise, gain, psf_error)
     amp = 2 * np.pi * sigma_px**2
     py, px = peaks[0]
     p, cov, chi2 = fit_gaussian_stars(vals, xs, ys, [(px, py, sub[py, px] * amp)], sigma_px, var)
+    dof1 = max(vals.size - p.size, 1)
+    if require_misfit and chi2 / dof1 <= 1 + max_chi2_excess * np.sqrt(2.0 / dof1):
+        return None
     best = None
     pending = [(pp[1], pp[0]) for pp in peaks[1:]]  # further peaks, then residual maxima, seed new stars
     for _ in range(1, max_stars):
@@ -365,7 +374,7 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
                  keep_saturated: bool = False, deblend: bool = True, deblend_max_stars: int = 2,
                  deblend_delta_chi2: float = 25.0, deblend_min_separation_sigma: float = 1.5,
                  deblend_max_chi2_excess: float = 5.0, deblend_min_axis_ratio: float = 1.15,
-                 deblend_max_psf_error: float = 0.02) -> Detection:
+                 deblend_max_psf_error: float = 0.0) -> Detection:
     """Detect stars in a 2-D uint8/uint16 (or float) frame; see the module docstring.
 
     ``saturation`` defaults to the dtype's maximum (255, 65535; none for float frames)."""
@@ -454,11 +463,11 @@ def detect_stars(image: np.ndarray, *, k_sigma: float = 5.0, mesh_px: int = 32, 
     mf_peak_scale = (1.0 / (2 * np.pi * (sigma_fit**2 + matched_filter_sigma_px**2) * det_noise)
                      if matched_filter_sigma_px else 0.0)  # a lone star's filtered peak / noise per unit flux
     for x0, y0, bw, bh, comp, py, px, peak, sat, lab, peaks, ev, axis_ratio in candidates:
-        if deblend and not sat and (len(peaks) > 1 or (axis_ratio > deblend_min_axis_ratio
-                                                        and psf_error <= deblend_max_psf_error)):
+        if deblend and not sat and (len(peaks) > 1 or psf_error <= deblend_max_psf_error):
             stars = _deblend(sub, labels, lab, (x0, y0, bw, bh), peaks, sigma_fit, noise, gain_e_per_adu, k_sigma,
                              deblend_max_stars, deblend_delta_chi2, deblend_min_separation_sigma * sigma_fit,
-                             deblend_max_chi2_excess, psf_error)
+                             deblend_max_chi2_excess, psf_error,
+                             require_misfit=len(peaks) == 1 and axis_ratio <= deblend_min_axis_ratio)
             if stars is not None:
                 for sx_px, sy_px, fl, _, _ in stars:
                     if (sx_px < half_window or sy_px < half_window or sx_px > w - 1 - half_window

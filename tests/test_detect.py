@@ -30,7 +30,7 @@ def test_rendered_frames_completeness_false_detections_and_centroids():
     ≤ 0.05 px RMS over all of them (issue 7) and over the isolated ones. The deblended ones are held to
     0.10 px RMS: in a pair 2–3 px apart the Cramér–Rao bound of a position is up to ~2× that of the same star
     alone (the Fisher matrices of test_deblending_two_gaussians_at_2_to_5_px), so twice the isolated limit.
-    Measured (README): 174/174 found, 0 false of 181, RMS 0.031 px all, 0.032 isolated, 0.022 deblended."""
+    Measured (README): 174/174 found, 0 false of 177, RMS 0.033 px all, 0.034 isolated, 0.022 deblended."""
     s = read_session(helpers.SAMPLE_IMAGES)
     d = s.detections
     n_all = n_found = n_det = n_false = n_pair = n_pair_found = 0
@@ -228,3 +228,29 @@ def test_faint_frame_options_on_a_constructed_stack():
     assert np.array_equal(to_mono(rgba), img8.astype(float))
     with pytest.raises(ValueError):
         median_frame(stack[:2])
+
+
+def test_deblending_a_triple_needs_three_stars():
+    """Three stars 2.2–3.0 px apart in one blob (fluxes 8000, 5000, 5000 ADU; rendered as above): with the
+    default ``deblend_max_stars = 2`` no model fits (reduced χ² too high), so the blob is not split wrongly: it
+    goes the way it went before deblending (here one single-peaked blob, measured as one star, not flagged);
+    with 3 all three are found, each within 4σ per axis of its Cramér–Rao bound."""
+    rng = np.random.default_rng(8)
+    h, w, sig = 120, 160, 1.2
+    yy, xx = np.mgrid[:h, :w]
+    x, y, flux = np.array([70.2, 73.0, 71.0]), np.array([60.1, 60.9, 63.2]), np.array([8000.0, 5000.0, 5000.0])
+    img = np.full((h, w), 300.0)
+    for a, b, f in zip(x, y, flux):
+        img += f * np.exp(-0.5 * ((xx - a) ** 2 + (yy - b) ** 2) / sig**2) / (2 * np.pi * sig**2)
+    for a, b in ((25.2, 20.3), (135.7, 25.8), (30.4, 100.6), (130.1, 95.2)):  # σ is measured on these
+        img += 7000.0 * np.exp(-0.5 * ((xx - a) ** 2 + (yy - b) ** 2) / sig**2) / (2 * np.pi * sig**2)
+    img = np.clip(np.round(rng.poisson(img) + 4.0 * rng.standard_normal(img.shape)), 0, 65535).astype(np.uint16)
+    two = detect_stars(img)
+    assert not two.blended.any() and len(two) + two.rejected["blended"] == 5  # 4 isolated + the blob, one way
+    three = detect_stars(img, deblend_max_stars=3)
+    assert len(three) == 7 and three.blended.sum() == 3
+    D = _pairs(three, x, y)
+    j = D.argmin(axis=0)
+    assert three.blended[j].all()
+    e = np.stack([three.x_px[j] - x, three.y_px[j] - y], axis=1)
+    assert np.all(np.abs(e) <= 4 * _crb_px(x, y, flux, (h, w), 300.0 + 16.0, sig))
