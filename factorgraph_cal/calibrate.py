@@ -38,7 +38,7 @@ from factorgraph_cal import camera as cm
 from factorgraph_cal import graph as gr
 from factorgraph_cal import rotations
 from factorgraph_cal.factors import StarBlock, star_residuals
-from factorgraph_cal.solve import joint_covariance, levenberg_marquardt
+from factorgraph_cal.solve import IndeterminateError, joint_covariance, levenberg_marquardt, marginals
 
 ARCSEC_RAD = np.pi / (180 * 3600)
 DEFAULT_CENTROID_SIGMA_PX = 0.1
@@ -339,7 +339,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         new_sigma_c = sigma_c
         absorbed = 0.0
         if sigma_c is not None:
-            marg = gtsam.Marginals(graph, values)
+            marg = marginals(graph, values)
             I = problem.n_cameras
             t_sq, tr_p = [], []
             for (n, i) in problem.blocks:
@@ -473,7 +473,40 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
     return per_cam, full_names, P_joint
 
 
+def _describe_key(problem: gr.Problem, key: int) -> str:
+    """What a graph key stands for, in the session's terms (frame numbers, camera ids)."""
+    s = gtsam.Symbol(key)
+    kind, j = chr(s.chr()), int(s.index())
+    cid, I = problem.camera_ids, problem.n_cameras
+    if kind == "a" and j < problem.n_frames:
+        return f"the attitude of frame {int(problem.frame_numbers[j])}"
+    if kind == "c" and j < I:
+        return f"the orientation of camera {cid[j]}"
+    if kind == "k" and j < I:
+        return f"the intrinsics of camera {cid[j]}"
+    if kind == "t" and j // I < problem.n_frames:
+        return f"the image motion of frame {int(problem.frame_numbers[j // I])}, camera {cid[j % I]}"
+    return f"variable {gtsam.DefaultKeyFormatter(key)}"
+
+
 def calibrate(session, options: Options = Options(), say=None) -> Calibration:
+    """Calibrate a session (see the module docstring); a singular system is a CalibrationError that
+    names the frame or camera whose variable the stars do not determine."""
+    problem_box: list = []
+    try:
+        return _calibrate(session, options, say, problem_box)
+    except IndeterminateError as exc:
+        if problem_box and exc.key is not None and options.mode == "joint":
+            what = _describe_key(problem_box[0], exc.key)
+        else:  # the sequential mode's first step numbers its variables per camera
+            what = f"variable {gtsam.DefaultKeyFormatter(exc.key)}" if exc.key is not None else "a variable"
+        raise CalibrationError(
+            f"{what} is not determined by the stars (the linear system is singular there): too few "
+            "stars with weight left after the robust loss, or stars on one line; check that frame's "
+            "or camera's identifications, or calibrate with the robust loss on") from None
+
+
+def _calibrate(session, options: Options, say, problem_box: list) -> Calibration:
     say = say or (lambda m: None)
     t0 = time.perf_counter()
     if options.mode not in ("joint", "sequential"):
@@ -484,6 +517,7 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
     directions = am.session_star_directions(session, options.model, options.zenith_limit_deg,
                                             refraction=options.refraction)
     problem, ex = build_problem(session, directions)
+    problem_box.append(problem)
     for line in ex.lines():
         say(line)
     preflight(problem)

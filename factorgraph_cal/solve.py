@@ -92,9 +92,31 @@ def _damping_dims(dims: dict, lam: float) -> gtsam.GaussianFactorGraph:
     return damp
 
 
+class IndeterminateError(ValueError):
+    """The linearized system is singular near ``key`` (a variable no factor determines)."""
+
+    def __init__(self, key: int | None, message: str):
+        super().__init__(message)
+        self.key = key
+
+
+def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Marginals:
+    """``gtsam.Marginals``, with GTSAM's indeterminate-system exception turned into an
+    :class:`IndeterminateError` that carries the key it names."""
+    try:
+        return gtsam.Marginals(graph, values)
+    except RuntimeError as exc:
+        import re
+
+        m = re.search(r"Indeterminate linear system detected while working near variable\s+(\d+)", str(exc))
+        if m is None:
+            raise
+        key = int(m.group(1))
+        raise IndeterminateError(key, f"the linear system is singular near {gtsam.DefaultKeyFormatter(key)}") from None
+
+
 def joint_covariance(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int]) -> np.ndarray:
     """The joint marginal covariance of ``keys`` (in their order, tangent spaces concatenated)."""
     if not keys:
         return np.zeros((0, 0))
-    marginals = gtsam.Marginals(graph, values)
-    return marginals.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+    return marginals(graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()

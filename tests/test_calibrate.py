@@ -304,3 +304,54 @@ def test_a_frame_with_every_star_rejected_is_named(tmp_path):
             b.weight = np.zeros(len(b))
     with pytest.raises(cal.CalibrationError, match=rf"frame\(s\) {problem.frame_numbers[n]}: every star was rejected"):
         cal._check_every_frame_has_weight(problem)
+
+
+def test_gtsam_indeterminate_system_becomes_an_error_with_its_key():
+    """A Rot3 that its only factor constrains in two of three axes (as a frame with one star would be):
+    GTSAM's Marginals throws its indeterminate-system exception; ours carries the key."""
+    import gtsam
+
+    from factorgraph_cal import graph as gr
+    from factorgraph_cal.solve import IndeterminateError, marginals
+
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    v.insert(gr.A(0), gtsam.Rot3())
+    v.insert(gr.A(1), gtsam.Rot3())
+    g.add(gtsam.PriorFactorRot3(gr.A(0), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)))
+
+    def two_axes(this, values, H):
+        if H is not None:
+            H[0] = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        return gtsam.Rot3.Logmap(values.atRot3(gr.A(1)))[:2]
+
+    g.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [gr.A(1)], two_axes))
+    with pytest.raises(IndeterminateError) as info:
+        marginals(g, v)
+    assert info.value.key == gr.A(1)
+
+
+def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
+    """calibrate() turns the singular system into a CalibrationError naming the session frame of the key."""
+    from factorgraph_cal import graph as gr
+    from factorgraph_cal import solve
+    from factorgraph_cal.solve import IndeterminateError
+
+    s = session_of(tmp_path, short_paper(), 42)
+    frame_numbers = []
+
+    def singular(graph, values):
+        raise IndeterminateError(gr.A(7), "singular")
+
+    real_build = cal.build_problem
+
+    def build(*a, **k):
+        problem, ex = real_build(*a, **k)
+        frame_numbers.append(int(problem.frame_numbers[7]))
+        return problem, ex
+
+    monkeypatch.setattr(cal, "marginals", singular)
+    monkeypatch.setattr(cal, "build_problem", build)
+    with pytest.raises(cal.CalibrationError) as info:
+        cal.calibrate(s)
+    assert str(info.value).startswith(f"the attitude of frame {frame_numbers[-1]} is not determined by the stars")
