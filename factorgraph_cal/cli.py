@@ -138,33 +138,25 @@ def default_output(session_dir: Path) -> Path:
     return p.parent / f"{p.name}-calibration"
 
 
+def calibration_options(args):
+    """The calibrate.Options of the shared calibration arguments (calibrate, batch, montecarlo)."""
+    from factorgraph_cal.calibrate import Options
+
+    return Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
+                   robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
+                   zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
+
+
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
-    from factorgraph_cal.calibrate import Options, calibrate
+    from factorgraph_cal.batch import load_for_calibration
+    from factorgraph_cal.calibrate import calibrate
     from factorgraph_cal.results import calibration_files, write_outputs
-    from factorgraph_cal.session import read_session
 
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
     out = args.output or default_output(args.session)
-    session = read_session(args.session)
-    if (session.detections is None or len(session.detections) == 0) and session.images:
-        from dataclasses import replace
-
-        from factorgraph_cal.identify import detect_session
-
-        say(f"no detections.csv: detecting and identifying the stars of {len(session.images)} images first")
-        dets, report = detect_session(session, say=say)
-        for line in report.lines():
-            say(f"detect: {line}")
-        session = replace(session, detections=dets)
-    if session.detections is None or not session.detections.identified.any():
-        from factorgraph_cal.tables import SessionError
-
-        raise SessionError(args.session, "", "no identified detections to calibrate with "
-                                             "(detections.csv with star_id, or images to detect them in)")
-    opts = Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
-                   robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
-                   zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
+    session = load_for_calibration(args.session, say=say)
+    opts = calibration_options(args)
     say(f"calibrating {session.name!r}: {len(session.cameras)} cameras, {len(session.frames)} frames "
         f"({opts.mode}, {opts.model} model)")
     cal = calibrate(session, opts, say=say)
@@ -173,6 +165,43 @@ def cmd_calibrate(args) -> int:
     print(files["summary.txt"], end="")
     print(f"wrote {out}/results.json, summary.txt, camchain.yaml, log.txt ({cal.seconds:.1f} s)")
     return EXIT_OK
+
+
+def cmd_batch(args) -> int:
+    """Calibrate many sessions, one job each, locally or on a Dask cluster."""
+    from factorgraph_cal import batch
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
+                           jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
+    print(batch.table_text(rows), end="")
+    print(f"wrote {args.output}/<session>/ and {args.output}/{batch.SUMMARY}")
+    return EXIT_FAILURE if any(r.get("status") == "failed" for r in rows) else EXIT_OK
+
+
+def cmd_montecarlo(args) -> int:
+    """Simulate and calibrate many seeds: actual errors against predicted sigmas, NEES."""
+    from factorgraph_cal import montecarlo as mc
+    from factorgraph_cal.simulate import ConfigError, load_config
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    if args.runs < 2:
+        raise ConfigError(f"--runs: expected at least 2 runs for statistics, got {args.runs}")
+    cfg = load_config(args.preset, args.config)
+    for a in args.set:
+        mc.set_key(cfg, a)
+    out = args.output or Path(f"montecarlo-{args.preset}")
+    seeds = list(range(args.first_seed, args.first_seed + args.runs))
+    label = (f"of preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
+             + (f" {' '.join(args.set)}" if args.set else "") + f", seeds {seeds[0]}–{seeds[-1]}")
+    stats = mc.study(cfg, calibration_options(args), seeds, out, engine=args.engine, jobs=args.jobs,
+                     scheduler=args.scheduler, skip_done=args.skip_done, say=say, label=label)
+    print(f"montecarlo {label}")
+    print(mc.table_text(stats), end="")
+    for f in stats["failed"]:
+        print(f"seed {f['seed']}: FAILED: {f['error']}")
+    print(f"wrote {out}/montecarlo.csv, nees.csv, runs.csv, study.json, normalized_errors.png, nees.png, mapping.png")
+    return EXIT_FAILURE if stats["failed"] else EXIT_OK
 
 
 def cmd_detect(args) -> int:
@@ -286,6 +315,40 @@ def cmd_study(args) -> int:
     return EXIT_OK
 
 
+def add_calibration_arguments(c) -> None:
+    """The calibration options, shared by calibrate, batch and montecarlo."""
+    c.add_argument("--mode", choices=("joint", "sequential"), default="joint",
+                   help="joint: one graph (default); sequential: intrinsics per camera first, then orientations")
+    c.add_argument("--model", choices=("full", "paper"), default="full", help="astrometry model (default full)")
+    rob = c.add_mutually_exclusive_group()
+    rob.add_argument("--robust", type=float, metavar="THRESH_PX",
+                     help="Huber threshold on a star's 2-D residual in px (default: 4 × the robust residual sigma)")
+    rob.add_argument("--no-robust", action="store_true", help="plain least squares")
+    c.add_argument("--fix-intrinsics", action="store_true", help="hold the factory intrinsics of session.toml")
+    c.add_argument("--no-image-motion", action="store_true",
+                   help="treat every star as independent (no per-(frame, camera) image-motion variable)")
+    c.add_argument("--zenith-limit", type=float, metavar="DEG",
+                   help="exclude stars farther from the zenith (default 70° full, 50° paper)")
+    c.add_argument("--no-refraction", action="store_true",
+                   help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
+
+
+def add_engine_arguments(p) -> None:
+    """Where the jobs run (batch, montecarlo)."""
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="worker processes of the local pool or of the Dask LocalCluster (default: the CPUs "
+                        "this process may use); with --scheduler the cluster's workers decide")
+    p.add_argument("--engine", choices=("local", "dask"), default="local",
+                   help="local: a process pool (default); dask: dask.distributed (pip install "
+                        "'factorgraph_cal[dask]'), a LocalCluster unless --scheduler is given")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="address of a running Dask scheduler (with --engine dask); paths must be the same on "
+                        "every worker")
+    p.add_argument("--skip-done", action="store_true",
+                   help="keep the outputs that are complete and verified from an earlier run; do the rest")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fgcal",
@@ -319,20 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "solved by Levenberg–Marquardt, and their joint covariance.")
     c.add_argument("session", type=Path, help="the session directory")
     c.add_argument("-o", "--output", type=Path, help="output directory (default: SESSION-calibration/ beside it)")
-    c.add_argument("--mode", choices=("joint", "sequential"), default="joint",
-                   help="joint: one graph (default); sequential: intrinsics per camera first, then orientations")
-    c.add_argument("--model", choices=("full", "paper"), default="full", help="astrometry model (default full)")
-    rob = c.add_mutually_exclusive_group()
-    rob.add_argument("--robust", type=float, metavar="THRESH_PX",
-                     help="Huber threshold on a star's 2-D residual in px (default: 4 × the robust residual sigma)")
-    rob.add_argument("--no-robust", action="store_true", help="plain least squares")
-    c.add_argument("--fix-intrinsics", action="store_true", help="hold the factory intrinsics of session.toml")
-    c.add_argument("--no-image-motion", action="store_true",
-                   help="treat every star as independent (no per-(frame, camera) image-motion variable)")
-    c.add_argument("--zenith-limit", type=float, metavar="DEG",
-                   help="exclude stars farther from the zenith (default 70° full, 50° paper)")
-    c.add_argument("--no-refraction", action="store_true",
-                   help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
+    add_calibration_arguments(c)
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.set_defaults(func=cmd_calibrate)
 
@@ -364,12 +414,42 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("-o", "--output", type=Path, help="output directory (default: study/ beside results.json)")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=cmd_study)
+
+    b = sub.add_parser("batch", help="calibrate many sessions, locally or on a Dask cluster",
+                       description="Calibrate every SESSION as fgcal calibrate does, one job each, into "
+                                   "DIR/<session directory name>/ (atomically, with the completion marker "
+                                   "batch.json); a failing session is reported and the others go on. Closing table "
+                                   "on stdout and DIR/batch.csv. Exit 1 if any session failed.")
+    b.add_argument("sessions", type=Path, nargs="+", metavar="SESSION", help="session directories")
+    b.add_argument("-o", "--output", type=Path, default=Path("batch-calibration"),
+                   help="output directory (default: batch-calibration/)")
+    add_engine_arguments(b)
+    add_calibration_arguments(b)
+    b.set_defaults(func=cmd_batch)
+
+    m = sub.add_parser("montecarlo", help="simulate and calibrate many seeds: actual error against predicted",
+                       description="Simulate and calibrate RUNS seeds of a preset (each in a temporary directory, "
+                                   "removed after); per camera and parameter the actual error against the truth, "
+                                   "the predicted sigma, their ratio, and the NEES with its chi-square bounds; "
+                                   "montecarlo.csv, nees.csv, runs.csv, study.json and plots in DIR. "
+                                   "Exit 1 if any run failed.")
+    m.add_argument("--preset", default="paper", choices=preset_names(), help="simulation preset (default: paper)")
+    m.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
+    m.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one configuration key, e.g. noise.wrong_id_fraction=0.02 (repeatable)")
+    m.add_argument("--runs", type=int, default=200, help="number of seeds (default 200)")
+    m.add_argument("--first-seed", type=int, default=1000, help="seeds are FIRST … FIRST+RUNS−1 (default 1000)")
+    m.add_argument("-o", "--output", type=Path, help="output directory (default: montecarlo-PRESET/)")
+    add_engine_arguments(m)
+    add_calibration_arguments(m)
+    m.set_defaults(func=cmd_montecarlo)
     return parser
 
 
 def main(argv=None) -> int:
     from factorgraph_cal.astrometry import AstrometryError
     from factorgraph_cal.calibrate import CalibrationError
+    from factorgraph_cal.engines import EngineError
     from factorgraph_cal.simulate import ConfigError
     from factorgraph_cal.tables import SessionError
 
@@ -378,7 +458,7 @@ def main(argv=None) -> int:
     warnings.showwarning = _print_warning
     try:
         return args.func(args)
-    except (SessionError, ConfigError, AstrometryError, CalibrationError) as exc:
+    except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (FileExistsError, FileNotFoundError, PermissionError) as exc:
