@@ -196,9 +196,10 @@ def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, sc
     import fcntl
     import shutil
 
-    from factorgraph_cal.engines import executor, run_jobs
+    from factorgraph_cal.engines import executor, run_jobs, validate
 
     say = say or (lambda m: None)
+    validate(engine, jobs, scheduler)
     out_dir = Path(out_dir)
     pairs = plan(sessions, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -34,18 +34,23 @@ def default_jobs() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def validate(engine: str, jobs: int | None, scheduler: str | None) -> None:
+    """Raise EngineError for engine options that cannot work (before any job is started)."""
+    if engine not in ENGINES:
+        raise EngineError(f"--engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
+    if jobs is not None and jobs < 1:
+        raise EngineError(f"--jobs: expected a number of workers >= 1, got {jobs}")
+    if scheduler and engine != "dask":
+        raise EngineError("--scheduler needs --engine dask")
+
+
 @contextmanager
 def executor(engine: str = "local", jobs: int | None = None, scheduler: str | None = None, say=None):
     """``with executor(...) as ex:`` an Executor; on leaving, pending jobs are cancelled and
     everything this call started (processes, a LocalCluster) is shut down."""
     say = say or (lambda m: None)
-    if engine not in ENGINES:
-        raise EngineError(f"--engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
-    if jobs is not None and jobs < 1:
-        raise EngineError(f"--jobs: expected a number of workers >= 1, got {jobs}")
+    validate(engine, jobs, scheduler)
     if engine == "local":
-        if scheduler:
-            raise EngineError("--scheduler needs --engine dask")
         import multiprocessing
 
         n = jobs or default_jobs()

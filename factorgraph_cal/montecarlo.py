@@ -429,9 +429,10 @@ def study(cfg: dict, options, seeds: list[int], out, *, engine="local", jobs=Non
     them when configuration, options and software version are the same).
     """
     from factorgraph_cal.atomic import staged_file
-    from factorgraph_cal.engines import executor, run_jobs
+    from factorgraph_cal.engines import executor, run_jobs, validate
 
     say = say or (lambda m: None)
+    validate(engine, jobs, scheduler)
     out = Path(out)
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "study.json").is_file()
                                                and not (out / "runs").is_dir())):

@@ -10,59 +10,39 @@ camera with the truth after one common rotation (factorgraph_cal.evaluate): the
 actual RMS error over the sensor, the error predicted by the joint covariance, and
 their ratio; with --fix-intrinsics on sessions whose factory intrinsics are the
 truth (scene.factory_values = "truth"), also each rotation error in units of its σ.
+Each seed is one ``factorgraph_cal.montecarlo.run_seed`` job, run here one after
+the other; ``fgcal montecarlo`` runs the same jobs in parallel and adds per-parameter
+ratios and the NEES.
 """
 
 import argparse
 import json
 import statistics
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from factorgraph_cal import calibrate as cal
-from factorgraph_cal import evaluate, rotations
+from factorgraph_cal import montecarlo as mc
 from factorgraph_cal import simulate as sim
-from factorgraph_cal.session import read_session
+
+set_key = mc.set_key  # --set a.b=value, as fgcal montecarlo --set
 
 
-def set_key(cfg, assignment):
-    key, value = assignment.split("=", 1)
-    node = cfg
-    parts = key.split(".")
-    for p in parts[:-1]:
-        node = node.setdefault(p, {})
-    try:
-        node[parts[-1]] = json.loads(value)
-    except json.JSONDecodeError:
-        node[parts[-1]] = value  # a bare string
-
-
-def run_one(cfg, seed, options, workdir):
-    out = sim.write_simulation(sim.simulate(cfg, seed=seed), Path(workdir) / f"s{seed}")
-    s = read_session(out)
-    t0 = time.perf_counter()
-    c = cal.calibrate(s, options)
-    secs = time.perf_counter() - t0
-    truth = {t.id: t for t in s.truth.cameras}
-    est = [{"id": r.id, "R_vf_cam": r.R_vf_cam, "p": r.intrinsics, "pixel_size_mm": r.pixel_size_mm,
-            "width_px": r.width_px, "height_px": r.height_px} for r in c.cameras]
-    tru = [dict(e, R_vf_cam=truth[e["id"]].R_vf_cam,
-                p=np.array([truth[e["id"]].focal_length_mm, *truth[e["id"]].principal_point_px,
-                            *truth[e["id"]].radial_distortion])) for e in est]
-    actual = evaluate.mapping_error_arcsec(est, tru)
-    pred = evaluate.predicted_mapping_sigma_arcsec(est, c.joint_parameters, c.joint_covariance)
-    rot_z = {}
-    for r in c.cameras:
-        if not r.reference:
-            err = rotations.log_so3(truth[r.id].R_vf_cam.T @ r.R_vf_cam)
-            sd = np.sqrt(np.diag(r.covariance[:3, :3]))
-            rot_z[r.id] = (err / sd).tolist()
-    return {"seed": seed, "actual_arcsec": actual, "predicted_arcsec": pred, "rotation_error_sigmas": rot_z,
-            "sigma0": c.sigma0, "image_motion_sigma_arcsec": c.image_motion_sigma_arcsec,
-            "n_outliers": len(c.outliers), "n_observations": c.n_observations, "seconds": secs}
+def run_one(cfg, seed, options):
+    """One seed through ``montecarlo.run_seed`` (the same job as ``fgcal montecarlo``)."""
+    r = mc.run_seed(cfg, seed, options)
+    if r["status"] != "ok":
+        sys.exit(f"seed {seed}: {r['error']}")
+    cams = r["cameras"]
+    rot_z = {cid: [c["errors"][a] / c["sigmas"][a] for a in ("rot_x", "rot_y", "rot_z")]
+             for cid, c in cams.items() if "rot_x" in c["errors"]}
+    return {"seed": seed, "actual_arcsec": {cid: c["mapping_actual_arcsec"] for cid, c in cams.items()},
+            "predicted_arcsec": {cid: c["mapping_predicted_arcsec"] for cid, c in cams.items()},
+            "rotation_error_sigmas": rot_z, "sigma0": r["sigma0"],
+            "image_motion_sigma_arcsec": r["image_motion_sigma_arcsec"], "n_outliers": r["n_outliers"],
+            "n_observations": r["n_observations"], "seconds": r["seconds"]}
 
 
 def main(argv=None):
@@ -85,13 +65,12 @@ def main(argv=None):
     options = cal.Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
                           robust=not args.no_robust, image_motion=not args.no_image_motion)
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for seed in range(args.first_seed, args.first_seed + args.seeds):
-            rows.append(run_one(cfg, seed, options, tmp))
-            r = rows[-1]
-            print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}″/{r['predicted_arcsec'][k]:.3f}″"
-                                               for k, v in r["actual_arcsec"].items())
-                  + f"  ({r['seconds']:.1f} s)", file=sys.stderr)
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        rows.append(run_one(cfg, seed, options))
+        r = rows[-1]
+        print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}″/{r['predicted_arcsec'][k]:.3f}″"
+                                           for k, v in r["actual_arcsec"].items())
+              + f"  ({r['seconds']:.1f} s)", file=sys.stderr)
     cams = list(rows[0]["actual_arcsec"])
     print(f"{args.seeds} seeds of preset {args.preset!r} {' '.join(args.set)}; mode {args.mode}, model {args.model}"
           f"{', fixed intrinsics' if args.fix_intrinsics else ''}{', no robust loss' if args.no_robust else ''}"
