@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -167,13 +168,36 @@ def cmd_calibrate(args) -> int:
     return EXIT_OK
 
 
+@contextmanager
+def _sigterm_interrupts():
+    """While inside, SIGTERM (a job scheduler's or a kill's) ends a long run as Ctrl-C does: pending
+    jobs are cancelled, staging directories removed, the lock released (finished outputs stay and
+    --skip-done resumes). The previous handler is restored on leaving."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def cmd_batch(args) -> int:
     """Calibrate many sessions, one job each, locally or on a Dask cluster."""
     from factorgraph_cal import batch
 
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
-                           jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
+    with _sigterm_interrupts():
+        rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
+                               jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
     print(batch.table_text(rows), end="")
     print(f"wrote {args.output}/<session>/ and {args.output}/{batch.SUMMARY}")
     return EXIT_FAILURE if any(r.get("status") == "failed" for r in rows) else EXIT_OK
@@ -194,8 +218,9 @@ def cmd_montecarlo(args) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.runs))
     label = (f"of preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
              + (f" {' '.join(args.set)}" if args.set else "") + f", seeds {seeds[0]}–{seeds[-1]}")
-    stats = mc.study(cfg, calibration_options(args), seeds, out, engine=args.engine, jobs=args.jobs,
-                     scheduler=args.scheduler, skip_done=args.skip_done, say=say, label=label)
+    with _sigterm_interrupts():
+        stats = mc.study(cfg, calibration_options(args), seeds, out, engine=args.engine, jobs=args.jobs,
+                         scheduler=args.scheduler, skip_done=args.skip_done, say=say, label=label)
     print(f"montecarlo {label}")
     print(mc.table_text(stats), end="")
     for f in stats["failed"]:

@@ -60,7 +60,13 @@ def executor(engine: str = "local", jobs: int | None = None, scheduler: str | No
             try:
                 yield ex
             except BaseException:
+                # interrupted: cancel what is pending and end the workers now (a job already handed
+                # to a worker would otherwise run on after this process is gone); outputs are
+                # atomic, and the staging a killed job leaves is removed by the next run
+                workers = list((getattr(ex, "_processes", None) or {}).values())
                 ex.shutdown(wait=False, cancel_futures=True)
+                for w in workers:
+                    w.terminate()
                 raise
             ex.shutdown(wait=True)
         return

@@ -170,3 +170,18 @@ def test_inputs_never_modified(both_engines, sessions):
         if not fresh.exists():
             sim.write_simulation(sim.simulate(tiny_paper(), seed=int(name[1])), fresh)
         assert helpers.same_tree(sessions[name], fresh)
+
+
+def test_dask_scheduler_address(both_engines, sessions, tmp_path):
+    """--scheduler: the jobs go to a running cluster's scheduler (here a one-worker LocalCluster)."""
+    import logging
+
+    distributed = pytest.importorskip("distributed")
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=logging.ERROR) as cluster:
+        rc = main(["batch", str(sessions["s1"]), "-o", str(out), "--engine", "dask", "--scheduler",
+                   cluster.scheduler_address, "--quiet"])
+    assert rc == 0
+    local = both_engines["local"][1]
+    assert _results_without_time(out / "s1" / "results.json") == _results_without_time(local / "s1" / "results.json")
