@@ -42,6 +42,12 @@ def validate(engine: str, jobs: int | None, scheduler: str | None) -> None:
         raise EngineError(f"--jobs: expected a number of workers >= 1, got {jobs}")
     if scheduler and engine != "dask":
         raise EngineError("--scheduler needs --engine dask")
+    if engine == "dask":
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise EngineError("--engine dask needs dask.distributed, an optional extra: "
+                              "pip install 'factorgraph_cal[dask]'") from None
 
 
 @contextmanager
@@ -106,6 +112,8 @@ def _dask_executor(jobs, scheduler, say):
                           "pip install 'factorgraph_cal[dask]'") from None
     cluster = None
     if scheduler:
+        if jobs:
+            say(f"engine dask: --jobs {jobs} ignored: the workers of {scheduler} decide")
         try:
             client = Client(scheduler, timeout="20s")
         except (OSError, TimeoutError, ValueError) as exc:

@@ -185,3 +185,12 @@ def test_dask_scheduler_address(both_engines, sessions, tmp_path):
     assert rc == 0
     local = both_engines["local"][1]
     assert _results_without_time(out / "s1" / "results.json") == _results_without_time(local / "s1" / "results.json")
+
+
+def test_dask_missing_is_a_clear_error(sessions, tmp_path, monkeypatch, capsys):
+    import sys as _sys
+
+    monkeypatch.setitem(_sys.modules, "distributed", None)  # as if the [dask] extra were not installed
+    assert main(["batch", str(sessions["s1"]), "-o", str(tmp_path / "o"), "--engine", "dask"]) == 2
+    assert "pip install 'factorgraph_cal[dask]'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
