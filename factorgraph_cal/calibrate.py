@@ -35,6 +35,7 @@ import numpy as np
 from factorgraph_cal import astrometry as am
 from factorgraph_cal import camera as cm
 from factorgraph_cal import graph as gr
+from factorgraph_cal import batched as bt
 from factorgraph_cal import rotations
 from factorgraph_cal.factors import StarBlock, star_residuals
 from factorgraph_cal.solve import joint_covariance, levenberg_marquardt
@@ -214,7 +215,6 @@ class Fit:
     problem: gr.Problem
     options: gr.GraphOptions
     values: gtsam.Values
-    graph: gtsam.NonlinearFactorGraph
     scale: float  # star-noise scale relative to the centroid sigmas
     sigma_c_rad: float | None
     variance_factor: float
@@ -225,6 +225,25 @@ class Fit:
     outer_iterations: int
     robust_threshold_px: float | None
     log: list
+    families: tuple = ()
+    # the joint marginal covariance (unscaled) of graph.camera_keys, when the fast path computed it
+    camera_covariance_unscaled: np.ndarray | None = None
+    _graph: gtsam.NonlinearFactorGraph | None = None
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """The GTSAM graph of the final solve (one CustomFactor per (frame, camera)), built on first use:
+        the fast path never needs it."""
+        if self._graph is None:
+            self._graph = gr.build_graph(self.problem, self.options, gtsam.Values(self.values),
+                                         gr.DEFAULT_FAMILIES + tuple(self.families))
+        return self._graph
+
+    def camera_covariance(self) -> np.ndarray:
+        """Unscaled joint marginal covariance of the camera keys (graph.camera_keys order)."""
+        if self.camera_covariance_unscaled is not None:
+            return self.camera_covariance_unscaled
+        return joint_covariance(self.graph, self.values, [k for _, _, k in gr.camera_keys(self.problem, self.options)])
 
 
 def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
@@ -255,7 +274,18 @@ def _chi2_full_weight(problem: gr.Problem, resid: dict) -> tuple[float, int]:
 
 
 def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
-        init_values=None, max_outer=15, say=None) -> Fit:
+        init_values=None, max_outer=15, say=None, fast: bool | None = None) -> Fit:
+    """Robust IRLS + variance components around LM (module docstring).  ``fast`` (default: when no
+    extra factor families are given) evaluates all stars in one numpy pass and solves the Schur-reduced
+    system with GTSAM (batched.py); ``fast=False`` is the reference path (CustomFactor graph,
+    solve.levenberg_marquardt, gtsam.Marginals).  Both give the same iterates and covariances (tested)."""
+    if fast is None:
+        fast = not families
+    if fast and families:
+        raise ValueError("the fast path holds the default factor families only; use fast=False with families")
+    if fast:
+        return _fit_fast(problem, gopt, robust=robust, robust_px=robust_px, init_values=init_values,
+                         max_outer=max_outer, say=say)
     say = say or (lambda m: None)
     log: list = []
     base_sigma = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}
@@ -338,8 +368,95 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         I = problem.n_cameras
         chi2 += sum(float(np.sum(values.atVector(gr.T(n * I + i)) ** 2)) for (n, i) in problem.blocks) / sigma_c**2
     variance_factor = chi2 / max(2 * n_in - M, 1)
-    return Fit(problem, opts, values, graph, scale, sigma_c, variance_factor, M, residuals_before, resid,
-               total_iter, outer, threshold if robust else None, log)
+    return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, residuals_before, resid,
+               total_iter, outer, threshold if robust else None, log, tuple(families), None, graph)
+
+
+def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, init_values, max_outer, say) -> Fit:
+    """fit() on arrays: the same rounds, weights, variance components and stopping rules as the
+    reference path, each star factor evaluated in one numpy pass (batched.py)."""
+    say = say or (lambda m: None)
+    log: list = []
+    for b in problem.blocks.values():
+        b.weight = np.ones(len(b))
+    stars = bt.StarArrays(problem)
+    base_sigma = stars.sigma_px.copy()
+    values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
+    fg0 = bt.FastStarGraph(problem, gopt, stars)
+    st = fg0.state_from_values(values0)
+    e_before = stars.evaluate(st)[0]
+    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
+    M = _n_parameters(problem, gopt)
+    total_iter, threshold = 0, None
+    e = e_before
+
+    def reweight(e):
+        nonlocal threshold
+        if not robust:
+            w = np.isfinite(e).all(axis=1).astype(float)
+        else:
+            threshold = (4.0 * 1.4826 * float(np.nanmedian(np.abs(e)))) if robust_px is None else float(robust_px)
+            w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
+        change = float(np.max(np.abs(w - stars.weight))) if len(w) else 0.0
+        stars.push_weights(w)
+        return change
+
+    def set_scale():
+        stars.sigma_px = base_sigma * scale
+        for key, part in stars.split(stars.sigma_px).items():
+            problem.blocks[key].sigma_px = part.copy()
+
+    def solve(st, sigma_c):
+        set_scale()
+        opts = gr.GraphOptions(gopt.free_intrinsics, sigma_c, gopt.fixed_p)
+        fg = bt.FastStarGraph(problem, opts, stars)
+        if sigma_c is not None and st.t_rad is None:
+            st = st.copy()
+            st.t_rad = np.zeros((len(stars.keys), 2))
+        res = bt.levenberg_marquardt_fast(fg, st, log=log.append)
+        return fg, opts, res
+
+    def chi2_full_weight(e):
+        inl = stars.weight >= 1.0
+        return float(np.sum(np.sum(e[inl] ** 2, axis=1) / stars.sigma_px[inl] ** 2)), int(inl.sum())
+
+    for outer in range(1, max_outer + 1):
+        w_change = reweight(e)
+        fg, opts, res = solve(st, sigma_c)
+        st, total_iter = res.state, total_iter + res.n_iterations
+        e = stars.evaluate(st)[0]
+        chi2_in, n_in = chi2_full_weight(e)
+        new_sigma_c = sigma_c
+        absorbed = 0.0
+        if sigma_c is not None:
+            _, tr_p = fg.covariances(st)
+            t_sq = np.sum(st.t_rad ** 2, axis=1)
+            absorbed = float(np.sum(2 - tr_p / sigma_c**2))
+            new_sigma_c = float(np.sqrt(np.mean(t_sq + tr_p) / 2))
+        r_stars = max(2 * n_in - M - absorbed, 1.0)
+        new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+        msg = (f"outer {outer}: {res.n_iterations} LM iterations, noise scale {new_scale:.4f}"
+               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″" if new_sigma_c is not None else "")
+               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}" if robust else ""))
+        log.append(msg)
+        say(msg)
+        done = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
+                and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
+        scale, sigma_c = new_scale, new_sigma_c
+        if done and outer > 1:
+            break
+    reweight(e)
+    fg, opts, res = solve(st, sigma_c)
+    st, total_iter = res.state, total_iter + res.n_iterations
+    e = stars.evaluate(st)[0]
+    chi2, n_in = chi2_full_weight(e)
+    if sigma_c is not None:
+        chi2 += float(np.sum(st.t_rad ** 2)) / sigma_c**2
+    variance_factor = chi2 / max(2 * n_in - M, 1)
+    P_cam, _ = fg.covariances(st)
+    values = fg.values_from_state(st)
+    return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, stars.split(e_before), stars.split(e),
+               total_iter, outer, threshold if robust else None, log, (), P_cam, None)
 
 
 # ============================================================================ results
@@ -394,7 +511,7 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
     """Per-camera 8×8 blocks and the joint matrix of all cameras' parameters (results order)."""
     problem, opts = fit_.problem, fit_.options
     keys = gr.camera_keys(problem, opts)
-    P = joint_covariance(fit_.graph, fit_.values, [k for _, _, k in keys]) * fit_.variance_factor
+    P = fit_.camera_covariance() * fit_.variance_factor
     names, slices, pos = [], {}, 0
     for i, kind, _ in keys:
         d = 3 if kind == "rot" else 5
@@ -457,17 +574,22 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
     f = fit(problem, gopt, robust=options.robust, robust_px=options.robust_px, families=options.families,
             max_outer=options.max_outer, say=say)
     per_cam_cov, names, P_joint = _covariances(f, intr_cov)
+    stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
+    stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)
+    for (n, i), b in problem.blocks.items():
+        stars_per_cam[i] += len(b)
+        stars_per_frame[n] += len(b)
     cams = []
     for i, cid in enumerate(problem.camera_ids):
         R = np.eye(3) if i == problem.reference else f.values.atRot3(gr.C(i)).matrix()
         p = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
-        n_i = sum(len(b) for (n, j), b in problem.blocks.items() if j == i)
+        n_i = int(stars_per_cam[i])
         cam = session.camera(cid)
         cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, problem, i),
                                  _rms_px(f.residuals_before, problem, i), n_i, i == problem.reference,
                                  problem.pixel_size_mm[i], cam.width_px, cam.height_px))
     frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
-               sum(len(b) for (m, i), b in problem.blocks.items() if m == n)) for n in range(problem.n_frames)]
+               int(stars_per_frame[n])) for n in range(problem.n_frames)]
     outliers = []
     det = session.detections
     if f.robust_threshold_px is not None:
@@ -508,7 +630,7 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
         f = fit(sub, gr.GraphOptions(True, None, None), robust=options.robust, robust_px=options.robust_px,
                 max_outer=options.max_outer)
         fixed_p[i] = f.values.atVector(gr.K(0))
-        covs[i] = joint_covariance(f.graph, f.values, [gr.K(0)]) * f.variance_factor
+        covs[i] = f.camera_covariance() * f.variance_factor  # sub-problem: the only camera key is K(0)
         rms[cid] = _rms_px(f.residuals_after, sub)
         say(f"sequential: {cid} intrinsics from {len(frames_i)} frames, residual RMS {rms[cid]:.4f} px")
         for key, b in problem.blocks.items():  # step 2 starts from full weights and the session's sigmas

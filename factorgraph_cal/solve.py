@@ -6,7 +6,9 @@ the damping ``λ I`` on every variable, solves the sparse linear system by
 GTSAM's elimination, and accepts the step if the error decreases (λ ← λ/10),
 otherwise rejects it (λ ← 10 λ).  It stops when the largest correction, expressed
 as its effect on a direction in rad, is below ``tol_rad`` (1e-9 rad as in the
-source method), or the relative decrease of the error is below ``rel_tol``.
+source method), or the relative decrease of the error is below ``rel_tol``.  A step
+below ``tol_rad`` that does not decrease the error also ends the loop: at the optimum
+the error's change is round-off, and raising λ further only wastes iterations.
 """
 
 from __future__ import annotations
@@ -70,6 +72,9 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 out.converged = True
                 break
         else:
+            if max_corr < tol_rad:  # the step is below the threshold already: rejecting it is round-off
+                out.converged = True
+                break
             lam *= 10.0
             if lam > 1e12:
                 break

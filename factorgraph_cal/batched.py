@@ -1,0 +1,485 @@
+"""The fast path: all star factors evaluated in one numpy pass, the LM step by Schur complement.
+
+Same equations as :mod:`factorgraph_cal.factors` (the reference: one ``CustomFactor`` per
+(frame, camera)), evaluated for every star of the session at once (performance-notes.md §8):
+
+    v_j = R_enu_vf,nᵀ s_enu,j,   s_j = R_vf_cam,iᵀ v_j,   o_j = s_j + [t_g, 0] × s_j,
+    e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px)
+
+whitened by ``sqrt(w_j)/σ_j``.  The Gauss–Newton system ``(JᵀJ + λI) δ = −Jᵀr`` of the whole
+graph (stars, image-motion priors, intrinsics and orientation priors) is the same as the one
+solve.levenberg_marquardt hands to GTSAM; here the variables local to one frame — its attitude
+``a_n`` (3) and its image-motion tilts ``t_g`` (2 per camera) — are eliminated in batched numpy
+(first each ``t_g``, then each ``a_n``), which leaves the Schur complement ``S δc = g_c`` on the
+calibration keys ``C(i)``, ``K(i)`` (≤ 8 per camera).  That reduced system, together with the
+prior factors linearized by GTSAM, is a ``gtsam.GaussianFactorGraph`` solved by GTSAM; the local
+corrections follow by back-substitution ``δa_n = H_aa⁻¹ (g_a − H_ac δc)``.
+
+The marginal covariance of the calibration keys is GTSAM's marginal of that reduced graph (the
+Schur complement *is* the marginal information), and the image-motion covariances follow from
+the block inverse ``P_tt = H_tt⁻¹ + E P_yy Eᵀ``, ``E = H_tt⁻¹ H_ty`` — no relinearization and no
+Python callbacks (performance-notes.md §5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal import graph as gr
+from factorgraph_cal.solve import Iteration
+
+_CHUNK_STARS = 60000  # stars per chunk of the normal-equation accumulation (13×13 per star)
+
+
+def exp_so3_batch(w: np.ndarray) -> np.ndarray:
+    """Rodrigues ``Exp(w) = I + sin θ/θ [w×] + (1 − cos θ)/θ² [w×]²`` for (n, 3) → (n, 3, 3)."""
+    th2 = np.einsum("ki,ki->k", w, w)
+    th = np.sqrt(th2)
+    small = th2 < 1e-16
+    safe = np.where(small, 1.0, th)
+    A = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    B = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.eye(3) + A[:, None, None] * K + B[:, None, None] * (K @ K)
+
+
+@dataclass
+class State:
+    """All variables of the star graph as arrays: R_enu_vf (N,3,3), R_vf_cam (I,3,3), p (I,5), t_rad (G,2)."""
+
+    R_enu_vf: np.ndarray
+    R_vf_cam: np.ndarray
+    p: np.ndarray
+    t_rad: np.ndarray | None
+
+    def copy(self) -> "State":
+        return State(self.R_enu_vf.copy(), self.R_vf_cam.copy(), self.p.copy(),
+                     None if self.t_rad is None else self.t_rad.copy())
+
+
+class StarArrays:
+    """Every star of ``problem.blocks`` concatenated in block order (blocks sorted by (frame, camera))."""
+
+    def __init__(self, problem: gr.Problem):
+        self.problem = problem
+        self.keys = list(problem.blocks)
+        blocks = [problem.blocks[k] for k in self.keys]
+        self.sizes = np.array([len(b) for b in blocks], dtype=np.int64)
+        self.start = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
+        self.block_frame = np.array([k[0] for k in self.keys], dtype=np.int64)
+        self.block_cam = np.array([k[1] for k in self.keys], dtype=np.int64)
+        self.x_px = np.concatenate([b.x_px for b in blocks])
+        self.y_px = np.concatenate([b.y_px for b in blocks])
+        self.s_enu = np.concatenate([b.s_enu for b in blocks])
+        self.block = np.repeat(np.arange(len(blocks)), self.sizes)
+        self.frame = self.block_frame[self.block]
+        self.cam = self.block_cam[self.block]
+        self.pixel_mm = problem.pixel_size_mm[self.cam]
+        self.sigma_px = np.ones(len(self.x_px))
+        self.weight = np.ones(len(self.x_px))
+        self.pull()
+        # frames are contiguous runs of blocks (keys sorted by frame)
+        order = np.argsort(self.block_frame, kind="stable")
+        assert np.all(order == np.arange(len(order))), "blocks must be sorted by frame"
+        self.frame_block_start = np.searchsorted(self.block_frame, np.arange(problem.n_frames))
+
+    def __len__(self):
+        return len(self.x_px)
+
+    def pull(self):
+        """Read the blocks' current sigmas and IRLS weights (fit() updates them between solves)."""
+        blocks = [self.problem.blocks[k] for k in self.keys]
+        self.sigma_px = np.concatenate([b.sigma_px for b in blocks])
+        self.weight = np.concatenate([b.weight for b in blocks])
+
+    def split(self, a: np.ndarray) -> dict:
+        """Per-star array → {(n, i): rows of that block}."""
+        parts = np.split(a, self.start[1:])
+        return dict(zip(self.keys, parts))
+
+    def push_weights(self, w: np.ndarray):
+        for key, part in self.split(w).items():
+            self.problem.blocks[key].weight = part.copy()
+        self.weight = w.copy()
+
+    def evaluate(self, st: State, jacobians: bool = False):
+        """Unwhitened residuals ``e`` (R, 2) px and, if asked, (J_a, J_b, J_p, J_t) per star as in
+        factors.star_residuals: ``(R,2,3)``, ``(R,2,3)``, ``(R,2,5)``, ``(R,2,2)``."""
+        Rf = st.R_enu_vf[self.frame]
+        Rc = st.R_vf_cam[self.cam]
+        v = np.einsum("kji,kj->ki", Rf, self.s_enu)  # R_enu_vfᵀ s
+        s = np.einsum("kji,kj->ki", Rc, v)  # R_vf_camᵀ v
+        if st.t_rad is not None:
+            t3 = np.zeros((len(s), 3))
+            t3[:, :2] = st.t_rad[self.block]
+            o = s + np.cross(t3, s)
+        else:
+            o = s
+        p = st.p[self.cam]
+        F, x0, y0, k1, k2 = p.T
+        dx, dy = self.x_px - x0, self.y_px - y0
+        s2 = (self.pixel_mm / F) ** 2
+        rho2 = s2 * (dx * dx + dy * dy)
+        g = 1.0 + k1 * rho2 + k2 * rho2 * rho2
+        f_px = F / self.pixel_mm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sz = np.where(o[:, 2] > 0, o[:, 2], np.nan)
+            q = f_px[:, None] * o[:, :2] / sz[:, None]
+        e = np.stack([dx * g, dy * g], axis=-1) - q
+        if not jacobians:
+            return e, None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_z = 1.0 / o[:, 2]
+        J_q = np.zeros((len(s), 2, 3))
+        J_q[:, 0, 0] = f_px * inv_z
+        J_q[:, 1, 1] = f_px * inv_z
+        J_q[:, 0, 2] = -f_px * o[:, 0] * inv_z * inv_z
+        J_q[:, 1, 2] = -f_px * o[:, 1] * inv_z * inv_z
+        dq_dF = f_px[:, None] * o[:, :2] * inv_z[:, None] / F[:, None]
+        # uᵀ[w×] = (u × w)ᵀ for a row u
+        M = np.einsum("kij,klj->kil", J_q, Rc)  # J_q R_vf_camᵀ
+        J_a = -np.cross(M, v[:, None, :])
+        J_b = -np.cross(J_q, s[:, None, :])
+        J_t = np.cross(J_q, o[:, None, :])[:, :, :2] if st.t_rad is not None else None
+        gp = k1 + 2.0 * k2 * rho2
+        J_p = np.empty((len(s), 2, 5))
+        for row, d in ((0, dx), (1, dy)):
+            J_p[:, row, 0] = d * gp * (-2.0 * rho2 / F)
+            J_p[:, row, 1] = d * gp * (-2.0 * s2 * dx)
+            J_p[:, row, 2] = d * gp * (-2.0 * s2 * dy)
+            J_p[:, row, 3] = d * rho2
+            J_p[:, row, 4] = d * rho2 * rho2
+        J_p[:, 0, 1] -= g
+        J_p[:, 1, 2] -= g
+        J_p[:, :, 0] -= dq_dF
+        return e, (J_a, J_b, J_p, J_t)
+
+    def whitening(self) -> np.ndarray:
+        """``sqrt(w_j)/σ_j`` per star."""
+        return np.sqrt(self.weight) / self.sigma_px
+
+
+@dataclass
+class Layout:
+    """The calibration vector c: per camera [rot (3, non-reference), p (5, free intrinsics)], in
+    graph.camera_keys order; ``cols[i, :]`` maps camera i's 8 local columns into c (``Mc`` = unused)."""
+
+    keys: list  # (camera, kind, key) as graph.camera_keys
+    dims: list
+    offsets: list
+    Mc: int
+    cols: np.ndarray  # (I, 8)
+
+    @classmethod
+    def of(cls, problem: gr.Problem, options: gr.GraphOptions) -> "Layout":
+        keys = gr.camera_keys(problem, options)
+        dims = [3 if kind == "rot" else 5 for _, kind, _ in keys]
+        offsets = list(np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)) if keys else []
+        Mc = int(sum(dims))
+        cols = np.full((problem.n_cameras, 8), Mc, dtype=np.int64)
+        for (i, kind, _), off, d in zip(keys, offsets, dims):
+            if kind == "rot":
+                cols[i, :3] = np.arange(off, off + 3)
+            else:
+                cols[i, 3:] = np.arange(off, off + 5)
+        return cls(keys, dims, offsets, Mc, cols)
+
+
+def _prior_graph(problem: gr.Problem, options: gr.GraphOptions) -> gtsam.NonlinearFactorGraph:
+    """The non-star factors on the calibration keys (intrinsics and orientation priors), as GTSAM factors."""
+    g = gtsam.NonlinearFactorGraph()
+    gr.IntrinsicsPriorFamily().add(g, None, problem, options)
+    gr.OrientationPriorFamily().add(g, None, problem, options)
+    return g
+
+
+class FastStarGraph:
+    """The default graph (stars, image-motion priors, intrinsics and orientation priors) on arrays."""
+
+    def __init__(self, problem: gr.Problem, options: gr.GraphOptions, stars: StarArrays | None = None):
+        self.problem, self.options = problem, options
+        self.stars = stars if stars is not None else StarArrays(problem)
+        self.stars.pull()
+        self.layout = Layout.of(problem, options)
+        self.priors = _prior_graph(problem, options)
+        self.sigma_c = options.image_motion_sigma_rad
+        I = problem.n_cameras
+        self.scale_c = np.ones(self.layout.Mc)
+        for (i, kind, key), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
+            self.scale_c[off:off + d] = gr.key_scale_rad(problem, key, d)
+        self.I = I
+
+    # ------------------------------------------------------------------ state ⇄ gtsam.Values
+    def state_from_values(self, values: gtsam.Values) -> State:
+        pb, op = self.problem, self.options
+        Rf = np.array([values.atRot3(gr.A(n)).matrix() for n in range(pb.n_frames)])
+        Rc = np.array([np.eye(3) if i == pb.reference else values.atRot3(gr.C(i)).matrix()
+                       for i in range(pb.n_cameras)])
+        p = np.array([values.atVector(gr.K(i)) if op.free_intrinsics else op.fixed_p[i]
+                      for i in range(pb.n_cameras)], dtype=float)
+        t = None
+        if self.sigma_c is not None:
+            t = np.array([values.atVector(gr.T(n * self.I + i)) for (n, i) in self.stars.keys]).reshape(-1, 2)
+        return State(Rf, Rc, p, t)
+
+    def values_from_state(self, st: State, base: gtsam.Values | None = None) -> gtsam.Values:
+        """A ``gtsam.Values`` holding the state (other variables of ``base`` kept)."""
+        out = gtsam.Values(base) if base is not None else gtsam.Values()
+        pb = self.problem
+
+        def put(key, val):
+            if out.exists(key):
+                out.update(key, val)
+            else:
+                out.insert(key, val)
+        for n in range(pb.n_frames):
+            put(gr.A(n), gtsam.Rot3(st.R_enu_vf[n]))
+        self._put_calibration(st, put)
+        if st.t_rad is not None:
+            for g, (n, i) in enumerate(self.stars.keys):
+                put(gr.T(n * self.I + i), np.array(st.t_rad[g]))
+        return out
+
+    def _put_calibration(self, st: State, put):
+        for i, kind, key in self.layout.keys:
+            put(key, gtsam.Rot3(st.R_vf_cam[i]) if kind == "rot" else np.array(st.p[i], dtype=float))
+
+    def _calibration_values(self, st: State) -> gtsam.Values:
+        v = gtsam.Values()
+        self._put_calibration(st, v.insert)
+        return v
+
+    # ------------------------------------------------------------------ error
+    def error(self, st: State) -> float:
+        """``0.5 Σ |r|²`` over stars, image-motion priors and the prior factors (= graph.error)."""
+        e, _ = self.stars.evaluate(st)
+        w = self.stars.whitening()
+        bad = ~np.isfinite(e).all(axis=1)
+        r = np.where(bad[:, None], 0.0, e) * np.where(bad, 0.0, w)[:, None]
+        err = 0.5 * float(np.sum(r * r))
+        if st.t_rad is not None:
+            err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
+        return err + self.priors.error(self._calibration_values(st))
+
+    # ------------------------------------------------------------------ the reduced system
+    def reduced_system(self, st: State, lam: float):
+        """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated.
+
+        Returns the pieces needed to solve and back-substitute: per block the image-motion part,
+        per frame the attitude part, and ``(S, g_c)`` of the calibration vector (stars only)."""
+        sa, lay = self.stars, self.layout
+        e, (J_a, J_b, J_p, J_t) = sa.evaluate(st, jacobians=True)
+        w = sa.whitening()
+        bad = ~np.isfinite(e).all(axis=1)
+        w = np.where(bad, 0.0, w)
+        e = np.where(bad[:, None], 0.0, e)
+        has_t = st.t_rad is not None
+        parts = [J_a] + ([J_t] if has_t else []) + [J_b, J_p]
+        J = np.concatenate(parts, axis=2)  # (R, 2, 3 [+2] + 8)
+        J = np.where(bad[:, None, None], 0.0, J) * w[:, None, None]
+        r = e * w[:, None]
+        nl = 3 + (2 if has_t else 0)  # local columns: a, t
+        W = J.shape[2]
+        G = len(sa.keys)
+        Hb = np.empty((G, W, W))
+        gb = np.empty((G, W))
+        # block sums in chunks aligned to block boundaries (13×13 per star would not fit at 0.9 M stars)
+        bstart = np.append(sa.start, len(sa))
+        g0 = 0
+        while g0 < G:
+            g1 = int(np.searchsorted(bstart, bstart[g0] + _CHUNK_STARS, side="right")) - 1
+            g1 = min(max(g1, g0 + 1), G)
+            s0, s1 = bstart[g0], bstart[g1]
+            Jc, rc = J[s0:s1], r[s0:s1]
+            outer = np.einsum("kri,krj->kij", Jc, Jc)
+            grad = -np.einsum("kri,kr->ki", Jc, rc)
+            idx = sa.start[g0:g1] - s0
+            Hb[g0:g1] = np.add.reduceat(outer, idx, axis=0)
+            gb[g0:g1] = np.add.reduceat(grad, idx, axis=0)
+            g0 = g1
+        red = {}
+        # 1. eliminate the image-motion tilt of each block (prior t/σ_c plus damping)
+        if has_t:
+            it, iy = slice(3, 5), np.r_[0:3, 5:W]
+            Htt = Hb[:, it, it] + (1.0 / self.sigma_c ** 2 + lam) * np.eye(2)
+            gt = gb[:, it] - st.t_rad / self.sigma_c ** 2
+            Htt_inv = np.linalg.inv(Htt)
+            HtY = Hb[:, it][:, :, iy]
+            E = Htt_inv @ HtY  # (G, 2, 11)
+            HY = Hb[:, iy][:, :, iy] - np.swapaxes(HtY, 1, 2) @ E
+            gY = gb[:, iy] - np.einsum("gji,gj->gi", HtY, np.einsum("gij,gj->gi", Htt_inv, gt))
+            red.update(Htt_inv=Htt_inv, E=E, gt=gt)
+        else:
+            HY, gY = Hb, gb
+        # 2. per frame: sum the blocks' attitude parts; scatter the camera parts into c
+        fb = sa.frame_block_start
+        N = self.problem.n_frames
+        Haa = np.add.reduceat(HY[:, :3, :3], fb, axis=0) + lam * np.eye(3)
+        ga = np.add.reduceat(gY[:, :3], fb, axis=0)
+        Mc1 = lay.Mc + 1
+        colsb = lay.cols[sa.block_cam]  # (G, 8)
+        Hac_b = np.zeros((G, 3, Mc1))
+        for j in range(8):  # columns of one camera are distinct: no collisions within a block
+            Hac_b[np.arange(G), :, colsb[:, j]] += HY[:, :3, 3 + j]
+        Hac = np.add.reduceat(Hac_b, fb, axis=0)  # (N, 3, Mc+1)
+        Hcc = np.zeros((Mc1, Mc1))
+        gc = np.zeros(Mc1)
+        for i in range(self.I):
+            sel = sa.block_cam == i
+            if not sel.any():
+                continue
+            ci = lay.cols[i]
+            Hcc[np.ix_(ci, ci)] += HY[sel, 3:, 3:].sum(axis=0)
+            np.add.at(gc, ci, gY[sel, 3:].sum(axis=0))
+        Haa_inv = np.linalg.inv(Haa)
+        X = Haa_inv @ Hac  # (N, 3, Mc+1)
+        S = Hcc - np.einsum("nia,nib->ab", Hac, X)
+        gcr = gc - np.einsum("nia,ni->a", Hac, np.einsum("nij,nj->ni", Haa_inv, ga))
+        red.update(Haa_inv=Haa_inv, Hac=Hac, ga=ga, colsb=colsb, S=S[:lay.Mc, :lay.Mc], gc=gcr[:lay.Mc])
+        return red
+
+    def reduced_gaussian_graph(self, red: dict, st: State, lam: float) -> gtsam.GaussianFactorGraph:
+        """The reduced system on the calibration keys as a GTSAM ``GaussianFactorGraph``: the stars'
+        Schur complement as Hessian pieces (one per key and per key pair), the prior factors
+        linearized by GTSAM, and the damping ``√λ I`` on each calibration key."""
+        lay = self.layout
+        gfg = gtsam.GaussianFactorGraph()
+        S, gc = red["S"], red["gc"]
+        K = len(lay.keys)
+        sl = [slice(o, o + d) for o, d in zip(lay.offsets, lay.dims)]
+        for a in range(K):
+            gfg.push_back(gtsam.HessianFactor(lay.keys[a][2], S[sl[a], sl[a]], gc[sl[a]], 0.0))
+            for b in range(a + 1, K):
+                da, db = lay.dims[a], lay.dims[b]
+                gfg.push_back(gtsam.HessianFactor(lay.keys[a][2], lay.keys[b][2], np.zeros((da, da)), S[sl[a], sl[b]],
+                                                  np.zeros(da), np.zeros((db, db)), np.zeros(db), 0.0))
+        lin = self.priors.linearize(self._calibration_values(st))
+        for k in range(lin.size()):
+            gfg.push_back(lin.at(k))
+        if lam > 0:
+            root = np.sqrt(lam)
+            for (_, _, key), d in zip(lay.keys, lay.dims):
+                gfg.add(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d))
+        return gfg
+
+    def solve_step(self, st: State, lam: float):
+        """The damped Gauss–Newton step of all variables: (δa (N,3), δc (Mc,), δt (G,2) or None)."""
+        red = self.reduced_system(st, lam)
+        lay = self.layout
+        dc = np.zeros(lay.Mc + 1)
+        if lay.Mc:
+            gfg = self.reduced_gaussian_graph(red, st, lam)
+            delta = gfg.optimize()
+            for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims):
+                dc[off:off + d] = delta.at(key)
+        da = np.einsum("nij,nj->ni", red["Haa_inv"], red["ga"] - red["Hac"] @ dc)
+        dt = None
+        if st.t_rad is not None:
+            sa = self.stars
+            dY = np.concatenate([da[sa.block_frame], dc[red["colsb"]]], axis=1)  # (G, 11)
+            dt = np.einsum("gij,gj->gi", red["Htt_inv"], red["gt"]) - np.einsum("gij,gj->gi", red["E"], dY)
+        return da, dc[:lay.Mc], dt
+
+    def retract(self, st: State, da, dc, dt) -> State:
+        """``R ⊕ δ = R Exp(δ)`` for rotations, ``+`` for vectors (as gtsam.Values.retract)."""
+        out = st.copy()
+        out.R_enu_vf = st.R_enu_vf @ exp_so3_batch(da)
+        for (i, kind, _), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
+            if kind == "rot":
+                out.R_vf_cam[i] = st.R_vf_cam[i] @ exp_so3_batch(dc[None, off:off + 3])[0]
+            else:
+                out.p[i] = st.p[i] + dc[off:off + 5]
+        if dt is not None:
+            out.t_rad = st.t_rad + dt
+        return out
+
+    # ------------------------------------------------------------------ covariances
+    def covariances(self, st: State):
+        """At ``st`` (no damping): the joint marginal covariance of the calibration keys (layout order),
+        from GTSAM's ``Marginals`` of the reduced graph, and the trace of each block's image-motion
+        marginal covariance (or None)."""
+        red = self.reduced_system(st, 0.0)
+        lay = self.layout
+        Pc = np.zeros((lay.Mc + 1, lay.Mc + 1))
+        if lay.Mc:
+            gfg = self.reduced_gaussian_graph(red, st, 0.0)
+            zero = gtsam.VectorValues()
+            for (_, _, key), d in zip(lay.keys, lay.dims):
+                zero.insert(key, np.zeros(d))
+            marg = gtsam.Marginals(gfg, zero)
+            Pc[:lay.Mc, :lay.Mc] = marg.jointMarginalCovariance(gtsam.KeyVector([k for _, _, k in lay.keys])).fullMatrix()
+        tr_t = None
+        if st.t_rad is not None:
+            sa = self.stars
+            X = red["Haa_inv"] @ red["Hac"]  # (N, 3, Mc+1)
+            Pac = -X @ Pc  # (N, 3, Mc+1)
+            Paa = red["Haa_inv"] + np.einsum("nia,ab,njb->nij", X, Pc, X)
+            fbl, cb = sa.block_frame, red["colsb"]
+            G = len(sa.keys)
+            PY = np.empty((G, 11, 11))
+            PY[:, :3, :3] = Paa[fbl]
+            PYac = np.take_along_axis(Pac[fbl], cb[:, None, :].repeat(3, axis=1), axis=2)  # (G, 3, 8)
+            PY[:, :3, 3:] = PYac
+            PY[:, 3:, :3] = np.swapaxes(PYac, 1, 2)
+            PY[:, 3:, 3:] = Pc[cb[:, :, None], cb[:, None, :]]
+            E = red["E"]
+            Ptt = red["Htt_inv"] + E @ PY @ np.swapaxes(E, 1, 2)
+            tr_t = np.trace(Ptt, axis1=1, axis2=2)
+        return Pc[:lay.Mc, :lay.Mc], tr_t
+
+
+@dataclass
+class FastResult:
+    state: State
+    iterations: list = field(default_factory=list)
+    converged: bool = False
+
+    @property
+    def n_iterations(self) -> int:
+        return sum(1 for it in self.iterations if it.accepted)
+
+
+def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1e-9, rel_tol: float = 1e-12,
+                             max_iterations: int = 100, lambda_initial: float = 1e-5, log=None) -> FastResult:
+    """solve.levenberg_marquardt on the reduced system: the same damping, acceptance, λ schedule and
+    stopping rule (largest correction as its effect on a direction < ``tol_rad``, or the relative
+    decrease of the error < ``rel_tol``)."""
+    err = fg.error(st)
+    lam = lambda_initial
+    out = FastResult(st)
+    for it in range(1, max_iterations + 1):
+        da, dc, dt = fg.solve_step(st, lam)
+        corr = [np.max(np.abs(da))]
+        if dc.size:
+            corr.append(np.max(np.abs(dc * fg.scale_c)))
+        if dt is not None:
+            corr.append(np.max(np.abs(dt)))
+        max_corr = float(max(corr))
+        candidate = fg.retract(st, da, dc, dt)
+        new_err = fg.error(candidate)
+        accepted = new_err <= err
+        out.iterations.append(Iteration(it, new_err if accepted else err, lam, max_corr, accepted))
+        if log:
+            log(f"LM {it:3d}: error {new_err if accepted else err:.6e}  λ {lam:.1e}  "
+                f"max correction {max_corr:.2e} rad  {'accepted' if accepted else 'rejected'}")
+        if accepted:
+            rel = (err - new_err) / max(err, 1e-300)
+            st, err = candidate, new_err
+            lam = max(lam / 10.0, 1e-12)
+            if max_corr < tol_rad or rel < rel_tol:
+                out.converged = True
+                break
+        else:
+            if max_corr < tol_rad:  # the step is below the threshold already: rejecting it is round-off
+                out.converged = True
+                break
+            lam *= 10.0
+            if lam > 1e12:
+                break
+    out.state = st
+    return out
