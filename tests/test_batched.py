@@ -1,0 +1,197 @@
+"""The fast path (batched.py) against the reference path (one CustomFactor per (frame, camera),
+solve.levenberg_marquardt, gtsam.Marginals) on small simulated problems: the same residuals and
+Jacobians, the same LM steps, the same covariances, the same calibration.
+
+Tolerances: both paths evaluate the same formulas in float64, in a different order (one einsum
+over all stars against per-block numpy; Schur complement against GTSAM's elimination of the
+whole graph), so they differ by round-off amplified by the conditioning of the normal equations
+(the principal-point/tilt near-degeneracy of method.md §5 makes it ~1e6): 1e-12 relative for
+residuals and Jacobians, 1e-8 relative for steps and covariances; the solutions agree far below
+the convergence threshold of 1e-9 rad."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factorgraph_cal import astrometry as am
+from factorgraph_cal import batched as bt
+from factorgraph_cal import calibrate as cal
+from factorgraph_cal import graph as gr
+from factorgraph_cal import simulate as sim
+from factorgraph_cal.factors import star_residuals
+from factorgraph_cal.solve import _damping_dims, _dim
+
+ARCSEC = np.pi / (180 * 3600)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """The paper preset with 1-minute positions (≈ 18 frames, 3 cameras, ≈ 1000 stars, 0.5 % wrong ids)."""
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 60.0
+    s = sim.simulate(cfg, seed=5).session
+    pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
+    return pb
+
+
+def options(kind, problem):
+    sigma_c = ARCSEC if kind != "no-image-motion" else None
+    if kind == "fixed-intrinsics":
+        return gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
+    return gr.GraphOptions(True, sigma_c, None)
+
+
+def perturbed_values(problem, opts, seed=0):
+    """Initial values moved off the Wahba start (rotations by ~1e-4 rad, intrinsics, image motion)."""
+    rng = np.random.default_rng(seed)
+    v = gr.initial_values(problem, opts)
+    out = gtsam.Values()
+    for key in v.keys():
+        d = _dim(v, key)
+        ch = chr(gtsam.Symbol(key).chr())
+        if ch in "ac":
+            out.insert(key, v.atRot3(key).retract(rng.normal(scale=1e-4, size=3)))
+        elif ch == "k":
+            out.insert(key, v.atVector(key) + rng.normal(scale=[0.01, 0.3, 0.3, 1e-3, 0.05]))
+        else:
+            out.insert(key, v.atVector(key) + rng.normal(scale=ARCSEC, size=d))
+    return out
+
+
+KINDS = ["default", "no-image-motion", "fixed-intrinsics"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_residuals_and_jacobians_match_the_per_block_factor(problem, kind):
+    opts = options(kind, problem)
+    v = perturbed_values(problem, opts)
+    fg = bt.FastStarGraph(problem, opts)
+    st = fg.state_from_values(v)
+    e, (J_a, J_b, J_p, J_t) = fg.stars.evaluate(st, jacobians=True)
+    e_blocks = fg.stars.split(e)
+    parts = {name: fg.stars.split(J) for name, J in (("a", J_a), ("b", J_b), ("p", J_p), ("t", J_t)) if J is not None}
+    I = problem.n_cameras
+    for g, (n, i) in enumerate(fg.stars.keys):
+        t = st.t_rad[g] if st.t_rad is not None else None
+        e_ref, J_ref = star_residuals(problem.blocks[(n, i)], st.R_enu_vf[n], st.R_vf_cam[i], st.p[i], t,
+                                      jacobians=True)
+        np.testing.assert_allclose(e_blocks[(n, i)], e_ref, rtol=1e-12, atol=1e-9)  # px; |e| up to ~1e3 px
+        for name, J in zip("abpt", J_ref):
+            if J is not None:
+                np.testing.assert_allclose(parts[name][(n, i)], J, rtol=1e-12, atol=1e-9 * np.max(np.abs(J)))
+    assert I == 3
+
+
+def reference_step(problem, opts, values, lam):
+    graph = gr.build_graph(problem, opts, values)
+    linear = graph.linearize(values)
+    dims = {key: _dim(values, key) for key in values.keys()}
+    damp = _damping_dims(dims, lam)
+    for k in range(damp.size()):
+        linear.push_back(damp.at(k))
+    return graph, linear.optimize()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("lam", [1e-5, 1.0])
+def test_lm_step_matches_gtsams_elimination_of_the_whole_graph(problem, kind, lam):
+    opts = options(kind, problem)
+    v = perturbed_values(problem, opts, seed=1)
+    _, delta = reference_step(problem, opts, v, lam)
+    fg = bt.FastStarGraph(problem, opts)
+    st = fg.state_from_values(v)
+    da, dc, dt = fg.solve_step(st, lam)
+    ref_a = np.array([delta.at(gr.A(n)) for n in range(problem.n_frames)])
+    np.testing.assert_allclose(da, ref_a, rtol=0, atol=1e-8 * np.max(np.abs(ref_a)))
+    ref_c = np.concatenate([delta.at(k) for _, _, k in fg.layout.keys]) if fg.layout.keys else np.zeros(0)
+    np.testing.assert_allclose(dc, ref_c, rtol=1e-8, atol=1e-8 * np.max(np.abs(ref_c), initial=0))
+    if dt is not None:
+        ref_t = np.array([delta.at(gr.T(n * problem.n_cameras + i)) for (n, i) in fg.stars.keys])
+        np.testing.assert_allclose(dt, ref_t, rtol=0, atol=1e-8 * np.max(np.abs(ref_t)))
+    # the retraction is GTSAM's (R Exp(δ), p + δ) and the error is graph.error: applied to GTSAM's own step
+    new = fg.retract(st, ref_a, ref_c, ref_t if dt is not None else None)
+    ref_v = v.retract(delta)
+    for n in range(problem.n_frames):
+        assert np.max(np.abs(new.R_enu_vf[n] - ref_v.atRot3(gr.A(n)).matrix())) < 1e-14
+    assert np.max(np.abs(fg.state_from_values(ref_v).p - new.p)) < 1e-12
+    graph = gr.build_graph(problem, opts, v)
+    assert fg.error(new) == pytest.approx(graph.error(ref_v), rel=1e-12)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_covariances_match_gtsam_marginals(problem, kind):
+    """Schur complement / GTSAM marginal of the reduced graph against gtsam.Marginals of the full
+    nonlinear graph (which relinearizes through the callbacks and eliminates everything)."""
+    opts = options(kind, problem)
+    v = perturbed_values(problem, opts, seed=2)
+    fg = bt.FastStarGraph(problem, opts)
+    st = fg.state_from_values(v)
+    P_c, tr_t = fg.covariances(st)
+    graph = gr.build_graph(problem, opts, v)
+    marg = gtsam.Marginals(graph, v)
+    keys = [k for _, _, k in fg.layout.keys]
+    if keys:
+        P_ref = marg.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+        # relative to the diagonal (the parameters' units differ by orders of magnitude)
+        d = np.sqrt(np.outer(np.diag(P_ref), np.diag(P_ref)))
+        assert np.max(np.abs(P_c - P_ref) / d) < 1e-9
+    if tr_t is not None:
+        ref = np.array([np.trace(marg.marginalCovariance(gr.T(n * problem.n_cameras + i)))
+                        for (n, i) in fg.stars.keys])
+        np.testing.assert_allclose(tr_t, ref, rtol=1e-9)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_fit_fast_equals_fit_reference(problem, kind):
+    """The whole estimator (Huber IRLS with gross rejection, variance components σ_c and noise
+    scale, the final solve and covariance) on both paths."""
+    opts = options(kind, problem)
+    out = {}
+    for fast in (True, False):
+        for b in problem.blocks.values():  # fit() rescales the sigmas: start each from the session's
+            b.sigma_px = np.full(len(b), 0.1)
+        out[fast] = cal.fit(problem, opts, fast=fast)
+        out[fast] = (out[fast], {k: b.weight.copy() for k, b in problem.blocks.items()},
+                     out[fast].camera_covariance())
+    (fa, wa, Pa), (fr, wr, Pr) = out[True], out[False]
+    assert fa.outer_iterations == fr.outer_iterations
+    # the last step of a solve lies at the round-off floor (error change ~1e-13 relative) and may be accepted
+    # on one path and rejected on the other: at most one iteration per solve (outer rounds + the final one)
+    assert abs(fa.iterations - fr.iterations) <= fr.outer_iterations + 1
+    assert fa.scale == pytest.approx(fr.scale, rel=1e-8)
+    assert fa.variance_factor == pytest.approx(fr.variance_factor, rel=1e-8)
+    if fr.sigma_c_rad is not None:
+        assert fa.sigma_c_rad == pytest.approx(fr.sigma_c_rad, rel=1e-7)
+    assert fa.robust_threshold_px == pytest.approx(fr.robust_threshold_px, rel=1e-8)
+    for k in wr:
+        np.testing.assert_allclose(wa[k], wr[k], rtol=0, atol=1e-8)
+    for n in range(problem.n_frames):
+        R = fa.values.atRot3(gr.A(n)).matrix().T @ fr.values.atRot3(gr.A(n)).matrix()
+        assert np.max(np.abs(R - np.eye(3))) < 1e-10  # rad, 1/10 of the 1e-9 rad threshold
+    for i, kind_, key in gr.camera_keys(problem, fa.options):
+        if kind_ == "rot":
+            R = fa.values.atRot3(key).matrix().T @ fr.values.atRot3(key).matrix()
+            assert np.max(np.abs(R - np.eye(3))) < 1e-10
+        else:
+            np.testing.assert_allclose(fa.values.atVector(key), fr.values.atVector(key), rtol=0,
+                                       atol=1e-9 * np.abs(fr.values.atVector(key)).max())
+    if Pr.size:
+        d = np.sqrt(np.outer(np.diag(Pr), np.diag(Pr)))
+        assert np.max(np.abs(Pa - Pr) / d) < 1e-7
+    # the residuals reported are the same
+    for k in fr.residuals_after:
+        np.testing.assert_allclose(fa.residuals_after[k], fr.residuals_after[k], rtol=0, atol=1e-7)
+
+
+def test_fast_path_refuses_extra_families(problem):
+    with pytest.raises(ValueError, match="fast path"):
+        cal.fit(problem, options("default", problem), families=(gr.ImageMotionFamily(),), fast=True)
+
+
+def test_exp_so3_batch_matches_gtsam():
+    rng = np.random.default_rng(4)
+    w = np.concatenate([rng.normal(size=(20, 3)), 1e-10 * rng.normal(size=(5, 3)), np.zeros((1, 3))])
+    R = bt.exp_so3_batch(w)
+    for k in range(len(w)):
+        assert np.max(np.abs(R[k] - gtsam.Rot3.Expmap(w[k]).matrix())) < 1e-14
