@@ -31,7 +31,7 @@ import numpy as np
 from factorgraph_cal import graph as gr
 from factorgraph_cal.solve import Iteration
 
-_CHUNK_STARS = 60000  # stars per chunk of the normal-equation accumulation (13×13 per star)
+_CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
 
 
 def exp_so3_batch(w: np.ndarray) -> np.ndarray:
@@ -270,72 +270,84 @@ class FastStarGraph:
     def reduced_system(self, st: State, lam: float):
         """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated.
 
+        Per star only the products with its local columns L = [J_a, J_t] are formed (5 × 14 numbers),
+        summed per block; the camera-camera products ``J_cᵀJ_c`` are one matrix product per camera.
         Returns the pieces needed to solve and back-substitute: per block the image-motion part,
         per frame the attitude part, and ``(S, g_c)`` of the calibration vector (stars only)."""
         sa, lay = self.stars, self.layout
         e, (J_a, J_b, J_p, J_t) = sa.evaluate(st, jacobians=True)
         w = sa.whitening()
         bad = ~np.isfinite(e).all(axis=1)
-        w = np.where(bad, 0.0, w)
-        e = np.where(bad[:, None], 0.0, e)
+        if bad.any():
+            w = np.where(bad, 0.0, w)
+            e = np.where(bad[:, None], 0.0, e)
+            J_a, J_b, J_p = (np.where(bad[:, None, None], 0.0, J) for J in (J_a, J_b, J_p))
+            J_t = None if J_t is None else np.where(bad[:, None, None], 0.0, J_t)
         has_t = st.t_rad is not None
-        parts = [J_a] + ([J_t] if has_t else []) + [J_b, J_p]
-        J = np.concatenate(parts, axis=2)  # (R, 2, 3 [+2] + 8)
-        J = np.where(bad[:, None, None], 0.0, J) * w[:, None, None]
+        nl = 5 if has_t else 3  # local columns: a, t
+        wcol = w[:, None, None]
+        L = (np.concatenate([J_a, J_t], axis=2) if has_t else J_a) * wcol  # (R, 2, nl)
+        Jc = np.concatenate([J_b, J_p], axis=2) * wcol  # (R, 2, 8)
         r = e * w[:, None]
-        nl = 3 + (2 if has_t else 0)  # local columns: a, t
-        W = J.shape[2]
+        X = np.concatenate([L, Jc, -r[:, :, None]], axis=2)  # (R, 2, nl + 9): [L | J_c | −r]
         G = len(sa.keys)
-        Hb = np.empty((G, W, W))
-        gb = np.empty((G, W))
-        # block sums in chunks aligned to block boundaries (13×13 per star would not fit at 0.9 M stars)
+        W = X.shape[2]
+        P = np.empty((G, nl, W))  # per block Lᵀ [L | J_c | −r]
         bstart = np.append(sa.start, len(sa))
         g0 = 0
-        while g0 < G:
+        while g0 < G:  # chunks aligned to block boundaries (memory at 0.9 M stars)
             g1 = int(np.searchsorted(bstart, bstart[g0] + _CHUNK_STARS, side="right")) - 1
             g1 = min(max(g1, g0 + 1), G)
             s0, s1 = bstart[g0], bstart[g1]
-            Jc, rc = J[s0:s1], r[s0:s1]
-            outer = np.einsum("kri,krj->kij", Jc, Jc)
-            grad = -np.einsum("kri,kr->ki", Jc, rc)
-            idx = sa.start[g0:g1] - s0
-            Hb[g0:g1] = np.add.reduceat(outer, idx, axis=0)
-            gb[g0:g1] = np.add.reduceat(grad, idx, axis=0)
+            Lc, Xc = L[s0:s1], X[s0:s1]
+            outer = Lc[:, 0, :, None] * Xc[:, 0, None, :]
+            outer += Lc[:, 1, :, None] * Xc[:, 1, None, :]
+            P[g0:g1] = np.add.reduceat(outer, sa.start[g0:g1] - s0, axis=0)
             g0 = g1
+        Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
+        gc = np.zeros(lay.Mc + 1)
+        for i in range(self.I):  # Σ J_cᵀJ_c and −J_cᵀr per camera: one product each
+            sel = sa.cam == i
+            if not sel.any():
+                continue
+            Ji = Jc[sel].reshape(-1, 8)
+            ci = lay.cols[i]
+            Hcc[np.ix_(ci, ci)] += Ji.T @ Ji
+            np.add.at(gc, ci, -(Ji.T @ r[sel].ravel()))
         red = {}
-        # 1. eliminate the image-motion tilt of each block (prior t/σ_c plus damping)
-        if has_t:
-            it, iy = slice(3, 5), np.r_[0:3, 5:W]
-            Htt = Hb[:, it, it] + (1.0 / self.sigma_c ** 2 + lam) * np.eye(2)
-            gt = gb[:, it] - st.t_rad / self.sigma_c ** 2
+        Haa_b = P[:, :3, :3]
+        Hac_b8 = P[:, :3, nl:nl + 8]
+        ga_b = P[:, :3, -1]
+        if has_t:  # 1. eliminate the image-motion tilt of each block (prior t/σ_c plus damping)
+            Htt = P[:, 3:5, 3:5] + (1.0 / self.sigma_c ** 2 + lam) * np.eye(2)
+            gt = P[:, 3:5, -1] - st.t_rad / self.sigma_c ** 2
             Htt_inv = np.linalg.inv(Htt)
-            HtY = Hb[:, it][:, :, iy]
-            E = Htt_inv @ HtY  # (G, 2, 11)
-            HY = Hb[:, iy][:, :, iy] - np.swapaxes(HtY, 1, 2) @ E
-            gY = gb[:, iy] - np.einsum("gji,gj->gi", HtY, np.einsum("gij,gj->gi", Htt_inv, gt))
+            HtY = np.concatenate([P[:, 3:5, :3], P[:, 3:5, nl:nl + 8]], axis=2)  # (G, 2, 11)
+            E = Htt_inv @ HtY
+            u = np.einsum("gij,gj->gi", Htt_inv, gt)
+            corr = np.swapaxes(HtY, 1, 2) @ E  # (G, 11, 11) = H_Yt H_tt⁻¹ H_tY
+            gcorr = np.einsum("gji,gj->gi", HtY, u)
+            Haa_b = Haa_b - corr[:, :3, :3]
+            Hac_b8 = Hac_b8 - corr[:, :3, 3:]
+            ga_b = ga_b - gcorr[:, :3]
+            for i in range(self.I):
+                sel = sa.block_cam == i
+                if sel.any():
+                    ci = lay.cols[i]
+                    Hcc[np.ix_(ci, ci)] -= corr[sel, 3:, 3:].sum(axis=0)
+                    np.add.at(gc, ci, -gcorr[sel, 3:].sum(axis=0))
             red.update(Htt_inv=Htt_inv, E=E, gt=gt)
-        else:
-            HY, gY = Hb, gb
         # 2. per frame: sum the blocks' attitude parts; scatter the camera parts into c
         fb = sa.frame_block_start
-        N = self.problem.n_frames
-        Haa = np.add.reduceat(HY[:, :3, :3], fb, axis=0) + lam * np.eye(3)
-        ga = np.add.reduceat(gY[:, :3], fb, axis=0)
+        Haa = np.add.reduceat(Haa_b, fb, axis=0) + lam * np.eye(3)
+        ga = np.add.reduceat(ga_b, fb, axis=0)
         Mc1 = lay.Mc + 1
         colsb = lay.cols[sa.block_cam]  # (G, 8)
         Hac_b = np.zeros((G, 3, Mc1))
+        rows = np.arange(G)
         for j in range(8):  # columns of one camera are distinct: no collisions within a block
-            Hac_b[np.arange(G), :, colsb[:, j]] += HY[:, :3, 3 + j]
+            Hac_b[rows, :, colsb[:, j]] += Hac_b8[:, :, j]
         Hac = np.add.reduceat(Hac_b, fb, axis=0)  # (N, 3, Mc+1)
-        Hcc = np.zeros((Mc1, Mc1))
-        gc = np.zeros(Mc1)
-        for i in range(self.I):
-            sel = sa.block_cam == i
-            if not sel.any():
-                continue
-            ci = lay.cols[i]
-            Hcc[np.ix_(ci, ci)] += HY[sel, 3:, 3:].sum(axis=0)
-            np.add.at(gc, ci, gY[sel, 3:].sum(axis=0))
         Haa_inv = np.linalg.inv(Haa)
         X = Haa_inv @ Hac  # (N, 3, Mc+1)
         S = Hcc - np.einsum("nia,nib->ab", Hac, X)

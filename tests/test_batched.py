@@ -5,9 +5,9 @@ Jacobians, the same LM steps, the same covariances, the same calibration.
 Tolerances: both paths evaluate the same formulas in float64, in a different order (one einsum
 over all stars against per-block numpy; Schur complement against GTSAM's elimination of the
 whole graph), so they differ by round-off amplified by the conditioning of the normal equations
-(the principal-point/tilt near-degeneracy of method.md §5 makes it ~1e6): 1e-12 relative for
-residuals and Jacobians, 1e-8 relative for steps and covariances; the solutions agree far below
-the convergence threshold of 1e-9 rad."""
+(the principal-point/tilt near-degeneracy of method.md §5 makes it ~4e6): 1e-12 relative for
+residuals and Jacobians, ε × cond × |step| for LM steps, 1e-9 relative for covariances; the
+solutions agree far below the convergence threshold of 1e-9 rad."""
 
 import gtsam
 import numpy as np
@@ -42,18 +42,27 @@ def options(kind, problem):
     return gr.GraphOptions(True, sigma_c, None)
 
 
+_SOLVED = {}
+
+
 def perturbed_values(problem, opts, seed=0):
-    """Initial values moved off the Wahba start (rotations by ~1e-4 rad, intrinsics, image motion)."""
+    """Values near the optimum (the Wahba start solved by LM), moved by ~1e-5 rad (rotations),
+    0.05 px (principal point), 1″ (image motion): a generic point where the linearization matters."""
     rng = np.random.default_rng(seed)
-    v = gr.initial_values(problem, opts)
+    key = (opts.free_intrinsics, opts.image_motion_sigma_rad)
+    if key not in _SOLVED:
+        fg = bt.FastStarGraph(problem, opts)
+        st = bt.levenberg_marquardt_fast(fg, fg.state_from_values(gr.initial_values(problem, opts))).state
+        _SOLVED[key] = fg.values_from_state(st)
+    v = _SOLVED[key]
     out = gtsam.Values()
     for key in v.keys():
         d = _dim(v, key)
         ch = chr(gtsam.Symbol(key).chr())
         if ch in "ac":
-            out.insert(key, v.atRot3(key).retract(rng.normal(scale=1e-4, size=3)))
+            out.insert(key, v.atRot3(key).retract(rng.normal(scale=1e-5, size=3)))
         elif ch == "k":
-            out.insert(key, v.atVector(key) + rng.normal(scale=[0.01, 0.3, 0.3, 1e-3, 0.05]))
+            out.insert(key, v.atVector(key) + rng.normal(scale=[0.002, 0.05, 0.05, 1e-4, 0.01]))
         else:
             out.insert(key, v.atVector(key) + rng.normal(scale=ARCSEC, size=d))
     return out
@@ -103,12 +112,21 @@ def test_lm_step_matches_gtsams_elimination_of_the_whole_graph(problem, kind, la
     st = fg.state_from_values(v)
     da, dc, dt = fg.solve_step(st, lam)
     ref_a = np.array([delta.at(gr.A(n)) for n in range(problem.n_frames)])
-    np.testing.assert_allclose(da, ref_a, rtol=0, atol=1e-8 * np.max(np.abs(ref_a)))
     ref_c = np.concatenate([delta.at(k) for _, _, k in fg.layout.keys]) if fg.layout.keys else np.zeros(0)
-    np.testing.assert_allclose(dc, ref_c, rtol=1e-8, atol=1e-8 * np.max(np.abs(ref_c), initial=0))
+    # round-off of two elimination orders: ε × cond × |δ| with the condition number of the reduced system
+    # (columns scaled to unit diagonal; ~4e6 with free intrinsics, the principal point/tilt trade) and the
+    # step in rad on a direction; ×10 for the accumulation
+    S = fg.reduced_system(st, lam)["S"]
+    d = np.sqrt(np.diag(S))
+    cond = np.linalg.cond(S / np.outer(d, d))
+    step = max(np.max(np.abs(ref_a)), np.max(np.abs(ref_c * fg.scale_c)))
+    tol_rad = max(10 * np.finfo(float).eps * cond, 1e-12) * step  # floor: sums over ~10³ stars
+    assert tol_rad < 1e-9  # a tenth of the convergence threshold or better here
+    assert np.max(np.abs(da - ref_a)) <= tol_rad
+    assert np.max(np.abs((dc - ref_c) * fg.scale_c), initial=0) <= tol_rad
     if dt is not None:
         ref_t = np.array([delta.at(gr.T(n * problem.n_cameras + i)) for (n, i) in fg.stars.keys])
-        np.testing.assert_allclose(dt, ref_t, rtol=0, atol=1e-8 * np.max(np.abs(ref_t)))
+        assert np.max(np.abs(dt - ref_t)) <= tol_rad
     # the retraction is GTSAM's (R Exp(δ), p + δ) and the error is graph.error: applied to GTSAM's own step
     new = fg.retract(st, ref_a, ref_c, ref_t if dt is not None else None)
     ref_v = v.retract(delta)

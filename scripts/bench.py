@@ -1,0 +1,434 @@
+#!/usr/bin/env python3
+"""Benchmark (issue 9): our solve against the seed's dense Gauss–Newton and scipy's sparse TRF.
+
+    python scripts/bench.py [--sizes 100,600,5000,20000] [--repeats 3] [--json FILE]
+
+For each size N a synthetic session is simulated (the paper preset with N frames one second
+apart, three cameras, Hp ≤ 6.6: ≈ 45 identified stars per frame, no misidentifications) and
+written to disk.  The common problem is the least-squares calibration graph of method.md §5:
+per-frame attitudes, the non-reference cameras' orientations, all intrinsics, the intrinsics and
+orientation priors, centroid sigma 0.1 px, no robust loss and no image-motion variables (the two
+baselines have neither).  Every method starts from the same Wahba initial values and stops at
+the same threshold: the largest correction, as its effect on a direction, below 1e-9 rad
+(or a relative error decrease below 1e-12).
+
+Methods, each repeat in its own subprocess (peak RSS is that process's own, imports included):
+
+* ``seed_dense_gn`` — the seed's method: dense Gauss–Newton, forward-difference Jacobian column
+  by column over all parameters, normal equations; sizes whose estimate exceeds 10 minutes (or
+  the machine's memory) are skipped and the estimate is printed;
+* ``scipy_trf_sparse`` — ``scipy.optimize.least_squares(method="trf")`` with ``jac_sparsity``
+  (finite differences grouped by the sparsity), ``tr_options=dict(atol=1e-12, btol=1e-12)``,
+  the same vectorized residual as ours, ``x_scale`` in rad on a direction;
+* ``ours_solve`` — batched.py's LM on the problem (graph arrays, solve, back to gtsam.Values);
+  its ``covariance_seconds`` is the marginal covariance at the solution, timed separately;
+* ``ours_end_to_end`` — read the session from disk, astrometry, problem, initial values, fit,
+  covariances (``calibrate(session, Options(robust=False, image_motion=False))``, the same
+  least-squares problem; fit() also re-estimates the noise scale, one more short solve);
+* ``ours_end_to_end_robust`` (extra) — the same with the default options: Huber IRLS, image
+  motion with σ_c and the noise scale by variance components.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ARCSEC_RAD = np.pi / (180 * 3600)
+TOL_RAD = 1e-9
+REL_TOL = 1e-12
+SEED_LIMIT_S = 600.0
+METHODS = ["seed_dense_gn", "scipy_trf_sparse", "ours_solve", "ours_end_to_end", "ours_end_to_end_robust"]
+
+
+# ============================================================================ the common problem
+
+
+def simulate_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int = 1) -> Path:
+    from factorgraph_cal import simulate as sim
+    if (out_dir / "session.toml").exists():
+        return out_dir
+    cfg = sim.load_config("paper")
+    cfg["scene"]["frame_period_s"] = 1.0
+    cfg["scene"]["turn_s"] = 1.0  # the next position starts one period later (frame numbers stay unique)
+    cfg["scene"]["mag_limit"] = mag_limit
+    cfg["noise"]["wrong_id_fraction"] = 0.0
+    per = [n_frames // 3 + (1 if k < n_frames % 3 else 0) for k in range(3)]
+    for pos, n in zip(cfg["position"], per):
+        pos["duration_s"] = float(n - 1)
+    sim.write_simulation(sim.simulate(cfg, seed=seed), out_dir)
+    return out_dir
+
+
+def build_case(session_dir: Path, case_file: Path) -> dict:
+    """The least-squares problem and its Wahba initial values, pickled for the workers."""
+    from factorgraph_cal import astrometry as am
+    from factorgraph_cal import calibrate as cal
+    from factorgraph_cal import graph as gr
+    from factorgraph_cal.session import read_session
+    if case_file.exists():
+        with open(case_file, "rb") as fh:
+            return pickle.load(fh)
+    s = read_session(session_dir)
+    problem, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
+    gopt = gr.GraphOptions(True, None, None)
+    v = gr.initial_values(problem, gopt)
+    init = dict(R_enu_vf=np.array([v.atRot3(gr.A(n)).matrix() for n in range(problem.n_frames)]),
+                R_vf_cam=np.array([np.eye(3) if i == problem.reference else v.atRot3(gr.C(i)).matrix()
+                                   for i in range(problem.n_cameras)]),
+                p=np.array([v.atVector(gr.K(i)) for i in range(problem.n_cameras)]))
+    case = dict(problem=problem, init=init, n_obs=problem.n_stars(), n_frames=problem.n_frames)
+    with open(case_file, "wb") as fh:
+        pickle.dump(case, fh)
+    return case
+
+
+class Packing:
+    """x = [δa_n (3N, R_enu_vf = R0 Exp(δa)), δc_i (3 per non-reference camera), p_i (5 per camera)]."""
+
+    def __init__(self, problem, init):
+        from factorgraph_cal import graph as gr
+        self.problem, self.init = problem, init
+        N, I = problem.n_frames, problem.n_cameras
+        self.nonref = [i for i in range(I) if i != problem.reference]
+        self.off_c = 3 * N
+        self.off_p = 3 * N + 3 * len(self.nonref)
+        self.M = self.off_p + 5 * I
+        self.scale = np.ones(self.M)
+        for i in range(I):
+            self.scale[self.off_p + 5 * i:self.off_p + 5 * i + 5] = gr.key_scale_rad(problem, gr.K(i), 5)
+
+    def x0(self):
+        x = np.zeros(self.M)
+        x[self.off_p:] = self.init["p"].ravel()
+        return x
+
+    def state(self, x):
+        from factorgraph_cal import batched as bt
+        N = self.problem.n_frames
+        Rf = self.init["R_enu_vf"] @ bt.exp_so3_batch(x[:3 * N].reshape(N, 3))
+        Rc = self.init["R_vf_cam"].copy()
+        for k, i in enumerate(self.nonref):
+            Rc[i] = Rc[i] @ bt.exp_so3_batch(x[None, self.off_c + 3 * k:self.off_c + 3 * k + 3])[0]
+        p = x[self.off_p:].reshape(-1, 5).copy()
+        return bt.State(Rf, Rc, p, None)
+
+
+def make_residual(problem, init):
+    """The whitened residual vector of the common problem: stars (batched.py), intrinsics priors,
+    orientation priors (as GTSAM's PriorFactor: Log(R_nominalᵀ R)/σ)."""
+    from factorgraph_cal import batched as bt
+    from factorgraph_cal import rotations as ro
+    from factorgraph_cal.graph import _MIN_PRIOR_SIGMA
+    pk = Packing(problem, init)
+    stars = bt.StarArrays(problem)
+    w = stars.whitening()
+    sig_p = np.maximum(problem.prior_p_sigma, _MIN_PRIOR_SIGMA)
+
+    def fun(x):
+        st = pk.state(x)
+        e, _ = stars.evaluate(st)
+        r_star = (e * w[:, None]).ravel()
+        r_p = ((st.p - problem.prior_p) / sig_p).ravel()
+        r_c = [ro.log_so3(problem.nominal_R_vf_cam[i].T @ st.R_vf_cam[i]) / problem.nominal_sigma_rad[i]
+               for i in pk.nonref]
+        return np.concatenate([r_star, r_p] + r_c)
+    return pk, stars, fun
+
+
+def solution_of(st) -> dict:
+    return dict(R_enu_vf=st.R_enu_vf, R_vf_cam=st.R_vf_cam, p=st.p)
+
+
+# ============================================================================ methods (in a worker)
+
+
+def run_ours_solve(case):
+    import gtsam
+
+    from factorgraph_cal import batched as bt
+    from factorgraph_cal import graph as gr
+    problem, init = case["problem"], case["init"]
+    gopt = gr.GraphOptions(True, None, None)
+    t0 = time.perf_counter()
+    fg = bt.FastStarGraph(problem, gopt)
+    st0 = bt.State(init["R_enu_vf"].copy(), init["R_vf_cam"].copy(), init["p"].copy(), None)
+    res = bt.levenberg_marquardt_fast(fg, st0, tol_rad=TOL_RAD, rel_tol=REL_TOL)
+    values = fg.values_from_state(res.state)
+    seconds = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    fg.covariances(res.state)
+    cov_s = time.perf_counter() - t1
+    assert isinstance(values, gtsam.Values) and res.converged
+    return dict(seconds=seconds, iterations=res.n_iterations, covariance_seconds=cov_s), solution_of(res.state)
+
+
+def run_scipy(case):
+    import scipy.sparse as sp
+    from scipy.optimize import least_squares
+    problem, init = case["problem"], case["init"]
+    t0 = time.perf_counter()
+    pk, stars, fun = make_residual(problem, init)
+    R = len(stars)
+    rows, cols = [], []
+    star_rows = np.arange(2 * R).reshape(R, 2)
+    for j in range(3):
+        cols.append(3 * stars.frame + j)
+        rows.append(star_rows)
+    cam_rot_col = {i: pk.off_c + 3 * k for k, i in enumerate(pk.nonref)}
+    for i in range(problem.n_cameras):
+        sel = np.flatnonzero(stars.cam == i)
+        cand = ([cam_rot_col[i] + j for j in range(3)] if i in cam_rot_col else []) + \
+               [pk.off_p + 5 * i + j for j in range(5)]
+        for c in cand:
+            rows.append(star_rows[sel])
+            cols.append(np.full(len(sel), c))
+    rr = [np.concatenate([r.ravel() for r in rows])]  # each (k, 2) star rows against (k,) columns
+    cc = [np.concatenate([np.repeat(c, 2) for c in cols])]
+    nxt = 2 * R
+    for i in range(problem.n_cameras):  # intrinsics priors
+        for j in range(5):
+            rr.append(np.array([nxt]))
+            cc.append(np.array([pk.off_p + 5 * i + j]))
+            nxt += 1
+    for i in pk.nonref:  # orientation priors
+        for j in range(3):
+            for jj in range(3):
+                rr.append(np.array([nxt + j]))
+                cc.append(np.array([cam_rot_col[i] + jj]))
+        nxt += 3
+    rr, cc = np.concatenate(rr), np.concatenate(cc)
+    sparsity = sp.csr_matrix((np.ones(len(rr)), (rr, cc)), shape=(nxt, pk.M))
+    state = {"x": pk.x0(), "stop": False}
+
+    def callback(intermediate_result):
+        x = intermediate_result.x
+        if np.max(np.abs((x - state["x"]) * pk.scale)) < TOL_RAD:
+            raise StopIteration
+        state["x"] = x.copy()
+
+    res = least_squares(fun, pk.x0(), jac_sparsity=sparsity, method="trf", x_scale=1.0 / pk.scale,
+                        ftol=REL_TOL, xtol=None, gtol=None, tr_options=dict(atol=1e-12, btol=1e-12),
+                        callback=callback)
+    seconds = time.perf_counter() - t0
+    return dict(seconds=seconds, iterations=int(res.njev), status=int(res.status)), solution_of(pk.state(res.x))
+
+
+def run_seed(case):
+    problem, init = case["problem"], case["init"]
+    t0 = time.perf_counter()
+    pk, stars, fun = make_residual(problem, init)
+    x = pk.x0()
+    f = fun(x)
+    it = 0
+    eps = np.finfo(float).eps ** 0.5
+    for it in range(1, 31):
+        J = np.empty((len(f), pk.M))
+        for m in range(pk.M):  # h_m = (f(x + dx·1_m) − f(x)) / dx
+            dx = eps * max(1.0, abs(x[m]))
+            xp = x.copy()
+            xp[m] += dx
+            J[:, m] = (fun(xp) - f) / dx
+        H = J.T @ J
+        g = J.T @ f
+        del J
+        step = -np.linalg.solve(H, g)
+        x = x + step
+        f = fun(x)
+        if np.max(np.abs(step * pk.scale)) < TOL_RAD:
+            break
+    seconds = time.perf_counter() - t0
+    return dict(seconds=seconds, iterations=it), solution_of(pk.state(x))
+
+
+def run_end_to_end(session_dir: Path, robust: bool):
+    from factorgraph_cal import batched as bt
+    from factorgraph_cal import calibrate as cal
+    from factorgraph_cal.session import read_session
+    t0 = time.perf_counter()
+    s = read_session(session_dir)
+    opts = cal.Options(robust=robust, image_motion=robust)
+    c = cal.calibrate(s, opts)
+    seconds = time.perf_counter() - t0
+    st = bt.State(np.array([R for _, R, _ in c.frames]), np.array([r.R_vf_cam for r in c.cameras]),
+                  np.array([r.intrinsics for r in c.cameras]), None)
+    return dict(seconds=seconds, iterations=c.iterations), solution_of(st)
+
+
+def worker(method: str, case_file: Path, session_dir: Path, sol_file: Path):
+    if method in ("ours_end_to_end", "ours_end_to_end_robust"):
+        row, sol = run_end_to_end(session_dir, method == "ours_end_to_end_robust")
+    else:
+        with open(case_file, "rb") as fh:
+            case = pickle.load(fh)
+        row, sol = {"ours_solve": run_ours_solve, "scipy_trf_sparse": run_scipy, "seed_dense_gn": run_seed}[method](case)
+    np.savez(sol_file, **sol)
+    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print("ROW " + json.dumps(row), flush=True)
+
+
+# ============================================================================ the parent
+
+
+def max_difference_arcsec(a: dict, b: dict, scale_p: np.ndarray) -> float:
+    """Largest difference of two solutions as an angle on a direction (″): frame and camera rotations,
+    intrinsics through their effect at the sensor corner (graph.key_scale_rad)."""
+    from factorgraph_cal import rotations as ro
+    d = 0.0
+    for key in ("R_enu_vf", "R_vf_cam"):
+        for Ra, Rb in zip(a[key], b[key]):
+            d = max(d, ro.angle_rad(Ra.T @ Rb))
+    d = max(d, float(np.max(np.abs((a["p"] - b["p"]) * scale_p))))
+    return d / ARCSEC_RAD
+
+
+def run_method(method, case_file, session_dir, sol_file, env):
+    cmd = [sys.executable, __file__, "--worker", method, "--case", str(case_file), "--session", str(session_dir),
+           "--solution", str(sol_file)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    for line in out.stdout.splitlines():
+        if line.startswith("ROW "):
+            return json.loads(line[4:])
+    raise RuntimeError(f"{method} failed:\n{out.stdout}\n{out.stderr}")
+
+
+def fit_exponent(n_obs, seconds) -> float:
+    return float(np.polyfit(np.log(n_obs), np.log(seconds), 1)[0])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="100,600,5000,20000")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/fgcal-bench"))
+    ap.add_argument("--mag-limit", type=float, default=6.6)
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--worker")
+    ap.add_argument("--case", type=Path)
+    ap.add_argument("--session", type=Path)
+    ap.add_argument("--solution", type=Path)
+    a = ap.parse_args(argv)
+    if a.worker:
+        worker(a.worker, a.case, a.session, a.solution)
+        return 0
+    from factorgraph_cal import graph as gr
+    sizes = [int(s) for s in a.sizes.split(",")]
+    methods = a.methods.split(",")
+    a.workdir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    total_mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    rows, seed_fit = [], []
+    for N in sizes:
+        session_dir = simulate_session(N, a.workdir / f"session-{N}", a.mag_limit)
+        case_file = a.workdir / f"case-{N}.pkl"
+        case = build_case(session_dir, case_file)
+        problem = case["problem"]
+        scale_p = np.array([gr.key_scale_rad(problem, gr.K(i), 5) for i in range(problem.n_cameras)])
+        n_obs, M = case["n_obs"], 3 * problem.n_frames + 3 * (problem.n_cameras - 1) + 5 * problem.n_cameras
+        print(f"N = {N}: {n_obs} observations, {M} parameters", flush=True)
+        sols = {}
+        for method in methods:
+            if method == "seed_dense_gn" and len(seed_fit) >= 1:
+                est_s, mem = estimate_seed(seed_fit, n_obs, M)
+                if est_s > SEED_LIMIT_S or mem > 0.8 * total_mem:
+                    print(f"  {method}: skipped, estimated {est_s:.0f} s and a {mem / 1e9:.1f} GB Jacobian", flush=True)
+                    rows.append(dict(method=method, n_frames=N, n_obs=n_obs, seconds=None, iterations=None,
+                                     peak_rss_mb=None, skipped=True, estimated_seconds=est_s,
+                                     jacobian_gb=mem / 1e9))
+                    continue
+            reps = []
+            for r in range(a.repeats):
+                sol_file = a.workdir / f"sol-{method}-{N}.npz"
+                reps.append(run_method(method, case_file, session_dir, sol_file, env))
+                print(f"  {method} repeat {r + 1}: {reps[-1]['seconds']:.3f} s, {reps[-1]['iterations']} iterations, "
+                      f"{reps[-1]['peak_rss_mb']:.0f} MB", flush=True)
+            with np.load(sol_file) as z:
+                sols[method] = {k: z[k] for k in z.files}
+            row = dict(method=method, n_frames=N, n_obs=n_obs,
+                       seconds=statistics.median(x["seconds"] for x in reps),
+                       iterations=reps[0]["iterations"],
+                       peak_rss_mb=max(x["peak_rss_mb"] for x in reps),
+                       seconds_all=[x["seconds"] for x in reps])
+            if "covariance_seconds" in reps[0]:
+                row["covariance_seconds"] = statistics.median(x["covariance_seconds"] for x in reps)
+            if method == "seed_dense_gn":
+                seed_fit.append((n_obs, M, row["seconds"] / max(row["iterations"], 1), row["iterations"]))
+            rows.append(row)
+        if "ours_solve" in sols:
+            for method, sol in sols.items():
+                if method != "ours_solve":
+                    d = max_difference_arcsec(sols["ours_solve"], sol, scale_p)
+                    for row in rows:
+                        if row["method"] == method and row["n_frames"] == N:
+                            row["max_diff_vs_ours_arcsec"] = d
+                    print(f"  {method} vs ours_solve: max difference {d:.2e}″", flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=1))
+    print()
+    print(markdown(rows, sizes))
+    return 0
+
+
+def estimate_seed(seed_fit, n_obs, M):
+    """Seed time per iteration ∝ M × (residual evaluation ∝ n_obs) + the normal equations ∝ n_obs M²,
+    from the measured sizes (least squares on both terms), times the iterations of the largest one."""
+    A = np.array([[m * n, n * m * m] for n, m, _, _ in seed_fit], dtype=float)
+    y = np.array([t for _, _, t, _ in seed_fit])
+    if len(seed_fit) >= 2:
+        c = np.linalg.lstsq(A, y, rcond=None)[0]
+        c = np.maximum(c, 0)
+    else:
+        c = np.array([y[0] / A[0, 0], 0.0])
+    per_it = c[0] * M * n_obs + c[1] * n_obs * M * M
+    iters = seed_fit[-1][3]
+    return float(per_it * iters), 8.0 * (2 * n_obs) * M
+
+
+def markdown(rows, sizes) -> str:
+    by = {(r["method"], r["n_frames"]): r for r in rows}
+
+    def cell(m, N):
+        r = by.get((m, N))
+        if r is None:
+            return "—"
+        if r.get("skipped"):
+            return f"skipped (est. ≈ {r['estimated_seconds']:.0f} s, {r['jacobian_gb']:.0f} GB Jacobian)"
+        return f"{r['seconds']:.3f} s / {r['iterations']} it / {r['peak_rss_mb']:.0f} MB"
+    methods = [m for m in METHODS if any(k[0] == m for k in by)]
+    out = ["| N frames | observations | " + " | ".join(f"`{m}`" for m in methods)
+           + " | ours covariance | speed-up vs seed (e2e) | vs scipy (solve) | max diff (″) seed, scipy |",
+           "|---" * (len(methods) + 6) + "|"]
+    for N in sizes:
+        ours = by.get(("ours_solve", N))
+        n_obs = next(r["n_obs"] for r in rows if r["n_frames"] == N)
+        seed, sci, e2e = by.get(("seed_dense_gn", N)), by.get(("scipy_trf_sparse", N)), by.get(("ours_end_to_end", N))
+        sp_seed = (f"{seed['seconds'] / e2e['seconds']:.0f}×" if seed and not seed.get("skipped") and e2e else
+                   (f"≈ {seed['estimated_seconds'] / e2e['seconds']:.0f}× (est.)" if seed and e2e else "—"))
+        sp_sci = f"{sci['seconds'] / ours['seconds']:.2f}×" if sci and ours else "—"
+        cov = (f"{ours['covariance_seconds']:.3f} s ({100 * ours['covariance_seconds'] / ours['seconds']:.0f} %)"
+               if ours else "—")
+        diffs = ", ".join(f"{by[(m, N)]['max_diff_vs_ours_arcsec']:.1e}" if (m, N) in by and
+                          "max_diff_vs_ours_arcsec" in by[(m, N)] else "—" for m in ("seed_dense_gn", "scipy_trf_sparse"))
+        out.append(f"| {N} | {n_obs} | " + " | ".join(cell(m, N) for m in methods)
+                   + f" | {cov} | {sp_seed} | {sp_sci} | {diffs} |")
+    for m in ("ours_solve", "ours_end_to_end", "ours_end_to_end_robust"):
+        pts = [(r["n_obs"], r["seconds"]) for r in rows if r["method"] == m and r.get("seconds")]
+        if len(pts) >= 2:
+            out.append(f"\nGrowth exponent of `{m}` time in the number of observations (least-squares fit of "
+                       f"log t on log n over {len(pts)} sizes): {fit_exponent(*zip(*pts)):.3f}")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
