@@ -267,17 +267,16 @@ class FastStarGraph:
         return err + self.priors.error(self._calibration_values(st))
 
     # ------------------------------------------------------------------ the reduced system
-    def reduced_system(self, st: State, lam: float):
-        """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated.
-
-        Per star only the products with its local columns L = [J_a, J_t] are formed (5 × 14 numbers),
-        summed per block; the camera-camera products ``J_cᵀJ_c`` are one matrix product per camera.
-        Returns the pieces needed to solve and back-substitute: per block the image-motion part,
-        per frame the attitude part, and ``(S, g_c)`` of the calibration vector (stars only)."""
+    def linearize(self, st: State) -> "Linearization":
+        """One pass over all stars: residuals, Jacobians, the error, and the undamped normal-equation
+        pieces.  Per star only the products with its local columns L = [J_a, J_t] are formed
+        (5 × 14 numbers), summed per block; the camera-camera products ``J_cᵀJ_c`` are one matrix
+        product per camera."""
         sa, lay = self.stars, self.layout
         e, (J_a, J_b, J_p, J_t) = sa.evaluate(st, jacobians=True)
         w = sa.whitening()
         bad = ~np.isfinite(e).all(axis=1)
+        e_raw = e
         if bad.any():
             w = np.where(bad, 0.0, w)
             e = np.where(bad[:, None], 0.0, e)
@@ -289,6 +288,10 @@ class FastStarGraph:
         L = (np.concatenate([J_a, J_t], axis=2) if has_t else J_a) * wcol  # (R, 2, nl)
         Jc = np.concatenate([J_b, J_p], axis=2) * wcol  # (R, 2, 8)
         r = e * w[:, None]
+        err = 0.5 * float(np.sum(r * r))
+        if has_t:
+            err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
+        err += self.priors.error(self._calibration_values(st))
         X = np.concatenate([L, Jc, -r[:, :, None]], axis=2)  # (R, 2, nl + 9): [L | J_c | −r]
         G = len(sa.keys)
         W = X.shape[2]
@@ -314,6 +317,18 @@ class FastStarGraph:
             ci = lay.cols[i]
             Hcc[np.ix_(ci, ci)] += Ji.T @ Ji
             np.add.at(gc, ci, -(Ji.T @ r[sel].ravel()))
+        return Linearization(st, e_raw, err, P, Hcc, gc, nl)
+
+    def reduced_system(self, lin, lam: float):
+        """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated: first each
+        block's image-motion tilt, then each frame's attitude.  Returns the pieces needed to solve and
+        back-substitute, and ``(S, g_c)`` of the calibration vector (stars only)."""
+        if isinstance(lin, State):
+            lin = self.linearize(lin)
+        sa, lay, st = self.stars, self.layout, lin.state
+        P, nl, G = lin.P, lin.nl, len(sa.keys)
+        Hcc, gc = lin.Hcc.copy(), lin.gc.copy()
+        has_t = st.t_rad is not None
         red = {}
         Haa_b = P[:, :3, :3]
         Hac_b8 = P[:, :3, nl:nl + 8]
@@ -379,9 +394,12 @@ class FastStarGraph:
                 gfg.add(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d))
         return gfg
 
-    def solve_step(self, st: State, lam: float):
+    def solve_step(self, lin, lam: float):
         """The damped Gauss–Newton step of all variables: (δa (N,3), δc (Mc,), δt (G,2) or None)."""
-        red = self.reduced_system(st, lam)
+        if isinstance(lin, State):
+            lin = self.linearize(lin)
+        st = lin.state
+        red = self.reduced_system(lin, lam)
         lay = self.layout
         dc = np.zeros(lay.Mc + 1)
         if lay.Mc:
@@ -411,11 +429,14 @@ class FastStarGraph:
         return out
 
     # ------------------------------------------------------------------ covariances
-    def covariances(self, st: State):
-        """At ``st`` (no damping): the joint marginal covariance of the calibration keys (layout order),
-        from GTSAM's ``Marginals`` of the reduced graph, and the trace of each block's image-motion
-        marginal covariance (or None)."""
-        red = self.reduced_system(st, 0.0)
+    def covariances(self, lin):
+        """At a state or its linearization (no damping): the joint marginal covariance of the calibration
+        keys (layout order), from GTSAM's ``Marginals`` of the reduced graph, and the trace of each
+        block's image-motion marginal covariance (or None)."""
+        if isinstance(lin, State):
+            lin = self.linearize(lin)
+        st = lin.state
+        red = self.reduced_system(lin, 0.0)
         lay = self.layout
         Pc = np.zeros((lay.Mc + 1, lay.Mc + 1))
         if lay.Mc:
@@ -446,10 +467,25 @@ class FastStarGraph:
 
 
 @dataclass
+class Linearization:
+    """The graph linearized at ``state``: residuals ``e`` (R, 2) px, ``error`` (= graph.error), per block
+    ``P = Lᵀ[L | J_c | −r]`` (G, nl, nl + 9), and the camera part ``Σ J_cᵀJ_c``, ``−Σ J_cᵀr`` (in c)."""
+
+    state: State
+    e: np.ndarray
+    error: float
+    P: np.ndarray
+    Hcc: np.ndarray
+    gc: np.ndarray
+    nl: int
+
+
+@dataclass
 class FastResult:
     state: State
     iterations: list = field(default_factory=list)
     converged: bool = False
+    linearization: Linearization | None = None  # at ``state``: covariances need no further pass
 
     @property
     def n_iterations(self) -> int:
@@ -461,11 +497,12 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
     """solve.levenberg_marquardt on the reduced system: the same damping, acceptance, λ schedule and
     stopping rule (largest correction as its effect on a direction < ``tol_rad``, or the relative
     decrease of the error < ``rel_tol``)."""
-    err = fg.error(st)
+    lin = fg.linearize(st)
+    err = lin.error
     lam = lambda_initial
     out = FastResult(st)
     for it in range(1, max_iterations + 1):
-        da, dc, dt = fg.solve_step(st, lam)
+        da, dc, dt = fg.solve_step(lin, lam)
         corr = [np.max(np.abs(da))]
         if dc.size:
             corr.append(np.max(np.abs(dc * fg.scale_c)))
@@ -473,7 +510,8 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
             corr.append(np.max(np.abs(dt)))
         max_corr = float(max(corr))
         candidate = fg.retract(st, da, dc, dt)
-        new_err = fg.error(candidate)
+        lin_c = fg.linearize(candidate)  # the error, and the next iteration's system if accepted
+        new_err = lin_c.error
         accepted = new_err <= err
         out.iterations.append(Iteration(it, new_err if accepted else err, lam, max_corr, accepted))
         if log:
@@ -481,7 +519,7 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
                 f"max correction {max_corr:.2e} rad  {'accepted' if accepted else 'rejected'}")
         if accepted:
             rel = (err - new_err) / max(err, 1e-300)
-            st, err = candidate, new_err
+            st, err, lin = candidate, new_err, lin_c
             lam = max(lam / 10.0, 1e-12)
             if max_corr < tol_rad or rel < rel_tol:
                 out.converged = True
@@ -494,4 +532,5 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
             if lam > 1e12:
                 break
     out.state = st
+    out.linearization = lin
     return out

@@ -101,51 +101,65 @@ def build_problem(session, directions: am.StarDirections):
     ex.unidentified = int((~det.identified).sum())
     rows = directions.detection_index
     keep = ~directions.beyond_limit
+    frame_of = np.asarray(det.frame)[rows].astype(np.int64)
+    cam_of = np.asarray(det.camera)[rows].astype(str)
+    sid_of = (np.asarray(det.star_id)[rows].astype(str) if det.star_id is not None
+              else np.full(len(rows), "", dtype=str))
     for k in np.flatnonzero(directions.beyond_limit):
-        r = rows[k]
-        ex.beyond_zenith.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
-    # the same id twice in one (frame, camera): both out
-    seen: dict = {}
-    for k in np.flatnonzero(keep):
-        r = rows[k]
-        seen.setdefault((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])), []).append(k)
-    for key, ks in seen.items():
-        if len(ks) > 1:
-            keep[ks] = False
-            ex.duplicate_ids.extend([key] * len(ks))
+        ex.beyond_zenith.append((int(frame_of[k]), str(cam_of[k]), str(sid_of[k])))
+    # the same id twice in one (frame, camera): both out (in the order of their first occurrence)
+    _, f_code = np.unique(frame_of, return_inverse=True)
+    _, c_code = np.unique(cam_of, return_inverse=True)
+    _, s_code = np.unique(sid_of, return_inverse=True)
+    key = (f_code.astype(np.int64) * (c_code.max(initial=0) + 1) + c_code) * (s_code.max(initial=0) + 1) + s_code
+    kept = np.flatnonzero(keep)
+    _, first, inv, cnt = np.unique(key[kept], return_index=True, return_inverse=True, return_counts=True)
+    dup_groups = np.flatnonzero(cnt > 1)
+    for g in dup_groups[np.argsort(first[dup_groups], kind="stable")]:
+        k0 = kept[first[g]]
+        ex.duplicate_ids.extend([(int(frame_of[k0]), str(cam_of[k0]), str(sid_of[k0]))] * int(cnt[g]))
+    if dup_groups.size:
+        keep[kept[np.isin(inv, dup_groups)]] = False
     cam_ids = list(session.camera_ids)
     ref_id = session.reference_camera.id
-    per_cam = {c: int(np.sum(keep & (det.camera[rows] == c))) for c in cam_ids}
+    per_cam = {c: int(np.sum(keep & (cam_of == c))) for c in cam_ids}
     ex.cameras_without_stars = [c for c in cam_ids if per_cam[c] == 0]
     if ref_id in ex.cameras_without_stars:
         raise CalibrationError(f"the reference camera {ref_id} has no identified stars: VF is defined by it")
     used_cams = [c for c in cam_ids if per_cam[c] > 0]
     # frames with too few stars (over all used cameras)
-    frame_of = det.frame[rows]
-    counts = {}
-    for k in np.flatnonzero(keep):
-        counts[int(frame_of[k])] = counts.get(int(frame_of[k]), 0) + 1
+    fr, fc = np.unique(frame_of[keep], return_counts=True)
+    counts = dict(zip(fr.tolist(), fc.tolist()))
     frames_sorted = [int(f) for f in session.frames.frame.tolist()]
     used_frames = [f for f in frames_sorted if counts.get(f, 0) >= MIN_STARS_PER_FRAME]
     ex.frames_too_few_stars = [f for f in frames_sorted if 0 < counts.get(f, 0) < MIN_STARS_PER_FRAME]
-    fpos = {f: n for n, f in enumerate(used_frames)}
-    cpos = {c: i for i, c in enumerate(used_cams)}
     cams = [session.camera(c) for c in used_cams]
     sig = np.array([c.centroid_sigma_px or DEFAULT_CENTROID_SIGMA_PX for c in cams])
-    groups: dict = {}
-    for k in np.flatnonzero(keep):
-        r = rows[k]
-        f, c = int(det.frame[r]), str(det.camera[r])
-        if f in fpos and c in cpos:
-            groups.setdefault((fpos[f], cpos[c]), []).append(k)
+    # blocks per (frame, camera) in sorted order, the stars of each in detection-index order
+    fpos_of = np.full(len(frame_of), -1, dtype=np.int64)
+    used_f = np.array(used_frames, dtype=np.int64)
+    if used_f.size:
+        order_f = np.argsort(used_f)
+        pos = np.searchsorted(used_f[order_f], frame_of)
+        pos = np.minimum(pos, len(used_f) - 1)
+        hit = used_f[order_f][pos] == frame_of
+        fpos_of[hit] = order_f[pos[hit]]
+    cpos_of = np.full(len(cam_of), -1, dtype=np.int64)
+    for i, c in enumerate(used_cams):
+        cpos_of[cam_of == c] = i
+    sel = np.flatnonzero(keep & (fpos_of >= 0) & (cpos_of >= 0))
+    sel = sel[np.lexsort((sel, cpos_of[sel], fpos_of[sel]))]
+    bf, bc = fpos_of[sel], cpos_of[sel]
+    cuts = np.flatnonzero((np.diff(bf) != 0) | (np.diff(bc) != 0)) + 1
+    x_all, y_all = np.asarray(det.x_px), np.asarray(det.y_px)
     blocks, block_rows = {}, {}
-    for key in sorted(groups):
-        ks = np.array(groups[key])
-        i = key[1]
+    for ks in np.split(sel, cuts) if sel.size else []:
+        n, i = int(fpos_of[ks[0]]), int(cpos_of[ks[0]])
         r = rows[ks]
-        blocks[key] = StarBlock(det.x_px[r].copy(), det.y_px[r].copy(), directions.s_enu[ks].copy(),
-                                np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
-        block_rows[key] = r
+        blocks[(n, i)] = StarBlock(x_all[r].copy(), y_all[r].copy(), directions.s_enu[ks].copy(),
+                                   np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
+        block_rows[(n, i)] = r
+    cpos = {c: i for i, c in enumerate(used_cams)}
     problem = gr.Problem(
         camera_ids=tuple(used_cams), reference=cpos[ref_id], frame_numbers=np.array(used_frames, dtype=np.int64),
         blocks=blocks, block_rows=block_rows,
@@ -170,10 +184,9 @@ def preflight(problem: gr.Problem) -> None:
             raise CalibrationError(
                 f"camera {cid} shares no frame with the reference camera {problem.camera_ids[ref]} "
                 "(no synchronized identified stars): its orientation relative to VF is not observable")
-        e = np.concatenate([cm.raster_to_direction(problem.blocks[(n, i)].x_px, problem.blocks[(n, i)].y_px,
-                                                   cm.Intrinsics.from_vector(problem.prior_p[i],
-                                                                             problem.pixel_size_mm[i]))
-                            for n in sorted(mine)])
+        x = np.concatenate([problem.blocks[(n, i)].x_px for n in sorted(mine)])
+        y = np.concatenate([problem.blocks[(n, i)].y_px for n in sorted(mine)])
+        e = cm.raster_to_direction(x, y, cm.Intrinsics.from_vector(problem.prior_p[i], problem.pixel_size_mm[i]))
         if len(e) < 3:
             raise CalibrationError(f"camera {cid} has only {len(e)} identified stars; at least 3 are needed")
         sv = np.linalg.svd(e - e.mean(axis=0), compute_uv=False)
@@ -424,12 +437,12 @@ def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, 
         w_change = reweight(e)
         fg, opts, res = solve(st, sigma_c)
         st, total_iter = res.state, total_iter + res.n_iterations
-        e = stars.evaluate(st)[0]
+        e = res.linearization.e
         chi2_in, n_in = chi2_full_weight(e)
         new_sigma_c = sigma_c
         absorbed = 0.0
         if sigma_c is not None:
-            _, tr_p = fg.covariances(st)
+            _, tr_p = fg.covariances(res.linearization)
             t_sq = np.sum(st.t_rad ** 2, axis=1)
             absorbed = float(np.sum(2 - tr_p / sigma_c**2))
             new_sigma_c = float(np.sqrt(np.mean(t_sq + tr_p) / 2))
@@ -448,12 +461,12 @@ def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, 
     reweight(e)
     fg, opts, res = solve(st, sigma_c)
     st, total_iter = res.state, total_iter + res.n_iterations
-    e = stars.evaluate(st)[0]
+    e = res.linearization.e
     chi2, n_in = chi2_full_weight(e)
     if sigma_c is not None:
         chi2 += float(np.sum(st.t_rad ** 2)) / sigma_c**2
     variance_factor = chi2 / max(2 * n_in - M, 1)
-    P_cam, _ = fg.covariances(st)
+    P_cam, _ = fg.covariances(res.linearization)
     values = fg.values_from_state(st)
     return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, stars.split(e_before), stars.split(e),
                total_iter, outer, threshold if robust else None, log, (), P_cam, None)

@@ -153,18 +153,25 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
     p = problem.prior_p if init_p is None else init_p
     R_cam = problem.nominal_R_vf_cam.copy() if init_R_vf_cam is None else init_R_vf_cam.copy()
     R_cam[problem.reference] = np.eye(3)
-    dirs = {key: cm.raster_to_direction(b.x_px, b.y_px, cm.Intrinsics.from_vector(p[key[1]], b.pixel_size_mm))
-            for key, b in problem.blocks.items()}
-    R_frame = {}
+    dirs = _block_directions(problem, p)
+    # per frame: the reference camera when it sees ≥ 3 stars, else all cameras through R_cam;
+    # all frames' Wahba problems solved at once (the same robust rounds per frame)
+    e_parts, s_parts, g_parts = [], [], []
     for n in range(problem.n_frames):
         ref = problem.blocks.get((n, problem.reference))
         if ref is not None and len(ref) >= 3:
-            e_vf, s_enu = dirs[(n, problem.reference)], ref.s_enu
+            parts = [(dirs[(n, problem.reference)], ref.s_enu)]
         else:
             parts = [(dirs[(n, i)] @ R_cam[i].T, problem.blocks[(n, i)].s_enu) for i in range(I) if (n, i) in dirs]
-            e_vf = np.concatenate([a for a, _ in parts])
-            s_enu = np.concatenate([b for _, b in parts])
-        R_frame[n] = rotations.solve_wahba_robust(e_vf, s_enu)[0]  # R_enu_vf
+        for e_vf, s_enu in parts:
+            e_parts.append(e_vf)
+            s_parts.append(s_enu)
+            g_parts.append(np.full(len(e_vf), n, dtype=np.int64))
+    R_frame = {}
+    if problem.n_frames:
+        R_all = rotations.solve_wahba_robust_batch(np.concatenate(e_parts), np.concatenate(s_parts),
+                                                   np.concatenate(g_parts), problem.n_frames)[0]  # R_enu_vf
+        R_frame = {n: R_all[n] for n in range(problem.n_frames)}
     for i in range(I):
         if i == problem.reference:
             continue
@@ -185,6 +192,21 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
         for (n, i) in problem.blocks:
             values.insert(T(n * I + i), np.zeros(2))
     return values
+
+
+def _block_directions(problem: Problem, p) -> dict:
+    """Raster → CF unit direction of every star with intrinsics ``p`` (one vectorized call per camera)."""
+    out = {}
+    for i in range(problem.n_cameras):
+        keys = [key for key in problem.blocks if key[1] == i]
+        if not keys:
+            continue
+        x = np.concatenate([problem.blocks[k].x_px for k in keys])
+        y = np.concatenate([problem.blocks[k].y_px for k in keys])
+        e = cm.raster_to_direction(x, y, cm.Intrinsics.from_vector(p[i], problem.pixel_size_mm[i]))
+        sizes = np.cumsum([len(problem.blocks[k]) for k in keys])[:-1]
+        out.update(zip(keys, np.split(e, sizes)))
+    return out
 
 
 def camera_keys(problem: Problem, options: GraphOptions) -> list[tuple[int, str, int]]:

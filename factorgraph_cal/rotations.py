@@ -218,3 +218,57 @@ def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, 
         keep = new_keep
         R = solve_wahba(e_b[keep], e_a[keep])
     return R, keep
+
+
+def _wahba_batch(e_b, e_a, group, n_groups, use, check):
+    """``solve_wahba`` for every group at once (the stars with ``use``): ``B_g = Σ e_a e_bᵀ`` → SVD;
+    the groups in ``check`` must not be degenerate."""
+    B = np.zeros((n_groups, 3, 3))
+    np.add.at(B, group[use], e_a[use][:, :, None] * e_b[use][:, None, :])
+    U, S, Vt = np.linalg.svd(B)
+    if np.any(check & (S[:, 1] <= 1e-12 * np.maximum(S[:, 0], 1e-300))):
+        raise ValueError("solve_wahba: the directions are all parallel; the rotation about them is undetermined")
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    D = np.zeros((n_groups, 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    return U @ D @ Vt
+
+
+def solve_wahba_robust_batch(e_b, e_a, group, n_groups: int, *, min_gate_rad: float = 3e-4, k: float = 5.0,
+                             iterations: int = 5):
+    """:func:`solve_wahba_robust` for many independent problems at once (one per ``group`` value,
+    0 … n_groups − 1, each with ≥ 2 directions): the same gate ``max(k × median angle, min_gate_rad)``
+    per group and the same rounds, each group stopping on its own.  Returns ``(R (n_groups, 3, 3), keep)``."""
+    e_b = np.asarray(e_b, dtype=float)
+    e_a = np.asarray(e_a, dtype=float)
+    group = np.asarray(group, dtype=np.int64)
+    keep = np.ones(len(e_a), dtype=bool)
+    R = _wahba_batch(e_b, e_a, group, n_groups, keep, np.ones(n_groups, dtype=bool))
+    active = np.ones(n_groups, dtype=bool)
+    for _ in range(iterations):
+        angle = np.arccos(np.clip(np.einsum("kj,kij,ki->k", e_b, R[group], e_a), -1.0, 1.0))
+        # median of the kept angles per group (np.median: the mean of the two middle values when even)
+        order = np.lexsort((angle, group))
+        order = order[keep[order]]
+        gk = group[order]
+        cnt = np.bincount(gk, minlength=n_groups)
+        start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        a_sorted = angle[order]
+        lo = start + (cnt - 1) // 2
+        hi = start + cnt // 2
+        ok = cnt > 0
+        med = np.zeros(n_groups)
+        med[ok] = 0.5 * (a_sorted[lo[ok]] + a_sorted[hi[ok]])
+        gate = np.maximum(k * med, min_gate_rad)
+        new_keep = angle <= gate[group]
+        n_new = np.bincount(group[new_keep], minlength=n_groups)
+        changed = np.bincount(group[new_keep != keep], minlength=n_groups) > 0
+        go = active & (n_new >= 2) & changed
+        active = go
+        if not go.any():
+            break
+        upd = go[group]
+        keep[upd] = new_keep[upd]
+        R[go] = _wahba_batch(e_b, e_a, group, n_groups, keep & upd, go)[go]
+    return R, keep

@@ -593,10 +593,13 @@ def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, 
     flux = float_column(t, "flux", what="a finite flux", allow_empty=True) if "flux" in t.columns else None
     star_id = None
     if "star_id" in t.columns:
-        star_id = [canonical_star_id(s) if s else "" for s in str_column(t, "star_id")]
-        for i, s in enumerate(star_id):
-            if s and s not in catalog_ids:
-                raise t.error(i, "star_id", f"star '{s}' is in neither the bundled catalog nor stars.csv")
+        raw = str_column(t, "star_id")
+        canonical = {s: canonical_star_id(s) if s else "" for s in set(raw)}  # each distinct id once
+        star_id = [canonical[s] for s in raw]
+        unknown = {s for s in set(star_id) if s and s not in catalog_ids}
+        if unknown:
+            i = next(i for i, s in enumerate(star_id) if s in unknown)
+            raise t.error(i, "star_id", f"star '{star_id[i]}' is in neither the bundled catalog nor stars.csv")
         counts = Counter((f, c, s) for f, c, s in zip(frame.tolist(), cam, star_id) if s)
         dups = [k for k, n in counts.items() if n > 1]
         if dups:

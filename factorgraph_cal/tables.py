@@ -169,8 +169,44 @@ def _to_float(v):
     return None
 
 
+def _all_text_without_underscore(col) -> bool:
+    return all(type(v) is str for v in col) and not any("_" in v for v in col)
+
+
+def _int_fast(col, minimum):
+    """The common case at C speed: every cell text that Python's ``int`` takes (which then matches
+    ``[+-]?\\d+`` after stripping, underscores aside), in range.  None: let the careful loop decide
+    (and name the row)."""
+    if not _all_text_without_underscore(col):
+        return None
+    try:
+        vals = np.array(list(map(int, col)), dtype=np.int64)
+    except (ValueError, OverflowError):
+        return None
+    if np.any(np.abs(vals) >= 2**62) or (minimum is not None and np.any(vals < minimum)):
+        return None
+    return vals
+
+
+def _float_fast(col, check):
+    """The common case at C speed: every cell non-empty text that Python's ``float`` takes, no
+    underscore, finite, passing ``check``.  None: let the careful loop decide (and name the row)."""
+    if not _all_text_without_underscore(col):
+        return None
+    try:
+        vals = np.array(list(map(float, col)), dtype=np.float64)
+    except ValueError:
+        return None
+    if not np.all(np.isfinite(vals)) or (check is not None and not all(map(check, vals.tolist()))):
+        return None
+    return vals
+
+
 def int_column(t: RawTable, name: str, *, minimum: int | None = None, empty=None) -> np.ndarray:
     """Integers; an empty cell is an error unless ``empty`` gives its value."""
+    fast = _int_fast(t.columns[name], minimum)
+    if fast is not None:
+        return fast
     out = np.empty(t.n_rows, dtype=np.int64)
     for i, v in enumerate(t.columns[name]):
         if _is_empty(v):
@@ -193,6 +229,9 @@ def float_column(t: RawTable, name: str, *, what: str = "a finite number", allow
                  check=None) -> np.ndarray:
     """Finite floats; empty cells give NaN when ``allow_empty``; ``check(x) -> bool`` on each value."""
     col = t.columns[name]
+    fast = _float_fast(col, check)
+    if fast is not None:
+        return fast
     out = np.empty(t.n_rows, dtype=np.float64)
     for i, v in enumerate(col):
         if _is_empty(v):
@@ -210,6 +249,9 @@ def float_column(t: RawTable, name: str, *, what: str = "a finite number", allow
 
 
 def str_column(t: RawTable, name: str) -> list[str]:
+    col = t.columns[name]
+    if all(type(v) is str for v in col):
+        return [v.strip() for v in col]
     out = []
     for i, v in enumerate(t.columns[name]):
         if v is None:

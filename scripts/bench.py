@@ -167,13 +167,13 @@ def run_ours_solve(case):
     values = fg.values_from_state(res.state)
     seconds = time.perf_counter() - t0
     t1 = time.perf_counter()
-    fg.covariances(res.state)
+    fg.covariances(res.linearization)  # at the solution, from its linearization (no further pass)
     cov_s = time.perf_counter() - t1
     assert isinstance(values, gtsam.Values) and res.converged
     return dict(seconds=seconds, iterations=res.n_iterations, covariance_seconds=cov_s), solution_of(res.state)
 
 
-def run_scipy(case):
+def run_scipy(case, x_scale="direction"):
     import scipy.sparse as sp
     from scipy.optimize import least_squares
     problem, init = case["problem"], case["init"]
@@ -217,7 +217,8 @@ def run_scipy(case):
             raise StopIteration
         state["x"] = x.copy()
 
-    res = least_squares(fun, pk.x0(), jac_sparsity=sparsity, method="trf", x_scale=1.0 / pk.scale,
+    xs = 1.0 / pk.scale if x_scale == "direction" else x_scale
+    res = least_squares(fun, pk.x0(), jac_sparsity=sparsity, method="trf", x_scale=xs,
                         ftol=REL_TOL, xtol=None, gtol=None, tr_options=dict(atol=1e-12, btol=1e-12),
                         callback=callback)
     seconds = time.perf_counter() - t0
@@ -235,7 +236,9 @@ def run_seed(case):
     for it in range(1, 31):
         J = np.empty((len(f), pk.M))
         for m in range(pk.M):  # h_m = (f(x + dx·1_m) − f(x)) / dx
-            dx = eps * max(1.0, abs(x[m]))
+            # √ε·max(1, |x|) for rotations; √ε as an effect on a direction for intrinsics (k2 ≈ 0 would give
+            # a step whose effect drowns in round-off, and the iterations stall at ~1e-8 rad)
+            dx = eps * max(1.0, abs(x[m])) if m < pk.off_p else eps / pk.scale[m]
             xp = x.copy()
             xp[m] += dx
             J[:, m] = (fun(xp) - f) / dx

@@ -9,6 +9,8 @@ whole graph), so they differ by round-off amplified by the conditioning of the n
 residuals and Jacobians, ε × cond × |step| for LM steps, 1e-9 relative for covariances; the
 solutions agree far below the convergence threshold of 1e-9 rad."""
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -181,25 +183,30 @@ def test_fit_fast_equals_fit_reference(problem, kind):
     assert fa.variance_factor == pytest.approx(fr.variance_factor, rel=1e-8)
     if fr.sigma_c_rad is not None:
         assert fa.sigma_c_rad == pytest.approx(fr.sigma_c_rad, rel=1e-7)
-    assert fa.robust_threshold_px == pytest.approx(fr.robust_threshold_px, rel=1e-8)
+    # the two solutions may differ by a last step below the 1e-9 rad threshold (1.5e-5 px at F/a = 15 400 px):
+    # first-order quantities of the residuals (their median, the Huber weights thr/|r|) to 1e-4 relative
+    # (1.5e-5 px against residuals ≥ 0.15 px); the sums of squares above are stationary there (1e-8)
+    assert fa.robust_threshold_px == pytest.approx(fr.robust_threshold_px, rel=1e-4)
     for k in wr:
-        np.testing.assert_allclose(wa[k], wr[k], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(wa[k], wr[k], rtol=0, atol=1e-4)
     for n in range(problem.n_frames):
         R = fa.values.atRot3(gr.A(n)).matrix().T @ fr.values.atRot3(gr.A(n)).matrix()
-        assert np.max(np.abs(R - np.eye(3))) < 1e-10  # rad, 1/10 of the 1e-9 rad threshold
+        assert np.max(np.abs(R - np.eye(3))) < 1e-9  # rad: both stop once the last correction is below 1e-9 rad
     for i, kind_, key in gr.camera_keys(problem, fa.options):
         if kind_ == "rot":
             R = fa.values.atRot3(key).matrix().T @ fr.values.atRot3(key).matrix()
-            assert np.max(np.abs(R - np.eye(3))) < 1e-10
+            assert np.max(np.abs(R - np.eye(3))) < 1e-9
         else:
-            np.testing.assert_allclose(fa.values.atVector(key), fr.values.atVector(key), rtol=0,
-                                       atol=1e-9 * np.abs(fr.values.atVector(key)).max())
+            # as the effect on a direction at the sensor corner (graph.key_scale_rad), rad
+            d = (fa.values.atVector(key) - fr.values.atVector(key)) * gr.key_scale_rad(problem, key, 5)
+            assert np.max(np.abs(d)) < 1e-9
     if Pr.size:
         d = np.sqrt(np.outer(np.diag(Pr), np.diag(Pr)))
         assert np.max(np.abs(Pa - Pr) / d) < 1e-7
     # the residuals reported are the same
     for k in fr.residuals_after:
-        np.testing.assert_allclose(fa.residuals_after[k], fr.residuals_after[k], rtol=0, atol=1e-7)
+        # px; rtol for misidentified stars far off the sensor (|e| up to 6e4 px), where a direction error grows
+        np.testing.assert_allclose(fa.residuals_after[k], fr.residuals_after[k], rtol=1e-9, atol=1.5e-5)
 
 
 def test_fast_path_refuses_extra_families(problem):
@@ -213,3 +220,51 @@ def test_exp_so3_batch_matches_gtsam():
     R = bt.exp_so3_batch(w)
     for k in range(len(w)):
         assert np.max(np.abs(R[k] - gtsam.Rot3.Expmap(w[k]).matrix())) < 1e-14
+
+
+def test_batched_robust_wahba_matches_the_per_frame_solve():
+    """40 independent Wahba problems (5–30 directions, some with a gross outlier): the batched solve
+    gives each problem's rotation and inlier mask as rotations.solve_wahba_robust does (1e-12: the same
+    SVD of a B summed in another order)."""
+    from factorgraph_cal import rotations as ro
+    rng = np.random.default_rng(8)
+    e_b, e_a, group, truth = [], [], [], []
+    for g in range(40):
+        k = int(rng.integers(5, 31))
+        R = ro.exp_so3(rng.normal(size=3))
+        b = rng.normal(size=(k, 3)) * [0.05, 0.05, 1.0]
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        a = b @ R.T + rng.normal(scale=1e-5, size=(k, 3))
+        if g % 3 == 0:
+            a[0] = rng.normal(size=3)  # a misidentified star
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        e_b.append(b), e_a.append(a), group.append(np.full(k, g))
+    R_batch, keep = ro.solve_wahba_robust_batch(np.concatenate(e_b), np.concatenate(e_a), np.concatenate(group), 40)
+    keep = np.split(keep, np.cumsum([len(x) for x in e_b])[:-1])
+    for g in range(40):
+        R_one, keep_one = ro.solve_wahba_robust(e_b[g], e_a[g])
+        assert np.max(np.abs(R_batch[g] - R_one)) < 1e-12
+        assert np.array_equal(keep[g], keep_one)
+    assert sum(not k[0] for k in keep[::3]) >= 10  # most planted outliers are gated out (and identically)
+
+
+def test_duplicate_ids_are_excluded_and_listed(problem):
+    """The same star twice in one (frame, camera): both detections out, each listed (build_problem)."""
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 24.0
+    s = sim.simulate(cfg, seed=6).session
+    det = s.detections
+    i0 = int(np.flatnonzero(det.identified)[0])
+    i1 = next(int(i) for i in np.flatnonzero(det.identified)
+              if det.frame[i] == det.frame[i0] and det.camera[i] == det.camera[i0] and i != i0)
+    ids = det.star_id.copy()
+    ids[i1] = ids[i0]
+    s = dataclasses.replace(s, detections=dataclasses.replace(det, star_id=ids))
+    det = s.detections
+    pb, ex = cal.build_problem(s, am.session_star_directions(s, "full", None))
+    key = (int(det.frame[i0]), str(det.camera[i0]), str(det.star_id[i0]))
+    assert ex.duplicate_ids == [key, key]
+    used_rows = np.concatenate(list(pb.block_rows.values()))
+    assert i0 not in used_rows and i1 not in used_rows
+    assert pb.n_stars() == int(det.identified.sum()) - 2 - len(ex.beyond_zenith)
