@@ -80,6 +80,7 @@ class StarArrays:
         self.frame = self.block_frame[self.block]
         self.cam = self.block_cam[self.block]
         self.pixel_mm = problem.pixel_size_mm[self.cam]
+        self.cam_rows = [np.flatnonzero(self.cam == i) for i in range(problem.n_cameras)]
         self.sigma_px = np.ones(len(self.x_px))
         self.weight = np.ones(len(self.x_px))
         self.pull()
@@ -110,54 +111,72 @@ class StarArrays:
     def evaluate(self, st: State, jacobians: bool = False):
         """Unwhitened residuals ``e`` (R, 2) px and, if asked, (J_a, J_b, J_p, J_t) per star as in
         factors.star_residuals: ``(R,2,3)``, ``(R,2,3)``, ``(R,2,5)``, ``(R,2,2)``."""
-        Rf = st.R_enu_vf[self.frame]
-        Rc = st.R_vf_cam[self.cam]
-        v = np.einsum("kji,kj->ki", Rf, self.s_enu)  # R_enu_vfᵀ s
-        s = np.einsum("kji,kj->ki", Rc, v)  # R_vf_camᵀ v
+        if not jacobians:
+            return self._evaluate(st, None), None
+        has_t = st.t_rad is not None
+        X = np.empty((len(self), 2, (5 if has_t else 3) + 9))
+        e = self._evaluate(st, X)
+        nl = 5 if has_t else 3
+        return e, (X[:, :, :3], X[:, :, nl:nl + 3], X[:, :, nl + 3:nl + 8], X[:, :, 3:5] if has_t else None)
+
+    def _evaluate(self, st: State, X: np.ndarray | None):
+        """Residuals (R, 2); with ``X`` (R, 2, nl + 9) also the Jacobians written into its columns
+        ``[J_a | J_t | J_b | J_p | ·]`` (nl = 3 or 5 with image motion), element by element:
+
+            s = (R_enu_vf R_vf_cam)ᵀ s_enu,  o = s + [t, 0] × s,  J_q = (F/a)/o_z [[1, 0, −o_x/o_z], [0, 1, −o_y/o_z]]
+            J_b = −J_q [s×],  J_a = −J_q R_vf_camᵀ [v×] = J_b R_vf_camᵀ,  J_t = (J_q [o×])[:, :2]
+        """
+        Mg = st.R_enu_vf[self.block_frame] @ st.R_vf_cam[self.block_cam]  # per block R_enu_vf R_vf_cam
+        s = np.einsum("kji,kj->ki", Mg[self.block], self.s_enu)
+        sx, sy, sz = s[:, 0], s[:, 1], s[:, 2]
         if st.t_rad is not None:
-            t3 = np.zeros((len(s), 3))
-            t3[:, :2] = st.t_rad[self.block]
-            o = s + np.cross(t3, s)
+            t = st.t_rad[self.block]
+            tx, ty = t[:, 0], t[:, 1]
+            ox, oy, oz = sx + ty * sz, sy - tx * sz, sz + tx * sy - ty * sx
         else:
-            o = s
+            ox, oy, oz = sx, sy, sz
         p = st.p[self.cam]
-        F, x0, y0, k1, k2 = p.T
+        F, x0, y0, k1, k2 = p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4]
         dx, dy = self.x_px - x0, self.y_px - y0
         s2 = (self.pixel_mm / F) ** 2
         rho2 = s2 * (dx * dx + dy * dy)
         g = 1.0 + k1 * rho2 + k2 * rho2 * rho2
         f_px = F / self.pixel_mm
         with np.errstate(divide="ignore", invalid="ignore"):
-            sz = np.where(o[:, 2] > 0, o[:, 2], np.nan)
-            q = f_px[:, None] * o[:, :2] / sz[:, None]
-        e = np.stack([dx * g, dy * g], axis=-1) - q
-        if not jacobians:
-            return e, None
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_z = 1.0 / o[:, 2]
-        J_q = np.zeros((len(s), 2, 3))
-        J_q[:, 0, 0] = f_px * inv_z
-        J_q[:, 1, 1] = f_px * inv_z
-        J_q[:, 0, 2] = -f_px * o[:, 0] * inv_z * inv_z
-        J_q[:, 1, 2] = -f_px * o[:, 1] * inv_z * inv_z
-        dq_dF = f_px[:, None] * o[:, :2] * inv_z[:, None] / F[:, None]
-        # uᵀ[w×] = (u × w)ᵀ for a row u
-        M = np.einsum("kij,klj->kil", J_q, Rc)  # J_q R_vf_camᵀ
-        J_a = -np.cross(M, v[:, None, :])
-        J_b = -np.cross(J_q, s[:, None, :])
-        J_t = np.cross(J_q, o[:, None, :])[:, :, :2] if st.t_rad is not None else None
+            inv_z = 1.0 / oz
+            front = oz > 0
+            qx, qy = f_px * ox * inv_z, f_px * oy * inv_z
+        e = np.empty((len(s), 2))
+        e[:, 0] = dx * g - np.where(front, qx, np.nan)
+        e[:, 1] = dy * g - np.where(front, qy, np.nan)
+        if X is None:
+            return e
+        has_t = st.t_rad is not None
+        nl = 5 if has_t else 3
+        a_ = f_px * inv_z
+        c0, c1 = -qx * inv_z, -qy * inv_z
+        b0 = X[:, 0, nl:nl + 3]
+        b1 = X[:, 1, nl:nl + 3]
+        b0[:, 0], b0[:, 1], b0[:, 2] = c0 * sy, a_ * sz - c0 * sx, -a_ * sy
+        b1[:, 0], b1[:, 1], b1[:, 2] = c1 * sy - a_ * sz, -c1 * sx, a_ * sx
+        for i in range(len(st.R_vf_cam)):  # J_a = J_b R_vf_camᵀ, one product per camera
+            sel = self.cam_rows[i]
+            X[sel, :, 0:3] = X[sel, :, nl:nl + 3] @ st.R_vf_cam[i].T
+        if has_t:
+            X[:, 0, 3], X[:, 0, 4] = -c0 * oy, c0 * ox - a_ * oz
+            X[:, 1, 3], X[:, 1, 4] = a_ * oz - c1 * oy, c1 * ox
         gp = k1 + 2.0 * k2 * rho2
-        J_p = np.empty((len(s), 2, 5))
+        j = nl + 3
         for row, d in ((0, dx), (1, dy)):
-            J_p[:, row, 0] = d * gp * (-2.0 * rho2 / F)
-            J_p[:, row, 1] = d * gp * (-2.0 * s2 * dx)
-            J_p[:, row, 2] = d * gp * (-2.0 * s2 * dy)
-            J_p[:, row, 3] = d * rho2
-            J_p[:, row, 4] = d * rho2 * rho2
-        J_p[:, 0, 1] -= g
-        J_p[:, 1, 2] -= g
-        J_p[:, :, 0] -= dq_dF
-        return e, (J_a, J_b, J_p, J_t)
+            dgp = d * gp
+            X[:, row, j] = dgp * (-2.0 * rho2 / F) - (qx if row == 0 else qy) / F
+            X[:, row, j + 1] = dgp * (-2.0 * s2 * dx)
+            X[:, row, j + 2] = dgp * (-2.0 * s2 * dy)
+            X[:, row, j + 3] = d * rho2
+            X[:, row, j + 4] = d * rho2 * rho2
+        X[:, 0, j + 1] -= g
+        X[:, 1, j + 2] -= g
+        return e
 
     def whitening(self) -> np.ndarray:
         """``sqrt(w_j)/σ_j`` per star."""
@@ -273,26 +292,25 @@ class FastStarGraph:
         (5 × 14 numbers), summed per block; the camera-camera products ``J_cᵀJ_c`` are one matrix
         product per camera."""
         sa, lay = self.stars, self.layout
-        e, (J_a, J_b, J_p, J_t) = sa.evaluate(st, jacobians=True)
-        w = sa.whitening()
-        bad = ~np.isfinite(e).all(axis=1)
-        e_raw = e
-        if bad.any():
-            w = np.where(bad, 0.0, w)
-            e = np.where(bad[:, None], 0.0, e)
-            J_a, J_b, J_p = (np.where(bad[:, None, None], 0.0, J) for J in (J_a, J_b, J_p))
-            J_t = None if J_t is None else np.where(bad[:, None, None], 0.0, J_t)
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3  # local columns: a, t
-        wcol = w[:, None, None]
-        L = (np.concatenate([J_a, J_t], axis=2) if has_t else J_a) * wcol  # (R, 2, nl)
-        Jc = np.concatenate([J_b, J_p], axis=2) * wcol  # (R, 2, 8)
+        X = np.empty((len(sa), 2, nl + 9))  # [J_a | J_t | J_b | J_p | −r], whitened below
+        e_raw = sa._evaluate(st, X)
+        w = sa.whitening()
+        bad = ~np.isfinite(e_raw).all(axis=1)
+        e = e_raw
+        if bad.any():  # behind the camera: weight 0 (as the reference factor)
+            w = np.where(bad, 0.0, w)
+            e = np.where(bad[:, None], 0.0, e_raw)
+            X[bad] = 0.0
+        X[:, :, -1] = -e
+        X *= w[:, None, None]
         r = e * w[:, None]
         err = 0.5 * float(np.sum(r * r))
         if has_t:
             err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
         err += self.priors.error(self._calibration_values(st))
-        X = np.concatenate([L, Jc, -r[:, :, None]], axis=2)  # (R, 2, nl + 9): [L | J_c | −r]
+        L = X[:, :, :nl]
         G = len(sa.keys)
         W = X.shape[2]
         P = np.empty((G, nl, W))  # per block Lᵀ [L | J_c | −r]
@@ -302,21 +320,19 @@ class FastStarGraph:
             g1 = int(np.searchsorted(bstart, bstart[g0] + _CHUNK_STARS, side="right")) - 1
             g1 = min(max(g1, g0 + 1), G)
             s0, s1 = bstart[g0], bstart[g1]
-            Lc, Xc = L[s0:s1], X[s0:s1]
-            outer = Lc[:, 0, :, None] * Xc[:, 0, None, :]
-            outer += Lc[:, 1, :, None] * Xc[:, 1, None, :]
-            P[g0:g1] = np.add.reduceat(outer, sa.start[g0:g1] - s0, axis=0)
+            P[g0:g1] = np.add.reduceat(np.einsum("kri,krj->kij", L[s0:s1], X[s0:s1]), sa.start[g0:g1] - s0, axis=0)
             g0 = g1
         Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
         gc = np.zeros(lay.Mc + 1)
         for i in range(self.I):  # Σ J_cᵀJ_c and −J_cᵀr per camera: one product each
-            sel = sa.cam == i
-            if not sel.any():
+            sel = sa.cam_rows[i]
+            if not sel.size:
                 continue
-            Ji = Jc[sel].reshape(-1, 8)
+            Xi = X[sel, :, nl:].reshape(-1, 9)  # [J_c | −r] of camera i
+            HJ = Xi.T @ Xi[:, :8]
             ci = lay.cols[i]
-            Hcc[np.ix_(ci, ci)] += Ji.T @ Ji
-            np.add.at(gc, ci, -(Ji.T @ r[sel].ravel()))
+            Hcc[np.ix_(ci, ci)] += HJ[:8]
+            np.add.at(gc, ci, HJ[8])
         return Linearization(st, e_raw, err, P, Hcc, gc, nl)
 
     def reduced_system(self, lin, lam: float):
