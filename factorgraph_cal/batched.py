@@ -63,11 +63,12 @@ class State:
 
 
 class StarArrays:
-    """Every star of ``problem.blocks`` concatenated in block order (blocks sorted by (frame, camera))."""
+    """Every star of ``problem.blocks`` concatenated, blocks sorted by (camera, frame): each camera's
+    stars are one contiguous run (its products need no gather)."""
 
     def __init__(self, problem: gr.Problem):
         self.problem = problem
-        self.keys = list(problem.blocks)
+        self.keys = sorted(problem.blocks, key=lambda k: (k[1], k[0]))
         blocks = [problem.blocks[k] for k in self.keys]
         self.sizes = np.array([len(b) for b in blocks], dtype=np.int64)
         self.start = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
@@ -80,14 +81,15 @@ class StarArrays:
         self.frame = self.block_frame[self.block]
         self.cam = self.block_cam[self.block]
         self.pixel_mm = problem.pixel_size_mm[self.cam]
-        self.cam_rows = [np.flatnonzero(self.cam == i) for i in range(problem.n_cameras)]
+        ends = np.append(self.start, len(self.x_px))
+        first = np.searchsorted(self.block_cam, np.arange(problem.n_cameras + 1))
+        self.cam_span = [(int(ends[first[i]]), int(ends[first[i + 1]])) for i in range(problem.n_cameras)]
         self.sigma_px = np.ones(len(self.x_px))
         self.weight = np.ones(len(self.x_px))
         self.pull()
-        # frames are contiguous runs of blocks (keys sorted by frame)
-        order = np.argsort(self.block_frame, kind="stable")
-        assert np.all(order == np.arange(len(order))), "blocks must be sorted by frame"
-        self.frame_block_start = np.searchsorted(self.block_frame, np.arange(problem.n_frames))
+        # the blocks in frame order, and where each frame's run starts (for the per-frame sums)
+        self.frame_perm = np.argsort(self.block_frame, kind="stable")
+        self.frame_block_start = np.searchsorted(self.block_frame[self.frame_perm], np.arange(problem.n_frames))
 
     def __len__(self):
         return len(self.x_px)
@@ -100,8 +102,8 @@ class StarArrays:
 
     def split(self, a: np.ndarray) -> dict:
         """Per-star array → {(n, i): rows of that block}."""
-        parts = np.split(a, self.start[1:])
-        return dict(zip(self.keys, parts))
+        ends = np.append(self.start[1:], len(a)).tolist()
+        return {key: a[s0:s1] for key, s0, s1 in zip(self.keys, self.start.tolist(), ends)}
 
     def push_weights(self, w: np.ndarray):
         for key, part in self.split(w).items():
@@ -119,14 +121,15 @@ class StarArrays:
         nl = 5 if has_t else 3
         return e, (X[:, :, :3], X[:, :, nl:nl + 3], X[:, :, nl + 3:nl + 8], X[:, :, 3:5] if has_t else None)
 
-    def _evaluate(self, st: State, X: np.ndarray | None):
+    def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None):
         """Residuals (R, 2); with ``X`` (R, 2, nl + 9) also the Jacobians written into its columns
-        ``[J_a | J_t | J_b | J_p | ·]`` (nl = 3 or 5 with image motion), element by element:
+        ``[J_a | J_t | J_b | J_p | −r]`` (nl = 3 or 5 with image motion), whitened by ``w`` when given
+        (a star behind the camera gets weight 0 and zero rows), element by element:
 
             s = (R_enu_vf R_vf_cam)ᵀ s_enu,  o = s + [t, 0] × s,  J_q = (F/a)/o_z [[1, 0, −o_x/o_z], [0, 1, −o_y/o_z]]
             J_b = −J_q [s×],  J_a = −J_q R_vf_camᵀ [v×] = J_b R_vf_camᵀ,  J_t = (J_q [o×])[:, :2]
         """
-        Mg = st.R_enu_vf[self.block_frame] @ st.R_vf_cam[self.block_cam]  # per block R_enu_vf R_vf_cam
+        Mg = np.einsum("gij,gjk->gik", st.R_enu_vf[self.block_frame], st.R_vf_cam[self.block_cam])  # R_enu_vf R_vf_cam
         s = np.einsum("kji,kj->ki", Mg[self.block], self.s_enu)
         sx, sy, sz = s[:, 0], s[:, 1], s[:, 2]
         if st.t_rad is not None:
@@ -155,27 +158,38 @@ class StarArrays:
         nl = 5 if has_t else 3
         a_ = f_px * inv_z
         c0, c1 = -qx * inv_z, -qy * inv_z
-        b0 = X[:, 0, nl:nl + 3]
-        b1 = X[:, 1, nl:nl + 3]
-        b0[:, 0], b0[:, 1], b0[:, 2] = c0 * sy, a_ * sz - c0 * sx, -a_ * sy
-        b1[:, 0], b1[:, 1], b1[:, 2] = c1 * sy - a_ * sz, -c1 * sx, a_ * sx
-        for i in range(len(st.R_vf_cam)):  # J_a = J_b R_vf_camᵀ, one product per camera
-            sel = self.cam_rows[i]
-            X[sel, :, 0:3] = X[sel, :, nl:nl + 3] @ st.R_vf_cam[i].T
+        Xt = np.empty((X.shape[2], 2, len(s)))  # column-major: each write below is contiguous
+        Xt[nl, 0], Xt[nl + 1, 0], Xt[nl + 2, 0] = c0 * sy, a_ * sz - c0 * sx, -a_ * sy  # J_b
+        Xt[nl, 1], Xt[nl + 1, 1], Xt[nl + 2, 1] = c1 * sy - a_ * sz, -c1 * sx, a_ * sx
+        for i, (s0, s1) in enumerate(self.cam_span):  # J_a = J_b R_vf_camᵀ: J_a[:, l] = Σ_j J_b[:, j] R[l, j]
+            R = st.R_vf_cam[i]
+            Jb = Xt[nl:nl + 3, :, s0:s1]
+            for l in range(3):
+                Xt[l, :, s0:s1] = Jb[0] * R[l, 0] + Jb[1] * R[l, 1] + Jb[2] * R[l, 2]
         if has_t:
-            X[:, 0, 3], X[:, 0, 4] = -c0 * oy, c0 * ox - a_ * oz
-            X[:, 1, 3], X[:, 1, 4] = a_ * oz - c1 * oy, c1 * ox
+            Xt[3, 0], Xt[4, 0] = -c0 * oy, c0 * ox - a_ * oz
+            Xt[3, 1], Xt[4, 1] = a_ * oz - c1 * oy, c1 * ox
         gp = k1 + 2.0 * k2 * rho2
         j = nl + 3
-        for row, d in ((0, dx), (1, dy)):
+        for row, d, q in ((0, dx, qx), (1, dy, qy)):
             dgp = d * gp
-            X[:, row, j] = dgp * (-2.0 * rho2 / F) - (qx if row == 0 else qy) / F
-            X[:, row, j + 1] = dgp * (-2.0 * s2 * dx)
-            X[:, row, j + 2] = dgp * (-2.0 * s2 * dy)
-            X[:, row, j + 3] = d * rho2
-            X[:, row, j + 4] = d * rho2 * rho2
-        X[:, 0, j + 1] -= g
-        X[:, 1, j + 2] -= g
+            Xt[j, row] = dgp * (-2.0 * rho2 / F) - q / F
+            Xt[j + 1, row] = dgp * (-2.0 * s2 * dx)
+            Xt[j + 2, row] = dgp * (-2.0 * s2 * dy)
+            Xt[j + 3, row] = d * rho2
+            Xt[j + 4, row] = d * rho2 * rho2
+        Xt[j + 1, 0] -= g
+        Xt[j + 2, 1] -= g
+        if w is None:
+            Xt[-1] = 0.0
+        else:
+            bad = ~np.isfinite(e).all(axis=1)
+            w = np.where(bad, 0.0, w)
+            Xt[-1, 0], Xt[-1, 1] = -e[:, 0], -e[:, 1]
+            if bad.any():
+                Xt[:, :, bad] = 0.0
+            Xt *= w
+        X[...] = Xt.transpose(2, 1, 0)
         return e
 
     def whitening(self) -> np.ndarray:
@@ -222,8 +236,7 @@ class FastStarGraph:
 
     def __init__(self, problem: gr.Problem, options: gr.GraphOptions, stars: StarArrays | None = None):
         self.problem, self.options = problem, options
-        self.stars = stars if stars is not None else StarArrays(problem)
-        self.stars.pull()
+        self.stars = stars if stars is not None else StarArrays(problem)  # a given one keeps its sigmas/weights
         self.layout = Layout.of(problem, options)
         self.priors = _prior_graph(problem, options)
         self.sigma_c = options.image_motion_sigma_rad
@@ -294,18 +307,9 @@ class FastStarGraph:
         sa, lay = self.stars, self.layout
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3  # local columns: a, t
-        X = np.empty((len(sa), 2, nl + 9))  # [J_a | J_t | J_b | J_p | −r], whitened below
-        e_raw = sa._evaluate(st, X)
-        w = sa.whitening()
-        bad = ~np.isfinite(e_raw).all(axis=1)
-        e = e_raw
-        if bad.any():  # behind the camera: weight 0 (as the reference factor)
-            w = np.where(bad, 0.0, w)
-            e = np.where(bad[:, None], 0.0, e_raw)
-            X[bad] = 0.0
-        X[:, :, -1] = -e
-        X *= w[:, None, None]
-        r = e * w[:, None]
+        X = np.empty((len(sa), 2, nl + 9))  # [J_a | J_t | J_b | J_p | −r], whitened
+        e_raw = sa._evaluate(st, X, sa.whitening())
+        r = -X[:, :, -1]
         err = 0.5 * float(np.sum(r * r))
         if has_t:
             err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
@@ -324,11 +328,11 @@ class FastStarGraph:
             g0 = g1
         Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
         gc = np.zeros(lay.Mc + 1)
-        for i in range(self.I):  # Σ J_cᵀJ_c and −J_cᵀr per camera: one product each
-            sel = sa.cam_rows[i]
-            if not sel.size:
+        for i in range(self.I):  # Σ J_cᵀJ_c and −J_cᵀr per camera: one product each (stars sorted by camera)
+            s0, s1 = sa.cam_span[i]
+            if s1 == s0:
                 continue
-            Xi = X[sel, :, nl:].reshape(-1, 9)  # [J_c | −r] of camera i
+            Xi = X[s0:s1, :, nl:].reshape(-1, 9)  # [J_c | −r] of camera i
             HJ = Xi.T @ Xi[:, :8]
             ci = lay.cols[i]
             Hcc[np.ix_(ci, ci)] += HJ[:8]
@@ -369,16 +373,16 @@ class FastStarGraph:
                     np.add.at(gc, ci, -gcorr[sel, 3:].sum(axis=0))
             red.update(Htt_inv=Htt_inv, E=E, gt=gt)
         # 2. per frame: sum the blocks' attitude parts; scatter the camera parts into c
-        fb = sa.frame_block_start
-        Haa = np.add.reduceat(Haa_b, fb, axis=0) + lam * np.eye(3)
-        ga = np.add.reduceat(ga_b, fb, axis=0)
+        fb, fp = sa.frame_block_start, sa.frame_perm
+        Haa = np.add.reduceat(Haa_b[fp], fb, axis=0) + lam * np.eye(3)
+        ga = np.add.reduceat(ga_b[fp], fb, axis=0)
         Mc1 = lay.Mc + 1
         colsb = lay.cols[sa.block_cam]  # (G, 8)
         Hac_b = np.zeros((G, 3, Mc1))
         rows = np.arange(G)
         for j in range(8):  # columns of one camera are distinct: no collisions within a block
             Hac_b[rows, :, colsb[:, j]] += Hac_b8[:, :, j]
-        Hac = np.add.reduceat(Hac_b, fb, axis=0)  # (N, 3, Mc+1)
+        Hac = np.add.reduceat(Hac_b[fp], fb, axis=0)  # (N, 3, Mc+1)
         Haa_inv = np.linalg.inv(Haa)
         X = Haa_inv @ Hac  # (N, 3, Mc+1)
         S = Hcc - np.einsum("nia,nib->ab", Hac, X)

@@ -411,13 +411,11 @@ def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, 
             threshold = (4.0 * 1.4826 * float(np.nanmedian(np.abs(e)))) if robust_px is None else float(robust_px)
             w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
         change = float(np.max(np.abs(w - stars.weight))) if len(w) else 0.0
-        stars.push_weights(w)
+        stars.weight = w  # the blocks get them at the end (push_weights)
         return change
 
     def set_scale():
         stars.sigma_px = base_sigma * scale
-        for key, part in stars.split(stars.sigma_px).items():
-            problem.blocks[key].sigma_px = part.copy()
 
     def solve(st, sigma_c):
         set_scale()
@@ -468,6 +466,9 @@ def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, 
     variance_factor = chi2 / max(2 * n_in - M, 1)
     P_cam, _ = fg.covariances(res.linearization)
     values = fg.values_from_state(st)
+    stars.push_weights(stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
+    for key, part in stars.split(stars.sigma_px).items():
+        problem.blocks[key].sigma_px = part
     return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, stars.split(e_before), stars.split(e),
                total_iter, outer, threshold if robust else None, log, (), P_cam, None)
 

@@ -94,7 +94,10 @@ class Catalog:
     def index_of(self, star_ids) -> np.ndarray:
         """Row indices of the given ids (canonicalized); −1 where an id is unknown."""
         lookup = self._lookup()
-        return np.array([lookup.get(canonical_star_id(s), -1) for s in star_ids], dtype=np.int64)
+        ids = np.asarray(star_ids, dtype=str)
+        uniq, inv = np.unique(ids, return_inverse=True)  # each distinct id canonicalized once
+        rows = np.array([lookup.get(canonical_star_id(s), -1) for s in uniq.tolist()], dtype=np.int64)
+        return rows[inv.ravel()] if len(ids) else np.zeros(0, dtype=np.int64)
 
     def subset(self, rows) -> "Catalog":
         rows = np.asarray(rows, dtype=np.int64)

@@ -57,6 +57,7 @@ METHODS = ["seed_dense_gn", "scipy_trf_sparse", "ours_solve", "ours_end_to_end",
 def simulate_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int = 1) -> Path:
     from factorgraph_cal import simulate as sim
     if (out_dir / "session.toml").exists():
+        (out_dir / "truth.toml").unlink(missing_ok=True)
         return out_dir
     cfg = sim.load_config("paper")
     cfg["scene"]["frame_period_s"] = 1.0
@@ -67,6 +68,7 @@ def simulate_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int =
     for pos, n in zip(cfg["position"], per):
         pos["duration_s"] = float(n - 1)
     sim.write_simulation(sim.simulate(cfg, seed=seed), out_dir)
+    (out_dir / "truth.toml").unlink()  # the simulator's truth is no part of a recorded session
     return out_dir
 
 
@@ -317,6 +319,9 @@ def main(argv=None):
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/fgcal-bench"))
     ap.add_argument("--mag-limit", type=float, default=6.6)
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--long-run-s", type=float, default=240.0,
+                    help="a run expected to take longer (extrapolated from the smaller sizes) is repeated once "
+                         "only; one expected to exceed 4× this is skipped and its estimate printed")
     ap.add_argument("--worker")
     ap.add_argument("--case", type=Path)
     ap.add_argument("--session", type=Path)
@@ -350,8 +355,19 @@ def main(argv=None):
                                      peak_rss_mb=None, skipped=True, estimated_seconds=est_s,
                                      jacobian_gb=mem / 1e9))
                     continue
+            repeats = a.repeats
+            expect = extrapolate(rows, method, n_obs)
+            if method != "seed_dense_gn" and expect is not None:
+                if expect > 4 * a.long_run_s:
+                    print(f"  {method}: skipped, estimated {expect:.0f} s (extrapolated in n_obs from the smaller "
+                          f"sizes)", flush=True)
+                    rows.append(dict(method=method, n_frames=N, n_obs=n_obs, seconds=None, iterations=None,
+                                     peak_rss_mb=None, skipped=True, estimated_seconds=expect))
+                    continue
+                if expect > a.long_run_s:
+                    repeats = 1
             reps = []
-            for r in range(a.repeats):
+            for r in range(repeats):
                 sol_file = a.workdir / f"sol-{method}-{N}.npz"
                 reps.append(run_method(method, case_file, session_dir, sol_file, env))
                 print(f"  {method} repeat {r + 1}: {reps[-1]['seconds']:.3f} s, {reps[-1]['iterations']} iterations, "
@@ -383,6 +399,19 @@ def main(argv=None):
     return 0
 
 
+def extrapolate(rows, method, n_obs):
+    """Expected seconds of ``method`` at ``n_obs``: a power law through its measured sizes (exponent
+    ≥ 1, from the last two sizes), None before two sizes (or one: linear)."""
+    pts = [(r["n_obs"], r["seconds"]) for r in rows if r["method"] == method and r.get("seconds")]
+    if not pts:
+        return None
+    if len(pts) == 1:
+        return pts[0][1] * n_obs / pts[0][0]
+    (n1, t1), (n2, t2) = pts[-2], pts[-1]
+    k = max(1.0, np.log(t2 / t1) / np.log(n2 / n1))
+    return t2 * (n_obs / n2) ** k
+
+
 def estimate_seed(seed_fit, n_obs, M):
     """Seed time per iteration ∝ M × (residual evaluation ∝ n_obs) + the normal equations ∝ n_obs M²,
     from the measured sizes (least squares on both terms), times the iterations of the largest one."""
@@ -406,8 +435,11 @@ def markdown(rows, sizes) -> str:
         if r is None:
             return "—"
         if r.get("skipped"):
-            return f"skipped (est. ≈ {r['estimated_seconds']:.0f} s, {r['jacobian_gb']:.0f} GB Jacobian)"
-        return f"{r['seconds']:.3f} s / {r['iterations']} it / {r['peak_rss_mb']:.0f} MB"
+            gb = f", {r['jacobian_gb']:.0f} GB Jacobian" if "jacobian_gb" in r else ""
+            return f"not run (est. ≈ {r['estimated_seconds']:.0f} s{gb})"
+        reps = len(r.get("seconds_all", [])) or 1
+        return (f"{r['seconds']:.3f} s / {r['iterations']} it / {r['peak_rss_mb']:.0f} MB"
+                + (" (1 run)" if reps == 1 else ""))
     methods = [m for m in METHODS if any(k[0] == m for k in by)]
     out = ["| N frames | observations | " + " | ".join(f"`{m}`" for m in methods)
            + " | ours covariance | speed-up vs seed (e2e) | vs scipy (solve) | max diff (″) seed, scipy |",
@@ -418,7 +450,8 @@ def markdown(rows, sizes) -> str:
         seed, sci, e2e = by.get(("seed_dense_gn", N)), by.get(("scipy_trf_sparse", N)), by.get(("ours_end_to_end", N))
         sp_seed = (f"{seed['seconds'] / e2e['seconds']:.0f}×" if seed and not seed.get("skipped") and e2e else
                    (f"≈ {seed['estimated_seconds'] / e2e['seconds']:.0f}× (est.)" if seed and e2e else "—"))
-        sp_sci = f"{sci['seconds'] / ours['seconds']:.2f}×" if sci and ours else "—"
+        sp_sci = (f"{sci['seconds'] / ours['seconds']:.2f}×" if sci and ours and sci.get("seconds") else
+                  (f"≈ {sci['estimated_seconds'] / ours['seconds']:.0f}× (est.)" if sci and ours else "—"))
         cov = (f"{ours['covariance_seconds']:.3f} s ({100 * ours['covariance_seconds'] / ours['seconds']:.0f} %)"
                if ours else "—")
         diffs = ", ".join(f"{by[(m, N)]['max_diff_vs_ours_arcsec']:.1e}" if (m, N) in by and
