@@ -350,8 +350,10 @@ def main(argv=None):
         print(f"N = {N}: {n_obs} observations, {M} parameters", flush=True)
         sols = {}
         for method in methods:
+            seed_est = None
             if method == "seed_dense_gn" and len(seed_fit) >= 1:
                 est_s, mem = estimate_seed(seed_fit, n_obs, M)
+                seed_est = est_s
                 if est_s > SEED_LIMIT_S or mem > 0.8 * total_mem:
                     print(f"  {method}: skipped, estimated {est_s:.0f} s and a {mem / 1e9:.1f} GB Jacobian", flush=True)
                     rows.append(dict(method=method, n_frames=N, n_obs=n_obs, seconds=None, iterations=None,
@@ -369,6 +371,8 @@ def main(argv=None):
                     continue
                 if expect > a.long_run_s:
                     repeats = 1
+            if seed_est is not None and seed_est > a.long_run_s:
+                repeats = 1
             reps = []
             for r in range(repeats):
                 sol_file = a.workdir / f"sol-{method}-{N}.npz"
