@@ -67,7 +67,12 @@ def simulate_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int =
     cfg["scene"]["turn_s"] = 1.0  # the next position starts one period later (frame numbers stay unique)
     cfg["scene"]["mag_limit"] = mag_limit
     cfg["noise"]["wrong_id_fraction"] = 0.0
-    per = [n_frames // 3 + (1 if k < n_frames % 3 else 0) for k in range(3)]
+    # three positions (the preset's) up to 6000 frames; beyond, positions of ≤ 2000 frames cycling through
+    # the preset's three (the simulator's candidate search grows with a position's duration squared)
+    n_pos = max(3, -(-n_frames // 2000))
+    base = cfg["position"]
+    cfg["position"] = [dict(base[k % 3]) for k in range(n_pos)]
+    per = [n_frames // n_pos + (1 if k < n_frames % n_pos else 0) for k in range(n_pos)]
     for pos, n in zip(cfg["position"], per):
         pos["duration_s"] = float(n - 1)
     sim.write_simulation(sim.simulate(cfg, seed=seed), out_dir)
