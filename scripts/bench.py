@@ -55,13 +55,17 @@ METHODS = ["seed_dense_gn", "scipy_trf_sparse", "ours_solve", "ours_end_to_end",
 
 
 def simulate_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int = 1) -> Path:
-    from factorgraph_cal import simulate as sim
     lock = out_dir.with_name(out_dir.name + ".lock")  # another process is writing this session
     while lock.exists():
         time.sleep(5)
     if (out_dir / "session.toml").exists():
         (out_dir / "truth.toml").unlink(missing_ok=True)
         return out_dir
+    return write_synthetic_session(n_frames, out_dir, mag_limit, seed)
+
+
+def write_synthetic_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int = 1) -> Path:
+    from factorgraph_cal import simulate as sim
     cfg = sim.load_config("paper")
     cfg["scene"]["frame_period_s"] = 1.0
     cfg["scene"]["turn_s"] = 1.0  # the next position starts one period later (frame numbers stay unique)
