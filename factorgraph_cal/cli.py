@@ -140,6 +140,7 @@ def default_output(session_dir: Path) -> Path:
 
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
+    from factorgraph_cal import inspection  # issue 8: residuals.csv, report.html, the --rrd recording
     from factorgraph_cal.calibrate import Options, calibrate
     from factorgraph_cal.results import calibration_files, write_outputs
     from factorgraph_cal.session import read_session
@@ -169,10 +170,36 @@ def cmd_calibrate(args) -> int:
         f"({opts.mode}, {opts.model} model)")
     cal = calibrate(session, opts, say=say)
     files = calibration_files(cal)
-    write_outputs(out, files)
+    extra = inspection.outputs(session, cal, files["results.json"], out, report=not args.no_report, rrd=args.rrd,
+                               say=say)
+    files.update(extra.files)
+    try:
+        write_outputs(out, files)
+        extra.commit()
+    finally:
+        extra.discard()
     print(files["summary.txt"], end="")
-    print(f"wrote {out}/results.json, summary.txt, camchain.yaml, log.txt ({cal.seconds:.1f} s)")
+    print(f"wrote {out}/{', '.join(files)} ({cal.seconds:.1f} s)")
+    for _, final in extra.external:
+        print(f"wrote {final}")
     return EXIT_OK
+
+
+def cmd_report(args) -> int:
+    """report.html of a calibration output directory (results.json, residuals.csv, study figures)."""
+    from factorgraph_cal import report
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    path = report.write_report(args.output_dir, say=say)
+    print(f"wrote {path}")
+    return EXIT_OK
+
+
+def cmd_view(args) -> int:
+    """Open a calibration's rerun recording (native viewer, or served on localhost without a display)."""
+    from factorgraph_cal import viz
+
+    return viz.view(args.target, web=args.web, web_port=args.port)
 
 
 def cmd_detect(args) -> int:
@@ -193,7 +220,10 @@ def cmd_detect(args) -> int:
     if Path(out).resolve() == src:
         raise FileExistsError(f"{out}: is the input session; fgcal detect never overwrites its input")
     say(f"detecting stars in {len(session.images)} images of {len(session.cameras)} cameras")
-    dets, report = detect_session(session, say=say)
+    dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
+                                  matched_filter_sigma_px=args.matched_filter_sigma_px,
+                                  median_background=args.median_background, keep_saturated=args.keep_saturated,
+                                  max_centroids=args.max_centroids)
     write_session(replace(session, detections=dets), out)
     for line in report.lines():
         print(line)
@@ -333,8 +363,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--no-refraction", action="store_true",
                    help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
+    c.add_argument("--no-report", action="store_true", help="do not write OUT/report.html (fgcal report OUT later)")
+    c.add_argument("--rrd", type=Path, metavar="FILE",
+                   help="also save a rerun recording of the residuals (e.g. OUT/session.rrd; fgcal view OUT)")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.set_defaults(func=cmd_calibrate)
+
+    rp = sub.add_parser("report", help="write report.html of a calibration output directory",
+                        description="Plots and tables of a calibration (results.json and residuals.csv of fgcal "
+                                    "calibrate; figures 2 and 3 of fgcal study when OUT/study/ holds them) into "
+                                    "OUT/report.html, self-contained.")
+    rp.add_argument("output_dir", type=Path, metavar="OUT", help="output directory of fgcal calibrate")
+    rp.add_argument("--quiet", action="store_true", help="no progress messages")
+    rp.set_defaults(func=cmd_report)
+
+    v = sub.add_parser("view", help="open the rerun recording of a calibration",
+                       description="Open OUT/session.rrd (or an .rrd file) in the rerun viewer where a display "
+                                   "exists; otherwise serve it on localhost and print the address to open.")
+    v.add_argument("target", type=Path, metavar="OUT|FILE.rrd")
+    v.add_argument("--web", action="store_true", help="serve to a web browser even where a display exists")
+    v.add_argument("--port", type=int, help="web viewer port (default: a free one)")
+    v.set_defaults(func=cmd_view)
 
     d = sub.add_parser("detect", help="detect and identify the stars of a session's images",
                        description="Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in "
@@ -342,6 +391,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "session whose detections.csv has star_id. The input is never modified.")
     d.add_argument("session", type=Path)
     d.add_argument("-o", "--output", type=Path, help="the new session (default: SESSION-detected beside it)")
+    d.add_argument("--k-sigma", type=float, default=5.0, help="detection threshold in σ of the noise (default 5)")
+    d.add_argument("--matched-filter-sigma-px", type=float, default=None, metavar="SIGMA_PX",
+                   help="faint frames: detect on the frame convolved with a Gaussian of this σ (the PSF's), "
+                        "rank candidates by its SNR")
+    d.add_argument("--median-background", action="store_true",
+                   help="faint frames: subtract from each image the per-pixel median of its camera's images "
+                        "(hot pixels, fixed pattern; the mount must move between frames)")
+    d.add_argument("--keep-saturated", action="store_true",
+                   help="keep saturated stars (short exposures: the few bright stars are often saturated)")
+    d.add_argument("--max-centroids", type=int, default=30,
+                   help="brightest detections given to the lost-in-space solver (default 30)")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_detect)
 
@@ -371,6 +431,7 @@ def main(argv=None) -> int:
     from factorgraph_cal.astrometry import AstrometryError
     from factorgraph_cal.calibrate import CalibrationError
     from factorgraph_cal.simulate import ConfigError
+    from factorgraph_cal.residuals import OutputError
     from factorgraph_cal.tables import SessionError
 
     parser = build_parser()
@@ -381,7 +442,7 @@ def main(argv=None) -> int:
     except (SessionError, ConfigError, AstrometryError, CalibrationError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (FileExistsError, FileNotFoundError, PermissionError) as exc:
+    except (FileExistsError, FileNotFoundError, PermissionError, OutputError) as exc:
         print(f"fgcal: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

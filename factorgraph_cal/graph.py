@@ -154,24 +154,17 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
     R_cam = problem.nominal_R_vf_cam.copy() if init_R_vf_cam is None else init_R_vf_cam.copy()
     R_cam[problem.reference] = np.eye(3)
     dirs = _block_directions(problem, p)
-    # per frame: the reference camera when it sees ≥ 3 stars, else all cameras through R_cam;
-    # all frames' Wahba problems solved at once (the same robust rounds per frame)
-    e_parts, s_parts, g_parts = [], [], []
+    # per frame: the reference camera when it sees ≥ 3 stars, else all cameras through R_cam
+    R_frame = {}
     for n in range(problem.n_frames):
         ref = problem.blocks.get((n, problem.reference))
         if ref is not None and len(ref) >= 3:
-            parts = [(dirs[(n, problem.reference)], ref.s_enu)]
+            e_vf, s_enu = dirs[(n, problem.reference)], ref.s_enu
         else:
             parts = [(dirs[(n, i)] @ R_cam[i].T, problem.blocks[(n, i)].s_enu) for i in range(I) if (n, i) in dirs]
-        for e_vf, s_enu in parts:
-            e_parts.append(e_vf)
-            s_parts.append(s_enu)
-            g_parts.append(np.full(len(e_vf), n, dtype=np.int64))
-    R_frame = {}
-    if problem.n_frames:
-        R_all = rotations.solve_wahba_robust_batch(np.concatenate(e_parts), np.concatenate(s_parts),
-                                                   np.concatenate(g_parts), problem.n_frames)[0]  # R_enu_vf
-        R_frame = {n: R_all[n] for n in range(problem.n_frames)}
+            e_vf = np.concatenate([a for a, _ in parts])
+            s_enu = np.concatenate([b for _, b in parts])
+        R_frame[n] = rotations.solve_wahba_robust(e_vf, s_enu)[0]  # R_enu_vf
     for i in range(I):
         if i == problem.reference:
             continue

@@ -198,77 +198,58 @@ def solve_wahba(e_b, e_a, weights=None) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, d]) @ Vt
 
 
-def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, iterations: int = 5):
-    """Wahba with gross outliers removed: solve, drop pairs whose angle after rotation exceeds
-    ``max(k × median angle, min_gate_rad)``, and solve again (a few rounds).
+def _wahba_from_pairs(e_b, e_a, i, j) -> np.ndarray:
+    """Rotations ``R_a_b`` (m, 3, 3) from the star pairs ``(i[k], j[k])`` (Wahba on two directions)."""
+    B = np.einsum("mk,ml->mkl", e_a[i], e_b[i]) + np.einsum("mk,ml->mkl", e_a[j], e_b[j])
+    U, S, Vt = np.linalg.svd(B)
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    D = np.zeros((len(i), 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    return U @ D @ Vt, S[:, 1] > 1e-6 * S[:, 0]
 
-    For initial values: a misidentified star points somewhere else entirely and
-    would drag the least-squares rotation with it.  Returns ``(R_a_b, inlier mask)``.
+
+def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, iterations: int = 5,
+                       max_hypotheses: int = 400):
+    """Wahba with gross outliers removed, for initial values: a misidentified star points somewhere
+    else entirely, and with all other stars in one narrow field it can even take over the roll about
+    the boresight (a least-squares start then never recovers).
+
+    1. Least median of squares over two-star hypotheses: the rotation of every star pair (all pairs,
+       or ``max_hypotheses`` drawn with a fixed seed), and the least-squares one, scored by the
+       median angle ``|e_a − R e_b|`` over all stars (up to half the stars may be outliers);
+    2. drop pairs whose angle exceeds ``max(k × median angle, min_gate_rad)`` and solve again (a few
+       rounds).  Returns ``(R_a_b, inlier mask)``.
     """
     e_b = np.asarray(e_b, dtype=float)
     e_a = np.asarray(e_a, dtype=float)
-    keep = np.ones(len(e_a), dtype=bool)
+    n = len(e_a)
     R = solve_wahba(e_b, e_a)
+
+    def angles(R_):
+        return np.arccos(np.clip(np.sum((e_b @ R_.T) * e_a, axis=1), -1.0, 1.0))
+
+    if n >= 4:
+        i, j = np.triu_indices(n, 1)
+        if len(i) > max_hypotheses:
+            pick = np.random.default_rng(0).choice(len(i), max_hypotheses, replace=False)
+            i, j = i[pick], j[pick]
+        R_h, ok = _wahba_from_pairs(e_b, e_a, i, j)
+        R_h = R_h[ok]
+        if len(R_h):
+            med_h = np.median(np.arccos(np.clip(np.einsum("mnk,nk->mn", e_b @ R_h.transpose(0, 2, 1), e_a),
+                                                -1.0, 1.0)), axis=1)
+            best = int(np.argmin(med_h))
+            if med_h[best] < np.median(angles(R)):
+                R = R_h[best]
+    keep = np.ones(n, dtype=bool)
+    first = True
     for _ in range(iterations):
-        angle = np.arccos(np.clip(np.sum((e_b @ R.T) * e_a, axis=1), -1.0, 1.0))
-        gate = max(k * float(np.median(angle[keep])), min_gate_rad)
+        angle = angles(R)
+        gate = max(k * float(np.median(angle if first else angle[keep])), min_gate_rad)
         new_keep = angle <= gate
-        if new_keep.sum() < 2 or np.array_equal(new_keep, keep):
+        if new_keep.sum() < 2 or (np.array_equal(new_keep, keep) and not first):
             break
-        keep = new_keep
+        keep, first = new_keep, False
         R = solve_wahba(e_b[keep], e_a[keep])
-    return R, keep
-
-
-def _wahba_batch(e_b, e_a, group, n_groups, use, check):
-    """``solve_wahba`` for every group at once (the stars with ``use``): ``B_g = Σ e_a e_bᵀ`` → SVD;
-    the groups in ``check`` must not be degenerate."""
-    B = np.zeros((n_groups, 3, 3))
-    np.add.at(B, group[use], e_a[use][:, :, None] * e_b[use][:, None, :])
-    U, S, Vt = np.linalg.svd(B)
-    if np.any(check & (S[:, 1] <= 1e-12 * np.maximum(S[:, 0], 1e-300))):
-        raise ValueError("solve_wahba: the directions are all parallel; the rotation about them is undetermined")
-    d = np.linalg.det(U) * np.linalg.det(Vt)
-    D = np.zeros((n_groups, 3, 3))
-    D[:, 0, 0] = D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    return U @ D @ Vt
-
-
-def solve_wahba_robust_batch(e_b, e_a, group, n_groups: int, *, min_gate_rad: float = 3e-4, k: float = 5.0,
-                             iterations: int = 5):
-    """:func:`solve_wahba_robust` for many independent problems at once (one per ``group`` value,
-    0 … n_groups − 1, each with ≥ 2 directions): the same gate ``max(k × median angle, min_gate_rad)``
-    per group and the same rounds, each group stopping on its own.  Returns ``(R (n_groups, 3, 3), keep)``."""
-    e_b = np.asarray(e_b, dtype=float)
-    e_a = np.asarray(e_a, dtype=float)
-    group = np.asarray(group, dtype=np.int64)
-    keep = np.ones(len(e_a), dtype=bool)
-    R = _wahba_batch(e_b, e_a, group, n_groups, keep, np.ones(n_groups, dtype=bool))
-    active = np.ones(n_groups, dtype=bool)
-    for _ in range(iterations):
-        angle = np.arccos(np.clip(np.einsum("kj,kij,ki->k", e_b, R[group], e_a), -1.0, 1.0))
-        # median of the kept angles per group (np.median: the mean of the two middle values when even)
-        order = np.lexsort((angle, group))
-        order = order[keep[order]]
-        gk = group[order]
-        cnt = np.bincount(gk, minlength=n_groups)
-        start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        a_sorted = angle[order]
-        lo = start + (cnt - 1) // 2
-        hi = start + cnt // 2
-        ok = cnt > 0
-        med = np.zeros(n_groups)
-        med[ok] = 0.5 * (a_sorted[lo[ok]] + a_sorted[hi[ok]])
-        gate = np.maximum(k * med, min_gate_rad)
-        new_keep = angle <= gate[group]
-        n_new = np.bincount(group[new_keep], minlength=n_groups)
-        changed = np.bincount(group[new_keep != keep], minlength=n_groups) > 0
-        go = active & (n_new >= 2) & changed
-        active = go
-        if not go.any():
-            break
-        upd = go[group]
-        keep[upd] = new_keep[upd]
-        R[go] = _wahba_batch(e_b, e_a, group, n_groups, keep & upd, go)[go]
     return R, keep

@@ -122,7 +122,8 @@ def test_lm_step_matches_gtsams_elimination_of_the_whole_graph(problem, kind, la
     d = np.sqrt(np.diag(S))
     cond = np.linalg.cond(S / np.outer(d, d))
     step = max(np.max(np.abs(ref_a)), np.max(np.abs(ref_c * fg.scale_c)))
-    tol_rad = max(10 * np.finfo(float).eps * cond, 1e-12) * step  # floor: sums over ~10³ stars
+    # floors: 1e-12 relative for sums over ~10³ stars, 1e-15 rad absolute (a few ε of unit-sized rotations)
+    tol_rad = max(max(10 * np.finfo(float).eps * cond, 1e-12) * step, 1e-15)
     assert tol_rad < 1e-9  # a tenth of the convergence threshold or better here
     assert np.max(np.abs(da - ref_a)) <= tol_rad
     assert np.max(np.abs((dc - ref_c) * fg.scale_c), initial=0) <= tol_rad
@@ -220,32 +221,6 @@ def test_exp_so3_batch_matches_gtsam():
     R = bt.exp_so3_batch(w)
     for k in range(len(w)):
         assert np.max(np.abs(R[k] - gtsam.Rot3.Expmap(w[k]).matrix())) < 1e-14
-
-
-def test_batched_robust_wahba_matches_the_per_frame_solve():
-    """40 independent Wahba problems (5–30 directions, some with a gross outlier): the batched solve
-    gives each problem's rotation and inlier mask as rotations.solve_wahba_robust does (1e-12: the same
-    SVD of a B summed in another order)."""
-    from factorgraph_cal import rotations as ro
-    rng = np.random.default_rng(8)
-    e_b, e_a, group, truth = [], [], [], []
-    for g in range(40):
-        k = int(rng.integers(5, 31))
-        R = ro.exp_so3(rng.normal(size=3))
-        b = rng.normal(size=(k, 3)) * [0.05, 0.05, 1.0]
-        b /= np.linalg.norm(b, axis=1, keepdims=True)
-        a = b @ R.T + rng.normal(scale=1e-5, size=(k, 3))
-        if g % 3 == 0:
-            a[0] = rng.normal(size=3)  # a misidentified star
-        a /= np.linalg.norm(a, axis=1, keepdims=True)
-        e_b.append(b), e_a.append(a), group.append(np.full(k, g))
-    R_batch, keep = ro.solve_wahba_robust_batch(np.concatenate(e_b), np.concatenate(e_a), np.concatenate(group), 40)
-    keep = np.split(keep, np.cumsum([len(x) for x in e_b])[:-1])
-    for g in range(40):
-        R_one, keep_one = ro.solve_wahba_robust(e_b[g], e_a[g])
-        assert np.max(np.abs(R_batch[g] - R_one)) < 1e-12
-        assert np.array_equal(keep[g], keep_one)
-    assert sum(not k[0] for k in keep[::3]) >= 10  # most planted outliers are gated out (and identically)
 
 
 def test_duplicate_ids_are_excluded_and_listed(problem):
