@@ -209,6 +209,21 @@ def _wahba_from_pairs(e_b, e_a, i, j) -> np.ndarray:
     return U @ D @ Vt, S[:, 1] > 1e-6 * S[:, 0]
 
 
+def _star_pairs(n: int, max_pairs: int):
+    """All pairs ``i < j`` of n stars in ``np.triu_indices(n, 1)`` order, or ``max_pairs`` of them drawn
+    with a fixed seed (the same ones as indexing that list with ``default_rng(0).choice``) — without
+    forming the n²/2 list, which for a camera's ~10⁵ stars would take tens of GB."""
+    total = n * (n - 1) // 2
+    if total <= max_pairs:
+        return np.triu_indices(n, 1)
+    pick = np.random.default_rng(0).choice(total, max_pairs, replace=False)
+    rows = np.arange(n, dtype=np.int64)
+    row_start = rows * (n - 1) - rows * (rows - 1) // 2  # index of (i, i + 1) in the row-major list
+    i = np.searchsorted(row_start, pick, side="right") - 1
+    j = pick - row_start[i] + i + 1
+    return i, j
+
+
 def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, iterations: int = 5,
                        max_hypotheses: int = 400):
     """Wahba with gross outliers removed, for initial values: a misidentified star points somewhere
@@ -230,10 +245,7 @@ def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, 
         return np.arccos(np.clip(np.sum((e_b @ R_.T) * e_a, axis=1), -1.0, 1.0))
 
     if n >= 4:
-        i, j = np.triu_indices(n, 1)
-        if len(i) > max_hypotheses:
-            pick = np.random.default_rng(0).choice(len(i), max_hypotheses, replace=False)
-            i, j = i[pick], j[pick]
+        i, j = _star_pairs(n, max_hypotheses)
         R_h, ok = _wahba_from_pairs(e_b, e_a, i, j)
         R_h = R_h[ok]
         if len(R_h):

@@ -243,3 +243,20 @@ def test_duplicate_ids_are_excluded_and_listed(problem):
     used_rows = np.concatenate(list(pb.block_rows.values()))
     assert i0 not in used_rows and i1 not in used_rows
     assert pb.n_stars() == int(det.identified.sum()) - 2 - len(ex.beyond_zenith)
+
+
+def test_star_pairs_are_the_triu_pairs_without_forming_them():
+    """rotations._star_pairs: the same hypotheses as indexing np.triu_indices(n, 1) with the fixed-seed
+    choice (so solve_wahba_robust is unchanged), for small n (all pairs) and large; at n = 2·10⁵ stars
+    (2·10¹⁰ pairs, 320 GB as index arrays) it returns 400 valid pairs."""
+    from factorgraph_cal.rotations import _star_pairs
+    for n in (4, 10, 28, 29, 50, 300, 1000):
+        i, j = np.triu_indices(n, 1)
+        if len(i) > 400:
+            pick = np.random.default_rng(0).choice(len(i), 400, replace=False)
+            i, j = i[pick], j[pick]
+        a, b = _star_pairs(n, 400)
+        assert np.array_equal(a, i) and np.array_equal(b, j)
+    a, b = _star_pairs(200_000, 400)
+    assert len(a) == 400 and np.all((0 <= a) & (a < b) & (b < 200_000))
+    assert len(set(zip(a.tolist(), b.tolist()))) == 400
