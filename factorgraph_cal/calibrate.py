@@ -36,6 +36,7 @@ import numpy as np
 from factorgraph_cal import astrometry as am
 from factorgraph_cal import camera as cm
 from factorgraph_cal import graph as gr
+from factorgraph_cal import batched as bt
 from factorgraph_cal import rotations
 from factorgraph_cal.factors import StarBlock, star_residuals
 from factorgraph_cal.solve import IndeterminateError, joint_covariance, levenberg_marquardt, marginals
@@ -101,51 +102,65 @@ def build_problem(session, directions: am.StarDirections):
     ex.unidentified = int((~det.identified).sum())
     rows = directions.detection_index
     keep = ~directions.beyond_limit
+    frame_of = np.asarray(det.frame)[rows].astype(np.int64)
+    cam_of = np.asarray(det.camera)[rows].astype(str)
+    sid_of = (np.asarray(det.star_id)[rows].astype(str) if det.star_id is not None
+              else np.full(len(rows), "", dtype=str))
     for k in np.flatnonzero(directions.beyond_limit):
-        r = rows[k]
-        ex.beyond_zenith.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
-    # the same id twice in one (frame, camera): both out
-    seen: dict = {}
-    for k in np.flatnonzero(keep):
-        r = rows[k]
-        seen.setdefault((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])), []).append(k)
-    for key, ks in seen.items():
-        if len(ks) > 1:
-            keep[ks] = False
-            ex.duplicate_ids.extend([key] * len(ks))
+        ex.beyond_zenith.append((int(frame_of[k]), str(cam_of[k]), str(sid_of[k])))
+    # the same id twice in one (frame, camera): both out (in the order of their first occurrence)
+    _, f_code = np.unique(frame_of, return_inverse=True)
+    _, c_code = np.unique(cam_of, return_inverse=True)
+    _, s_code = np.unique(sid_of, return_inverse=True)
+    key = (f_code.astype(np.int64) * (c_code.max(initial=0) + 1) + c_code) * (s_code.max(initial=0) + 1) + s_code
+    kept = np.flatnonzero(keep)
+    _, first, inv, cnt = np.unique(key[kept], return_index=True, return_inverse=True, return_counts=True)
+    dup_groups = np.flatnonzero(cnt > 1)
+    for g in dup_groups[np.argsort(first[dup_groups], kind="stable")]:
+        k0 = kept[first[g]]
+        ex.duplicate_ids.extend([(int(frame_of[k0]), str(cam_of[k0]), str(sid_of[k0]))] * int(cnt[g]))
+    if dup_groups.size:
+        keep[kept[np.isin(inv, dup_groups)]] = False
     cam_ids = list(session.camera_ids)
     ref_id = session.reference_camera.id
-    per_cam = {c: int(np.sum(keep & (det.camera[rows] == c))) for c in cam_ids}
+    per_cam = {c: int(np.sum(keep & (cam_of == c))) for c in cam_ids}
     ex.cameras_without_stars = [c for c in cam_ids if per_cam[c] == 0]
     if ref_id in ex.cameras_without_stars:
         raise CalibrationError(f"the reference camera {ref_id} has no identified stars: VF is defined by it")
     used_cams = [c for c in cam_ids if per_cam[c] > 0]
     # frames with too few stars (over all used cameras)
-    frame_of = det.frame[rows]
-    counts = {}
-    for k in np.flatnonzero(keep):
-        counts[int(frame_of[k])] = counts.get(int(frame_of[k]), 0) + 1
+    fr, fc = np.unique(frame_of[keep], return_counts=True)
+    counts = dict(zip(fr.tolist(), fc.tolist()))
     frames_sorted = [int(f) for f in session.frames.frame.tolist()]
     used_frames = [f for f in frames_sorted if counts.get(f, 0) >= MIN_STARS_PER_FRAME]
     ex.frames_too_few_stars = [f for f in frames_sorted if 0 < counts.get(f, 0) < MIN_STARS_PER_FRAME]
-    fpos = {f: n for n, f in enumerate(used_frames)}
-    cpos = {c: i for i, c in enumerate(used_cams)}
     cams = [session.camera(c) for c in used_cams]
     sig = np.array([c.centroid_sigma_px or DEFAULT_CENTROID_SIGMA_PX for c in cams])
-    groups: dict = {}
-    for k in np.flatnonzero(keep):
-        r = rows[k]
-        f, c = int(det.frame[r]), str(det.camera[r])
-        if f in fpos and c in cpos:
-            groups.setdefault((fpos[f], cpos[c]), []).append(k)
+    # blocks per (frame, camera) in sorted order, the stars of each in detection-index order
+    fpos_of = np.full(len(frame_of), -1, dtype=np.int64)
+    used_f = np.array(used_frames, dtype=np.int64)
+    if used_f.size:
+        order_f = np.argsort(used_f)
+        pos = np.searchsorted(used_f[order_f], frame_of)
+        pos = np.minimum(pos, len(used_f) - 1)
+        hit = used_f[order_f][pos] == frame_of
+        fpos_of[hit] = order_f[pos[hit]]
+    cpos_of = np.full(len(cam_of), -1, dtype=np.int64)
+    for i, c in enumerate(used_cams):
+        cpos_of[cam_of == c] = i
+    sel = np.flatnonzero(keep & (fpos_of >= 0) & (cpos_of >= 0))
+    sel = sel[np.lexsort((sel, cpos_of[sel], fpos_of[sel]))]
+    bf, bc = fpos_of[sel], cpos_of[sel]
+    cuts = np.flatnonzero((np.diff(bf) != 0) | (np.diff(bc) != 0)) + 1
+    x_all, y_all = np.asarray(det.x_px), np.asarray(det.y_px)
     blocks, block_rows = {}, {}
-    for key in sorted(groups):
-        ks = np.array(groups[key])
-        i = key[1]
+    for ks in np.split(sel, cuts) if sel.size else []:
+        n, i = int(fpos_of[ks[0]]), int(cpos_of[ks[0]])
         r = rows[ks]
-        blocks[key] = StarBlock(det.x_px[r].copy(), det.y_px[r].copy(), directions.s_enu[ks].copy(),
-                                np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
-        block_rows[key] = r
+        blocks[(n, i)] = StarBlock(x_all[r].copy(), y_all[r].copy(), directions.s_enu[ks].copy(),
+                                   np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
+        block_rows[(n, i)] = r
+    cpos = {c: i for i, c in enumerate(used_cams)}
     problem = gr.Problem(
         camera_ids=tuple(used_cams), reference=cpos[ref_id], frame_numbers=np.array(used_frames, dtype=np.int64),
         blocks=blocks, block_rows=block_rows,
@@ -170,10 +185,9 @@ def preflight(problem: gr.Problem) -> None:
             raise CalibrationError(
                 f"camera {cid} shares no frame with the reference camera {problem.camera_ids[ref]} "
                 "(no synchronized identified stars): its orientation relative to VF is not observable")
-        e = np.concatenate([cm.raster_to_direction(problem.blocks[(n, i)].x_px, problem.blocks[(n, i)].y_px,
-                                                   cm.Intrinsics.from_vector(problem.prior_p[i],
-                                                                             problem.pixel_size_mm[i]))
-                            for n in sorted(mine)])
+        x = np.concatenate([problem.blocks[(n, i)].x_px for n in sorted(mine)])
+        y = np.concatenate([problem.blocks[(n, i)].y_px for n in sorted(mine)])
+        e = cm.raster_to_direction(x, y, cm.Intrinsics.from_vector(problem.prior_p[i], problem.pixel_size_mm[i]))
         if len(e) < 3:
             raise CalibrationError(f"camera {cid} has only {len(e)} identified stars; at least 3 are needed")
         sv = np.linalg.svd(e - e.mean(axis=0), compute_uv=False)
@@ -215,7 +229,6 @@ class Fit:
     problem: gr.Problem
     options: gr.GraphOptions
     values: gtsam.Values
-    graph: gtsam.NonlinearFactorGraph
     scale: float  # star-noise scale relative to the centroid sigmas
     sigma_c_rad: float | None
     variance_factor: float
@@ -226,6 +239,25 @@ class Fit:
     outer_iterations: int
     robust_threshold_px: float | None
     log: list
+    families: tuple = ()
+    # the joint marginal covariance (unscaled) of graph.camera_keys, when the fast path computed it
+    camera_covariance_unscaled: np.ndarray | None = None
+    _graph: gtsam.NonlinearFactorGraph | None = None
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """The GTSAM graph of the final solve (one CustomFactor per (frame, camera)), built on first use:
+        the fast path never needs it."""
+        if self._graph is None:
+            self._graph = gr.build_graph(self.problem, self.options, gtsam.Values(self.values),
+                                         gr.DEFAULT_FAMILIES + tuple(self.families))
+        return self._graph
+
+    def camera_covariance(self) -> np.ndarray:
+        """Unscaled joint marginal covariance of the camera keys (graph.camera_keys order)."""
+        if self.camera_covariance_unscaled is not None:
+            return self.camera_covariance_unscaled
+        return joint_covariance(self.graph, self.values, [k for _, _, k in gr.camera_keys(self.problem, self.options)])
 
 
 def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
@@ -255,11 +287,13 @@ def _chi2_full_weight(problem: gr.Problem, resid: dict) -> tuple[float, int]:
     return chi2, n
 
 
-def _check_every_frame_has_weight(problem: gr.Problem) -> None:
-    """A frame whose stars were all rejected (weight 0) leaves its attitude undetermined: say which."""
-    weight = np.zeros(problem.n_frames)
-    for (n, _), b in problem.blocks.items():
-        weight[n] += float(np.sum(b.weight))
+def _check_every_frame_has_weight(problem: gr.Problem, weight: np.ndarray | None = None) -> None:
+    """A frame whose stars were all rejected (weight 0) leaves its attitude undetermined: say which.
+    ``weight``: the per-frame sums of the IRLS weights (default: from the blocks)."""
+    if weight is None:
+        weight = np.zeros(problem.n_frames)
+        for (n, _), b in problem.blocks.items():
+            weight[n] += float(np.sum(b.weight))
     dead = problem.frame_numbers[weight == 0]
     if len(dead):
         raise CalibrationError(
@@ -286,7 +320,18 @@ def _aitken_sigma(history):
 
 
 def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
-        init_values=None, max_outer=15, say=None) -> Fit:
+        init_values=None, max_outer=15, say=None, fast: bool | None = None) -> Fit:
+    """Robust IRLS + variance components around LM (module docstring).  ``fast`` (default: when no
+    extra factor families are given) evaluates all stars in one numpy pass and solves the Schur-reduced
+    system with GTSAM (batched.py); ``fast=False`` is the reference path (CustomFactor graph,
+    solve.levenberg_marquardt, gtsam.Marginals).  Both give the same iterates and covariances (tested)."""
+    if fast is None:
+        fast = not families
+    if fast and families:
+        raise ValueError("the fast path holds the default factor families only; use fast=False with families")
+    if fast:
+        return _fit_fast(problem, gopt, robust=robust, robust_px=robust_px, init_values=init_values,
+                         max_outer=max_outer, say=say)
     say = say or (lambda m: None)
     log: list = []
     base_sigma = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}
@@ -382,8 +427,108 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         I = problem.n_cameras
         chi2 += sum(float(np.sum(values.atVector(gr.T(n * I + i)) ** 2)) for (n, i) in problem.blocks) / sigma_c**2
     variance_factor = chi2 / max(2 * n_in - M, 1)
-    return Fit(problem, opts, values, graph, scale, sigma_c, variance_factor, M, residuals_before, resid,
-               total_iter, outer, threshold if robust else None, log)
+    return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, residuals_before, resid,
+               total_iter, outer, threshold if robust else None, log, tuple(families), None, graph)
+
+
+def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, init_values, max_outer, say) -> Fit:
+    """fit() on arrays: the same rounds, weights, variance components and stopping rules as the
+    reference path, each star factor evaluated in one numpy pass (batched.py)."""
+    say = say or (lambda m: None)
+    log: list = []
+    for b in problem.blocks.values():
+        b.weight = np.ones(len(b))
+    stars = bt.StarArrays(problem)
+    base_sigma = stars.sigma_px.copy()
+    values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
+    fg0 = bt.FastStarGraph(problem, gopt, stars)
+    st = fg0.state_from_values(values0)
+    e_before = stars.evaluate(st)[0]
+    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
+    M = _n_parameters(problem, gopt)
+    total_iter, threshold = 0, None
+    e = e_before
+
+    def reweight(e):
+        nonlocal threshold
+        if not robust:
+            w = np.isfinite(e).all(axis=1).astype(float)
+        else:
+            threshold = (4.0 * 1.4826 * float(np.nanmedian(np.abs(e)))) if robust_px is None else float(robust_px)
+            w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
+        change = float(np.max(np.abs(w - stars.weight))) if len(w) else 0.0
+        stars.weight = w  # the blocks get them at the end (push_weights)
+        return change
+
+    def set_scale():
+        stars.sigma_px = base_sigma * scale
+
+    def solve(st, sigma_c):
+        set_scale()
+        opts = gr.GraphOptions(gopt.free_intrinsics, sigma_c, gopt.fixed_p)
+        fg = bt.FastStarGraph(problem, opts, stars)
+        if sigma_c is not None and st.t_rad is None:
+            st = st.copy()
+            st.t_rad = np.zeros((len(stars.keys), 2))
+        res = bt.levenberg_marquardt_fast(fg, st, log=log.append)
+        return fg, opts, res
+
+    def chi2_full_weight(e):
+        inl = stars.weight >= 1.0
+        return float(np.sum(np.sum(e[inl] ** 2, axis=1) / stars.sigma_px[inl] ** 2)), int(inl.sum())
+
+    sigma_c_history = [sigma_c] if sigma_c is not None else []
+    for outer in range(1, max_outer + 1):
+        w_change = reweight(e)
+        _check_every_frame_has_weight(problem, np.bincount(stars.frame, weights=stars.weight,
+                                                           minlength=problem.n_frames))
+        fg, opts, res = solve(st, sigma_c)
+        st, total_iter = res.state, total_iter + res.n_iterations
+        e = res.linearization.e
+        chi2_in, n_in = chi2_full_weight(e)
+        new_sigma_c = sigma_c
+        absorbed = 0.0
+        if sigma_c is not None:
+            _, tr_p = fg.covariances(res.linearization)
+            t_sq = np.sum(st.t_rad ** 2, axis=1)
+            absorbed = float(np.sum(2 - tr_p / sigma_c**2))  # the priors' redundancy (Förstner 1979)
+            new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
+                           else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
+        r_stars = max(2 * n_in - M - absorbed, 1.0)
+        new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+        accelerated = ""
+        if sigma_c is not None:
+            sigma_c_history.append(new_sigma_c)
+            jump = _aitken_sigma(sigma_c_history)
+            if jump is not None:
+                new_sigma_c, accelerated = jump, " (Aitken Δ²)"
+                sigma_c_history.clear()
+                sigma_c_history.append(new_sigma_c)
+        msg = (f"outer {outer}: {res.n_iterations} LM iterations, noise scale {new_scale:.4f}"
+               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
+               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}" if robust else ""))
+        log.append(msg)
+        say(msg)
+        done = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
+                and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
+        scale, sigma_c = new_scale, new_sigma_c
+        if done and outer > 1:
+            break
+    reweight(e)
+    fg, opts, res = solve(st, sigma_c)
+    st, total_iter = res.state, total_iter + res.n_iterations
+    e = res.linearization.e
+    chi2, n_in = chi2_full_weight(e)
+    if sigma_c is not None:
+        chi2 += float(np.sum(st.t_rad ** 2)) / sigma_c**2
+    variance_factor = chi2 / max(2 * n_in - M, 1)
+    P_cam, _ = fg.covariances(res.linearization)
+    values = fg.values_from_state(st)
+    stars.push_weights(stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
+    for key, part in stars.split(stars.sigma_px).items():
+        problem.blocks[key].sigma_px = part
+    return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, stars.split(e_before), stars.split(e),
+               total_iter, outer, threshold if robust else None, log, (), P_cam, None)
 
 
 # ============================================================================ results
@@ -438,7 +583,7 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
     """Per-camera 8×8 blocks and the joint matrix of all cameras' parameters (results order)."""
     problem, opts = fit_.problem, fit_.options
     keys = gr.camera_keys(problem, opts)
-    P = joint_covariance(fit_.graph, fit_.values, [k for _, _, k in keys]) * fit_.variance_factor
+    P = fit_.camera_covariance() * fit_.variance_factor
     names, slices, pos = [], {}, 0
     for i, kind, _ in keys:
         d = 3 if kind == "rot" else 5
@@ -535,17 +680,22 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     f = fit(problem, gopt, robust=options.robust, robust_px=options.robust_px, families=options.families,
             max_outer=options.max_outer, say=say)
     per_cam_cov, names, P_joint = _covariances(f, intr_cov)
+    stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
+    stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)
+    for (n, i), b in problem.blocks.items():
+        stars_per_cam[i] += len(b)
+        stars_per_frame[n] += len(b)
     cams = []
     for i, cid in enumerate(problem.camera_ids):
         R = np.eye(3) if i == problem.reference else f.values.atRot3(gr.C(i)).matrix()
         p = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
-        n_i = sum(len(b) for (n, j), b in problem.blocks.items() if j == i)
+        n_i = int(stars_per_cam[i])
         cam = session.camera(cid)
         cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, problem, i),
                                  _rms_px(f.residuals_before, problem, i), n_i, i == problem.reference,
                                  problem.pixel_size_mm[i], cam.width_px, cam.height_px))
     frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
-               sum(len(b) for (m, i), b in problem.blocks.items() if m == n)) for n in range(problem.n_frames)]
+               int(stars_per_frame[n])) for n in range(problem.n_frames)]
     outliers = []
     det = session.detections
     if f.robust_threshold_px is not None:
@@ -586,7 +736,7 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
         f = fit(sub, gr.GraphOptions(True, None, None), robust=options.robust, robust_px=options.robust_px,
                 max_outer=options.max_outer)
         fixed_p[i] = f.values.atVector(gr.K(0))
-        covs[i] = joint_covariance(f.graph, f.values, [gr.K(0)]) * f.variance_factor
+        covs[i] = f.camera_covariance() * f.variance_factor  # sub-problem: the only camera key is K(0)
         rms[cid] = _rms_px(f.residuals_after, sub)
         say(f"sequential: {cid} intrinsics from {len(frames_i)} frames, residual RMS {rms[cid]:.4f} px")
         for key, b in problem.blocks.items():  # step 2 starts from full weights and the session's sigmas
