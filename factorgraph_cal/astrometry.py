@@ -27,6 +27,9 @@ cover raises :class:`AstrometryError` saying so and what to supply.
 
 from __future__ import annotations
 
+import functools
+import os
+import tempfile
 import warnings
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -129,6 +132,40 @@ class EarthOrientationUsed:
                 "source": self.source}
 
 
+@functools.lru_cache(maxsize=1)
+def _eop_table():
+    """astropy's Earth-orientation table (bundled IERS-A + IERS-B, no download), kept pickled in the
+    cache directory: parsing the bundled text tables costs ≈ 1 s per process, unpickling ≈ 15 ms.  The
+    cache is keyed by the astropy and astropy-iers-data versions, so an update
+    of either is picked up; a cache that does not load is rebuilt, never trusted."""
+    import pickle
+
+    import astropy
+    import astropy_iers_data
+
+    from factorgraph_cal.catalog import default_cache_dir
+
+    key = f"astropy {astropy.__version__} | astropy-iers-data {astropy_iers_data.__version__}"
+    cache_file = default_cache_dir() / "iers-table.pkl"
+    try:
+        with open(cache_file, "rb") as fh:
+            cached_key, table = pickle.load(fh)
+        if cached_key == key and isinstance(table, iers.IERS):
+            return table
+    except Exception:  # absent, corrupt or foreign: rebuilt below
+        pass
+    table = iers.earth_orientation_table.get()
+    try:
+        cache_file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=cache_file.parent, prefix=".iers-table-", suffix=".pkl")
+        with os.fdopen(fd, "wb") as fh:
+            pickle.dump((key, table), fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, cache_file)
+    except OSError:
+        pass  # no cache: the tables are parsed in every process, as astropy does
+    return table
+
+
 def earth_orientation(t: Time, override=None) -> EarthOrientationUsed:
     """EOP at UTC times ``t``: from ``override`` (an object with ``dut1_s``,
     ``xp_arcsec``, ``yp_arcsec``), else interpolated in the bundled IERS tables.
@@ -138,7 +175,7 @@ def earth_orientation(t: Time, override=None) -> EarthOrientationUsed:
     if override is not None:
         return EarthOrientationUsed(np.full(n, override.dut1_s), np.full(n, override.xp_arcsec),
                                     np.full(n, override.yp_arcsec), "session.toml [earth_orientation]")
-    table = iers.earth_orientation_table.get()
+    table = _eop_table()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # out-of-range is reported below, with advice
         dut1, st_ut1 = table.ut1_utc(t, return_status=True)

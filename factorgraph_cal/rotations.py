@@ -230,38 +230,46 @@ def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, 
     else entirely, and with all other stars in one narrow field it can even take over the roll about
     the boresight (a least-squares start then never recovers).
 
-    1. Least median of squares over two-star hypotheses: the rotation of every star pair (all pairs,
-       or ``max_hypotheses`` drawn with a fixed seed), and the least-squares one, scored by the
-       median angle ``|e_a − R e_b|`` over all stars (up to half the stars may be outliers);
-    2. drop pairs whose angle exceeds ``max(k × median angle, min_gate_rad)`` and solve again (a few
-       rounds).  Returns ``(R_a_b, inlier mask)``.
+    1. Gated least squares: solve, drop pairs whose angle exceeds ``max(k × median angle,
+       min_gate_rad)``, solve again (a few rounds).  When at least half the pairs fit within
+       ``min_gate_rad`` (median angle over all of them), that is the answer: a rotation that fits half
+       the stars that well is the right one unless half of them are outliers.
+    2. Otherwise least median of squares over two-star hypotheses: the rotation of every star pair
+       (all pairs, or ``max_hypotheses`` drawn with a fixed seed), scored by the median angle
+       ``|e_a − R e_b|`` over all stars (up to half the stars may be outliers); the best one, if it
+       beats step 1, starts the gated iteration again.  Returns ``(R_a_b, inlier mask)``.
     """
     e_b = np.asarray(e_b, dtype=float)
     e_a = np.asarray(e_a, dtype=float)
     n = len(e_a)
-    R = solve_wahba(e_b, e_a)
 
     def angles(R_):
         return np.arccos(np.clip(np.sum((e_b @ R_.T) * e_a, axis=1), -1.0, 1.0))
 
-    if n >= 4:
-        i, j = _star_pairs(n, max_hypotheses)
-        R_h, ok = _wahba_from_pairs(e_b, e_a, i, j)
-        R_h = R_h[ok]
-        if len(R_h):
-            med_h = np.median(np.arccos(np.clip(np.einsum("mnk,nk->mn", e_b @ R_h.transpose(0, 2, 1), e_a),
-                                                -1.0, 1.0)), axis=1)
-            best = int(np.argmin(med_h))
-            if med_h[best] < np.median(angles(R)):
-                R = R_h[best]
-    keep = np.ones(n, dtype=bool)
-    first = True
-    for _ in range(iterations):
-        angle = angles(R)
-        gate = max(k * float(np.median(angle if first else angle[keep])), min_gate_rad)
-        new_keep = angle <= gate
-        if new_keep.sum() < 2 or (np.array_equal(new_keep, keep) and not first):
-            break
-        keep, first = new_keep, False
-        R = solve_wahba(e_b[keep], e_a[keep])
+    def gated(R):
+        keep = np.ones(n, dtype=bool)
+        first = True
+        for _ in range(iterations):
+            angle = angles(R)
+            gate = max(k * float(np.median(angle if first else angle[keep])), min_gate_rad)
+            new_keep = angle <= gate
+            if new_keep.sum() < 2 or (np.array_equal(new_keep, keep) and not first):
+                break
+            keep, first = new_keep, False
+            R = solve_wahba(e_b[keep], e_a[keep])
+        return R, keep
+
+    R, keep = gated(solve_wahba(e_b, e_a))
+    median = float(np.median(angles(R)))
+    if n < 4 or median <= min_gate_rad:
+        return R, keep
+    i, j = _star_pairs(n, max_hypotheses)
+    R_h, ok = _wahba_from_pairs(e_b, e_a, i, j)
+    R_h = R_h[ok]
+    if len(R_h):
+        med_h = np.median(np.arccos(np.clip(np.einsum("mnk,nk->mn", e_b @ R_h.transpose(0, 2, 1), e_a),
+                                            -1.0, 1.0)), axis=1)
+        best = int(np.argmin(med_h))
+        if med_h[best] < median:
+            R, keep = gated(R_h[best])
     return R, keep

@@ -239,3 +239,30 @@ def test_session_directions_match_the_public_function():
 def test_unknown_model_is_rejected():
     with pytest.raises(ValueError, match="model"):
         am.observed_enu(10.0, 20.0, 0, 0, 0, 1991.25, "2023-10-03T20:15:07Z", 55.75, 37.62, 180.0, model="best")
+
+
+def test_eop_table_cache_gives_astropys_values(tmp_path, monkeypatch):
+    """The pickled Earth-orientation table (astrometry._eop_table) interpolates exactly as astropy's own
+    table does, and a corrupt cache file is rebuilt rather than trusted."""
+    from astropy.time import Time
+    from astropy.utils import iers
+
+    monkeypatch.setenv("FGCAL_CACHE_DIR", str(tmp_path))
+    am._eop_table.cache_clear()
+    t = Time(["2023-10-03T19:00:00", "2021-01-01T00:00:00", "2016-12-31T23:59:59"], scale="utc")
+    try:
+        first = am._eop_table()  # parses and writes the cache
+        assert (tmp_path / "iers-table.pkl").is_file()
+        am._eop_table.cache_clear()
+        cached = am._eop_table()  # from the cache
+        ref = iers.earth_orientation_table.get()
+        for table in (first, cached):
+            np.testing.assert_array_equal(table.ut1_utc(t).to_value("s"), ref.ut1_utc(t).to_value("s"))
+            for a, b in zip(table.pm_xy(t), ref.pm_xy(t)):
+                np.testing.assert_array_equal(a.to_value("arcsec"), b.to_value("arcsec"))
+        (tmp_path / "iers-table.pkl").write_bytes(b"not a pickle")
+        am._eop_table.cache_clear()
+        rebuilt = am._eop_table()
+        np.testing.assert_array_equal(rebuilt.ut1_utc(t).to_value("s"), ref.ut1_utc(t).to_value("s"))
+    finally:
+        am._eop_table.cache_clear()
