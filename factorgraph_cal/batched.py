@@ -23,15 +23,26 @@ Python callbacks (performance-notes.md §5).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
 from factorgraph_cal import graph as gr
-from factorgraph_cal.solve import Iteration
+from factorgraph_cal.solve import IndeterminateError, Iteration
 
 _CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
+
+
+def _check_determined(Haa: np.ndarray, rcond: float = 1e-12) -> None:
+    """Each frame's 3 × 3 attitude information (after the tilts are eliminated) must be positive
+    definite: an eigenvalue ≤ rcond × the largest means a rotation axis no star constrains (all its
+    stars rejected, or one star left).  Raises IndeterminateError with the first such frame's key."""
+    ev = np.linalg.eigvalsh(Haa)
+    bad = np.flatnonzero(ev[:, 0] <= rcond * np.maximum(ev[:, -1], 1e-300))
+    if len(bad):
+        raise IndeterminateError(gr.A(int(bad[0])), f"frame index {int(bad[0])}: attitude information singular")
 
 
 def exp_so3_batch(w: np.ndarray) -> np.ndarray:
@@ -383,6 +394,8 @@ class FastStarGraph:
         for j in range(8):  # columns of one camera are distinct: no collisions within a block
             Hac_b[rows, :, colsb[:, j]] += Hac_b8[:, :, j]
         Hac = np.add.reduceat(Hac_b[fp], fb, axis=0)  # (N, 3, Mc+1)
+        if lam == 0.0:  # undamped (the covariances): a frame the stars do not determine is named
+            _check_determined(Haa)
         Haa_inv = np.linalg.inv(Haa)
         X = Haa_inv @ Hac  # (N, 3, Mc+1)
         S = Hcc - np.einsum("nia,nib->ab", Hac, X)
@@ -464,7 +477,13 @@ class FastStarGraph:
             zero = gtsam.VectorValues()
             for (_, _, key), d in zip(lay.keys, lay.dims):
                 zero.insert(key, np.zeros(d))
-            marg = gtsam.Marginals(gfg, zero)
+            try:
+                marg = gtsam.Marginals(gfg, zero)
+            except RuntimeError as exc:  # GTSAM's indeterminate system, with the key it names
+                m = re.search(r"near variable\s+(\d+)", str(exc))
+                if m is None:
+                    raise
+                raise IndeterminateError(int(m.group(1)), "the reduced calibration system is singular") from None
             Pc[:lay.Mc, :lay.Mc] = marg.jointMarginalCovariance(gtsam.KeyVector([k for _, _, k in lay.keys])).fullMatrix()
         tr_t = None
         if st.t_rad is not None:

@@ -331,16 +331,36 @@ def test_gtsam_indeterminate_system_becomes_an_error_with_its_key():
     assert info.value.key == gr.A(1)
 
 
-def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
-    """calibrate() turns the singular system into a CalibrationError naming the session frame of the key."""
+def test_fast_path_names_a_frame_whose_attitude_is_undetermined():
+    """batched._check_determined: a frame whose 3 × 3 attitude information has rank 2 (one star left)
+    raises IndeterminateError with that frame's key; well-determined frames pass."""
+    from factorgraph_cal import batched
     from factorgraph_cal import graph as gr
-    from factorgraph_cal import solve
+    from factorgraph_cal.solve import IndeterminateError
+
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(4, 20, 3))
+    Haa = np.swapaxes(J, 1, 2) @ J  # four full-rank frames
+    batched._check_determined(Haa)
+    e = np.array([0.0, 0.0, 1.0])  # one star along z: a small rotation about z does not move it
+    Jr = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # ∂(δe)/∂θ = −[e×], its two non-zero rows
+    Haa[2] = Jr.T @ Jr * 1e6
+    with pytest.raises(IndeterminateError) as info:
+        batched._check_determined(Haa)
+    assert info.value.key == gr.A(2) and e @ Haa[2] @ e == 0
+
+
+def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
+    """calibrate() turns an undetermined frame (found by the fast path at the covariance, or by GTSAM on
+    the reference path) into a CalibrationError naming the session frame number of the key."""
+    from factorgraph_cal import batched
+    from factorgraph_cal import graph as gr
     from factorgraph_cal.solve import IndeterminateError
 
     s = session_of(tmp_path, short_paper(), 42)
     frame_numbers = []
 
-    def singular(graph, values):
+    def singular(*a, **k):
         raise IndeterminateError(gr.A(7), "singular")
 
     real_build = cal.build_problem
@@ -350,6 +370,7 @@ def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
         frame_numbers.append(int(problem.frame_numbers[7]))
         return problem, ex
 
+    monkeypatch.setattr(batched, "_check_determined", singular)
     monkeypatch.setattr(cal, "marginals", singular)
     monkeypatch.setattr(cal, "build_problem", build)
     with pytest.raises(cal.CalibrationError) as info:
