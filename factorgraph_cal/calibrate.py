@@ -302,6 +302,45 @@ def _check_every_frame_has_weight(problem: gr.Problem, weight: np.ndarray | None
             "attitude is undetermined; check those frames' time stamps and identifications")
 
 
+@dataclass
+class _VarianceRound:
+    scale: float
+    sigma_c: float | None
+    message: str
+    converged: bool
+
+
+def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M, scale, threshold,
+                    w_change) -> _VarianceRound:
+    """One round of variance-component estimation (both solve paths): Förstner's σ_c² = Σ|t̂|² / r_t with
+    the priors' redundancy r_t = Σ(2 − tr P_t / σ_c²) — the same fixed point as the EM step
+    σ_c² ← mean(|t̂|² + tr P_t)/2, but it does not crawl when σ_c is small against the star noise —
+    then Aitken's Δ² on the σ_c iterates (``history``, updated), and scale² ← scale² χ²_stars / r_stars,
+    r_stars = 2R − M − r_t.  Converged when scale, σ_c and the weights change by < 1e-3."""
+    absorbed, new_sigma_c = 0.0, sigma_c
+    if sigma_c is not None:
+        absorbed = float(np.sum(2 - tr_p / sigma_c**2))
+        new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
+                       else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
+    r_stars = max(2 * n_in - M - absorbed, 1.0)
+    new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+    accelerated = ""
+    if sigma_c is not None:
+        history.append(new_sigma_c)
+        jump = _aitken_sigma(history)
+        if jump is not None:
+            new_sigma_c, accelerated = jump, " (Aitken Δ²)"
+            history.clear()
+            history.append(new_sigma_c)
+    message = (f"outer {outer}: {n_lm} LM iterations, noise scale {new_scale:.4f}"
+               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
+               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}"
+                  if threshold is not None else ""))
+    converged = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
+                 and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
+    return _VarianceRound(new_scale, new_sigma_c, message, converged)
+
+
 def _aitken_sigma(history):
     """Aitken's Δ² on the last three σ_c iterates, in log σ_c: the variance-component fixed point
     converges linearly, slowly when the (frame, camera) tilts are weakly determined by their stars;
@@ -381,8 +420,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         values, total_iter = res.values, total_iter + res.n_iterations
         resid = block_residuals(problem, values, opts)
         chi2_in, n_in = _chi2_full_weight(problem, resid)  # down-weighted stars are outliers
-        new_sigma_c = sigma_c
-        absorbed = 0.0
+        t_sq = tr_p = None  # the tilts and their marginal traces, when image motion is modelled
         if sigma_c is not None:
             marg = marginals(graph, values)
             I = problem.n_cameras
@@ -392,29 +430,12 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
                 t_sq.append(float(np.sum(values.atVector(key) ** 2)))
                 tr_p.append(float(np.trace(marg.marginalCovariance(key))))
             t_sq, tr_p = np.array(t_sq), np.array(tr_p)
-            absorbed = float(np.sum(2 - tr_p / sigma_c**2))  # the priors' redundancy (Förstner 1979)
-            # σ_c² = Σ|t̂|² / Σ r_t, r_t = 2 − tr P_t / σ_c²: the same fixed point as the EM step
-            # σ_c² ← mean(|t̂|² + tr P_t)/2, but it does not crawl when σ_c is small against the star noise
-            new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
-                           else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
-        r_stars = max(2 * n_in - M - absorbed, 1.0)
-        new_scale = scale * float(np.sqrt(chi2_in / r_stars))
-        accelerated = ""
-        if sigma_c is not None:
-            sigma_c_history.append(new_sigma_c)
-            jump = _aitken_sigma(sigma_c_history)
-            if jump is not None:
-                new_sigma_c, accelerated = jump, " (Aitken Δ²)"
-                sigma_c_history.clear()
-                sigma_c_history.append(new_sigma_c)
-        msg = (f"outer {outer}: {res.n_iterations} LM iterations, noise scale {new_scale:.4f}"
-               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
-               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}" if robust else ""))
-        log.append(msg)
-        say(msg)
-        done = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
-                and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
-        scale, sigma_c = new_scale, new_sigma_c
+        vc = _variance_round(outer, res.n_iterations, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
+                             scale, threshold if robust else None, w_change)
+        log.append(vc.message)
+        say(vc.message)
+        done = vc.converged
+        scale, sigma_c = vc.scale, vc.sigma_c
         if done and outer > 1:
             break
     # the final solve at the final weights and noise levels gives the covariance and σ̂²
@@ -486,32 +507,16 @@ def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, 
         st, total_iter = res.state, total_iter + res.n_iterations
         e = res.linearization.e
         chi2_in, n_in = chi2_full_weight(e)
-        new_sigma_c = sigma_c
-        absorbed = 0.0
+        t_sq = tr_p = None  # the tilts and their marginal traces, when image motion is modelled
         if sigma_c is not None:
             _, tr_p = fg.covariances(res.linearization)
             t_sq = np.sum(st.t_rad ** 2, axis=1)
-            absorbed = float(np.sum(2 - tr_p / sigma_c**2))  # the priors' redundancy (Förstner 1979)
-            new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
-                           else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
-        r_stars = max(2 * n_in - M - absorbed, 1.0)
-        new_scale = scale * float(np.sqrt(chi2_in / r_stars))
-        accelerated = ""
-        if sigma_c is not None:
-            sigma_c_history.append(new_sigma_c)
-            jump = _aitken_sigma(sigma_c_history)
-            if jump is not None:
-                new_sigma_c, accelerated = jump, " (Aitken Δ²)"
-                sigma_c_history.clear()
-                sigma_c_history.append(new_sigma_c)
-        msg = (f"outer {outer}: {res.n_iterations} LM iterations, noise scale {new_scale:.4f}"
-               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
-               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}" if robust else ""))
-        log.append(msg)
-        say(msg)
-        done = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
-                and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
-        scale, sigma_c = new_scale, new_sigma_c
+        vc = _variance_round(outer, res.n_iterations, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
+                             scale, threshold if robust else None, w_change)
+        log.append(vc.message)
+        say(vc.message)
+        done = vc.converged
+        scale, sigma_c = vc.scale, vc.sigma_c
         if done and outer > 1:
             break
     reweight(e)
