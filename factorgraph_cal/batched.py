@@ -30,7 +30,7 @@ import gtsam
 import numpy as np
 
 from factorgraph_cal import graph as gr
-from factorgraph_cal.solve import IndeterminateError, Iteration
+from factorgraph_cal.solve import IndeterminateError, lm_step_outcome
 
 _CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
 
@@ -551,25 +551,11 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
         candidate = fg.retract(st, da, dc, dt)
         lin_c = fg.linearize(candidate)  # the error, and the next iteration's system if accepted
         new_err = lin_c.error
-        accepted = new_err <= err
-        out.iterations.append(Iteration(it, new_err if accepted else err, lam, max_corr, accepted))
-        if log:
-            log(f"LM {it:3d}: error {new_err if accepted else err:.6e}  λ {lam:.1e}  "
-                f"max correction {max_corr:.2e} rad  {'accepted' if accepted else 'rejected'}")
+        accepted, lam, stop = lm_step_outcome(out, it, err, new_err, lam, max_corr, tol_rad, rel_tol, log)
         if accepted:
-            rel = (err - new_err) / max(err, 1e-300)
             st, err, lin = candidate, new_err, lin_c
-            lam = max(lam / 10.0, 1e-12)
-            if max_corr < tol_rad or rel < rel_tol:
-                out.converged = True
-                break
-        else:
-            if max_corr < tol_rad:  # the step is below the threshold already: rejecting it is round-off
-                out.converged = True
-                break
-            lam *= 10.0
-            if lam > 1e12:
-                break
+        if stop:
+            break
     out.state = st
     out.linearization = lin
     return out

@@ -59,27 +59,37 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         max_corr = max(float(np.max(np.abs(delta.at(k) * scales[k]))) for k in dims)
         candidate = values.retract(delta)
         new_err = graph.error(candidate)
-        accepted = new_err <= err
-        out.iterations.append(Iteration(it, new_err if accepted else err, lam, max_corr, accepted))
-        if log:
-            log(f"LM {it:3d}: error {new_err if accepted else err:.6e}  λ {lam:.1e}  "
-                f"max correction {max_corr:.2e} rad  {'accepted' if accepted else 'rejected'}")
+        accepted, lam, stop = lm_step_outcome(out, it, err, new_err, lam, max_corr, tol_rad, rel_tol, log)
         if accepted:
-            rel = (err - new_err) / max(err, 1e-300)
             values, err = candidate, new_err
-            lam = max(lam / 10.0, 1e-12)
-            if max_corr < tol_rad or rel < rel_tol:
-                out.converged = True
-                break
-        else:
-            if max_corr < tol_rad:  # the step is below the threshold already: rejecting it is round-off
-                out.converged = True
-                break
-            lam *= 10.0
-            if lam > 1e12:
-                break
+        if stop:
+            break
     out.values = values
     return out
+
+
+def lm_step_outcome(out, it: int, err: float, new_err: float, lam: float, max_corr: float,
+                    tol_rad: float, rel_tol: float, log=None) -> tuple[bool, float, bool]:
+    """The Levenberg–Marquardt bookkeeping shared by every solve path: record iteration ``it`` in
+    ``out.iterations``, accept the step if the error did not grow, and update λ (÷10 on acceptance,
+    ×10 on rejection).  Stop (``out.converged``) when an accepted step's largest correction is below
+    ``tol_rad`` or the error decreased by less than ``rel_tol`` relative, or when a rejected step is
+    below ``tol_rad`` already (rejecting it is round-off); stop unconverged when λ exceeds 1e12.
+    Returns ``(accepted, λ, stop)``."""
+    accepted = new_err <= err
+    out.iterations.append(Iteration(it, new_err if accepted else err, lam, max_corr, accepted))
+    if log:
+        log(f"LM {it:3d}: error {new_err if accepted else err:.6e}  λ {lam:.1e}  "
+            f"max correction {max_corr:.2e} rad  {'accepted' if accepted else 'rejected'}")
+    if accepted:
+        rel = (err - new_err) / max(err, 1e-300)
+        out.converged = max_corr < tol_rad or rel < rel_tol
+        return True, max(lam / 10.0, 1e-12), out.converged
+    if max_corr < tol_rad:
+        out.converged = True
+        return False, lam, True
+    lam *= 10.0
+    return False, lam, lam > 1e12
 
 
 def _dim(values: gtsam.Values, key: int) -> int:
