@@ -6,7 +6,8 @@
 
 Per frame: detect (mono, minus the ten-frame median, matched filter, saturated stars kept), identify lost
 in space with tetra3rs and refine (SNR-weighted unless --unweighted); then the image centre (FITS pixel
-(w/2 + 1, h/2 + 1)) against astrometry.net's TAN-SIP WCS and against its TAN part alone, the centre's 1σ,
+(w/2 + 1, h/2 + 1)) against astrometry.net's TAN-SIP WCS, against its TAN part alone and against a TAN
+refit (astropy's fit_wcs_from_points, 6 parameters) of astrometry.net's own matched stars, the centre's 1σ,
 and how many of the stars astrometry.net matched (.corr) we identify with its ids. astrometry.net's files
 are only compared with, never an input. --joint-k1: one focal length and a radial k1 fitted over all
 solved frames (a check whether lens distortion explains a centre offset).
@@ -46,6 +47,24 @@ def _wcs_centres(path, w, h):
         for k in [k for k in tan if k.startswith(("A_", "B_", "AP_", "BP_"))]:
             del tan[k]
         return full, [float(v) for v in WCS(tan).pixel_to_world_values(w / 2, h / 2)]
+
+
+def _tan_refit_centre(path, w, h, sip_degree=None):
+    """astropy's fit_wcs_from_points on astrometry.net's own matches (.corr: 1-based pixels, J2000 index
+    positions): TAN alone (6 parameters), or with a SIP of ``sip_degree``; the WCS at the image centre."""
+    import astropy.units as u
+    from astropy.coordinates import SkyCoord
+    from astropy.table import Table
+    from astropy.wcs.utils import fit_wcs_from_points
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        corr = Table.read(path)
+        sky = SkyCoord(np.asarray(corr["index_ra"]) * u.deg, np.asarray(corr["index_dec"]) * u.deg)
+        wcs = fit_wcs_from_points((np.asarray(corr["field_x"]) - 1, np.asarray(corr["field_y"]) - 1), sky,
+                                  proj_point="center", projection="TAN", sip_degree=sip_degree)
+        c = wcs.pixel_to_world(w / 2, h / 2)
+    return float(c.ra.deg), float(c.dec.deg)
 
 
 def _corr_agreement(path, det, res):
@@ -132,9 +151,9 @@ def main(argv=None) -> int:
     med = median_frame(frames)
     db = idm.solver_database(fov_deg, YEAR)
     an = args.data / "astrometry_net"
-    print("| frame | candidates | status | stars | false-match p | centre − WCS ″ | − TAN part ″ | centre 1σ ″ "
-          "| RMSE ″ | .corr stars: ours/named/matched |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| frame | candidates | status | stars | false-match p | centre − WCS ″ | − TAN part ″ "
+          "| − TAN refit of its matches ″ | centre 1σ ″ | RMSE ″ | .corr stars: ours/named/matched |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     solved = {}
     for i, img in enumerate(frames):
         det = detect_stars(img, k_sigma=args.k_sigma, background_frame=med,
@@ -144,16 +163,17 @@ def main(argv=None) -> int:
                            snr=None if args.unweighted else det.snr)
         cells = [f"img{i}", str(len(det)), res.status]
         if res.status != "match_found":
-            print("| " + " | ".join(cells + [""] * 7) + " |")
+            print("| " + " | ".join(cells + [""] * 8) + " |")
             continue
         solved[i] = det, res
         cells += [str(res.n_matches), f"{res.false_match_probability:.0e}"]
         if (an / f"img{i}.wcs").is_file():
             full, tan = _wcs_centres(an / f"img{i}.wcs", w, h)
             cells += [f"{_sep_arcsec(res.ra_deg, res.dec_deg, *full):.1f}",
-                      f"{_sep_arcsec(res.ra_deg, res.dec_deg, *tan):.1f}"]
+                      f"{_sep_arcsec(res.ra_deg, res.dec_deg, *tan):.1f}",
+                      f"{_sep_arcsec(res.ra_deg, res.dec_deg, *_tan_refit_centre(an / f'img{i}.corr', w, h)):.1f}"]
         else:
-            cells += ["(no solution)", ""]
+            cells += ["(no solution)", "", ""]
         cells += [f"{res.centre_sigma_arcsec:.1f}", f"{res.rmse_arcsec:.1f}"]
         if (an / f"img{i}.corr").is_file():
             cells.append("%d/%d/%d" % _corr_agreement(an / f"img{i}.corr", det, res))

@@ -167,6 +167,33 @@ def test_img7_reference_is_poorly_constrained(solved):
     assert len(ours) >= 3 and max(ours) < 1.2 and np.sqrt(np.mean(np.square(theirs))) > 1.5, (ours, theirs)
 
 
+def test_img7_centre_agrees_with_a_tan_refit_of_astrometry_nets_own_matches(solved):
+    """astropy's fit_wcs_from_points on astrometry.net's 7 img7 matches (its .corr: pixels and index stars):
+    with a SIP of order 2 (12 parameters on 14 coordinates, as its solve-field did) it reproduces the
+    reference's image centre (< 1″; measured 0.2″), but TAN alone (6 parameters) puts the centre within
+    the issue's 5″ of ours (measured 3.5″; our 1σ is 1.7″, and the index positions are of J2000 while ours
+    are of 2018.35). Astrometry.net's own star matches agree with us; only its SIP extrapolation does not."""
+    import astropy.units as u
+    from astropy.coordinates import SkyCoord
+    from astropy.wcs.utils import fit_wcs_from_points
+
+    _, res = solved[7]
+    w_px, h_px, _ = _calibration()
+    corr = _corr(7)
+    sky = SkyCoord(np.asarray(corr["index_ra"]) * u.deg, np.asarray(corr["index_dec"]) * u.deg)
+    xy = (np.asarray(corr["field_x"]) - 1, np.asarray(corr["field_y"]) - 1)  # 1-based FITS → 0-based
+    centres = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for sip in (None, 2):
+            c = fit_wcs_from_points(xy, sky, proj_point="center", projection="TAN", sip_degree=sip).pixel_to_world(
+                w_px / 2, h_px / 2)
+            centres[sip] = float(c.ra.deg), float(c.dec.deg)
+    assert _sep_arcsec(*centres[2], *_wcs_centre_deg(_wcs(7))) < 1.0
+    assert _sep_arcsec(*centres[None], res.ra_deg, res.dec_deg) <= CENTRE_LIMIT_ARCSEC
+    assert _sep_arcsec(*centres[2], res.ra_deg, res.dec_deg) > 20.0
+
+
 OST_SESSION_TOML = """format = "factorgraph-cal-session/1"
 name = "openstartracker"
 [site]            # not documented (UB Nanosatellite Laboratory, Buffalo NY assumed); detection uses only the times
