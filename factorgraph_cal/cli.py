@@ -324,7 +324,7 @@ def cmd_attitude(args) -> int:
                 "gamma_sigma_arcsec", "sigma_arcsec", "n_stars"])
     n_ok = 0
     for f in sorted(stars):
-        a = attitude_of(vc, stars[f], cams, args.brightest)
+        a = attitude_of(vc, stars[f], cams, args.brightest, args.selection)
         if a is None:
             continue
         R, parts, n = a
@@ -337,7 +337,7 @@ def cmd_attitude(args) -> int:
     with staged_file(out) as tmp:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
     print(f"wrote {out}: {n_ok} of {len(session.frames)} frames with an attitude from {'+'.join(cams)}"
-          + (f", {args.brightest} brightest stars" if args.brightest else ""))
+          + (f", {args.brightest} stars ({args.selection})" if args.brightest else ""))
     return EXIT_OK
 
 
@@ -350,13 +350,14 @@ def cmd_study(args) -> int:
     session, vc = _virtual_camera(args)
     out = args.output or Path(args.calibration).parent / "study"
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over {len(session.frames)} frames")
+    say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over {len(session.frames)} frames, "
+        f"selection {args.selection}")
     stars = frame_stars(session, vc)
-    rows, theta = study.run_study(vc, stars)
+    rows, theta = study.run_study(vc, stars, selection=args.selection)
     residuals = study.star_residuals_arcsec(vc, stars)
     with staged_directory(out, replace=Path(out).is_dir() and (Path(out) / "study.csv").is_file()) as tmp:
         (tmp / "study.csv").write_text(study.study_csv(rows), encoding="utf-8")
-        study.figures(rows, theta, residuals, tmp)
+        study.figures(rows, theta, residuals, tmp, selection=args.selection)
     table = {(r["configuration"], r["R"]): r for r in rows}
     confs = list(dict.fromkeys(r["configuration"] for r in rows))
     print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>9}" for R in (5, 10, 17)) + "   (σ_X ″, predicted)")
@@ -368,6 +369,13 @@ def cmd_study(args) -> int:
         print(f"{c:<18}" + "".join(f"{x:>9}" for x in cells))
     print(f"wrote {out}/study.csv, figure2.png, figure3.png")
     return EXIT_OK
+
+
+def add_selection_argument(c) -> None:
+    c.add_argument("--selection", choices=("brightest", "balanced"), default="brightest",
+                   help="which R stars: 'brightest' — the R brightest of the cameras together (the published rule; "
+                        "default); 'balanced' — the cameras take turns, each one's brightest first, so that the R "
+                        "stars span every camera that sees stars")
 
 
 def add_calibration_arguments(c) -> None:
@@ -489,7 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("session", type=Path)
     a.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     a.add_argument("--cameras", help="comma-separated camera ids (default: all calibrated cameras)")
-    a.add_argument("--brightest", type=int, metavar="R", help="use the R brightest stars of the cameras together")
+    a.add_argument("--brightest", type=int, metavar="R", help="use R stars, the brightest first (see --selection)")
+    add_selection_argument(a)
     a.add_argument("-o", "--output", type=Path, help="CSV file (default: attitude.csv beside results.json)")
     a.set_defaults(func=cmd_attitude)
 
@@ -500,6 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("session", type=Path)
     st.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     st.add_argument("-o", "--output", type=Path, help="output directory (default: study/ beside results.json)")
+    add_selection_argument(st)
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=cmd_study)
 

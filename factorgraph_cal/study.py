@@ -38,9 +38,10 @@ def _difference_variance(vc, sub_parts, all_parts) -> float:
     return max(float(np.trace(P)), 0.0)
 
 
-def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_for=5):
+def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_for=5, selection="brightest"):
     """Rows ``{configuration, R, n_frames, sigma_arcsec, predicted_sigma_arcsec}`` and, for
-    ``R = keep_theta_for``, θ_X per frame and configuration (figure 3b)."""
+    ``R = keep_theta_for``, θ_X per frame and configuration (figure 3b). ``selection``: which R stars
+    (virtual_camera.select_stars; the published rule is ``brightest``)."""
     rows, theta_series = [], {}
     all_parts = {}
     for f, fs in stars.items():
@@ -53,7 +54,7 @@ def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_fo
             for f, fs in stars.items():
                 if f not in vc.frames or f not in all_parts:
                     continue
-                a = vcm.attitude_of(vc, fs, conf, R)
+                a = vcm.attitude_of(vc, fs, conf, R, selection)
                 if a is None:
                     continue
                 R_hat, parts, _ = a
@@ -104,7 +105,7 @@ def _angles(a, b):
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
-def figures(rows, theta_series, residuals, out_dir) -> list:
+def figures(rows, theta_series, residuals, out_dir, selection="brightest") -> list:
     """figure3.png (a: σ_X(R) per configuration; b: θ_X per frame at R = 5) and figure2.png."""
     import matplotlib
 
@@ -117,7 +118,8 @@ def figures(rows, theta_series, residuals, out_dir) -> list:
         rr = [r for r in rows if r["configuration"] == conf]
         style = "-o" if "+" in conf else "--s"
         ax_a.semilogy([r["R"] for r in rr], [r["sigma_arcsec"] for r in rr], style, ms=3, label=conf)
-    ax_a.set_xlabel("R (brightest stars of the configuration)")
+    ax_a.set_xlabel("R (brightest stars of the configuration)" if selection == "brightest"
+                    else "R (stars of the configuration, the cameras taking turns)")
     ax_a.set_ylabel("σ_X (″)")
     ax_a.set_title("a) attitude error against the calibrated ψ_n")
     ax_a.grid(True, which="both", alpha=0.3)

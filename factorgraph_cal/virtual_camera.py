@@ -205,15 +205,37 @@ def frame_stars(session, vc: VirtualCamera) -> dict:
     return out
 
 
-def attitude_of(vc: VirtualCamera, fs: FrameStars, cameras=None, brightest: int | None = None):
-    """Wahba attitude from the ``brightest`` stars of ``cameras`` together; ``(R_enu_vf, parts, n)``
-    or ``None`` when fewer than 2 (or than ``brightest``) stars are available."""
+SELECTIONS = ("brightest", "balanced")
+
+
+def select_stars(camera: np.ndarray, R: int, selection: str = "brightest") -> np.ndarray:
+    """Indices of R stars from a brightest-first list with their camera ids.
+
+    ``brightest``: the R brightest of all cameras together (the published rule, method.md §7).
+    ``balanced``: the cameras take turns — every camera's brightest star, then every camera's second
+    brightest, … (each round brightest first) — so that R stars span every camera that has stars while
+    any camera has stars left; a camera with too few stars leaves its turns to the others."""
+    if selection == "brightest":
+        return np.arange(min(R, len(camera)))
+    if selection != "balanced":
+        raise ValueError(f"selection must be one of {SELECTIONS}, not {selection!r}")
+    rank = np.empty(len(camera), int)  # 0 for each camera's brightest star, 1 for its second, …
+    for cid in np.unique(camera):
+        m = camera == cid
+        rank[m] = np.arange(int(m.sum()))
+    return np.sort(np.lexsort((np.arange(len(camera)), rank))[:R])
+
+
+def attitude_of(vc: VirtualCamera, fs: FrameStars, cameras=None, brightest: int | None = None,
+                selection: str = "brightest"):
+    """Wahba attitude from ``brightest`` stars of ``cameras`` chosen by ``selection`` (select_stars);
+    ``(R_enu_vf, parts, n)`` or ``None`` when fewer than 2 (or than ``brightest``) stars are available."""
     m = np.isin(fs.camera, list(cameras)) if cameras is not None else np.ones(len(fs.camera), bool)
     idx = np.flatnonzero(m)
     if brightest is not None:
         if len(idx) < brightest:
             return None
-        idx = idx[:brightest]
+        idx = idx[select_stars(fs.camera[idx], brightest, selection)]
     if len(idx) < 2:
         return None
     cams, x, y = fs.camera[idx], fs.x_px[idx], fs.y_px[idx]

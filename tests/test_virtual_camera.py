@@ -206,3 +206,43 @@ def test_study_command(sample_calibration):
     # the qualitative result on the sample: at R = 17 every camera pair and the triple beat every single camera
     s17 = {r["configuration"]: float(r["sigma_arcsec"]) for r in rows if r["R"] == "17"}
     assert max(v for k, v in s17.items() if "+" in k) * 2 < min(v for k, v in s17.items() if "+" not in k)
+
+
+def test_select_stars_brightest_and_balanced():
+    """Brightest first: cam1 holds the four brightest. 'brightest' takes them; 'balanced' takes every
+    camera's brightest, then every camera's second, … (each round in brightness order), and a camera
+    that runs out leaves its turns to the others."""
+    camera = np.array(["cam1", "cam1", "cam1", "cam1", "cam2", "cam3", "cam2", "cam1"])
+    assert vcm.select_stars(camera, 4).tolist() == [0, 1, 2, 3]
+    assert vcm.select_stars(camera, 4, "balanced").tolist() == [0, 1, 4, 5]  # ranks 0,0,0 then cam1's second
+    assert vcm.select_stars(camera, 6, "balanced").tolist() == [0, 1, 2, 4, 5, 6]
+    assert vcm.select_stars(camera, 8, "balanced").tolist() == list(range(8))  # cam3 out: the others fill in
+    assert vcm.select_stars(camera[:4], 3, "balanced").tolist() == [0, 1, 2]  # one camera: as brightest
+    with pytest.raises(ValueError, match="selection"):
+        vcm.select_stars(camera, 3, "faintest")
+
+
+def test_balanced_selection_spans_the_cameras_on_the_sample(sample_calibration):
+    """On the sample, the 6 brightest stars of cam1+cam3 have ≤ 1 star in one camera in most frames
+    (the published rule); balanced, every frame has 3 + 3, and the pair's σ_X at R = 6 falls by more than
+    20 % (measured 2.66″ → 2.01″; the triple's 1.76″ → 1.71″) while single cameras are unchanged."""
+    session = read_session(helpers.SAMPLE_SESSION)
+    vc = vcm.VirtualCamera.from_results(sample_calibration / "results.json", session)
+    fs_all = vcm.frame_stars(session, vc)
+    minority = {"brightest": [], "balanced": []}
+    for fs in fs_all.values():
+        idx = np.flatnonzero(np.isin(fs.camera, ["cam1", "cam3"]))
+        for sel in minority:
+            cams = fs.camera[idx[vcm.select_stars(fs.camera[idx], 6, sel)]]
+            minority[sel].append(min(np.sum(cams == "cam1"), np.sum(cams == "cam3")))
+    assert np.mean(np.array(minority["brightest"]) <= 1) > 0.5
+    assert min(minority["balanced"]) == 3
+    from factorgraph_cal import study
+
+    sig = {}
+    for sel in ("brightest", "balanced"):
+        rows, _ = study.run_study(vc, fs_all, r_range=[6], selection=sel)
+        sig[sel] = {r["configuration"]: r["sigma_arcsec"] for r in rows}
+    assert sig["balanced"]["cam1+cam3"] < 0.8 * sig["brightest"]["cam1+cam3"]
+    for c in ("cam1", "cam2", "cam3"):
+        assert sig["balanced"][c] == sig["brightest"][c]

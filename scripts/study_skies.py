@@ -1,0 +1,122 @@
+#!/usr/bin/env python3
+"""The configuration study over many skies: how often two cameras come within 30 % of three, and 3× of one.
+
+    python scripts/study_skies.py [--preset paper] [--starts 2023-10-03T17:00:00Z,...] [--seeds 1]
+        [--work DIR] [--keep]
+
+For each start time (the sky overhead) and seed: ``fgcal simulate`` the preset with ``[scene] start_utc``
+overridden and ``fgcal calibrate``; then the study of ``fgcal study`` (study.run_study) for both star
+selections (``brightest``, the published rule, and ``balanced``) and, per session and selection, over
+R = 6 … 17: the largest excess of a pair's σ_X over the triple's (σ_X against the calibrated ψ_n, as
+study.csv has it; and against the simulator's true attitudes, after removing the one constant rotation
+between the estimated and the true VF, which no configuration can see) and the smallest gain (best single
+camera over the worst multi-camera configuration, against ψ_n). One markdown row per session and
+selection, then how many sessions meet issue 6's two criteria (gain ≥ 3×, excess ≤ 30 %).
+"""
+
+import argparse
+import contextlib
+import io
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from factorgraph_cal import rotations, study
+from factorgraph_cal.cli import main as fgcal
+from factorgraph_cal.session import read_session
+from factorgraph_cal.virtual_camera import ARCSEC_RAD, VirtualCamera, attitude_of, frame_stars
+
+R_CHECK = range(6, 18)
+DEFAULT_STARTS = ("2023-10-03T17:00:00Z,2023-10-03T18:30:00Z,2023-10-03T19:00:00Z,2023-10-03T20:00:00Z,"
+                  "2023-10-03T21:30:00Z,2023-10-03T23:00:00Z,2023-10-04T00:30:00Z,2023-10-04T02:00:00Z")
+
+
+def _vs_truth(session, vc, stars, selection):
+    """σ_X per (configuration, R) against the true R_enu_vf, the constant VF offset D removed:
+    R_ψ ≈ R_true D, D the rotation nearest to Σ R_trueᵀ R_ψ."""
+    R_true = {tf.frame: tf.R_enu_vf for tf in session.truth.frames}
+    U, _, Vt = np.linalg.svd(sum(R_true[f].T @ vc.frames[f] for f in stars if f in vc.frames))
+    D = U @ Vt
+    out = {}
+    for conf in study.configurations(vc.cameras):
+        for R in R_CHECK:
+            th = [rotations.angle_rad((R_true[f] @ D).T @ a[0]) for f, fs in stars.items()
+                  if f in vc.frames and (a := attitude_of(vc, fs, conf, R, selection)) is not None]
+            if th:
+                out["+".join(conf), R] = float(np.sqrt(np.mean(np.square(th)))) / ARCSEC_RAD
+    return out
+
+
+def _summary(sigma, cameras):
+    """(largest pair excess over the triple, its pair and R; smallest gain) over R_CHECK."""
+    triple = "+".join(cameras)
+    pairs = ["+".join(c) for c in study.configurations(cameras) if len(c) == 2]
+    singles = list(cameras)
+    worst = max(((sigma[p, R] / sigma[triple, R] - 1, p, R) for p in pairs for R in R_CHECK
+                 if (p, R) in sigma and (triple, R) in sigma), default=(np.nan, "", 0))
+    gain = min((min(sigma[s, R] for s in singles) / max(sigma[c, R] for c in pairs + [triple])
+                for R in R_CHECK if all((c, R) in sigma for c in singles + pairs + [triple])), default=np.nan)
+    return worst, gain
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--starts", default=DEFAULT_STARTS, help="comma-separated UTC start times")
+    ap.add_argument("--seeds", default="1", help="comma-separated simulator seeds")
+    ap.add_argument("--work", type=Path, help="working directory (default: a temporary one)")
+    ap.add_argument("--keep", action="store_true", help="keep the simulated sessions and their outputs")
+    args = ap.parse_args(argv)
+    work = args.work or Path(tempfile.mkdtemp(prefix="fgcal-skies-"))
+    work.mkdir(parents=True, exist_ok=True)
+    print("| start (UTC) | seed | selection | worst pair − triple, vs ψ_n | vs truth | smallest gain |")
+    print("|---|---|---|---|---|---|")
+    rows = []
+    try:
+        for start in args.starts.split(","):
+            for seed in (int(s) for s in args.seeds.split(",")):
+                tag = f"{start.replace(':', '')}-s{seed}"
+                cfg = work / f"{tag}.toml"
+                cfg.write_text(f'[scene]\nstart_utc = "{start}"\n')
+                sess_dir, out = work / tag, work / f"{tag}-cal"
+                for d in (sess_dir, out):
+                    shutil.rmtree(d, ignore_errors=True)
+                with contextlib.redirect_stdout(io.StringIO()):  # keep the table readable
+                    codes = [fgcal(["simulate", str(sess_dir), "--preset", args.preset, "--config", str(cfg),
+                                    "--seed", str(seed), "--quiet"]),
+                             fgcal(["calibrate", str(sess_dir), "-o", str(out), "--no-report", "--quiet"])]
+                if any(codes):
+                    print(f"| {start} | {seed} | | failed (exit codes {codes}) | | |")
+                    continue
+                session = read_session(sess_dir)
+                vc = VirtualCamera.from_results(out / "results.json", session)
+                stars = frame_stars(session, vc)
+                for selection in ("brightest", "balanced"):
+                    table, _ = study.run_study(vc, stars, r_range=R_CHECK, selection=selection)
+                    psi = {(r["configuration"], r["R"]): r["sigma_arcsec"] for r in table}
+                    (ex_psi, pair, r_psi), gain = _summary(psi, vc.cameras)
+                    (ex_true, pair_t, r_true), _ = _summary(_vs_truth(session, vc, stars, selection), vc.cameras)
+                    rows.append((selection, ex_psi, ex_true, gain))
+                    print(f"| {start} | {seed} | {selection} | {100 * ex_psi:.0f} % ({pair}, R = {r_psi}) "
+                          f"| {100 * ex_true:.0f} % ({pair_t}, R = {r_true}) | {gain:.1f}× |", flush=True)
+                if not args.keep:
+                    shutil.rmtree(sess_dir), shutil.rmtree(out)
+    finally:
+        if not args.keep and args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+    for selection in ("brightest", "balanced"):
+        a = np.array([r[1:] for r in rows if r[0] == selection])
+        if len(a):
+            print(f"\n{selection}, {len(a)} sessions: gain ≥ 3× in {int(np.sum(a[:, 2] >= 3))}; worst pair within 30 % "
+                  f"of the triple vs ψ_n in {int(np.sum(a[:, 0] <= 0.30))}, vs truth in {int(np.sum(a[:, 1] <= 0.30))}; "
+                  f"both (vs ψ_n) in {int(np.sum((a[:, 2] >= 3) & (a[:, 0] <= 0.30)))}; medians: excess "
+                  f"{100 * np.median(a[:, 0]):.0f} % vs ψ_n, {100 * np.median(a[:, 1]):.0f} % vs truth, "
+                  f"gain {np.median(a[:, 2]):.1f}×")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
