@@ -194,6 +194,26 @@ def test_img7_centre_agrees_with_a_tan_refit_of_astrometry_nets_own_matches(solv
     assert _sep_arcsec(*centres[2], res.ra_deg, res.dec_deg) > 20.0
 
 
+def test_img7_tetra3rs_own_solution_is_also_far_from_the_wcs(solved):
+    """A second voice: tetra3rs' own fit to its own 7 matches (identify without the refinement) lands where
+    ours does (within 5″; measured 1.9″) and, like ours, > 20″ from the img7 WCS (measured 25.7″), while on
+    img0, 3, 9 it is within 6″ of their WCSs (measured 4.2″, 2.9″, 5.3″: fewer stars than our refinement)."""
+    w_px, h_px, pixscale_arcsec = _calibration()
+    fov_deg = float(np.degrees(2 * np.arctan(w_px / 2 * np.radians(pixscale_arcsec / 3600))))
+    db = idm.solver_database(fov_deg, YEAR)
+    for i in (0, 3, 7, 9):
+        det, res = solved[i]
+        raw = idm.identify(det.x_px, det.y_px, det.snr, w_px, h_px, fov_deg, db, max_centroids=20,
+                           pattern_checking_stars=20)
+        assert raw.status == "match_found" and not raw.refined
+        to_wcs = _sep_arcsec(raw.ra_deg, raw.dec_deg, *_wcs_centre_deg(_wcs(i)))
+        if i == 7:
+            assert _sep_arcsec(raw.ra_deg, raw.dec_deg, res.ra_deg, res.dec_deg) <= CENTRE_LIMIT_ARCSEC
+            assert to_wcs > 20.0
+        else:
+            assert to_wcs < 6.0
+
+
 OST_SESSION_TOML = """format = "factorgraph-cal-session/1"
 name = "openstartracker"
 [site]            # not documented (UB Nanosatellite Laboratory, Buffalo NY assumed); detection uses only the times
