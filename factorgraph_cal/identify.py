@@ -250,9 +250,9 @@ def _rodrigues(w) -> np.ndarray:
 
 @dataclass
 class DetectReport:
-    """Per camera: frames solved by tracking, by lost in space, failed (status → count)."""
+    """Per camera: frames solved by tracking, from another camera, by lost in space, failed (status → count)."""
 
-    counts: dict  # camera → {"tracking": n, "lost_in_space": n, "no_match": n, "too_few": n}
+    counts: dict  # camera → {"tracking": n, "cross_camera": n, "lost_in_space": n, "no_match": n, "too_few": n}
     n_detections: int = 0
     n_identified: int = 0
 
@@ -286,12 +286,16 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
     filter the candidates are ranked by its SNR (else by flux) and the brightest ``max_centroids``
     go to tetra3rs.  Colour images are averaged to mono (:func:`read_frame`).
 
-    Frames are taken in time order.  A camera solved in its previous frame is tracked: the
-    attitude is carried by the Earth's rotation (``R_cam_icrs(t₂) = R_cam_icrs(t₁) R_itrs_icrs(t₁)ᵀ
-    R_itrs_icrs(t₂)`` for a mount static on the Earth) and given to tetra3rs as a hint; otherwise
-    a camera solved in the same frame predicts the others through the nominal orientations
-    (``R_cam_j,icrs = R_vf_cam,jᵀ R_vf_cam,i R_cam_i,icrs``); else lost in space.  A failed hint
-    falls back to lost in space after a turn of the mount.  Returns ``(Detections, DetectReport)``.
+    Frames are taken in time order, and each camera tries, in turn: **tracking** — solved in its
+    previous frame, the attitude carried by the Earth's rotation (``R_cam_icrs(t₂) = R_cam_icrs(t₁)
+    R_itrs_icrs(t₁)ᵀ R_itrs_icrs(t₂)`` for a mount static on the Earth) as a hint to tetra3rs;
+    **cross-camera** — a camera solved in the same frame predicts it (``R_cam_j,icrs = R_j_i R_cam_i,icrs``)
+    with the relative orientation ``R_j_i`` measured in the last frame where both were solved
+    (``R_cam_j,icrs R_cam_i,icrsᵀ``; the rig is rigid), else the nominal one (``R_vf_cam,jᵀ R_vf_cam,i``);
+    **lost in space**.  A tracking hint fails after a turn of the mount: then the first camera solved
+    lost in space carries the others.  tetra3rs' hinted solve needs a hint within about 0.1–0.3°
+    whatever its stated uncertainty (measured on the rendered sample), so nominal orientations known
+    to ~1° rarely help, and measured ones always do.  Returns ``(Detections, DetectReport)``.
     """
     from factorgraph_cal.detect import detect_stars, median_frame, read_frame
     from factorgraph_cal.session import Detections
@@ -318,8 +322,10 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
                 background[cid] = median_frame([read_frame(p)[0] for p in paths])
             else:
                 say(f"{cid}: only {len(paths)} images, no median background (at least 3 needed)")
-    last = {}  # camera → (frame, R_cam_icrs)
-    counts = {cid: {"tracking": 0, "lost_in_space": 0, "no_match": 0, "too_few": 0} for cid in cams}
+    last = {}  # camera → (frame, R_cam_icrs, R_itrs_icrs)
+    relative = {}  # (camera j, camera i) → R_j_i = R_cam_j,icrs R_cam_i,icrsᵀ, measured
+    counts = {cid: {"tracking": 0, "cross_camera": 0, "lost_in_space": 0, "no_match": 0, "too_few": 0}
+              for cid in cams}
     rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": []}
     for k, f in enumerate(order):
         R_ei = _R_itrs_icrs(times[f])
@@ -334,20 +340,26 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
                                deblend=deblend)
             rank = det.snr if matched_filter_sigma_px else det.flux
             h, w = img.shape
-            hint, hint_deg = None, 1.0
+            hints = []  # (mode, R_cam_icrs hint, its uncertainty in degrees), tried in this order
             if cid in last:
-                f_prev, R_prev, R_ei_prev = last[cid]
-                hint = R_prev @ R_ei_prev.T @ R_ei
-            elif solved_now:
-                other, R_other = next(iter(solved_now.items()))
-                hint = cams[cid].R_vf_cam_nominal.T @ cams[other].R_vf_cam_nominal @ R_other
-                hint_deg = 3 * (cams[cid].nominal_sigma_deg + cams[other].nominal_sigma_deg) + 0.5
+                _, R_prev, R_ei_prev = last[cid]
+                hints.append(("tracking", R_prev @ R_ei_prev.T @ R_ei, 1.0))
+            if solved_now:
+                other = next((o for o in solved_now if (cid, o) in relative), next(iter(solved_now)))
+                if (cid, other) in relative:
+                    hints.append(("cross_camera", relative[cid, other] @ solved_now[other], 0.2))
+                else:
+                    hints.append(("cross_camera", cams[cid].R_vf_cam_nominal.T @ cams[other].R_vf_cam_nominal
+                                  @ solved_now[other],
+                                  3 * (cams[cid].nominal_sigma_deg + cams[other].nominal_sigma_deg) + 0.5))
             res, mode = None, None
             db = dbs[round(fov[cid], 1)]
-            if hint is not None and len(det) >= 3:
+            for hint_mode, hint, hint_deg in hints if len(det) >= 3 else ():
                 res = _solve(det.x_px, det.y_px, rank, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg,
                              max_centroids=max_centroids)
-                mode = "tracking" if res is not None else None
+                if res is not None:
+                    mode = hint_mode
+                    break
             if res is None:
                 if len(det) < MIN_CENTROIDS:
                     counts[cid]["too_few"] += 1
@@ -369,6 +381,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
                                       year, snr=det.snr)
             ids, R_ci = (refined[0], refined[1]) if refined is not None else (res[0], res[1])
             last[cid] = (f, R_ci, R_ei)
+            for other, R_other in solved_now.items():
+                relative[cid, other], relative[other, cid] = R_ci @ R_other.T, R_other @ R_ci.T
             solved_now[cid] = R_ci
             _append(rows, f, cid, det, ids)
         if (k + 1) % 50 == 0:

@@ -110,7 +110,8 @@ def test_detect_session_tracks_and_identifies(tmp_path, capsys):
     out = tmp_path / "detected"
     assert main(["detect", str(helpers.SAMPLE_IMAGES), "-o", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "cam1: tracking 1, lost_in_space 1" in text and "cam2: tracking 1, lost_in_space 1" in text
+    assert "cam1: tracking 1, cross_camera 0, lost_in_space 1" in text
+    assert "cam2: tracking 1, cross_camera 0, lost_in_space 1" in text  # frame 0: the nominal 1° is too coarse
     new, truth = read_session(out), read_session(helpers.SAMPLE_IMAGES)
     assert set(new.images) == set(truth.images)
     det, d = new.detections, truth.detections
@@ -126,6 +127,42 @@ def test_detect_session_tracks_and_identifies(tmp_path, capsys):
     assert main(["calibrate", str(bare), "-o", str(tmp_path / "cal"), "--quiet", "--fix-intrinsics"]) == 0
     assert (tmp_path / "cal" / "results.json").is_file()
     assert main(["detect", str(bare), "-o", str(bare), "--quiet"]) == 2  # never over its input
+
+
+TURN_CONFIG = """
+[scene]
+turn_s = 30.0
+[[position]]
+heading_deg = 30.0
+tilt_deg = 20.0
+duration_s = 20.0
+[[position]]            # a turn of 120° in heading: no track survives it
+heading_deg = 150.0
+tilt_deg = 25.0
+duration_s = 20.0
+"""
+
+
+def test_detect_session_carries_a_turn_through_the_measured_relative_orientation(tmp_path):
+    """Two positions of three rendered frames each, a 120° turn between them. Frame 0: cam1 lost in
+    space, cam2 too (its nominal orientation, 1° off, is outside tetra3rs' hinted reach); frames 1, 2:
+    tracked; after the turn no track holds: cam1 lost in space, cam2 predicted from cam1 through the
+    relative orientation measured in frame 2; then tracked again. Every id is the simulator's."""
+    from factorgraph_cal import simulate as sim
+
+    cfg = tmp_path / "turn.toml"
+    cfg.write_text(TURN_CONFIG)
+    sim.write_simulation(sim.simulate(sim.load_config("images", cfg), seed=3, images=True), tmp_path / "turn")
+    det, rep = idm.detect_session(read_session(tmp_path / "turn"))
+    assert rep.counts["cam1"] == {"tracking": 4, "cross_camera": 0, "lost_in_space": 2, "no_match": 0, "too_few": 0}
+    assert rep.counts["cam2"] == {"tracking": 4, "cross_camera": 1, "lost_in_space": 1, "no_match": 0, "too_few": 0}
+    truth = read_session(tmp_path / "turn").detections
+    ident = det.identified
+    assert ident.mean() >= 0.95
+    for i in np.flatnonzero(ident):
+        m = (truth.camera == det.camera[i]) & (truth.frame == det.frame[i])
+        k = np.argmin(np.hypot(truth.x_px[m] - det.x_px[i], truth.y_px[m] - det.y_px[i]))
+        assert truth.star_id[m][k] == det.star_id[i]
 
 
 ESA_SESSION_TOML = """format = "factorgraph-cal-session/1"
