@@ -100,6 +100,14 @@ def test_gdr3_layout():
     assert len(raw) == 16 + 36 * n and 150 < n < 250
 
 
+def _assert_ids_are_the_simulators(det, truth):
+    """Every identified detection carries the star id of the simulator's nearest true detection."""
+    for i in np.flatnonzero(det.identified):
+        m = (truth.camera == det.camera[i]) & (truth.frame == det.frame[i])
+        k = np.argmin(np.hypot(truth.x_px[m] - det.x_px[i], truth.y_px[m] - det.y_px[i]))
+        assert truth.star_id[m][k] == det.star_id[i]
+
+
 def test_detect_session_tracks_and_identifies(tmp_path, capsys):
     """fgcal detect on the rendered sample: a new session, ≥ 97 % of detections identified (the rest are
     blends and edge stars), every id the true one, the second frame of each camera tracked."""
@@ -114,13 +122,8 @@ def test_detect_session_tracks_and_identifies(tmp_path, capsys):
     assert "cam2: tracking 1, cross_camera 0, lost_in_space 1" in text  # frame 0: the nominal 1° is too coarse
     new, truth = read_session(out), read_session(helpers.SAMPLE_IMAGES)
     assert set(new.images) == set(truth.images)
-    det, d = new.detections, truth.detections
-    ident = det.identified
-    assert ident.mean() >= 0.97
-    for i in np.flatnonzero(ident):
-        m = (d.camera == det.camera[i]) & (d.frame == det.frame[i])
-        k = np.argmin(np.hypot(d.x_px[m] - det.x_px[i], d.y_px[m] - det.y_px[i]))
-        assert d.star_id[m][k] == det.star_id[i]
+    assert new.detections.identified.mean() >= 0.97
+    _assert_ids_are_the_simulators(new.detections, truth.detections)
     # calibrate runs detection itself on a session with images but no detections.csv
     bare = shutil.copytree(helpers.SAMPLE_IMAGES, tmp_path / "bare")
     (bare / "detections.csv").unlink()
@@ -156,13 +159,8 @@ def test_detect_session_carries_a_turn_through_the_measured_relative_orientation
     det, rep = idm.detect_session(read_session(tmp_path / "turn"))
     assert rep.counts["cam1"] == {"tracking": 4, "cross_camera": 0, "lost_in_space": 2, "no_match": 0, "too_few": 0}
     assert rep.counts["cam2"] == {"tracking": 4, "cross_camera": 1, "lost_in_space": 1, "no_match": 0, "too_few": 0}
-    truth = read_session(tmp_path / "turn").detections
-    ident = det.identified
-    assert ident.mean() >= 0.95
-    for i in np.flatnonzero(ident):
-        m = (truth.camera == det.camera[i]) & (truth.frame == det.frame[i])
-        k = np.argmin(np.hypot(truth.x_px[m] - det.x_px[i], truth.y_px[m] - det.y_px[i]))
-        assert truth.star_id[m][k] == det.star_id[i]
+    assert det.identified.mean() >= 0.95
+    _assert_ids_are_the_simulators(det, read_session(tmp_path / "turn").detections)
 
 
 ESA_SESSION_TOML = """format = "factorgraph-cal-session/1"
