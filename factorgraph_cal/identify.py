@@ -54,6 +54,71 @@ def catalog_vectors(year: float, mag_limit: float = 9.0):
     return xyz, np.array(cat.star_id)
 
 
+@functools.lru_cache(maxsize=4)
+def catalog_magnitudes(mag_limit: float = 9.0) -> np.ndarray:
+    """Hp of the stars of :func:`catalog_vectors` (same rows)."""
+    mag = np.array(load_hipparcos().brighter_than(mag_limit).mag, dtype=float)
+    mag.setflags(write=False)
+    return mag
+
+
+def align_to_hint(x_px, y_px, rank, width_px: int, height_px: int, R_hint, focal_length_px: float, year: float, *,
+                  max_error_deg: float, n_detections: int = 20, n_stars: int = 40, radius_px: float = 4.0,
+                  roll_step_deg: float = 0.25, min_votes: int = 5):
+    """Bring a coarse attitude hint (off by up to ``max_error_deg``, e.g. a nominal camera orientation)
+    within reach of tetra3rs' hinted solve (≈ 0.1°).
+
+    Away from the boresight a small attitude error moves the whole star pattern by one shift plus a
+    roll about the image centre.  For each roll ``γ`` on a grid over ±max_error_deg, the ``n_stars``
+    brightest catalog stars predicted from the hint (``p = f (c_x, c_y)/c_z``, ``c = R_hint u``) are
+    rolled about the centre, and every pair (detection i of the ``n_detections`` highest ``rank``,
+    star j) votes for the shift ``d = x_i − R(γ) p_j``; the shift with the most votes within
+    ``radius_px`` (≥ ``min_votes``) wins.  Its pairs (one per detection, nearest to the winning shift)
+    then give the attitude by Wahba (``c_i ∝ (x_i, y_i, f)``).  Returns ``R_cam_icrs`` or ``None``;
+    the caller verifies it (tetra3rs' hinted solve, with its false-match probability)."""
+    from factorgraph_cal.rotations import solve_wahba
+
+    X = np.stack([np.asarray(x_px, float) - width_px / 2, np.asarray(y_px, float) - height_px / 2], axis=1)
+    X = X[np.argsort(-np.asarray(rank, float), kind="stable")[:n_detections]]
+    f = float(focal_length_px)
+    U, _ = catalog_vectors(year)
+    mag = catalog_magnitudes()
+    R_hint = np.asarray(R_hint, float)
+    c = U @ R_hint.T
+    reach = np.arctan(0.5 * np.hypot(width_px, height_px) / f) + np.radians(max_error_deg)
+    cone = np.flatnonzero(c[:, 2] > np.cos(min(reach, np.radians(80.0))))
+    if len(cone) < 3 or len(X) < 3:
+        return None
+    shift_max = f * np.tan(np.radians(max_error_deg))
+    p = f * c[cone, :2] / c[cone, 2:3]
+    keep = (np.abs(p[:, 0]) <= width_px / 2 + shift_max) & (np.abs(p[:, 1]) <= height_px / 2 + shift_max)
+    cone, p = cone[keep], p[keep]
+    order = np.argsort(mag[cone], kind="stable")[:n_stars]
+    cone, p = cone[order], p[order]
+    best = (0, None, None)
+    for g in np.radians(np.arange(-max_error_deg, max_error_deg + 1e-9, roll_step_deg)):
+        cg, sg = np.cos(g), np.sin(g)
+        q = p @ np.array([[cg, sg], [-sg, cg]])  # p rolled by γ about the centre
+        d = (X[:, None, :] - q[None, :, :]).reshape(-1, 2)
+        d = d[np.hypot(d[:, 0], d[:, 1]) <= shift_max + radius_px]
+        if len(d) == 0:
+            continue
+        near = np.hypot(d[:, None, 0] - d[None, :, 0], d[:, None, 1] - d[None, :, 1]) <= radius_px
+        k = int(np.argmax(near.sum(axis=1)))
+        if near[k].sum() > best[0]:
+            best = (int(near[k].sum()), d[near[k]].mean(axis=0), q)
+    votes, shift, q = best
+    if votes < min_votes:
+        return None
+    D = np.hypot(*(X[:, None, :] - q[None, :, :] - shift).transpose(2, 0, 1))
+    j = D.argmin(axis=1)
+    ok = D[np.arange(len(X)), j] <= 2 * radius_px
+    if ok.sum() < 3:
+        return None
+    v = np.column_stack([X[ok], np.full(ok.sum(), f)])
+    return solve_wahba(U[cone[j[ok]]], v / np.linalg.norm(v, axis=1, keepdims=True))
+
+
 def hipparcos_gdr3_bytes(mag_limit: float = 9.0) -> bytes:
     """The bundled catalog to ``mag_limit`` at J2016.0, in tetra3rs' GDR3 binary layout."""
     cat, ra, dec = _hipparcos_at(2016.0, mag_limit)
@@ -294,8 +359,9 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
     (``R_cam_j,icrs R_cam_i,icrsᵀ``; the rig is rigid), else the nominal one (``R_vf_cam,jᵀ R_vf_cam,i``);
     **lost in space**.  A tracking hint fails after a turn of the mount: then the first camera solved
     lost in space carries the others.  tetra3rs' hinted solve needs a hint within about 0.1–0.3°
-    whatever its stated uncertainty (measured on the rendered sample), so nominal orientations known
-    to ~1° rarely help, and measured ones always do.  Returns ``(Detections, DetectReport)``.
+    whatever its stated uncertainty (measured on the rendered sample), so a nominal prediction (off
+    by up to 3 (σ_i + σ_j) + 0.5° of the cameras' ``nominal_sigma_deg``) is first aligned to the
+    detected stars by :func:`align_to_hint`.  Returns ``(Detections, DetectReport)``.
     """
     from factorgraph_cal.detect import detect_stars, median_frame, read_frame
     from factorgraph_cal.session import Detections
@@ -340,21 +406,28 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
                                deblend=deblend)
             rank = det.snr if matched_filter_sigma_px else det.flux
             h, w = img.shape
-            hints = []  # (mode, R_cam_icrs hint, its uncertainty in degrees), tried in this order
+            hints = []  # (mode, R_cam_icrs hint, its uncertainty in degrees, coarse?), tried in this order
             if cid in last:
                 _, R_prev, R_ei_prev = last[cid]
-                hints.append(("tracking", R_prev @ R_ei_prev.T @ R_ei, 1.0))
+                hints.append(("tracking", R_prev @ R_ei_prev.T @ R_ei, 1.0, False))
             if solved_now:
                 other = next((o for o in solved_now if (cid, o) in relative), next(iter(solved_now)))
                 if (cid, other) in relative:
-                    hints.append(("cross_camera", relative[cid, other] @ solved_now[other], 0.2))
-                else:
-                    hints.append(("cross_camera", cams[cid].R_vf_cam_nominal.T @ cams[other].R_vf_cam_nominal
-                                  @ solved_now[other],
-                                  3 * (cams[cid].nominal_sigma_deg + cams[other].nominal_sigma_deg) + 0.5))
+                    hints.append(("cross_camera", relative[cid, other] @ solved_now[other], 0.2, False))
+                else:  # nominal: too coarse for tetra3rs until aligned to the stars (align_to_hint)
+                    nominal = cams[cid].R_vf_cam_nominal.T @ cams[other].R_vf_cam_nominal @ solved_now[other]
+                    hints.append(("cross_camera", nominal,
+                                  3 * (cams[cid].nominal_sigma_deg + cams[other].nominal_sigma_deg) + 0.5, True))
             res, mode = None, None
             db = dbs[round(fov[cid], 1)]
-            for hint_mode, hint, hint_deg in hints if len(det) >= 3 else ():
+            for hint_mode, hint, hint_deg, coarse in hints if len(det) >= 3 else ():
+                if coarse:
+                    hint = align_to_hint(det.x_px, det.y_px, rank, w, h, hint,
+                                         cams[cid].focal_length_mm / (cams[cid].pixel_size_um * 1e-3), year,
+                                         max_error_deg=hint_deg)
+                    if hint is None:
+                        continue
+                    hint_deg = 0.2
                 res = _solve(det.x_px, det.y_px, rank, w, h, fov[cid], db, hint=hint, hint_deg=hint_deg,
                              max_centroids=max_centroids)
                 if res is not None:

@@ -119,7 +119,7 @@ def test_detect_session_tracks_and_identifies(tmp_path, capsys):
     assert main(["detect", str(helpers.SAMPLE_IMAGES), "-o", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "cam1: tracking 1, cross_camera 0, lost_in_space 1" in text
-    assert "cam2: tracking 1, cross_camera 0, lost_in_space 1" in text  # frame 0: the nominal 1° is too coarse
+    assert "cam2: tracking 1, cross_camera 1, lost_in_space 0" in text  # frame 0: from cam1, nominal, aligned
     new, truth = read_session(out), read_session(helpers.SAMPLE_IMAGES)
     assert set(new.images) == set(truth.images)
     assert new.detections.identified.mean() >= 0.97
@@ -146,19 +146,52 @@ duration_s = 20.0
 """
 
 
-def test_detect_session_carries_a_turn_through_the_measured_relative_orientation(tmp_path):
+def test_align_to_hint_brings_a_coarse_hint_within_tetra3rs_reach():
+    """A rendered frame of cam2, its lost-in-space attitude as the reference: hints off by 0.5–6° about
+    random axes are aligned to within 0.1° (tetra3rs' hinted solve reaches about 0.1–0.3°; measured
+    0.03°, the difference between tetra3rs' and our pinhole), and the hinted solve then succeeds;
+    hints off by 15° or more (beyond max_error_deg = 6.5°) give None."""
+    from factorgraph_cal import rotations as ro
+    from factorgraph_cal.detect import read_frame
+
+    session = read_session(helpers.SAMPLE_IMAGES)
+    cam = next(c for c in session.cameras if c.id == "cam2")
+    img, sat = read_frame(session.image_path("cam2", min(f for (_, f) in session.images)))
+    det = detect_stars(img, saturation=sat)
+    h, w = img.shape
+    fov = float(np.degrees(2 * np.arctan(w * cam.pixel_size_um * 1e-3 / 2 / cam.focal_length_mm)))
+    db = idm.solver_database(fov, 2019.6)
+    _, R_ref, res = idm._solve(det.x_px, det.y_px, det.flux, w, h, fov, db)
+    f_px = float(res.camera_model.focal_length_px)
+    rng = np.random.default_rng(7)
+    for err_deg in (0.5, 1.0, 2.0, 3.0, 4.5, 6.0, 15.0, 30.0):
+        axis = rng.normal(size=3)
+        R_hint = ro.exp_so3(np.radians(err_deg) * axis / np.linalg.norm(axis)) @ R_ref
+        R = idm.align_to_hint(det.x_px, det.y_px, det.flux, w, h, R_hint, f_px, 2019.6, max_error_deg=6.5)
+        if err_deg > 6.5:
+            assert R is None, err_deg
+            continue
+        assert np.degrees(ro.angle_rad(R.T @ R_ref)) < 0.1, err_deg
+        assert idm._solve(det.x_px, det.y_px, det.flux, w, h, fov, db, hint=R, hint_deg=0.2) is not None
+
+
+def test_detect_session_carries_a_turn_through_the_measured_relative_orientation(tmp_path, monkeypatch):
     """Two positions of three rendered frames each, a 120° turn between them. Frame 0: cam1 lost in
-    space, cam2 too (its nominal orientation, 1° off, is outside tetra3rs' hinted reach); frames 1, 2:
-    tracked; after the turn no track holds: cam1 lost in space, cam2 predicted from cam1 through the
-    relative orientation measured in frame 2; then tracked again. Every id is the simulator's."""
+    space, cam2 from cam1 through the nominal orientations, aligned to its stars (align_to_hint, the
+    only call); frames 1, 2: tracked; after the turn no track holds: cam1 lost in space, cam2 from cam1
+    through the relative orientation measured in frame 2 (no alignment needed); then tracked again.
+    Every id is the simulator's."""
     from factorgraph_cal import simulate as sim
 
     cfg = tmp_path / "turn.toml"
     cfg.write_text(TURN_CONFIG)
     sim.write_simulation(sim.simulate(sim.load_config("images", cfg), seed=3, images=True), tmp_path / "turn")
+    aligned, align = [], idm.align_to_hint
+    monkeypatch.setattr(idm, "align_to_hint", lambda *a, **k: aligned.append(1) or align(*a, **k))
     det, rep = idm.detect_session(read_session(tmp_path / "turn"))
+    assert len(aligned) == 1
     assert rep.counts["cam1"] == {"tracking": 4, "cross_camera": 0, "lost_in_space": 2, "no_match": 0, "too_few": 0}
-    assert rep.counts["cam2"] == {"tracking": 4, "cross_camera": 1, "lost_in_space": 1, "no_match": 0, "too_few": 0}
+    assert rep.counts["cam2"] == {"tracking": 4, "cross_camera": 2, "lost_in_space": 0, "no_match": 0, "too_few": 0}
     assert det.identified.mean() >= 0.95
     _assert_ids_are_the_simulators(det, read_session(tmp_path / "turn").detections)
 
