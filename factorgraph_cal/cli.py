@@ -367,6 +367,16 @@ def cmd_study(args) -> int:
             r = table.get((c, R))
             cells.append(f"{r['sigma_arcsec']:5.2f}/{r['predicted_sigma_arcsec']:<4.1f}" if r else f"{'—':>9}")
         print(f"{c:<18}" + "".join(f"{x:>9}" for x in cells))
+    summary = study.configuration_summary({k: r["sigma_arcsec"] for k, r in table.items()}, vc.cameras)
+    lo, hi = study.SUMMARY_R[0], study.SUMMARY_R[-1]
+    if summary["gain"]:
+        g = summary["gain"]
+        print(f"R = {lo} … {hi}: every multi-camera configuration at least {g['value']:.1f}× more accurate than every "
+              f"single camera (smallest at R = {g['R']}: {g['single']} against {g['multi']})")
+    if summary["excess"]:
+        e = summary["excess"]
+        print(f"R = {lo} … {hi}: the worst configuration short of all cameras is {100 * e['value']:.0f} % above "
+              f"{'+'.join(vc.cameras)} ({e['configuration']} at R = {e['R']})")
     print(f"wrote {out}/study.csv, figure2.png, figure3.png")
     return EXIT_OK
 

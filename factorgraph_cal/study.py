@@ -72,6 +72,37 @@ def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_fo
     return rows, theta_series
 
 
+SUMMARY_R = range(6, 18)
+
+
+def configuration_summary(sigma: dict, cameras, r_range=SUMMARY_R) -> dict:
+    """The source's two claims in numbers, from ``sigma[(configuration, R)]`` (σ_X, ″) over ``r_range``:
+
+    * ``gain`` — the smallest, over R, of (best single camera) / (worst multi-camera configuration),
+      with its ``R``, ``single`` and ``multi``;
+    * ``excess`` — the largest σ_X(partial) / σ_X(all cameras) − 1 over the multi-camera
+      configurations short of all cameras (the pairs, for three cameras), with its ``R`` and
+      ``configuration``; ``None`` with fewer than three cameras.
+    """
+    confs = ["+".join(c) for c in configurations(cameras)]
+    singles, multi, everything = confs[:len(cameras)], confs[len(cameras):], "+".join(cameras)
+    out = {"gain": None, "excess": None}
+    if multi:
+        g = [(min(sigma[c, R] for c in singles) / max(sigma[c, R] for c in multi), R,
+              min(singles, key=lambda c: sigma[c, R]), max(multi, key=lambda c: sigma[c, R]))
+             for R in r_range if all((c, R) in sigma for c in singles + multi)]
+        if g:
+            v, R, single, worst = min(g)
+            out["gain"] = {"value": v, "R": R, "single": single, "multi": worst}
+    partial = [c for c in multi if c != everything]
+    e = [(sigma[c, R] / sigma[everything, R] - 1, R, c) for c in partial for R in r_range
+         if (c, R) in sigma and (everything, R) in sigma]
+    if e:
+        v, R, c = max(e)
+        out["excess"] = {"value": v, "R": R, "configuration": c}
+    return out
+
+
 def study_csv(rows) -> str:
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, ["configuration", "R", "n_frames", "sigma_arcsec", "predicted_sigma_arcsec"],

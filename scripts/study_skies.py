@@ -51,15 +51,10 @@ def _vs_truth(session, vc, stars, selection):
 
 
 def _summary(sigma, cameras):
-    """(largest pair excess over the triple, its pair and R; smallest gain) over R_CHECK."""
-    triple = "+".join(cameras)
-    pairs = ["+".join(c) for c in study.configurations(cameras) if len(c) == 2]
-    singles = list(cameras)
-    worst = max(((sigma[p, R] / sigma[triple, R] - 1, p, R) for p in pairs for R in R_CHECK
-                 if (p, R) in sigma and (triple, R) in sigma), default=(np.nan, "", 0))
-    gain = min((min(sigma[s, R] for s in singles) / max(sigma[c, R] for c in pairs + [triple])
-                for R in R_CHECK if all((c, R) in sigma for c in singles + pairs + [triple])), default=np.nan)
-    return worst, gain
+    """((largest pair excess over the triple, its pair, its R), smallest gain) over R_CHECK."""
+    s = study.configuration_summary(sigma, cameras, R_CHECK)
+    e = s["excess"] or {"value": np.nan, "configuration": "", "R": 0}
+    return (e["value"], e["configuration"], e["R"]), (s["gain"] or {"value": np.nan})["value"]
 
 
 def main(argv=None) -> int:

@@ -191,11 +191,19 @@ def test_attitude_command(sample_calibration, capsys):
     assert "cam9" in capsys.readouterr().err
 
 
-def test_study_command(sample_calibration):
+def test_study_command(sample_calibration, capsys):
     out = sample_calibration / "study"
     assert main(["study", str(helpers.SAMPLE_SESSION), "--calibration", str(sample_calibration / "results.json"),
                  "-o", str(out), "--quiet"]) == 0
     rows = list(csv.DictReader((out / "study.csv").open()))
+    # the closing summary states the smallest gain and the worst pair of the written study.csv
+    sig = {(r["configuration"], int(r["R"])): float(r["sigma_arcsec"]) for r in rows}
+    R6, pairs = range(6, 18), ("cam1+cam2", "cam1+cam3", "cam2+cam3")
+    gain = min(min(sig[c, R] for c in ("cam1", "cam2", "cam3")) / max(sig[c, R] for c in (*pairs, "cam1+cam2+cam3"))
+               for R in R6)
+    excess = max(sig[c, R] / sig["cam1+cam2+cam3", R] - 1 for c in pairs for R in R6)
+    text = capsys.readouterr().out
+    assert f"at least {gain:.1f}× more accurate" in text and f"is {100 * excess:.0f} % above" in text
     assert list(rows[0]) == ["configuration", "R", "n_frames", "sigma_arcsec", "predicted_sigma_arcsec"]
     confs = {r["configuration"] for r in rows}
     assert confs == {"cam1", "cam2", "cam3", "cam1+cam2", "cam1+cam3", "cam2+cam3", "cam1+cam2+cam3"}
@@ -246,3 +254,23 @@ def test_balanced_selection_spans_the_cameras_on_the_sample(sample_calibration):
     assert sig["balanced"]["cam1+cam3"] < 0.8 * sig["brightest"]["cam1+cam3"]
     for c in ("cam1", "cam2", "cam3"):
         assert sig["balanced"][c] == sig["brightest"][c]
+
+
+def test_configuration_summary_by_hand():
+    """Three cameras, two values of R: the gain is the smallest best-single / worst-multi ratio, the
+    excess the largest pair / triple − 1 (numbers chosen so that each extreme sits at a different R)."""
+    from factorgraph_cal import study
+
+    sigma = {}
+    for R, singles, pairs, triple in ((6, (10.0, 12.0, 15.0), (2.0, 2.5, 2.2), 2.0),
+                                      (7, (8.0, 9.0, 9.5), (1.5, 1.6, 2.1), 1.4)):
+        for c, v in zip(("a", "b", "c"), singles):
+            sigma[c, R] = v
+        for c, v in zip(("a+b", "a+c", "b+c"), pairs):
+            sigma[c, R] = v
+        sigma["a+b+c", R] = triple
+    s = study.configuration_summary(sigma, ["a", "b", "c"], r_range=[6, 7])
+    assert s["gain"] == {"value": 8.0 / 2.1, "R": 7, "single": "a", "multi": "b+c"}  # 10/2.5 = 4 at R = 6
+    assert s["excess"] == {"value": pytest.approx(0.5), "R": 7, "configuration": "b+c"}  # 2.1/1.4; R = 6: 25 %
+    assert study.configuration_summary({("a", 6): 1.0, ("b", 6): 2.0, ("a+b", 6): 0.5}, ["a", "b"], [6]) == {
+        "gain": {"value": 2.0, "R": 6, "single": "a", "multi": "a+b"}, "excess": None}
