@@ -50,6 +50,18 @@ def _vs_truth(session, vc, stars, selection):
     return out
 
 
+def _point_cluster_excess(session):
+    """Geometry alone: each camera's stars as one point at its true optical axis b_i, equal weights;
+    ``σ ∝ sqrt(tr K)``, ``K = (Σ_i (I − b_i b_iᵀ))⁻¹`` (method.md §7): each pair's σ over the triple's − 1."""
+    b = {c.id: c.R_vf_cam[:, 2] for c in session.truth.cameras}
+
+    def tr_K(ids):
+        return float(np.trace(np.linalg.inv(sum(np.eye(3) - np.outer(b[i], b[i]) for i in ids) / len(ids))))
+
+    every = tr_K(list(b))
+    return {"+".join(c): np.sqrt(tr_K(c) / every) - 1 for c in study.configurations(list(b)) if len(c) == 2}
+
+
 def _summary(sigma, cameras):
     """((largest pair excess over the triple, its pair, its R), smallest gain) over R_CHECK."""
     s = study.configuration_summary(sigma, cameras, R_CHECK)
@@ -87,6 +99,10 @@ def main(argv=None) -> int:
                     print(f"| {start} | {seed} | | failed (exit codes {codes}) | | |")
                     continue
                 session = read_session(sess_dir)
+                if not rows:
+                    geo = _point_cluster_excess(session)
+                    print("| (geometry: point clusters at the true axes, equal weights) | | | "
+                          + ", ".join(f"{c} {100 * v:.0f} %" for c, v in geo.items()) + " | | |")
                 vc = VirtualCamera.from_results(out / "results.json", session)
                 stars = frame_stars(session, vc)
                 for selection in ("brightest", "balanced"):
