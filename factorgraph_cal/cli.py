@@ -316,6 +316,9 @@ def cmd_attitude(args) -> int:
     if unknown:
         raise FileNotFoundError(f"--cameras: {', '.join(unknown)} not in the calibration "
                                 f"(cameras: {', '.join(vc.cameras)})")
+    if args.selection != "brightest" and not args.brightest:
+        print(f"fgcal: warning: --selection {args.selection} has no effect without --brightest R "
+              "(all stars are used)", file=sys.stderr)
     stars = frame_stars(session, vc)
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
     buf = io.StringIO(newline="")
@@ -360,13 +363,13 @@ def cmd_study(args) -> int:
         study.figures(rows, theta, residuals, tmp, selection=args.selection)
     table = {(r["configuration"], r["R"]): r for r in rows}
     confs = list(dict.fromkeys(r["configuration"] for r in rows))
-    print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>9}" for R in (5, 10, 17)) + "   (σ_X ″, predicted)")
+    print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>12}" for R in (5, 10, 17)) + "   (σ_X ″ / predicted)")
     for c in confs:
         cells = []
         for R in (5, 10, 17):
             r = table.get((c, R))
-            cells.append(f"{r['sigma_arcsec']:5.2f}/{r['predicted_sigma_arcsec']:<4.1f}" if r else f"{'—':>9}")
-        print(f"{c:<18}" + "".join(f"{x:>9}" for x in cells))
+            cells.append(f"{r['sigma_arcsec']:.2f}/{r['predicted_sigma_arcsec']:.1f}" if r else "—")
+        print(f"{c:<18}" + "".join(f"{x:>12}" for x in cells))
     summary = study.configuration_summary({k: r["sigma_arcsec"] for k, r in table.items()}, vc.cameras)
     lo, hi = study.SUMMARY_R[0], study.SUMMARY_R[-1]
     if summary["gain"]:
@@ -381,8 +384,20 @@ def cmd_study(args) -> int:
     return EXIT_OK
 
 
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text!r}")
+    return n
+
+
 def add_selection_argument(c) -> None:
-    c.add_argument("--selection", choices=("brightest", "balanced"), default="brightest",
+    from factorgraph_cal.virtual_camera import SELECTIONS
+
+    c.add_argument("--selection", choices=SELECTIONS, default="brightest",
                    help="which R stars: 'brightest' — the R brightest of the cameras together (the published rule; "
                         "default); 'balanced' — the cameras take turns, each one's brightest first, so that the R "
                         "stars span every camera that sees stars")
@@ -507,7 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("session", type=Path)
     a.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     a.add_argument("--cameras", help="comma-separated camera ids (default: all calibrated cameras)")
-    a.add_argument("--brightest", type=int, metavar="R", help="use R stars, the brightest first (see --selection)")
+    a.add_argument("--brightest", type=_positive_int, metavar="R",
+                   help="use R stars, the brightest first (see --selection)")
     add_selection_argument(a)
     a.add_argument("-o", "--output", type=Path, help="CSV file (default: attitude.csv beside results.json)")
     a.set_defaults(func=cmd_attitude)

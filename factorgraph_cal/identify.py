@@ -63,7 +63,7 @@ def catalog_magnitudes(mag_limit: float = 9.0) -> np.ndarray:
 
 
 def align_to_hint(x_px, y_px, rank, width_px: int, height_px: int, R_hint, focal_length_px: float, year: float, *,
-                  max_error_deg: float, n_detections: int = 20, n_stars: int = 40, radius_px: float = 4.0,
+                  max_error_deg: float, n_detections: int = 20, n_stars: int = 40, radius_px: float | None = None,
                   roll_step_deg: float = 0.25, min_votes: int = 5):
     """Bring a coarse attitude hint (off by up to ``max_error_deg``, e.g. a nominal camera orientation)
     within reach of tetra3rs' hinted solve (≈ 0.1°).
@@ -73,7 +73,9 @@ def align_to_hint(x_px, y_px, rank, width_px: int, height_px: int, R_hint, focal
     brightest catalog stars predicted from the hint (``p = f (c_x, c_y)/c_z``, ``c = R_hint u``) are
     rolled about the centre, and every pair (detection i of the ``n_detections`` highest ``rank``,
     star j) votes for the shift ``d = x_i − R(γ) p_j``; the shift with the most votes within
-    ``radius_px`` (≥ ``min_votes``) wins.  Its pairs (one per detection, nearest to the winning shift)
+    ``radius_px`` (≥ ``min_votes``) wins.  The shift is not quite one: a tilt ε moves a star at field
+    angle φ by ``f ε sec²φ``, so by default ``radius_px = max(4, 1.5 f tan ε_max tan²φ_max)`` (φ_max the
+    half-diagonal field angle) covers the corners.  Its pairs (one per detection, nearest to the winning shift)
     then give the attitude by Wahba (``c_i ∝ (x_i, y_i, f)``).  Returns ``R_cam_icrs`` or ``None``;
     the caller verifies it (tetra3rs' hinted solve, with its false-match probability)."""
     from factorgraph_cal.rotations import solve_wahba
@@ -90,6 +92,8 @@ def align_to_hint(x_px, y_px, rank, width_px: int, height_px: int, R_hint, focal
     if len(cone) < 3 or len(X) < 3:
         return None
     shift_max = f * np.tan(np.radians(max_error_deg))
+    if radius_px is None:
+        radius_px = max(4.0, 1.5 * shift_max * (0.5 * np.hypot(width_px, height_px) / f) ** 2)
     p = f * c[cone, :2] / c[cone, 2:3]
     keep = (np.abs(p[:, 0]) <= width_px / 2 + shift_max) & (np.abs(p[:, 1]) <= height_px / 2 + shift_max)
     cone, p = cone[keep], p[keep]

@@ -171,7 +171,8 @@ def main(argv=None) -> int:
             full, tan = _wcs_centres(an / f"img{i}.wcs", w, h)
             cells += [f"{_sep_arcsec(res.ra_deg, res.dec_deg, *full):.1f}",
                       f"{_sep_arcsec(res.ra_deg, res.dec_deg, *tan):.1f}",
-                      f"{_sep_arcsec(res.ra_deg, res.dec_deg, *_tan_refit_centre(an / f'img{i}.corr', w, h)):.1f}"]
+                      f"{_sep_arcsec(res.ra_deg, res.dec_deg, *_tan_refit_centre(an / f'img{i}.corr', w, h)):.1f}"
+                      if (an / f"img{i}.corr").is_file() else ""]
         else:
             cells += ["(no solution)", "", ""]
         cells += [f"{res.centre_sigma_arcsec:.1f}", f"{res.rmse_arcsec:.1f}"]

@@ -111,8 +111,8 @@ def main(argv=None) -> int:
                     (ex_psi, pair, r_psi), gain = _summary(psi, vc.cameras)
                     (ex_true, pair_t, r_true), _ = _summary(_vs_truth(session, vc, stars, selection), vc.cameras)
                     rows.append((selection, ex_psi, ex_true, gain))
-                    print(f"| {start} | {seed} | {selection} | {100 * ex_psi:.0f} % ({pair}, R = {r_psi}) "
-                          f"| {100 * ex_true:.0f} % ({pair_t}, R = {r_true}) | {gain:.1f}× |", flush=True)
+                    print(f"| {start} | {seed} | {selection} | {100 * ex_psi:.1f} % ({pair}, R = {r_psi}) "
+                          f"| {100 * ex_true:.1f} % ({pair_t}, R = {r_true}) | {gain:.1f}× |", flush=True)
                 if not args.keep:
                     shutil.rmtree(sess_dir), shutil.rmtree(out)
     finally:

@@ -262,7 +262,7 @@ def test_configuration_summary_by_hand():
     from factorgraph_cal import study
 
     sigma = {}
-    for R, singles, pairs, triple in ((6, (10.0, 12.0, 15.0), (2.0, 2.5, 2.2), 2.0),
+    for R, singles, pairs, triple in ((6, (14.0, 16.0, 18.0), (2.0, 3.2, 2.2), 2.0),
                                       (7, (8.0, 9.0, 9.5), (1.5, 1.6, 2.1), 1.4)):
         for c, v in zip(("a", "b", "c"), singles):
             sigma[c, R] = v
@@ -270,7 +270,7 @@ def test_configuration_summary_by_hand():
             sigma[c, R] = v
         sigma["a+b+c", R] = triple
     s = study.configuration_summary(sigma, ["a", "b", "c"], r_range=[6, 7])
-    assert s["gain"] == {"value": 8.0 / 2.1, "R": 7, "single": "a", "multi": "b+c"}  # 10/2.5 = 4 at R = 6
-    assert s["excess"] == {"value": pytest.approx(0.5), "R": 7, "configuration": "b+c"}  # 2.1/1.4; R = 6: 25 %
+    assert s["gain"] == {"value": 8.0 / 2.1, "R": 7, "single": "a", "multi": "b+c"}  # R = 6: 14/3.2 = 4.4
+    assert s["excess"] == {"value": pytest.approx(0.6), "R": 6, "configuration": "a+c"}  # 3.2/2; R = 7: 50 %
     assert study.configuration_summary({("a", 6): 1.0, ("b", 6): 2.0, ("a+b", 6): 0.5}, ["a", "b"], [6]) == {
         "gain": {"value": 2.0, "R": 6, "single": "a", "multi": "a+b"}, "excess": None}
