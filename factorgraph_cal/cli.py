@@ -353,14 +353,18 @@ def cmd_study(args) -> int:
     session, vc = _virtual_camera(args)
     out = args.output or Path(args.calibration).parent / "study"
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    truth = None
+    if args.reference == "truth":
+        truth, d_arcsec = study.truth_reference(session, vc)
+        say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
     say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over {len(session.frames)} frames, "
-        f"selection {args.selection}")
+        f"selection {args.selection}, reference {args.reference}")
     stars = frame_stars(session, vc)
-    rows, theta = study.run_study(vc, stars, selection=args.selection)
+    rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth)
     residuals = study.star_residuals_arcsec(vc, stars)
     with staged_directory(out, replace=Path(out).is_dir() and (Path(out) / "study.csv").is_file()) as tmp:
         (tmp / "study.csv").write_text(study.study_csv(rows), encoding="utf-8")
-        study.figures(rows, theta, residuals, tmp, selection=args.selection)
+        study.figures(rows, theta, residuals, tmp, selection=args.selection, reference=args.reference)
     table = {(r["configuration"], r["R"]): r for r in rows}
     confs = list(dict.fromkeys(r["configuration"] for r in rows))
     print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>12}" for R in (5, 10, 17)) + "   (σ_X ″ / predicted)")
@@ -536,6 +540,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     st.add_argument("-o", "--output", type=Path, help="output directory (default: study/ beside results.json)")
     add_selection_argument(st)
+    from factorgraph_cal.study import REFERENCES
+
+    st.add_argument("--reference", choices=REFERENCES, default="calibrated",
+                    help="what θ_X is measured against: 'calibrated' — the calibrated per-frame attitude ψ_n "
+                         "(the published study; default); 'truth' — a simulated session's true attitudes, the one "
+                         "constant rotation between the true and the estimated VF removed (truth.toml needed)")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=cmd_study)
 

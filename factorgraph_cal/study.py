@@ -10,6 +10,16 @@ calibration, so
     P(θ_sub − θ_all) ≈ (P_fl + P_im)_sub − (P_fl + P_im)_all + (J_sub − J_all) P_cal (J_sub − J_all)ᵀ
 
 (nested weighted least squares; J the calibration Jacobians of virtual_camera.error_model).
+
+On a simulated session the study can also be taken against the truth (``truth_reference``): θ_X the
+angle of ``R̂ᵀ R_true D``, D the one constant rotation between the true and the estimated VF, predicted by
+
+    P(θ_sub − mean_n θ_all) ≈ (P_fl + P_im)_sub + (J_sub − J̄_all) P_cal (J_sub − J̄_all)ᵀ
+
+(D absorbs the calibration error's mean effect on the frames' attitudes, J̄_all δc; ψ_n's own noise,
+averaged over the frames, is left out). Nested estimates share their errors, so the difference to ψ_n
+has the variance Var(sub) − Var(ψ_n) and is not the error of the subset where ψ_n is not much better
+than the subset — the case for the multi-camera configurations at ≈ 1″.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ from __future__ import annotations
 import csv
 import io
 import itertools
+from pathlib import Path
 
 import numpy as np
 
@@ -38,28 +49,64 @@ def _difference_variance(vc, sub_parts, all_parts) -> float:
     return max(float(np.trace(P)), 0.0)
 
 
-def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_for=5, selection="brightest"):
+def _truth_variance(vc, sub_parts, J_mean_all) -> float:
+    P = sub_parts["fluctuation"] + sub_parts["image_motion"]
+    dJ = sub_parts["calibration_jacobian"] - J_mean_all
+    return max(float(np.trace(P + dJ @ vc.covariance @ dJ.T)), 0.0)
+
+
+REFERENCES = ("calibrated", "truth")
+
+
+def truth_reference(session, vc: vcm.VirtualCamera) -> tuple[dict, float]:
+    """The simulator's true attitudes carried into the estimated VF, ``{frame: R_true,n D}``, and D's angle (″).
+
+    ``D`` is the rotation nearest to ``Σ_n R_true,nᵀ R_ψ,n`` (SVD): the one constant rotation between the
+    true VF and the VF the calibration defines (through the reference camera's estimated orientation and
+    principal point), which every configuration shares and which no attitude can see."""
+    from factorgraph_cal.tables import SessionError
+
+    truth_file = Path(session.path or ".") / "truth.toml"
+    if session.truth is None:
+        raise SessionError(truth_file, "", "the study against the truth needs a simulated session (truth.toml, "
+                                           "as fgcal simulate writes it); this session has none")
+    R_true = {tf.frame: np.asarray(tf.R_enu_vf) for tf in session.truth.frames}
+    common = [f for f in vc.frames if f in R_true]
+    if not common:
+        raise SessionError(truth_file, "frames", "no frame of the calibration has a true attitude")
+    U, _, Vt = np.linalg.svd(sum(R_true[f].T @ vc.frames[f] for f in common))
+    D = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return {f: R_true[f] @ D for f in common}, rotations.angle_rad(D) / vcm.ARCSEC_RAD
+
+
+def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_for=5, selection="brightest",
+              truth: dict | None = None):
     """Rows ``{configuration, R, n_frames, sigma_arcsec, predicted_sigma_arcsec}`` and, for
     ``R = keep_theta_for``, θ_X per frame and configuration (figure 3b). ``selection``: which R stars
-    (virtual_camera.select_stars; the published rule is ``brightest``)."""
+    (virtual_camera.select_stars; the published rule is ``brightest``). ``truth``: None for the published
+    reference ψ_n, or ``truth_reference(...)[0]`` for the error against the true attitudes."""
     rows, theta_series = [], {}
     all_parts = {}
     for f, fs in stars.items():
         a = vcm.attitude_of(vc, fs)
         if a is not None:
             all_parts[f] = a[1]
+    reference = vc.frames if truth is None else truth
+    if truth is not None:
+        J_mean_all = np.mean([all_parts[f]["calibration_jacobian"] for f in all_parts if f in truth], axis=0)
     for conf in configurations(vc.cameras):
         for R in r_range:
             th, pred, frames = [], [], []
             for f, fs in stars.items():
-                if f not in vc.frames or f not in all_parts:
+                if f not in reference or f not in all_parts:
                     continue
                 a = vcm.attitude_of(vc, fs, conf, R, selection)
                 if a is None:
                     continue
                 R_hat, parts, _ = a
-                th.append(rotations.angle_rad(R_hat.T @ vc.frames[f]))
-                pred.append(_difference_variance(vc, parts, all_parts[f]))
+                th.append(rotations.angle_rad(R_hat.T @ reference[f]))
+                pred.append(_difference_variance(vc, parts, all_parts[f]) if truth is None
+                            else _truth_variance(vc, parts, J_mean_all))
                 frames.append(f)
             if not th:
                 continue
@@ -136,7 +183,7 @@ def _angles(a, b):
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
-def figures(rows, theta_series, residuals, out_dir, selection="brightest") -> list:
+def figures(rows, theta_series, residuals, out_dir, selection="brightest", reference="calibrated") -> list:
     """figure3.png (a: σ_X(R) per configuration; b: θ_X per frame at R = 5) and figure2.png."""
     import matplotlib
 
@@ -152,7 +199,8 @@ def figures(rows, theta_series, residuals, out_dir, selection="brightest") -> li
     ax_a.set_xlabel("R (brightest stars of the configuration)" if selection == "brightest"
                     else "R (stars of the configuration, the cameras taking turns)")
     ax_a.set_ylabel("σ_X (″)")
-    ax_a.set_title("a) attitude error against the calibrated ψ_n")
+    ax_a.set_title("a) attitude error against the " + ("calibrated ψ_n" if reference == "calibrated"
+                                                      else "true attitudes (VF offset removed)"))
     ax_a.grid(True, which="both", alpha=0.3)
     ax_a.legend(fontsize=8)
     for conf, (frames, th) in theta_series.items():

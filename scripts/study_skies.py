@@ -9,9 +9,9 @@ overridden and ``fgcal calibrate``; then the study of ``fgcal study`` (study.run
 selections (``brightest``, the published rule, and ``balanced``) and, per session and selection, over
 R = 6 … 17: the largest excess of a pair's σ_X over the triple's (σ_X against the calibrated ψ_n, as
 study.csv has it; and against the simulator's true attitudes, after removing the one constant rotation
-between the estimated and the true VF, which no configuration can see) and the smallest gain (best single
-camera over the worst multi-camera configuration, against ψ_n). One markdown row per session and
-selection, then how many sessions meet issue 6's two criteria (gain ≥ 3×, excess ≤ 30 %).
+between the estimated and the true VF, which no configuration can see — as ``fgcal study --reference
+truth``, study.truth_reference) and the smallest gain (best single camera over the worst multi-camera
+configuration, against ψ_n). One markdown row per session and selection, then how many sessions meet issue 6's two criteria (gain ≥ 3×, excess ≤ 30 %).
 """
 
 import argparse
@@ -24,30 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal import rotations, study
+from factorgraph_cal import study
 from factorgraph_cal.cli import main as fgcal
 from factorgraph_cal.session import read_session
-from factorgraph_cal.virtual_camera import ARCSEC_RAD, VirtualCamera, attitude_of, frame_stars
+from factorgraph_cal.virtual_camera import VirtualCamera, frame_stars
 
 R_CHECK = range(6, 18)
 DEFAULT_STARTS = ("2023-10-03T17:00:00Z,2023-10-03T18:30:00Z,2023-10-03T19:00:00Z,2023-10-03T20:00:00Z,"
                   "2023-10-03T21:30:00Z,2023-10-03T23:00:00Z,2023-10-04T00:30:00Z,2023-10-04T02:00:00Z")
-
-
-def _vs_truth(session, vc, stars, selection):
-    """σ_X per (configuration, R) against the true R_enu_vf, the constant VF offset D removed:
-    R_ψ ≈ R_true D, D the rotation nearest to Σ R_trueᵀ R_ψ."""
-    R_true = {tf.frame: tf.R_enu_vf for tf in session.truth.frames}
-    U, _, Vt = np.linalg.svd(sum(R_true[f].T @ vc.frames[f] for f in stars if f in vc.frames))
-    D = U @ Vt
-    out = {}
-    for conf in study.configurations(vc.cameras):
-        for R in R_CHECK:
-            th = [rotations.angle_rad((R_true[f] @ D).T @ a[0]) for f, fs in stars.items()
-                  if f in vc.frames and (a := attitude_of(vc, fs, conf, R, selection)) is not None]
-            if th:
-                out["+".join(conf), R] = float(np.sqrt(np.mean(np.square(th)))) / ARCSEC_RAD
-    return out
 
 
 def _point_cluster_excess(session):
@@ -109,7 +93,10 @@ def main(argv=None) -> int:
                     table, _ = study.run_study(vc, stars, r_range=R_CHECK, selection=selection)
                     psi = {(r["configuration"], r["R"]): r["sigma_arcsec"] for r in table}
                     (ex_psi, pair, r_psi), gain = _summary(psi, vc.cameras)
-                    (ex_true, pair_t, r_true), _ = _summary(_vs_truth(session, vc, stars, selection), vc.cameras)
+                    on_truth, _ = study.run_study(vc, stars, r_range=R_CHECK, selection=selection,
+                                                  truth=study.truth_reference(session, vc)[0])
+                    (ex_true, pair_t, r_true), _ = _summary(
+                        {(r["configuration"], r["R"]): r["sigma_arcsec"] for r in on_truth}, vc.cameras)
                     rows.append((selection, ex_psi, ex_true, gain))
                     print(f"| {start} | {seed} | {selection} | {100 * ex_psi:.1f} % ({pair}, R = {r_psi}) "
                           f"| {100 * ex_true:.1f} % ({pair_t}, R = {r_true}) | {gain:.1f}× |", flush=True)

@@ -216,6 +216,70 @@ def test_study_command(sample_calibration, capsys):
     assert max(v for k, v in s17.items() if "+" in k) * 2 < min(v for k, v in s17.items() if "+" not in k)
 
 
+def test_study_against_the_truth_reduces_to_the_published_study_when_psi_is_the_truth(sample_calibration):
+    """With the calibrated attitudes replaced by rotations of the true ones by one constant D (a VF
+    offset, 20″), truth_reference recovers D to 1e-6″ and the study against the truth equals the
+    published study (against ψ_n) number for number."""
+    import dataclasses
+
+    from factorgraph_cal import study
+
+    session = read_session(helpers.SAMPLE_SESSION)
+    vc = vcm.VirtualCamera.from_results(sample_calibration / "results.json", session)
+    D = ro.exp_so3(np.array([1.0, -2.0, 0.5]) / np.sqrt(5.25) * 20 * ARCSEC)
+    vc_true = dataclasses.replace(vc, frames={tf.frame: tf.R_enu_vf @ D for tf in session.truth.frames})
+    ref, d_arcsec = study.truth_reference(session, vc_true)
+    assert d_arcsec == pytest.approx(20.0, abs=1e-6)
+    stars_ = vcm.frame_stars(session, vc_true)
+    on_psi, _ = study.run_study(vc_true, stars_, r_range=[5, 17])
+    on_truth, _ = study.run_study(vc_true, stars_, r_range=[5, 17], truth=ref)
+    assert [r["configuration"] for r in on_psi] == [r["configuration"] for r in on_truth]
+    for a, b in zip(on_psi, on_truth):
+        assert b["sigma_arcsec"] == pytest.approx(a["sigma_arcsec"], abs=1e-6)  # ″; rounding of the SVD only
+
+
+def test_study_against_the_truth_matches_its_prediction(sample_calibration, tmp_path):
+    """Estimated intrinsics, two simulated sessions (the sample and seed 201): σ_X against the true attitudes
+    (VF offset removed) against its prediction (P_fl + P_im)_sub + (J_sub − J̄_all) P_cal (J_sub − J̄_all)ᵀ,
+    pooled as sqrt(Σ n σ² / Σ n σ_pred²), within ±25 % for every configuration at R = 10 and 17.
+
+    R = 5 is left out: there a pair's five brightest stars lie in one camera in a few frames, whose
+    θ² (10× the others) carry the mean, and the ratio spreads by ±35 % between sessions (measured
+    0.62–1.06 for cam1+cam3 over seeds 201–203); at R ≥ 10 it spreads by ≈ ±10 % (measured 0.73–1.10)."""
+    from factorgraph_cal import study
+
+    sessions = [(read_session(helpers.SAMPLE_SESSION), sample_calibration / "results.json")]
+    s = read_session(sim.write_simulation(sim.simulate(sim.load_config("paper"), seed=201), tmp_path / "s201"))
+    out = write_outputs(tmp_path / "c201", calibration_files(calibrate(s, Options())))
+    sessions.append((s, out / "results.json"))
+    pooled = {}
+    for s, res in sessions:
+        vc = vcm.VirtualCamera.from_results(res, s)
+        truth, d_arcsec = study.truth_reference(s, vc)
+        assert 1.0 < d_arcsec < 60.0  # ″: the reference camera's principal point, ±1 px ≈ 13″, moves VF
+        rows, _ = study.run_study(vc, vcm.frame_stars(s, vc), r_range=[10, 17], truth=truth)
+        for r in rows:
+            p = pooled.setdefault((r["configuration"], r["R"]), [0.0, 0.0])
+            p[0] += r["n_frames"] * r["sigma_arcsec"] ** 2
+            p[1] += r["n_frames"] * r["predicted_sigma_arcsec"] ** 2
+    assert len(pooled) == 14
+    for key, (measured, predicted) in pooled.items():
+        assert 0.75 <= np.sqrt(measured / predicted) <= 1.25, key
+
+
+def test_study_against_the_truth_needs_a_simulated_session(sample_calibration, tmp_path, capsys):
+    import shutil
+
+    sess = tmp_path / "no-truth"
+    shutil.copytree(helpers.SAMPLE_SESSION, sess)
+    (sess / "truth.toml").unlink()
+    assert main(["study", str(sess), "--calibration", str(sample_calibration / "results.json"),
+                 "--reference", "truth", "-o", str(tmp_path / "st"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "truth.toml" in err and "simulated session" in err
+    assert not (tmp_path / "st").exists()
+
+
 def test_select_stars_brightest_and_balanced():
     """Brightest first: cam1 holds the four brightest. 'brightest' takes them; 'balanced' takes every
     camera's brightest, then every camera's second, … (each round in brightness order), and a camera
