@@ -222,8 +222,17 @@ nominal_sigma_deg = 1.0
 def test_esa_single_camera_intrinsic_calibration(tmp_path, capsys):
     """The eight real ESA frames as a one-camera session (images only): fgcal calibrate detects, identifies
     and calibrates. All eight share one timestamp in their names; they get 1 s apart here — each frame has
-    its own attitude, which absorbs the time. Focal length within 1 % of the 35.3 mm the reference FOV
-    implies; residual RMS per axis ≤ 5″; principal point and k1 estimated with their sigmas."""
+    its own attitude, which absorbs the time. Residual RMS per axis ≤ 5″; principal point and k1 estimated
+    with their sigmas.
+
+    The scale against cedar-solve's: its model, r_u = r_d (1 − k (2 r_d / width)²) / (1 − k), leaves the
+    radius width/2 undistorted, so FOV/2 is the field angle 512 px from the centre, model-independently.
+    cedar-solve fits the observed (refracted) sky, so it is compared with our calibration without refraction:
+    the field angle 512 px from our principal point within 3σ of cedar's mean FOV/2 (σ: ours from the joint
+    covariance of F, k1, k2, and the mean's standard error from cedar's frame-to-frame scatter; measured
+    5.71120° against 5.71107°: 0.5″ apart, σ 0.9″). With refraction modelled, the intrinsics map refracted directions: the field
+    angle is smaller by refraction's compression of the field, between A θ (across the vertical) and
+    A sec²z θ (along it, z = 50° the lower frames), A from erfa.refco (measured 6.9″; bounds 5.7″, 13.8″)."""
     import shutil
 
     from factorgraph_cal.cli import main
@@ -239,17 +248,42 @@ def test_esa_single_camera_intrinsic_calibration(tmp_path, capsys):
     assert main(["calibrate", str(root), "-o", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     cam = res["cameras"][0]
-    assert abs(cam["focal_length_mm"] - 35.3) <= 0.01 * 35.3
     arcsec_per_px = 6.9e-3 / cam["focal_length_mm"] * 180 / np.pi * 3600
     assert cam["residual_rms_px"] * arcsec_per_px <= 5.0
     sd = np.sqrt(np.diag(np.array(cam["covariance"])))
     assert np.all(sd[4:7] > 0) and sd[5] < 5.0 and sd[6] < 0.1  # x0, y0 [px]; k1
     assert len(res["frames"]) == 8 and res["n_observations"] >= 8 * 15
-    # an archive whose site is not known precisely: refraction skipped (with a warning), attitudes still
-    # estimated; at these altitudes (40°–60°) refraction's differential across 11° is ~1″, so F hardly moves
+    # an archive whose site is not known precisely: refraction skipped (with a warning), attitudes still estimated
     out2 = tmp_path / "cal-no-refraction"
     assert main(["calibrate", str(root), "-o", str(out2), "--no-refraction"]) == 0
     res2 = json.loads((out2 / "results.json").read_text())
     assert res2["refraction"] is False and len(res2["frames"]) == 8
-    assert abs(res2["cameras"][0]["focal_length_mm"] - cam["focal_length_mm"]) < 0.005 * 35.3
     assert "warning: refraction skipped" in capsys.readouterr().err
+
+    import erfa
+
+    from factorgraph_cal import camera as cm
+    from factorgraph_cal.astrometry import Atmosphere
+
+    def edge_angle_rad(c, dp=np.zeros(5)):
+        """Field angle of the point 512 px (width/2) from the principal point, for intrinsics p + dp."""
+        p = np.array([c["focal_length_mm"], *c["principal_point_px"], *c["radial_distortion"]]) + dp
+        e = cm.raster_to_direction(np.array([p[1] + 512.0]), np.array([p[2]]), cm.Intrinsics.from_vector(p, 6.9e-3))
+        e = np.asarray(e).reshape(3)
+        return float(np.arctan2(np.hypot(e[0], e[1]), e[2]))
+
+    def edge_angle_sigma_rad(c):
+        J = np.array([(edge_angle_rad(c, h) - edge_angle_rad(c, -h)) / (2 * h.sum())
+                      for h in np.diag([1e-4, 1e-3, 1e-3, 1e-5, 1e-4])])
+        return float(np.sqrt(J @ np.array(c["covariance"])[3:, 3:] @ J))  # [3:]: F, x0, y0, k1, k2
+
+    ref = json.loads((ESA / "reference_solutions_cedar_solve.json").read_text())
+    half_fov = np.radians([r["FOV"] for r in ref.values()]) / 2
+    no_refr = res2["cameras"][0]
+    sigma = np.hypot(edge_angle_sigma_rad(no_refr), half_fov.std(ddof=1) / np.sqrt(len(half_fov)))
+    assert abs(edge_angle_rad(no_refr) - half_fov.mean()) <= 3 * sigma
+    atm = Atmosphere.at_site(0.0)  # the session gives no weather: the standard atmosphere at sea level
+    A, _ = erfa.refco(atm.pressure_hpa, atm.temperature_c, atm.relative_humidity, atm.wavelength_um)
+    theta = half_fov.mean()
+    shrink = edge_angle_rad(no_refr) - edge_angle_rad(cam)
+    assert A * theta <= shrink <= A * theta / np.cos(np.radians(50.0)) ** 2
