@@ -143,7 +143,13 @@ def test_diurnal_aberration_is_0_32_arcsec_cos_latitude(lat):
     assert diurnal_arcsec == pytest.approx(0.32 * np.cos(np.radians(lat)), rel=0.01, abs=1e-4)
 
 
-def test_refraction_at_45_degrees_in_the_standard_atmosphere_is_58_arcsec():
+def test_refraction_at_45_degrees_in_the_standard_atmosphere_matches_erfa_refco():
+    """Refraction through our chain at z ≈ 45° against ERFA's own two-term model at the same weather,
+    ``R = A tan z + B tan³ z`` with (A, B) from ``erfa.refco`` (1013.25 hPa, 15 °C, RH 0, 0.55 µm: the
+    standard atmosphere at sea level that the default weather fills in). ±0.05″: evaluating the model at
+    the unrefracted rather than the refracted z differs by R · A sec²z ≈ 0.03″ here."""
+    import erfa
+
     t = "2023-10-03T20:15:07Z"
     # pick the direction at true zenith distance 45° by aiming the site: search over declinations
     decs = np.linspace(-30, 89, 2000)
@@ -153,7 +159,11 @@ def test_refraction_at_45_degrees_in_the_standard_atmosphere_is_58_arcsec():
     k = np.argmin(np.abs(z_vac - 45.0))
     assert abs(z_vac[k] - 45.0) < 0.1
     refraction_arcsec = (az_zd(s_vac[k])[1] - az_zd(s_std[k])[1]) / ARCSEC
-    assert refraction_arcsec == pytest.approx(58.0, abs=1.0)
+    atm = am.Atmosphere.at_site(0.0)
+    assert atm.pressure_hpa == 1013.25 and atm.temperature_c == 15.0
+    A, B = erfa.refco(atm.pressure_hpa, atm.temperature_c, atm.relative_humidity, atm.wavelength_um)
+    tan_z = np.tan(az_zd(s_std[k])[1])
+    assert refraction_arcsec == pytest.approx((A * tan_z + B * tan_z**3) / ARCSEC, abs=0.05)
     # and the paper model's Snell refraction agrees at this zenith distance to about an arc-second
     s_paper = am.observed_enu(30.0, decs[k], 0, 0, 0, 2000.0, t, 55.75, 37.62, 0.0, model="paper")[0]
     s_paper_vac = am.observed_enu(30.0, decs[k], 0, 0, 0, 2000.0, t, 55.75, 37.62, 0.0, model="paper",
