@@ -18,11 +18,19 @@ def test_info_on_the_format_example(capsys):
 
 
 def test_console_script_and_module_agree():
-    a = subprocess.run([sys.executable, "-m", "factorgraph_cal", "info", str(helpers.VALID_SESSION)],
-                       capture_output=True, text=True)
-    assert a.returncode == 0, a.stderr
-    b = subprocess.run([sys.executable, "-m", "factorgraph_cal", "--help"], capture_output=True, text=True)
-    assert b.returncode == 0 and "info" in b.stdout
+    """The installed ``fgcal`` entry point (beside this interpreter) and ``python -m factorgraph_cal``
+    print the same ``info`` and the same help."""
+    import shutil
+    from pathlib import Path
+
+    fgcal = shutil.which("fgcal", path=str(Path(sys.executable).parent)) or shutil.which("fgcal")
+    assert fgcal, "the fgcal console script is not installed (pip install -e .)"
+    for args in (["info", str(helpers.VALID_SESSION)], ["--help"]):
+        a = subprocess.run([sys.executable, "-m", "factorgraph_cal", *args], capture_output=True, text=True)
+        b = subprocess.run([fgcal, *args], capture_output=True, text=True)
+        assert a.returncode == 0 and b.returncode == 0, (a.stderr, b.stderr)
+        assert a.stdout == b.stdout and len(a.stdout) > 100
+    assert "info" in a.stdout
 
 
 def test_missing_directory_is_bad_input(capsys, tmp_path):

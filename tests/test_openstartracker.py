@@ -124,7 +124,7 @@ def test_identified_and_star_ids_agree_with_astrometry_net(solved, i):
     assert agree >= min(6, len(corr) - 1)
 
 
-@pytest.mark.parametrize("i", [0, 3, pytest.param(7, marks=pytest.mark.xfail(strict=True, reason=IMG7_REASON)), 9])
+@pytest.mark.parametrize("i", [0, 3, pytest.param(7, marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=IMG7_REASON)), 9])
 def test_image_centre_within_5_arcsec_of_astrometry_net(solved, i):
     """The image centre's direction from the refined attitude against the full TAN-SIP WCS at FITS pixel
     (w/2 + 1, h/2 + 1). 5″ is the issue's limit: about 3× the 1σ of our centre (1–2″ from the fit) and of the
