@@ -201,9 +201,15 @@ def test_graph_takes_an_extra_factor_family(tmp_path):
     rel = [R.T @ Z[f] for f, R, _ in c.frames]
     R_mean = ro.exp_so3(np.mean([ro.log_so3(R_est.T @ r) for r in rel], axis=0))
     assert ro.angle_rad(R_mean) < 0.5 * ARCSEC  # R_est is the least-squares mean
-    # against the truth: the VF of the estimate differs from the true VF by the principal-point error of
-    # the reference camera (≈ 0.7 px × 13.4″); 60″ is far below the 2.3° it started from
-    assert ro.angle_rad(R_vf_mf.T @ R_est) < 60 * ARCSEC
+    # against the truth: the estimated VF differs from the true VF by one rotation D (the reference camera's
+    # principal-point error), R_n ≈ R_true,n D, so R_est ≈ Dᵀ R_vf_mf; with D removed what is left is the
+    # 'IMU' noise averaged over the frames, 20″/√33 = 3.5″ per axis: 3 × 3.5″ × √3 bounds the angle
+    R_true = {f.frame: f.R_enu_vf for f in s.truth.frames}
+    U, _, Vt = np.linalg.svd(sum(R_true[f].T @ R for f, R, _ in c.frames))
+    D = U @ Vt
+    n = len(c.frames)
+    assert ro.angle_rad(R_vf_mf.T @ D @ R_est) < 3 * (20 / np.sqrt(n)) * np.sqrt(3) * ARCSEC
+    assert ro.angle_rad(D) > 1 * ARCSEC  # D is real (so removing it matters), and the raw error is larger
 
 
 # ----------------------------------------------------------------------------- the command
