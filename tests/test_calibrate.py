@@ -12,6 +12,7 @@ import helpers
 from factorgraph_cal import calibrate as cal
 from factorgraph_cal import evaluate
 from factorgraph_cal import graph as gr
+from factorgraph_cal import montecarlo as mc
 from factorgraph_cal import rotations as ro
 from factorgraph_cal import simulate as sim
 from factorgraph_cal.cli import main
@@ -60,13 +61,20 @@ def test_mapping_within_one_arcsec_and_honest_over_seeds(tmp_path):
         actual, predicted = mapping(c, s)
         assert max(actual.values()) <= MAPPING_LIMIT_ARCSEC
         ratios += [actual[k] / predicted[k] for k in actual]
-        # the common image-motion sigma (1″ injected) is estimated, not assumed
-        assert c.image_motion_sigma_arcsec == pytest.approx(1.0, abs=0.35)
-    # 9 ratios of a |N(0, σ)|-like error to its σ: their RMS is near 1 if the covariance is honest
-    assert 0.5 <= np.sqrt(np.mean(np.square(ratios))) <= 1.6
+        # the common image-motion sigma (1″ injected) is estimated, not assumed: 33 frames × 3 cameras × 2
+        # tilt axes = 198 block tilts, each seen with variance σ_c² + σ_n² (σ_n ≈ 0.5″, the block's star
+        # noise), so the variance-component estimate has SE(σ_c²) ≈ √(2/198) · 1.25″² = 0.13″², 0.063″ in
+        # σ_c: ±0.25″ is 4 SE (measured 1.02–1.08″)
+        assert c.image_motion_sigma_arcsec == pytest.approx(1.0, abs=0.25)
+    # 9 ratios actual/predicted; each actual² is a quadratic form of Gaussian errors whose expectation is
+    # predicted² if the covariance is honest. With one dominant mode per camera (the worst case) the mean of
+    # the 9 squared ratios is χ²₉/9: its two-sided 99 % interval bounds their RMS (0.44 … 1.62)
+    lo, hi = (np.sqrt(mc.chi2_ppf(q, 9) / 9) for q in (0.005, 0.995))
+    assert lo <= np.sqrt(np.mean(np.square(ratios))) <= hi
 
 
 def test_fixed_true_intrinsics_rotation_errors_within_3_sigma(tmp_path):
+    z = []
     for seed in (31, 32):
         s = session_of(tmp_path, short_paper(scene__factory_values="truth"), seed, f"s{seed}")
         c = cal.calibrate(s, cal.Options(fix_intrinsics=True))
@@ -79,6 +87,11 @@ def test_fixed_true_intrinsics_rotation_errors_within_3_sigma(tmp_path):
             sd = np.sqrt(np.diag(r.covariance[:3, :3]))
             assert np.all(np.abs(err) <= 3 * sd), (r.id, err / ARCSEC, sd / ARCSEC)
             assert np.all(r.covariance[3:, 3:] == 0)  # intrinsics held: no intrinsics uncertainty
+            z += list(err / sd)
+    # and not over-cautious: 2 seeds × 2 cameras × 3 axes = 12 normalized errors, whose RMS is √(χ²₁₂/12)
+    # for an honest covariance: inside its two-sided 99 % interval (0.51 … 1.54; measured 0.82)
+    lo, hi = (np.sqrt(mc.chi2_ppf(q, len(z)) / len(z)) for q in (0.005, 0.995))
+    assert len(z) == 12 and lo <= np.sqrt(np.mean(np.square(z))) <= hi
 
 
 def test_two_percent_wrong_ids_robust_vs_not(tmp_path):
@@ -109,6 +122,8 @@ def test_two_and_four_cameras_calibrate_as_well(tmp_path, n_cameras):
     actual, predicted = mapping(c, s)
     assert len(actual) == n_cameras
     assert max(actual.values()) <= MAPPING_LIMIT_ARCSEC
+    # one realization per camera: with one dominant error mode actual/predicted is |N(0, 1)|, and
+    # P(|N| > 3.5) = 5e-4 — a bound a dishonest (3.5× too small) covariance fails and an honest one keeps
     assert all(actual[k] < 3.5 * predicted[k] for k in actual)
 
 
@@ -123,9 +138,12 @@ def test_sequential_mode_residuals_bounded_by_the_intrinsic_step(tmp_path):
         assert step1 * 0.999 <= r.residual_rms_px <= 1.05 * step1
     assert max(mapping(c, s)[0].values()) <= MAPPING_LIMIT_ARCSEC
     # sigma0 is relative to the session's centroid sigmas in both modes (the first step must not leave
-    # its rescaled sigmas behind for the second)
+    # its rescaled sigmas behind for the second): sigma0 is the residual RMS over the centroid sigma, and
+    # the two modes' residuals differ by < 5 % (above), so 5 %; sigmas left rescaled by the first step's
+    # sigma0 (≈ 1.34 here) would put it 25 % off (measured 1.338 against 1.341)
     joint = cal.calibrate(s)
-    assert c.sigma0 == pytest.approx(joint.sigma0, rel=0.1)
+    assert joint.sigma0 > 1.2  # the check below can tell a rescaled run from a right one
+    assert c.sigma0 == pytest.approx(joint.sigma0, rel=0.05)
 
 
 def test_exclusions_are_reported(tmp_path):
