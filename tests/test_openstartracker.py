@@ -139,7 +139,9 @@ def test_img7_reference_is_poorly_constrained(solved):
     """Why img7 misses: its WCS's SIP terms alone move its image centre by > 20″ (on img0, 3, 9 by < 3″); and
     with both models fitted to the same stars — our pinhole (rotation + focal length) refined from only the
     detections astrometry.net used — ours predicts the stars it did not use to < 1.2 px, its WCS misses them
-    by > 1.5 px RMS: the reference, not our solution, extrapolates poorly across this frame."""
+    by > 1.5 px RMS: the reference, not our solution, extrapolates poorly across this frame. (Evidence for
+    a decision, not a specification: the 1.2 px and 1.5 px are pins just beyond what was measured, ours
+    0.5–1.0 px, its 1.1–2.3 px per star; they hold the finding in place, the README gives the numbers.)"""
     from astropy.wcs import WCS
 
     moves = {i: _sep_arcsec(*_wcs_centre_deg(_wcs(i)), *_wcs_centre_deg(_wcs(i), tan_only=True)) for i in (0, 3, 7, 9)}
@@ -197,7 +199,8 @@ def test_img7_centre_agrees_with_a_tan_refit_of_astrometry_nets_own_matches(solv
 def test_img7_tetra3rs_own_solution_is_also_far_from_the_wcs(solved):
     """A second voice: tetra3rs' own fit to its own 7 matches (identify without the refinement) lands where
     ours does (within 5″; measured 1.9″) and, like ours, > 20″ from the img7 WCS (measured 25.7″), while on
-    img0, 3, 9 it is within 6″ of their WCSs (measured 4.2″, 2.9″, 5.3″: fewer stars than our refinement)."""
+    img0, 3, 9 it is within 6″ of their WCSs (measured 4.2″, 2.9″, 5.3″: fewer stars than our refinement).
+    The 6″ is a pin just beyond the measured 5.3″ (evidence held in place, not a specification)."""
     w_px, h_px, pixscale_arcsec = _calibration()
     fov_deg = float(np.degrees(2 * np.arctan(w_px / 2 * np.radians(pixscale_arcsec / 3600))))
     db = idm.solver_database(fov_deg, YEAR)
