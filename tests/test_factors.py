@@ -81,9 +81,11 @@ def test_analytic_jacobians_match_numerical_derivatives(scene, away):
     linear = f.linearize(v)  # keep it alive: getA() views its memory
     J = np.array(linear.getA())
     J_num = numerical_jacobian(f, v)
-    # the image-motion tilt enters to first order (|t| ~ 1e-5 rad), as do ∂o/∂s ≈ I: 1e-4 relative covers it
+    # 1e-5 relative: the central differences' own error reaches 4e-6 in the stiffest column, and the
+    # first-order treatment of the image-motion tilt (|t| ≈ 4e-5 rad away from the truth) adds less than that
+    # (measured 4e-6 at most away from the truth, 2e-8 elsewhere at the truth)
     scale = np.max(np.abs(J_num), axis=0)
-    assert np.all(np.max(np.abs(J - J_num), axis=0) <= 1e-4 * scale + 1e-9)
+    assert np.all(np.max(np.abs(J - J_num), axis=0) <= 1e-5 * scale + 1e-9)
 
 
 def test_lm_recovers_the_truth_from_20_degrees_off():

@@ -174,6 +174,12 @@ def test_read_image_rejects_colour_and_float(tmp_path):
     junk.write_bytes(b"not a fits file at all")
     with pytest.raises(SessionError, match="j.fits"):
         read_image(junk)
+    from astropy.io import fits
+
+    floating = tmp_path / "f.fits"
+    fits.PrimaryHDU(np.zeros((8, 8), dtype=np.float32)).writeto(floating)
+    with pytest.raises(SessionError, match=r"f\.fits: expected an 8- or 16-bit image"):
+        read_image(floating)
 
 
 def test_missing_session_directory():
