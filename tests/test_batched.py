@@ -82,7 +82,6 @@ def test_residuals_and_jacobians_match_the_per_block_factor(problem, kind):
     e, (J_a, J_b, J_p, J_t) = fg.stars.evaluate(st, jacobians=True)
     e_blocks = fg.stars.split(e)
     parts = {name: fg.stars.split(J) for name, J in (("a", J_a), ("b", J_b), ("p", J_p), ("t", J_t)) if J is not None}
-    I = problem.n_cameras
     for g, (n, i) in enumerate(fg.stars.keys):
         t = st.t_rad[g] if st.t_rad is not None else None
         e_ref, J_ref = star_residuals(problem.blocks[(n, i)], st.R_enu_vf[n], st.R_vf_cam[i], st.p[i], t,
@@ -91,7 +90,7 @@ def test_residuals_and_jacobians_match_the_per_block_factor(problem, kind):
         for name, J in zip("abpt", J_ref):
             if J is not None:
                 np.testing.assert_allclose(parts[name][(n, i)], J, rtol=1e-12, atol=1e-9 * np.max(np.abs(J)))
-    assert I == 3
+    assert len(fg.stars.keys) == len(problem.blocks)  # every (frame, camera) block was compared
 
 
 def reference_step(problem, opts, values, lam):

@@ -305,11 +305,10 @@ def test_cli_refuses_to_replace_a_foreign_directory(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     (out / "precious.txt").write_text("keep me")
-    s = session_of(tmp_path, short_paper(), 91)
+    session_of(tmp_path, short_paper(), 91)  # a valid session at tmp_path/s
     assert main(["calibrate", str(tmp_path / "s"), "-o", str(out), "--quiet", "--model", "paper"]) == 2
     assert (out / "precious.txt").read_text() == "keep me"
     assert "not an fgcal output directory" in capsys.readouterr().err
-    assert s is not None
 
 
 def test_a_frame_with_every_star_rejected_is_named(tmp_path):
@@ -366,12 +365,12 @@ def test_fast_path_names_a_frame_whose_attitude_is_undetermined():
     J = rng.normal(size=(4, 20, 3))
     Haa = np.swapaxes(J, 1, 2) @ J  # four full-rank frames
     batched._check_determined(Haa)
-    e = np.array([0.0, 0.0, 1.0])  # one star along z: a small rotation about z does not move it
+    # one star along z: a small rotation about z does not move it (∂(δe)/∂θ = −[e×] has a zero third column)
     Jr = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # ∂(δe)/∂θ = −[e×], its two non-zero rows
     Haa[2] = Jr.T @ Jr * 1e6
     with pytest.raises(IndeterminateError) as info:
         batched._check_determined(Haa)
-    assert info.value.key == gr.A(2) and e @ Haa[2] @ e == 0
+    assert info.value.key == gr.A(2)
 
 
 def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):

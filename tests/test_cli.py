@@ -5,6 +5,7 @@ import sys
 
 import helpers
 from factorgraph_cal.cli import main
+from factorgraph_cal.session import read_session
 
 
 def test_info_on_the_format_example(capsys):
@@ -66,7 +67,7 @@ def test_info_on_the_sample_session_shows_the_paper_preset(capsys):
     assert "frames      138, 2023-10-03T19:00:00Z … 2023-10-03T19:29:00Z (29.0 min), 3 positions" in out
     per_cam = re.findall(r"^  (cam\d)\s+(\d+)\s+100\.0 %\s+([\d.]+)\s+138\s+(-?[\d.]+) … ([\d.]+)$", out, re.M)
     assert [c[0] for c in per_cam] == ["cam1", "cam2", "cam3"]
-    assert sum(int(c[1]) for c in per_cam) == 7912
+    assert sum(int(c[1]) for c in per_cam) == len(read_session(helpers.SAMPLE_SESSION).detections.frame)
     assert all(float(c[4]) <= 6.8 for c in per_cam)  # the preset's magnitude limit
     axes = re.findall(r"^  (cam\d)\s+([\d.]+)° …\s+([\d.]+)°$", out, re.M)
     assert len(axes) == 3 and all(float(hi) < 50.0 for _, _, hi in axes)

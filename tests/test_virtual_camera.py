@@ -2,7 +2,6 @@
 perturbation; P_θ against the empirical error with true attitudes; the two commands."""
 
 import csv
-import json
 
 import numpy as np
 import pytest
@@ -179,13 +178,14 @@ def test_attitude_command(sample_calibration, capsys):
     assert main(["attitude", str(helpers.SAMPLE_SESSION), "--calibration", str(sample_calibration / "results.json"),
                  "--cameras", "cam1,cam3", "--brightest", "10", "-o", str(out)]) == 0
     rows = list(csv.DictReader(out.open()))
-    assert len(rows) == 138 and all(r["n_stars"] == "10" for r in rows)
-    res = json.loads((sample_calibration / "results.json").read_text())
-    R_cal = {f["frame"]: np.array(f["rotation"]) for f in res["frames"]}
-    for r in rows[:20]:
+    session = read_session(helpers.SAMPLE_SESSION)
+    assert len(rows) == len(session.frames) and all(r["n_stars"] == "10" for r in rows)
+    # against the simulator's true attitudes (no offset removed: the σ includes the calibration's own error,
+    # ≈ 10″ here, common to all frames): every frame within 3σ (measured RMS of θ/σ 0.61, max 0.88)
+    R_true = {f.frame: f.R_enu_vf for f in session.truth.frames}
+    for r in rows:
         R = ro.matrix_from_ypr_deg([float(r["psi_deg"]), float(r["theta_deg"]), float(r["gamma_deg"])])
-        # within 5σ of the calibrated attitude (the 10 stars' attitude is the noisier of the two)
-        assert ro.angle_rad(R_cal[int(r["frame"])].T @ R) / ARCSEC < 5 * float(r["sigma_arcsec"])
+        assert ro.angle_rad(R_true[int(r["frame"])].T @ R) / ARCSEC < 3 * float(r["sigma_arcsec"]), r["frame"]
     assert main(["attitude", str(helpers.SAMPLE_SESSION), "--calibration", str(sample_calibration / "results.json"),
                  "--cameras", "cam9"]) == 2
     assert "cam9" in capsys.readouterr().err
