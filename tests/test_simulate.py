@@ -76,6 +76,9 @@ def chi2_of_session(session, noise):
     dict(image_motion_common_arcsec=3.0, image_motion_independent_arcsec=0.3, centroid_sigma_px=0.1),
 ])
 def test_truth_reproduces_detections_within_the_injected_noise(tmp_path, noise):
+    """The noise, not the geometry: truth and detections go through the same astrometry and camera code
+    on both sides, so this checks what the simulator adds (its noise model, as a χ²), while the geometry
+    itself is checked against ERFA/astropy (test_astrometry.py) and OpenCV (test_camera.py)."""
     cfg = small_paper_config(**noise)
     out = sim_mod.write_simulation(sim_mod.simulate(cfg, seed=5), tmp_path / "s")
     session = read_session(out)
