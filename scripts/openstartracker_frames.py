@@ -7,7 +7,8 @@
 Per frame: detect (mono, minus the ten-frame median, matched filter, saturated stars kept), identify lost
 in space with tetra3rs and refine (SNR-weighted unless --unweighted); then the image centre (FITS pixel
 (w/2 + 1, h/2 + 1)) against astrometry.net's TAN-SIP WCS, against its TAN part alone and against a TAN
-refit (astropy's fit_wcs_from_points, 6 parameters) of astrometry.net's own matched stars, the centre's 1σ,
+refit (astropy's fit_wcs_from_points, 6 parameters) of astrometry.net's own matched stars, how far the
+WCS's SIP terms move its own centre (full WCS against its TAN part), the centre's 1σ,
 and how many of the stars astrometry.net matched (.corr) we identify with its ids. astrometry.net's files
 are only compared with, never an input. --joint-k1: one focal length and a radial k1 fitted over all
 solved frames (a check whether lens distortion explains a centre offset).
@@ -152,8 +153,9 @@ def main(argv=None) -> int:
     db = idm.solver_database(fov_deg, YEAR)
     an = args.data / "astrometry_net"
     print("| frame | candidates | status | stars | false-match p | centre − WCS ″ | − TAN part ″ "
-          "| − TAN refit of its matches ″ | centre 1σ ″ | RMSE ″ | .corr stars: ours/named/matched |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| − TAN refit of its matches ″ | WCS SIP moves its centre ″ | centre 1σ ″ | RMSE ″ "
+          "| .corr stars: ours/named/matched |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     solved = {}
     for i, img in enumerate(frames):
         det = detect_stars(img, k_sigma=args.k_sigma, background_frame=med,
@@ -163,7 +165,7 @@ def main(argv=None) -> int:
                            snr=None if args.unweighted else det.snr)
         cells = [f"img{i}", str(len(det)), res.status]
         if res.status != "match_found":
-            print("| " + " | ".join(cells + [""] * 8) + " |")
+            print("| " + " | ".join(cells + [""] * 9) + " |")
             continue
         solved[i] = det, res
         cells += [str(res.n_matches), f"{res.false_match_probability:.0e}"]
@@ -172,9 +174,10 @@ def main(argv=None) -> int:
             cells += [f"{_sep_arcsec(res.ra_deg, res.dec_deg, *full):.1f}",
                       f"{_sep_arcsec(res.ra_deg, res.dec_deg, *tan):.1f}",
                       f"{_sep_arcsec(res.ra_deg, res.dec_deg, *_tan_refit_centre(an / f'img{i}.corr', w, h)):.1f}"
-                      if (an / f"img{i}.corr").is_file() else ""]
+                      if (an / f"img{i}.corr").is_file() else "",
+                      f"{_sep_arcsec(*full, *tan):.1f}"]
         else:
-            cells += ["(no solution)", "", ""]
+            cells += ["(no solution)", "", "", ""]
         cells += [f"{res.centre_sigma_arcsec:.1f}", f"{res.rmse_arcsec:.1f}"]
         if (an / f"img{i}.corr").is_file():
             cells.append("%d/%d/%d" % _corr_agreement(an / f"img{i}.corr", det, res))
