@@ -51,6 +51,38 @@ class CalibrationError(ValueError):
     """The session cannot be calibrated as asked (names the camera or frame and why)."""
 
 
+class CalibrationWarning(UserWarning):
+    """The calibration ran, but its result is suspect (says why and what to do)."""
+
+
+GROSS_FACTOR = 10.0  # a residual beyond 10 × the robust threshold (4 × the MAD sigma) is a gross outlier
+
+
+def _warn_gross_outliers_in_least_squares(f, problem, det) -> None:
+    """Plain least squares (--no-robust) lets a misidentified star, hundreds of pixels off, drag the whole
+    solution; warn with their number and the worst, naming frame, camera and star."""
+    import warnings
+
+    keys = list(f.residuals_after)
+    e = np.concatenate([f.residuals_after[k] for k in keys])
+    r = np.linalg.norm(e, axis=1)
+    ok = np.isfinite(r)
+    if not ok.any():
+        return
+    threshold = 4.0 * 1.4826 * float(np.median(np.abs(e[ok])))
+    gross = ok & (r > GROSS_FACTOR * threshold)
+    if not gross.any():
+        return
+    rows = np.concatenate([problem.block_rows[k] for k in keys])
+    worst = int(rows[np.nanargmax(np.where(ok, r, -np.inf))])
+    warnings.warn(CalibrationWarning(
+        f"least squares without the robust loss: {int(gross.sum())} stars have residuals beyond "
+        f"{GROSS_FACTOR:.0f} × the robust threshold ({GROSS_FACTOR * threshold:.2f} px) — the largest "
+        f"{float(np.nanmax(r[ok])):.0f} px, frame {int(det.frame[worst])} camera {det.camera[worst]} "
+        f"{det.star_id[worst]} — and drag the solution (sigma0 {f.scale * np.sqrt(f.variance_factor):.1f}); "
+        f"check those identifications, or calibrate with the robust loss (without --no-robust)"), stacklevel=2)
+
+
 @dataclass
 class Options:
     mode: str = "joint"  # "joint" | "sequential"
@@ -684,6 +716,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         gopt = gr.GraphOptions(True, sigma_c, None)
     f = fit(problem, gopt, robust=options.robust, robust_px=options.robust_px, families=options.families,
             max_outer=options.max_outer, say=say)
+    if not options.robust:
+        _warn_gross_outliers_in_least_squares(f, problem, session.detections)
     per_cam_cov, names, P_joint = _covariances(f, intr_cov)
     stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
     stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)

@@ -100,7 +100,14 @@ def test_two_percent_wrong_ids_robust_vs_not(tmp_path):
     e_clean = max(mapping(cal.calibrate(clean), clean)[0].values())
     c_robust = cal.calibrate(dirty)
     e_robust = max(mapping(c_robust, dirty)[0].values())
-    e_plain = max(mapping(cal.calibrate(dirty, cal.Options(robust=False)), dirty)[0].values())
+    with pytest.warns(cal.CalibrationWarning, match=r"least squares without the robust loss: \d+ stars .* frame \d+ "
+                      r"camera cam\d HIP \d+"):
+        e_plain = max(mapping(cal.calibrate(dirty, cal.Options(robust=False)), dirty)[0].values())
+    import warnings
+
+    with warnings.catch_warnings():  # no misidentifications: least squares is fine and says nothing
+        warnings.simplefilter("error", cal.CalibrationWarning)
+        cal.calibrate(clean, cal.Options(robust=False))
     assert e_robust <= 1.2 * e_clean + 0.02  # 0.02″: the 2 % fewer stars alone change the realization
     assert e_plain > 3 * e_robust  # least squares is dragged by the misidentifications
     wrong = {tuple(w) for w in dirty.truth.extra["wrong_identifications"]}
