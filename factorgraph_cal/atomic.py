@@ -10,6 +10,26 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+class OutputPathError(ValueError):
+    """An output would land on or inside an input: inputs are never modified."""
+
+
+def refuse_input_overlap(out, inputs, what: str = "output") -> None:
+    """Raise OutputPathError when ``out`` is one of ``inputs`` (files or directories) or lies inside one
+    of the input directories — before any work is done."""
+    o = Path(out).resolve()
+    for p in inputs:
+        if p is None:
+            continue
+        q = Path(p).resolve()
+        if o == q:
+            raise OutputPathError(f"{out}: the {what} is the input {p}; inputs are never modified — "
+                                  "choose another output")
+        if q.is_dir() and q in o.parents:
+            raise OutputPathError(f"{out}: the {what} lies inside the input {p}; inputs are never modified — "
+                                  "choose an output outside it")
+
+
 @contextmanager
 def staged_directory(out, replace: bool = False):
     """``with staged_directory(out) as tmp:`` fill ``tmp``; on leaving, ``tmp`` becomes ``out``.

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal import __version__
+from factorgraph_cal.atomic import OutputPathError
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -155,8 +156,15 @@ def cmd_calibrate(args) -> int:
     from factorgraph_cal.calibrate import calibrate
     from factorgraph_cal.results import calibration_files, write_outputs
 
+    from factorgraph_cal.atomic import refuse_input_overlap
+
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
     out = args.output or default_output(args.session)
+    refuse_input_overlap(out, [args.session], "output directory")
+    if args.rrd is not None:
+        refuse_input_overlap(args.rrd, [args.session], "--rrd recording")
+        if Path(args.rrd).is_dir():
+            raise OutputPathError(f"{args.rrd}: --rrd names a directory; give a file name (e.g. session.rrd)")
     session = load_for_calibration(args.session, say=say)
     opts = calibration_options(args)
     say(f"calibrating {session.name!r}: {len(session.cameras)} cameras, {len(session.frames)} frames "
@@ -221,7 +229,11 @@ def cmd_batch(args) -> int:
     """Calibrate many sessions, one job each, locally or on a Dask cluster."""
     from factorgraph_cal import batch
 
+    from factorgraph_cal.atomic import refuse_input_overlap
+
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    for sess in args.sessions:
+        refuse_input_overlap(args.output, [sess], "batch output directory")
     with _sigterm_interrupts():
         rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
                                jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
@@ -271,8 +283,9 @@ def cmd_detect(args) -> int:
         raise SessionError(args.session, "", "the session has no images/<camera>/<frame> files to detect stars in")
     src = Path(args.session).resolve()
     out = args.output or src.parent / f"{src.name}-detected"
-    if Path(out).resolve() == src:
-        raise FileExistsError(f"{out}: is the input session; fgcal detect never overwrites its input")
+    from factorgraph_cal.atomic import refuse_input_overlap
+
+    refuse_input_overlap(out, [src], "new session")
     say(f"detecting stars in {len(session.images)} images of {len(session.cameras)} cameras")
     dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
                                   matched_filter_sigma_px=args.matched_filter_sigma_px,
@@ -310,6 +323,12 @@ def cmd_attitude(args) -> int:
     from factorgraph_cal.calibrate import ypr_sigma_arcsec
     from factorgraph_cal.virtual_camera import attitude_of, frame_stars, sigma_arcsec
 
+    from factorgraph_cal.atomic import refuse_input_overlap
+
+    out = args.output or Path(args.calibration).parent / "attitude.csv"
+    refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV")
+    if Path(out).is_dir():
+        raise OutputPathError(f"{out}: is a directory; -o takes the CSV file to write")
     session, vc = _virtual_camera(args)
     cams = args.cameras.split(",") if args.cameras else list(vc.cameras)
     unknown = [c for c in cams if c not in vc.cameras]
@@ -336,7 +355,12 @@ def cmd_attitude(args) -> int:
         w.writerow([f, times[f], *(f"{v:.8f}" for v in ypr), *(f"{v:.3f}" for v in sig),
                     f"{sigma_arcsec(parts['total']):.3f}", n])
         n_ok += 1
-    out = args.output or Path(args.calibration).parent / "attitude.csv"
+    if n_ok == 0:
+        from factorgraph_cal.tables import SessionError
+
+        need = f"{args.brightest} " if args.brightest else "2 "
+        raise SessionError(args.session, "", f"no frame has {need}usable identified stars of {'+'.join(cams)} "
+                                             "(nothing written)")
     with staged_file(out) as tmp:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
     print(f"wrote {out}: {n_ok} of {len(session.frames)} frames with an attitude from {'+'.join(cams)}"
@@ -350,8 +374,14 @@ def cmd_study(args) -> int:
     from factorgraph_cal.atomic import staged_directory
     from factorgraph_cal.virtual_camera import frame_stars
 
-    session, vc = _virtual_camera(args)
+    from factorgraph_cal.atomic import refuse_input_overlap
+
     out = args.output or Path(args.calibration).parent / "study"
+    refuse_input_overlap(out, [args.session, args.calibration], "study directory")
+    if Path(out).exists() and not (Path(out).is_dir() and (Path(out) / "study.csv").is_file()):
+        raise FileExistsError(f"{out}: already exists and is not a study directory; refusing to overwrite it "
+                              "(choose another output)")
+    session, vc = _virtual_camera(args)
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
     truth = None
     if args.reference == "truth":
@@ -592,8 +622,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     warnings.showwarning = _print_warning
     try:
-        return args.func(args)
-    except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError) as exc:
+        with _sigterm_interrupts():
+            return args.func(args)
+    except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError, OutputPathError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (FileExistsError, FileNotFoundError, PermissionError, OutputError) as exc:
@@ -602,6 +633,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("fgcal: interrupted", file=sys.stderr)
         return 130
+    except ImportError as exc:  # an interrupt during a lazy import surfaces as the module's ImportError
+        if isinstance(exc.__context__, KeyboardInterrupt):
+            print("fgcal: interrupted", file=sys.stderr)
+            return 130
+        raise
 
 
 if __name__ == "__main__":

@@ -71,3 +71,69 @@ def test_info_on_the_sample_session_shows_the_paper_preset(capsys):
     assert all(float(c[4]) <= 6.8 for c in per_cam)  # the preset's magnitude limit
     axes = re.findall(r"^  (cam\d)\s+([\d.]+)° …\s+([\d.]+)°$", out, re.M)
     assert len(axes) == 3 and all(float(hi) < 50.0 for _, _, hi in axes)
+
+
+def test_outputs_never_land_on_or_inside_their_inputs(tmp_path, capsys):
+    """Every command that writes refuses, before any work, an output that is one of its inputs or lies
+    inside an input session (exit 2, the path named); the inputs stay byte for byte as they were."""
+    import hashlib
+    import shutil
+
+    s = tmp_path / "s"
+    shutil.copytree(helpers.SAMPLE_SESSION, s)
+    img = tmp_path / "img"
+    shutil.copytree(helpers.SAMPLE_IMAGES, img)
+    cal = tmp_path / "cal"
+    cal.mkdir()
+    results = cal / "results.json"
+    results.write_text('{"format": "factorgraph-cal-results/1"}')  # never read: refused before
+
+    def digest():
+        return {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+
+    before = digest()
+    cases = [
+        (["attitude", str(s), "--calibration", str(results), "-o", str(s / "frames.csv")], "lies inside the input"),
+        (["attitude", str(s), "--calibration", str(results), "-o", str(results)], "is the input"),
+        (["study", str(s), "--calibration", str(results), "-o", str(s / "study")], "lies inside the input"),
+        (["calibrate", str(s), "-o", str(s / "cal")], "lies inside the input"),
+        (["calibrate", str(s), "-o", str(tmp_path / "out"), "--rrd", str(s / "x.rrd")], "lies inside the input"),
+        (["calibrate", str(s), "-o", str(tmp_path / "out"), "--rrd", str(tmp_path)], "names a directory"),
+        (["detect", str(img), "-o", str(img / "images" / "new")], "lies inside the input"),
+        (["batch", str(s), "-o", str(s)], "is the input"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and argv[argv.index("-o") + 1] in err or "--rrd" in argv, (argv, err)
+        assert message in err, (argv, err)
+    assert digest() == before
+    assert not (tmp_path / "out").exists()
+
+
+def test_sigterm_during_calibrate_leaves_nothing_half_written(tmp_path):
+    """SIGTERM (a scheduler's kill) at several moments of ``fgcal calibrate … --rrd``: the run either
+    finishes (exit 0, all outputs) or stops as Ctrl-C does (exit 130) and leaves no output and no staging
+    file; at least one of the moments must interrupt it."""
+    import signal
+    import time
+
+    interrupted = 0
+    for k, delay in enumerate((2.0, 3.5, 5.0)):
+        out, rrd = tmp_path / f"out{k}", tmp_path / f"rec{k}.rrd"
+        p = subprocess.Popen([sys.executable, "-m", "factorgraph_cal", "calibrate", str(helpers.SAMPLE_SESSION),
+                              "-o", str(out), "--rrd", str(rrd), "--quiet"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=120)
+        leftovers = [x.name for x in tmp_path.iterdir() if x.name.startswith(".")]
+        assert leftovers == [], (delay, leftovers)
+        if p.returncode == 130:
+            interrupted += 1
+            assert "interrupted" in err and "Traceback" not in err, err
+            assert not out.exists() and not rrd.exists()
+        else:
+            assert p.returncode == 0, err
+            assert (out / "results.json").is_file() and rrd.is_file()
+    assert interrupted >= 1
