@@ -437,7 +437,13 @@ class FastStarGraph:
         dc = np.zeros(lay.Mc + 1)
         if lay.Mc:
             gfg = self.reduced_gaussian_graph(red, st, lam)
-            delta = gfg.optimize()
+            try:
+                delta = gfg.optimize()
+            except RuntimeError as exc:  # GTSAM's indeterminate system, with the key it names
+                m = re.search(r"near variable\s+(\d+)", str(exc))
+                if m is None:
+                    raise
+                raise IndeterminateError(int(m.group(1)), "the reduced calibration system is singular") from None
             for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims):
                 dc[off:off + d] = delta.at(key)
         da = np.einsum("nij,nj->ni", red["Haa_inv"], red["ga"] - red["Hac"] @ dc)

@@ -146,6 +146,7 @@ def build_problem(session, directions: am.StarDirections):
     _, s_code = np.unique(sid_of, return_inverse=True)
     key = (f_code.astype(np.int64) * (c_code.max(initial=0) + 1) + c_code) * (s_code.max(initial=0) + 1) + s_code
     kept = np.flatnonzero(keep)
+    keep_before_dup = keep.copy()
     _, first, inv, cnt = np.unique(key[kept], return_index=True, return_inverse=True, return_counts=True)
     dup_groups = np.flatnonzero(cnt > 1)
     for g in dup_groups[np.argsort(first[dup_groups], kind="stable")]:
@@ -158,7 +159,14 @@ def build_problem(session, directions: am.StarDirections):
     per_cam = {c: int(np.sum(keep & (cam_of == c))) for c in cam_ids}
     ex.cameras_without_stars = [c for c in cam_ids if per_cam[c] == 0]
     if ref_id in ex.cameras_without_stars:
-        raise CalibrationError(f"the reference camera {ref_id} has no identified stars: VF is defined by it")
+        mine = cam_of == ref_id
+        n_beyond, n_dup = int(np.sum(mine & directions.beyond_limit)), int(np.sum(mine & keep_before_dup & ~keep))
+        why = [f"{n_beyond} beyond the zenith limit {directions.zenith_limit_deg:g}°" if n_beyond else "",
+               f"{n_dup} duplicate ids in one (frame, camera)" if n_dup else ""]
+        why = [w for w in why if w]
+        raise CalibrationError(f"the reference camera {ref_id} has no usable identified stars "
+                               f"({int(mine.sum())} identified" + (": " + ", ".join(why) if why else "") +
+                               "): VF is defined by it")
     used_cams = [c for c in cam_ids if per_cam[c] > 0]
     # frames with too few stars (over all used cameras)
     fr, fc = np.unique(frame_of[keep], return_counts=True)
@@ -166,6 +174,9 @@ def build_problem(session, directions: am.StarDirections):
     frames_sorted = [int(f) for f in session.frames.frame.tolist()]
     used_frames = [f for f in frames_sorted if counts.get(f, 0) >= MIN_STARS_PER_FRAME]
     ex.frames_too_few_stars = [f for f in frames_sorted if 0 < counts.get(f, 0) < MIN_STARS_PER_FRAME]
+    if not used_frames:
+        raise CalibrationError(f"no frame has at least {MIN_STARS_PER_FRAME} usable identified stars "
+                               f"({int(keep.sum())} usable stars in {len(counts)} frames): nothing to calibrate")
     cams = [session.camera(c) for c in used_cams]
     sig = np.array([c.centroid_sigma_px or DEFAULT_CENTROID_SIGMA_PX for c in cams])
     # blocks per (frame, camera) in sorted order, the stars of each in detection-index order
@@ -213,6 +224,9 @@ def preflight(problem: gr.Problem) -> None:
     ref_frames = {n for (n, i) in problem.blocks if i == ref}
     for i, cid in enumerate(problem.camera_ids):
         mine = {n for (n, j) in problem.blocks if j == i}
+        if not mine:
+            raise CalibrationError(f"camera {cid} has identified stars only in frames with fewer than "
+                                   f"{MIN_STARS_PER_FRAME} usable stars: nothing of it to calibrate")
         if i != ref and not (mine & ref_frames):
             raise CalibrationError(
                 f"camera {cid} shares no frame with the reference camera {problem.camera_ids[ref]} "
@@ -718,6 +732,14 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             max_outer=options.max_outer, say=say)
     if not options.robust:
         _warn_gross_outliers_in_least_squares(f, problem, session.detections)
+    if f.options.free_intrinsics:
+        for i, cid in enumerate(problem.camera_ids):
+            cam = session.camera(cid)
+            bad = cm.sensor_problem(cm.Intrinsics.from_vector(f.values.atVector(gr.K(i)), problem.pixel_size_mm[i]),
+                                    cam.width_px, cam.height_px)
+            if bad:
+                raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
+                                       "pixel_size_um and focal_length_mm in session.toml and its identifications")
     per_cam_cov, names, P_joint = _covariances(f, intr_cov)
     stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
     stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)

@@ -69,6 +69,30 @@ def distortion_factor(rho2, k1: float, k2: float):
     return 1.0 + k1 * rho2 + k2 * rho2 * rho2
 
 
+MAX_HALF_DIAGONAL_DEG = 80.0  # a pinhole model beyond this is not a star camera's (and 90° is its end)
+
+
+def sensor_problem(cam: Intrinsics, width_px: int, height_px: int) -> str | None:
+    """Why these intrinsics cannot describe the sensor, or None: the field's half-diagonal (from the
+    principal point to the farthest corner) must stay within MAX_HALF_DIAGONAL_DEG, and the measured →
+    ideal mapping ``r g(ρ²)`` must grow with r over the sensor, ``1 + 3 k1 ρ² + 5 k2 ρ⁴ > 0`` (else two
+    sky directions meet at one pixel)."""
+    s = cam.pixel_size_mm / cam.focal_length_mm
+    corners = np.array([[-0.5, -0.5], [width_px - 0.5, -0.5], [-0.5, height_px - 0.5],
+                        [width_px - 0.5, height_px - 0.5]])
+    rho_max = s * float(np.max(np.hypot(corners[:, 0] - cam.x0_px, corners[:, 1] - cam.y0_px)))
+    if not np.degrees(np.arctan(rho_max)) <= MAX_HALF_DIAGONAL_DEG:
+        return (f"the field's half-diagonal is {np.degrees(np.arctan(rho_max)):.1f}° (pixel size / focal length "
+                f"{s:.3g}), more than a pinhole star camera's {MAX_HALF_DIAGONAL_DEG:g}°")
+    rho2 = np.linspace(0.0, rho_max, 401) ** 2
+    slope = 1.0 + 3.0 * cam.k1 * rho2 + 5.0 * cam.k2 * rho2 * rho2
+    if np.any(slope <= 0):
+        r_px = np.sqrt(rho2[np.argmax(slope <= 0)]) / s
+        return (f"the radial distortion [{cam.k1:g}, {cam.k2:g}] folds the image {r_px:.0f} px from the principal "
+                "point (1 + 3 k1 ρ² + 5 k2 ρ⁴ ≤ 0 there): two sky directions would meet at one pixel")
+    return None
+
+
 def measured_ideal_px(x_px, y_px, cam: Intrinsics):
     """Measured ideal-plane coordinates ``m = (x − x0, y − y0) · g(ρ²)`` in px."""
     x, y = _as_xy(x_px, y_px)

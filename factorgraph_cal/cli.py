@@ -428,6 +428,33 @@ def _positive_int(text: str) -> int:
     return n
 
 
+def _number_in(lo: float, hi: float, *, lo_open=True, what="a number"):
+    """argparse type: a finite float in (lo, hi] (or [lo, hi] with lo_open=False)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        ok = np.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
+        if not ok:
+            raise argparse.ArgumentTypeError(f"expected {what} in {'(' if lo_open else '['}{lo:g}, {hi:g}], "
+                                             f"got {text!r}")
+        return v
+    return parse
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = lo - 1
+        if n < lo:
+            raise argparse.ArgumentTypeError(f"expected a whole number ≥ {lo}, got {text!r}")
+        return n
+    return parse
+
+
 def add_selection_argument(c) -> None:
     from factorgraph_cal.virtual_camera import SELECTIONS
 
@@ -443,13 +470,13 @@ def add_calibration_arguments(c) -> None:
                    help="joint: one graph (default); sequential: intrinsics per camera first, then orientations")
     c.add_argument("--model", choices=("full", "paper"), default="full", help="astrometry model (default full)")
     rob = c.add_mutually_exclusive_group()
-    rob.add_argument("--robust", type=float, metavar="THRESH_PX",
+    rob.add_argument("--robust", type=_number_in(0, 1e6, what="a threshold in px"), metavar="THRESH_PX",
                      help="Huber threshold on a star's 2-D residual in px (default: 4 × the robust residual sigma)")
     rob.add_argument("--no-robust", action="store_true", help="plain least squares")
     c.add_argument("--fix-intrinsics", action="store_true", help="hold the factory intrinsics of session.toml")
     c.add_argument("--no-image-motion", action="store_true",
                    help="treat every star as independent (no per-(frame, camera) image-motion variable)")
-    c.add_argument("--zenith-limit", type=float, metavar="DEG",
+    c.add_argument("--zenith-limit", type=_number_in(0, 90, what="a zenith angle in degrees"), metavar="DEG",
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--no-refraction", action="store_true",
                    help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
@@ -493,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--preset", default="paper", choices=preset_names(),
                      help="named configuration (default: paper, the published experiment)")
     sim.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
-    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0); same seed, same bytes")
+    sim.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0); same seed, same bytes")
     sim.add_argument("--images", action="store_true", help="also render 16-bit FITS frames")
     sim.add_argument("--quiet", action="store_true", help="no progress messages")
     sim.set_defaults(func=cmd_simulate)
@@ -533,8 +560,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "session whose detections.csv has star_id. The input is never modified.")
     d.add_argument("session", type=Path)
     d.add_argument("-o", "--output", type=Path, help="the new session (default: SESSION-detected beside it)")
-    d.add_argument("--k-sigma", type=float, default=5.0, help="detection threshold in σ of the noise (default 5)")
-    d.add_argument("--matched-filter-sigma-px", type=float, default=None, metavar="SIGMA_PX",
+    d.add_argument("--k-sigma", type=_number_in(0, 1e3, what="a threshold in σ"), default=5.0, help="detection threshold in σ of the noise (default 5)")
+    d.add_argument("--matched-filter-sigma-px", type=_number_in(0, 20, what="a PSF σ in px"), default=None,
+                   metavar="SIGMA_PX",
                    help="faint frames: detect on the frame convolved with a Gaussian of this σ (the PSF's), "
                         "rank candidates by its SNR")
     d.add_argument("--median-background", action="store_true",
@@ -545,8 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-deblend", action="store_true",
                    help="do not split blends of close stars by a Gaussian PSF fit (they are then rejected or "
                         "measured as one)")
-    d.add_argument("--max-centroids", type=int, default=30,
-                   help="brightest detections given to the lost-in-space solver (default 30)")
+    d.add_argument("--max-centroids", type=_int_at_least(4), default=30,
+                   help="brightest detections given to the lost-in-space solver (default 30; ≥ 4, a pattern)")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_detect)
 
@@ -601,8 +629,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
     m.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration key, e.g. noise.wrong_id_fraction=0.02 (repeatable)")
-    m.add_argument("--runs", type=int, default=200, help="number of seeds (default 200)")
-    m.add_argument("--first-seed", type=int, default=1000, help="seeds are FIRST … FIRST+RUNS−1 (default 1000)")
+    m.add_argument("--runs", type=_int_at_least(1), default=200, help="number of seeds (default 200)")
+    m.add_argument("--first-seed", type=_int_at_least(0), default=1000, help="seeds are FIRST … FIRST+RUNS−1 (default 1000)")
     m.add_argument("-o", "--output", type=Path, help="output directory (default: montecarlo-PRESET/)")
     add_engine_arguments(m)
     add_calibration_arguments(m)

@@ -454,6 +454,12 @@ def _parse_camera(file, i, raw, warn) -> Camera:
         values = _matrix3(t, "rotation", t.get("rotation"))
     sigma_deg = t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma")
     c_sig = t.number("centroid_sigma_px", required=False, lo=0, lo_open=True, unit="px", what="a sigma")
+    from factorgraph_cal import camera as cm
+
+    bad = cm.sensor_problem(cm.Intrinsics(F, pp[0], pp[1], k[0], k[1], a_um * 1e-3), w, h)
+    if bad:
+        raise SessionError(file, label, f"focal_length_mm, pixel_size_um and radial_distortion: {bad}; expected "
+                                        "intrinsics that map the sensor one to one")
     t.warn_unknown()
     return Camera(cid, w, h, a_um, F, F_sig, pp, pp_sig, k, k_sig, NominalOrientation(form, values), sigma_deg,
                   c_sig, bool(reference))

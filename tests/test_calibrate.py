@@ -406,3 +406,37 @@ def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
     with pytest.raises(cal.CalibrationError) as info:
         cal.calibrate(s)
     assert str(info.value).startswith(f"the attitude of frame {frame_numbers[-1]} is not determined by the stars")
+
+
+def test_sessions_that_cannot_be_calibrated_are_named(tmp_path, capsys):
+    """Each a clear exit 2 that says why, never a traceback: one identified star in all; every star of
+    the reference camera beyond the zenith limit; a pixel size 10× too large (the fit then folds the
+    distortion over the sensor, and the intrinsics are refused as not physical)."""
+    one = tmp_path / "one"
+    shutil.copytree(helpers.SAMPLE_SESSION, one)
+    lines = (one / "detections.csv").read_text().splitlines(keepends=True)
+    (one / "detections.csv").write_text("".join(lines[:2]))
+    wide = tmp_path / "pixel"
+    shutil.copytree(helpers.SAMPLE_SESSION, wide)
+    toml = (wide / "session.toml").read_text()
+    assert "pixel_size_um = 6.9\n" in toml
+    (wide / "session.toml").write_text(toml.replace("pixel_size_um = 6.9\n", "pixel_size_um = 69.0\n", 1))
+    cases = [([str(one)], "no frame has at least 3 usable identified stars"),
+             ([str(helpers.SAMPLE_SESSION), "--zenith-limit", "1"],
+              "reference camera cam1 has no usable identified stars (2286 identified: 2286 beyond the zenith limit 1°)"),
+             ([str(wide)], "camera cam1: the estimated intrinsics are not physical — the radial distortion")]
+    for k, (argv, message) in enumerate(cases):
+        out = tmp_path / f"out{k}"
+        assert main(["calibrate", *argv, "-o", str(out), "--quiet"]) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [["--robust", "-1"], ["--robust", "nan"], ["--robust", "inf"],
+                                  ["--zenith-limit", "0"], ["--zenith-limit", "200"], ["--zenith-limit", "nan"]])
+def test_calibration_options_out_of_range_are_refused(argv, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", str(helpers.SAMPLE_SESSION), "-o", str(tmp_path / "o"), *argv])
+    assert exc.value.code == 2
+    assert f"argument {argv[0]}: expected" in capsys.readouterr().err

@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 import helpers
 from factorgraph_cal.cli import main
 from factorgraph_cal.session import read_session
@@ -137,3 +139,19 @@ def test_sigterm_during_calibrate_leaves_nothing_half_written(tmp_path):
             assert p.returncode == 0, err
             assert (out / "results.json").is_file() and rrd.is_file()
     assert interrupted >= 1
+
+
+@pytest.mark.parametrize("argv", [
+    ["detect", str(helpers.SAMPLE_IMAGES), "--k-sigma", "0"],
+    ["detect", str(helpers.SAMPLE_IMAGES), "--k-sigma", "nan"],
+    ["detect", str(helpers.SAMPLE_IMAGES), "--matched-filter-sigma-px", "-2"],
+    ["detect", str(helpers.SAMPLE_IMAGES), "--matched-filter-sigma-px", "1e6"],
+    ["detect", str(helpers.SAMPLE_IMAGES), "--max-centroids", "2"],
+    ["simulate", "never-written", "--seed", "-1"],
+    ["montecarlo", "--runs", "0"],
+])
+def test_out_of_range_options_are_refused_by_name(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert f"argument {argv[-2]}: expected" in capsys.readouterr().err
