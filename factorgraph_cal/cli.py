@@ -302,9 +302,13 @@ def _virtual_camera(args):
     from factorgraph_cal.session import read_session
     from factorgraph_cal.virtual_camera import VirtualCamera
 
+    from factorgraph_cal.results import ResultsError
+
     session = read_session(args.session)
     try:
         vc = VirtualCamera.from_results(args.calibration, session)
+    except (ResultsError, FileNotFoundError):
+        raise
     except (OSError, ValueError, KeyError) as exc:
         from factorgraph_cal.tables import SessionError
 
@@ -644,6 +648,7 @@ def main(argv=None) -> int:
     from factorgraph_cal.engines import EngineError
     from factorgraph_cal.simulate import ConfigError
     from factorgraph_cal.residuals import OutputError
+    from factorgraph_cal.results import ResultsError
     from factorgraph_cal.tables import SessionError
 
     parser = build_parser()
@@ -652,7 +657,8 @@ def main(argv=None) -> int:
     try:
         with _sigterm_interrupts():
             return args.func(args)
-    except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError, OutputPathError) as exc:
+    except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError, OutputPathError,
+            ResultsError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (FileExistsError, FileNotFoundError, PermissionError, OutputError) as exc:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -46,16 +45,15 @@ def load_output(out_dir) -> tuple[dict, ResidualTable]:
     if not out.is_dir():
         raise FileNotFoundError(f"{out}: not a directory; expected the output directory of fgcal calibrate")
     rp = out / "results.json"
-    if not rp.is_file():
+    if not rp.exists():
         raise FileNotFoundError(f"{rp}: not found; expected the results.json that fgcal calibrate writes "
                                 f"(is {out} a calibration output?)")
+    from factorgraph_cal.results import ResultsError, read_results
+
     try:
-        res = json.loads(rp.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise OutputError(f"{rp}: not valid JSON ({exc}); expected fgcal calibrate's results.json") from None
-    if not isinstance(res, dict) or res.get("format") != "factorgraph-cal-results/1":
-        got = res.get("format") if isinstance(res, dict) else type(res).__name__
-        raise OutputError(f"{rp}: expected format 'factorgraph-cal-results/1', got {got!r}")
+        res = read_results(rp)
+    except ResultsError as exc:
+        raise OutputError(str(exc)) from None
     table = read_residuals(out / RESIDUALS_FILE)
     return res, table
 
@@ -446,9 +444,11 @@ def write_report(out_dir, say=None) -> Path:
     """``fgcal report OUT``: OUT/report.html from OUT's results.json and residuals.csv, atomically."""
     from factorgraph_cal.atomic import staged_file
 
+    path = Path(out_dir) / REPORT_FILE
+    if path.is_dir():
+        raise OutputError(f"{path}: is a directory; fgcal report writes the file report.html there (move it away)")
     res, table = load_output(out_dir)
     text = build_html(res, table, out_dir, say)
-    path = Path(out_dir) / REPORT_FILE
     with staged_file(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
         tmp.chmod(0o644)  # as the other outputs (mkstemp makes it private)

@@ -109,6 +109,10 @@ def read_residuals(path) -> ResidualTable:
         if header is None or tuple(header) != COLUMNS:
             raise OutputError(f"{path}: expected the header {','.join(COLUMNS)}, got {','.join(header or [])!r}")
         rows = list(reader)
+    for k, r in enumerate(rows):
+        if len(r) != len(COLUMNS):
+            raise OutputError(f"{path}: row {k + 2}: expected {len(COLUMNS)} fields, got {len(r)} "
+                              "(a truncated or damaged file? re-run fgcal calibrate)")
     data = {}
     for j, name in enumerate(COLUMNS):
         col = [r[j] for r in rows]
@@ -124,6 +128,14 @@ def read_residuals(path) -> ResidualTable:
     bad = set(data["status"].tolist()) - set(STATUSES)
     if bad:
         raise OutputError(f"{path}: column 'status': unknown values {sorted(bad)} (expected {', '.join(STATUSES)})")
+    used = data["status"] == "used"
+    if not used.any():
+        raise OutputError(f"{path}: no row with status 'used'; expected the residuals of a calibration's stars")
+    for name in ("x_px", "y_px", "ex_px", "ey_px"):
+        nonfinite = np.flatnonzero(used & ~np.isfinite(data[name]))
+        if nonfinite.size:
+            raise OutputError(f"{path}: row {int(nonfinite[0]) + 2}: column {name!r}: expected a finite number "
+                              "for a used star")
     return ResidualTable(**data)
 
 

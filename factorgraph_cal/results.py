@@ -213,3 +213,83 @@ def calibration_files(cal) -> dict[str, str]:
     camchain = yaml.safe_dump(camchain_dict(res), sort_keys=False, default_flow_style=None)
     return {"results.json": json.dumps(res, indent=1) + "\n", "summary.txt": summary_text(res),
             "camchain.yaml": camchain, "log.txt": "\n".join(str(line) for line in cal.log) + "\n"}
+
+
+# ============================================================================ reading results.json back
+
+
+class ResultsError(ValueError):
+    """A results.json that is not what fgcal calibrate writes (names the file and the key)."""
+
+
+def _check(cond, path, where, expected):
+    if not cond:
+        raise ResultsError(f"{path}: key {where}: expected {expected}")
+
+
+def _finite_array(value, shape, path, where, what):
+    try:
+        a = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    _check(a is not None and a.shape == shape and np.all(np.isfinite(a)), path, where,
+           f"{what} ({'×'.join(map(str, shape))} finite numbers), got {str(value)[:60]!r}")
+    return a
+
+
+def validate_results(res, path) -> dict:
+    """Check a loaded results.json against what the readers (virtual camera, report) use: the format,
+    the cameras (id, rotation 3×3, F > 0, principal point, distortion, 8×8 covariance), the joint
+    covariance (names and a square matrix), the frames (number, rotation 3×3), sigma0 > 0."""
+    _check(isinstance(res, dict), path, "(top level)", f"a JSON object, got {type(res).__name__}")
+    _check(res.get("format") == RESULTS_FORMAT, path, "'format'", f"{RESULTS_FORMAT!r}, got {res.get('format')!r}")
+    for key in ("cameras", "covariance", "frames", "sigma0", "reference_camera", "outliers", "model"):
+        _check(key in res, path, f"'{key}'", "it to be present (missing)")
+    cams = res["cameras"]
+    _check(isinstance(cams, list) and cams and all(isinstance(c, dict) for c in cams), path, "'cameras'",
+           "a non-empty list of camera objects")
+    ids = []
+    for k, c in enumerate(cams):
+        w = f"'cameras'[{k}]"
+        _check(isinstance(c.get("id"), str), path, f"{w}.id", "a camera id")
+        ids.append(c["id"])
+        R = _finite_array(c.get("rotation"), (3, 3), path, f"{w}.rotation", "a rotation")
+        _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), path, f"{w}.rotation", "an orthonormal rotation")
+        F = c.get("focal_length_mm")
+        _check(isinstance(F, (int, float)) and not isinstance(F, bool) and np.isfinite(F) and F > 0, path,
+               f"{w}.focal_length_mm", f"a focal length > 0 (mm), got {F!r}")
+        _finite_array(c.get("principal_point_px"), (2,), path, f"{w}.principal_point_px", "a point")
+        _finite_array(c.get("radial_distortion"), (2,), path, f"{w}.radial_distortion", "[k1, k2]")
+        _finite_array(c.get("covariance"), (8, 8), path, f"{w}.covariance", "a covariance")
+    _check(res["reference_camera"] in ids, path, "'reference_camera'", f"one of the cameras {ids}")
+    cov = res["covariance"]
+    _check(isinstance(cov, dict) and isinstance(cov.get("parameters"), list)
+           and all(isinstance(p, str) for p in cov["parameters"]), path, "'covariance'.parameters",
+           "a list of parameter names")
+    n = len(cov["parameters"])
+    _finite_array(cov.get("matrix"), (n, n), path, "'covariance'.matrix", "a square matrix over the parameters")
+    frames = res["frames"]
+    _check(isinstance(frames, list), path, "'frames'", "a list of frame objects")
+    for k, f in enumerate(frames):
+        _check(isinstance(f, dict) and isinstance(f.get("frame"), int), path, f"'frames'[{k}].frame",
+               "a frame number")
+        _finite_array(f.get("rotation"), (3, 3), path, f"'frames'[{k}].rotation", "a rotation")
+    s0 = res["sigma0"]
+    _check(isinstance(s0, (int, float)) and np.isfinite(s0) and s0 > 0, path, "'sigma0'", f"a number > 0, got {s0!r}")
+    _check(isinstance(res["outliers"], list) and all(isinstance(o, list) and len(o) == 3 for o in res["outliers"]),
+           path, "'outliers'", "a list of [frame, camera, star_id]")
+    return res
+
+
+def read_results(path) -> dict:
+    """results.json, loaded and validated (ResultsError / FileNotFoundError naming the file)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ResultsError(f"{path}: is a directory; expected the results.json file of fgcal calibrate")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not found; expected the results.json that fgcal calibrate writes")
+    try:
+        res = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ResultsError(f"{path}: not valid JSON ({exc}); expected fgcal calibrate's results.json") from None
+    return validate_results(res, path)

@@ -27,7 +27,6 @@ error of the *difference* of two attitudes from the same calibration can be pred
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,9 +63,9 @@ class VirtualCamera:
     @classmethod
     def from_results(cls, path, session) -> "VirtualCamera":
         """From a calibration's results.json and its session (for the centroid sigmas)."""
-        res = json.loads(Path(path).read_text("utf-8"))
-        if res.get("format") != "factorgraph-cal-results/1":
-            raise ValueError(f"{path}: expected a factorgraph-cal-results/1 file, got format {res.get('format')!r}")
+        from factorgraph_cal.results import read_results
+
+        res = read_results(path)
         cams = {}
         for c in res["cameras"]:
             sc = session.camera(c["id"])
@@ -186,7 +185,13 @@ def frame_stars(session, vc: VirtualCamera) -> dict:
     and stars beyond the zenith limit, sorted brightest first (by flux, else by catalog magnitude)."""
     from factorgraph_cal import astrometry as am
 
+    from factorgraph_cal.tables import SessionError
+
     det = session.detections
+    if det is None or det.star_id is None or not np.any(det.identified):
+        raise SessionError(Path(session.path or ".") / "detections.csv", "",
+                           "no identified stars (no star_id column, or all empty): the virtual camera needs the "
+                           "stars the calibration used")
     d = am.session_star_directions(session, vc.model, vc.zenith_limit_deg, refraction=vc.refraction)
     cat = session.catalog()
     rows = d.detection_index

@@ -155,3 +155,65 @@ def test_out_of_range_options_are_refused_by_name(argv, capsys):
         main(argv)
     assert exc.value.code == 2
     assert f"argument {argv[-2]}: expected" in capsys.readouterr().err
+
+
+def test_damaged_calibration_outputs_are_named(tmp_path, capsys):
+    """attitude and report on a damaged results.json / residuals.csv: exit 2 with the file and the key or
+    row, never a traceback (the committed sample calibration, copied and damaged one way per case)."""
+    import json
+    import shutil
+
+    good = helpers.REPO / "data" / "sample-session-calibration"
+    base = json.loads((good / "results.json").read_text())
+    cam0 = base["cameras"][0]
+    cases = {
+        "top_level_list": ([1, 2], "key (top level): expected a JSON object"),
+        "no_cameras": ({k: v for k, v in base.items() if k != "cameras"}, "key 'cameras': expected it to be present"),
+        "empty_cameras": ({**base, "cameras": []}, "key 'cameras': expected a non-empty list"),
+        "rotation_text": ({**base, "cameras": [{**cam0, "rotation": "abc"}] + base["cameras"][1:]},
+                          "key 'cameras'[0].rotation: expected a rotation"),
+        "focal_text": ({**base, "cameras": [{**cam0, "focal_length_mm": "x"}] + base["cameras"][1:]},
+                       "key 'cameras'[0].focal_length_mm: expected a focal length > 0"),
+        "covariance_shape": ({**base, "covariance": {"parameters": ["a"], "matrix": [[1, 2]]}},
+                             "key 'covariance'.matrix: expected a square matrix"),
+    }
+    for name, (content, message) in cases.items():
+        d = tmp_path / name
+        shutil.copytree(good, d)
+        (d / "results.json").write_text(json.dumps(content))
+        for argv in (["attitude", str(helpers.SAMPLE_SESSION), "--calibration", str(d / "results.json"),
+                      "-o", str(tmp_path / f"{name}.csv")], ["report", str(d), "--quiet"]):
+            assert main(argv) == 2, (name, argv)
+            err = capsys.readouterr().err
+            assert str(d / "results.json") in err and message in err, (name, err)
+        assert not (tmp_path / f"{name}.csv").exists()
+    d = tmp_path / "truncated"
+    shutil.copytree(good, d)
+    (d / "residuals.csv").write_bytes((good / "residuals.csv").read_bytes()[:20000])
+    assert main(["report", str(d), "--quiet"]) == 2
+    assert "residuals.csv: row " in capsys.readouterr().err
+    (d / "residuals.csv").write_text((good / "residuals.csv").read_text().splitlines()[0] + "\n")
+    assert main(["report", str(d), "--quiet"]) == 2
+    assert "no row with status 'used'" in capsys.readouterr().err
+    d = tmp_path / "report_dir"
+    shutil.copytree(good, d)
+    (d / "report.html").unlink(missing_ok=True)
+    (d / "report.html").mkdir()
+    assert main(["report", str(d), "--quiet"]) == 2
+    assert "report.html: is a directory" in capsys.readouterr().err
+
+
+def test_a_session_without_identifications_is_named_by_the_virtual_camera(tmp_path, capsys):
+    import csv
+    import shutil
+
+    s = tmp_path / "s"
+    shutil.copytree(helpers.SAMPLE_SESSION, s)
+    rows = list(csv.reader((helpers.SAMPLE_SESSION / "detections.csv").open()))
+    assert rows[0][-1] == "star_id"
+    with (s / "detections.csv").open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\n").writerows(r[:-1] for r in rows)
+    cal = helpers.REPO / "data" / "sample-session-calibration" / "results.json"
+    assert main(["study", str(s), "--calibration", str(cal), "-o", str(tmp_path / "st"), "--quiet"]) == 2
+    assert "detections.csv: no identified stars" in capsys.readouterr().err
+    assert not (tmp_path / "st").exists()

@@ -221,7 +221,7 @@ def test_report_errors_name_the_file(small, tmp_path, capsys):
     assert f"{partial / 'residuals.csv'}: not found" in err and "re-run fgcal calibrate" in err
     (partial / "results.json").write_text('{"format": "something-else/2"}')
     assert main(["report", str(partial)]) == 2
-    assert "expected format 'factorgraph-cal-results/1', got 'something-else/2'" in capsys.readouterr().err
+    assert "key 'format': expected 'factorgraph-cal-results/1', got 'something-else/2'" in capsys.readouterr().err
     assert not (partial / "report.html").exists()
 
 
