@@ -58,6 +58,10 @@ ARCSEC_RAD = np.pi / (180.0 * 3600.0)
 EARTH_RATE_DEG_PER_S = 360.0 / 86164.0905
 
 
+class ConfigWarning(UserWarning):
+    """A simulation configuration that runs but is probably not what was meant."""
+
+
 class ConfigError(ValueError):
     """A simulation configuration is incomplete or inconsistent (names the key)."""
 
@@ -95,6 +99,7 @@ def load_config(preset: str = "paper", config_file: Path | None = None) -> dict:
             user = tomllib.loads(path.read_text("utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{path}: expected a readable TOML file: {exc}") from None
+        warn_unknown_keys(cfg, user)
         cfg = merge_config(cfg, user)
     return cfg
 
@@ -108,12 +113,36 @@ def _get(cfg: dict, dotted: str):
     return node
 
 
-def _num(cfg: dict, dotted: str, lo=None) -> float:
+def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
     v = _get(cfg, dotted)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (lo is not None and v < lo):
-        raise ConfigError(f"simulation config: key '{dotted}' expected a finite number"
-                          f"{'' if lo is None else f' >= {lo}'}, got {v!r}")
+    if (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (lo is not None and v < lo)
+            or (hi is not None and v > hi)):
+        rng = ("" if lo is None and hi is None else f" in [{lo}, {hi}]" if lo is not None and hi is not None
+               else f" >= {lo}" if lo is not None else f" <= {hi}")
+        raise ConfigError(f"simulation config: key '{dotted}' expected a finite number{rng}, got {v!r}")
     return float(v)
+
+
+MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
+
+
+def warn_unknown_keys(base: dict, override: dict, prefix: str = "") -> None:
+    """A key of ``override`` that the preset does not have is ignored by the simulator: say so (a typo
+    would otherwise pass silently). Arrays of tables are compared with the keys of the preset's entries."""
+    import warnings
+
+    for k, v in override.items():
+        dotted = f"{prefix}{k}"
+        if k not in base:
+            warnings.warn(ConfigWarning(f"simulation config: unknown key '{dotted}' (ignored; the preset's keys "
+                                        f"here: {', '.join(sorted(base)) or 'none'})"), stacklevel=3)
+        elif isinstance(v, dict) and isinstance(base[k], dict):
+            warn_unknown_keys(base[k], v, dotted + ".")
+        elif isinstance(v, list) and isinstance(base[k], list) and base[k] and all(isinstance(x, dict) for x in base[k]):
+            known = set().union(*(x.keys() for x in base[k]))
+            for j, entry in enumerate(v):
+                if isinstance(entry, dict):
+                    warn_unknown_keys({key: None for key in known}, entry, f"{dotted}[{j}].")
 
 
 # ============================================================================ the scene
@@ -135,9 +164,13 @@ def _timeline(cfg: dict):
     positions = _get(cfg, "position")
     if not isinstance(positions, list) or not positions:
         raise ConfigError("simulation config: expected one or more [[position]] tables")
+    durations = [_num({"p": pos}, "p.duration_s", lo=0) for pos in positions]
+    n_total = sum(int(min(np.floor(d / period + 1e-9), 10 * MAX_FRAMES)) + 1 for d in durations)
+    if n_total > MAX_FRAMES:
+        raise ConfigError(f"simulation config: the positions' duration_s over scene.frame_period_s {period:g} s give "
+                          f"{n_total} frames; expected at most {MAX_FRAMES}")
     out, t0 = [], 0.0
-    for p, pos in enumerate(positions):
-        dur = _num({"p": pos}, "p.duration_s", lo=0)
+    for p, dur in enumerate(durations):
         n = int(np.floor(dur / period + 1e-9)) + 1
         for k in range(n):
             t = t0 + k * period
@@ -224,8 +257,8 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         start_iso, _ = parse_utc(str(scene_t))
     except ValueError as exc:
         raise ConfigError(f"simulation config: key 'scene.start_utc': {exc}") from None
-    site = Site(_num(cfg, "scene.site.latitude_deg"), _num(cfg, "scene.site.longitude_deg"),
-                _num(cfg, "scene.site.height_m"))
+    site = Site(_num(cfg, "scene.site.latitude_deg", -90, 90), _num(cfg, "scene.site.longitude_deg", -180, 360),
+                _num(cfg, "scene.site.height_m", -500, 50_000))
     wcfg = _get(cfg, "scene.weather")
     weather = Weather(*(float(wcfg[k]) if k in wcfg else None
                         for k in ("pressure_hpa", "temperature_c", "relative_humidity", "wavelength_um")))
@@ -235,6 +268,7 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     noise = {k: _num(cfg, f"noise.{k}", lo=0) for k in (
         "image_motion_independent_arcsec", "image_motion_common_arcsec", "centroid_sigma_px", "centroid_mag_ref",
         "centroid_sigma_floor_px", "wrong_id_fraction", "flux_at_mag0")}
+    _num(cfg, "noise.wrong_id_fraction", 0, 1)
 
     truth_cams = _true_cameras(cfg)
     session_cams = _session_cameras(cfg, truth_cams, rng)
@@ -302,6 +336,9 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                 rows["y_true"].append(xy_true[on, 1])
                 rows["flux"].append(flux[on])
                 rows["star"].append(stars[on])
+    if not any(len(r) for r in rows["star"]):
+        raise ConfigError(f"simulation config: no star brighter than scene.mag_limit {mag_limit:g} falls within "
+                          f"scene.zenith_limit_deg {zlimit:g} in any camera's field of any frame: no detections")
     cat_rows = np.concatenate(rows["star"])
     star_id = np.array([cat.star_id[i] for i in cat_rows], dtype=object)
     n_wrong = int(round(noise["wrong_id_fraction"] * len(star_id)))

@@ -226,3 +226,30 @@ def test_sample_session_reads_cleanly():
         warnings.simplefilter("error")
         s = read_session(helpers.SAMPLE_SESSION)
     assert len(s.truth.frames) == len(s.frames)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"scene": {"frame_period_s": 0.001}, "position": [{"heading_deg": 0.0, "tilt_deg": 0.0, "duration_s": 1e9}]},
+     "frames; expected at most 100000"),  # refused before anything is allocated (counted up to 10⁶)
+    ({"noise": {"wrong_id_fraction": 2.0}}, "key 'noise.wrong_id_fraction' expected a finite number in [0, 1]"),
+    ({"scene": {"site": {"latitude_deg": 200.0}}}, "key 'scene.site.latitude_deg' expected a finite number in [-90, 90]"),
+    ({"scene": {"mag_limit": -5.0}}, "no star brighter than scene.mag_limit -5"),
+])
+def test_configurations_that_cannot_make_a_session_are_named(change, message):
+    cfg = sim_mod.merge_config(small_paper_config(), change)
+    with pytest.raises(sim_mod.ConfigError) as exc:
+        sim_mod.simulate(cfg, seed=1)
+    assert message in str(exc.value)
+
+
+def test_unknown_configuration_keys_are_warned_about(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[scene]\nfram_period_s = 2.0\n[[camera]]\nid = "cam1"\nfocal_lenght_mm = 106.0\n')
+    with pytest.warns(sim_mod.ConfigWarning) as record:
+        sim_mod.load_config("paper", f)
+    text = " ".join(str(w.message) for w in record)
+    assert "unknown key 'scene.fram_period_s'" in text and "unknown key 'camera[0].focal_lenght_mm'" in text
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", sim_mod.ConfigWarning)
+        f.write_text("[scene]\nframe_period_s = 20.0\n")
+        sim_mod.load_config("paper", f)  # a known key: silent
