@@ -405,6 +405,12 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
             if path is None:
                 continue
             img, saturation = read_frame(path)
+            cam = session.camera(cid)
+            if img.shape != (cam.height_px, cam.width_px):
+                from factorgraph_cal.tables import SessionError
+
+                raise SessionError(path, "", f"the image is {img.shape[1]}×{img.shape[0]} px; camera {cid} of "
+                                             f"session.toml is {cam.width_px}×{cam.height_px} px")
             det = detect_stars(img, k_sigma=k_sigma, saturation=saturation, background_frame=background.get(cid),
                                matched_filter_sigma_px=matched_filter_sigma_px, keep_saturated=keep_saturated,
                                deblend=deblend)

@@ -217,3 +217,20 @@ def test_a_session_without_identifications_is_named_by_the_virtual_camera(tmp_pa
     assert main(["study", str(s), "--calibration", str(cal), "-o", str(tmp_path / "st"), "--quiet"]) == 2
     assert "detections.csv: no identified stars" in capsys.readouterr().err
     assert not (tmp_path / "st").exists()
+
+
+def test_detect_refuses_an_image_of_another_size_than_its_camera(tmp_path, capsys):
+    import shutil
+
+    import numpy as np
+    from astropy.io import fits
+
+    s = tmp_path / "img"
+    shutil.copytree(helpers.SAMPLE_IMAGES, s)
+    first = sorted((s / "images" / "cam1").iterdir())[0]
+    data = fits.getdata(first)
+    fits.writeto(first, np.ascontiguousarray(data.T), overwrite=True)  # transposed: h × w swapped
+    assert main(["detect", str(s), "-o", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{first}: the image is {data.shape[0]}×{data.shape[1]} px; camera cam1" in err
+    assert not (tmp_path / "out").exists()
