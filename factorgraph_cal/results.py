@@ -191,11 +191,12 @@ def camchain_dict(res: dict) -> dict:
 def write_outputs(out_dir, files: dict[str, str | bytes | Path]) -> Path:
     """Write ``files`` (name → text, bytes, or a finished file's Path to move in) into ``out_dir``
     atomically: a temporary sibling directory, renamed into place. An existing ``out_dir`` is
-    replaced only if it is an earlier fgcal output (it holds results.json) or empty; otherwise it is
-    an error."""
+    replaced only if it is an earlier fgcal output (it holds results.json, or fgcal batch's completion
+    marker batch.json: a damaged batch output is repaired) or empty; otherwise it is an error."""
     out = Path(out_dir)
     if out.exists():
-        if not out.is_dir() or (any(out.iterdir()) and not (out / "results.json").is_file()):
+        ours = any((out / name).is_file() for name in ("results.json", "batch.json"))
+        if not out.is_dir() or (any(out.iterdir()) and not ours):
             raise FileExistsError(f"{out}: exists and is not an fgcal output directory; choose another -o")
     with staged_directory(out, replace=True) as tmp:
         for name, data in files.items():

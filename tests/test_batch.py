@@ -148,6 +148,17 @@ def test_skip_done_verifies_the_marker(both_engines, sessions, tmp_path):
     assert not ok and "no batch.json" in why
 
 
+def test_skip_done_repairs_a_damaged_output(both_engines, sessions, tmp_path, capsys):
+    """A finished output that lost its results.json (its batch.json still there, so it is ours) is
+    calibrated again and replaced whole, not refused as a foreign directory."""
+    out = tmp_path / "batch"
+    shutil.copytree(both_engines["local"][1], out)
+    (out / "s1" / "results.json").unlink()
+    assert main(["batch", str(sessions["s1"]), "-o", str(out), "--skip-done", "--jobs", "1", "--quiet"]) == 0
+    assert batch.check_complete(out / "s1", batch.session_fingerprint(sessions["s1"]), Options()) == (True, "complete")
+    assert "1 calibrated" in capsys.readouterr().out
+
+
 def test_bad_batch_arguments(sessions, tmp_path, capsys):
     twin = tmp_path / "elsewhere" / "s1"
     shutil.copytree(sessions["s1"], twin)
