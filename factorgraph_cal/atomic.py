@@ -30,6 +30,12 @@ def refuse_input_overlap(out, inputs, what: str = "output") -> None:
                                   "choose an output outside it")
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def staged_directory(out, replace: bool = False):
     """``with staged_directory(out) as tmp:`` fill ``tmp``; on leaving, ``tmp`` becomes ``out``.
@@ -41,6 +47,7 @@ def staged_directory(out, replace: bool = False):
         raise FileExistsError(f"{out}: already exists; refusing to overwrite it (choose another output)")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    tmp.chmod(0o777 & ~_umask())  # as mkdir would make it (mkdtemp makes it private)
     try:
         yield tmp
         if out.exists():
@@ -63,6 +70,7 @@ def staged_file(out):
     fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     os.close(fd)
     tmp = Path(name)
+    tmp.chmod(0o666 & ~_umask())  # as open() would make it (mkstemp makes it private)
     try:
         yield tmp
         os.replace(tmp, out)

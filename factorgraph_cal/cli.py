@@ -562,7 +562,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in "
                                    "space, then tracking frame to frame with the Earth's rotation), and write a new "
                                    "session whose detections.csv has star_id. The input is never modified.")
-    d.add_argument("session", type=Path)
+    d.add_argument("session", type=Path, help="the session directory with images/<camera>/<frame> files")
     d.add_argument("-o", "--output", type=Path, help="the new session (default: SESSION-detected beside it)")
     d.add_argument("--k-sigma", type=_number_in(0, 1e3, what="a threshold in σ"), default=5.0, help="detection threshold in σ of the noise (default 5)")
     d.add_argument("--matched-filter-sigma-px", type=_number_in(0, 20, what="a PSF σ in px"), default=None,
@@ -579,13 +579,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "measured as one)")
     d.add_argument("--max-centroids", type=_int_at_least(4), default=30,
                    help="brightest detections given to the lost-in-space solver (default 30; ≥ 4, a pattern)")
-    d.add_argument("--quiet", action="store_true")
+    d.add_argument("--quiet", action="store_true", help="no progress messages")
     d.set_defaults(func=cmd_detect)
 
     a = sub.add_parser("attitude", help="per-frame attitude of the calibrated virtual camera",
                        description="Attitude R_enu_vf of every frame from the pooled stars of the calibrated cameras "
                                    "(Wahba), with its 1σ from the error model P_θ, to CSV.")
-    a.add_argument("session", type=Path)
+    a.add_argument("session", type=Path, help="the session directory that was calibrated")
     a.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     a.add_argument("--cameras", help="comma-separated camera ids (default: all calibrated cameras)")
     a.add_argument("--brightest", type=_positive_int, metavar="R",
@@ -598,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="For every non-empty subset of cameras and R = 4 … 17 brightest stars: the "
                                     "attitude error against the calibrated per-frame attitude, study.csv and the "
                                     "figures 2 and 3 of the source.")
-    st.add_argument("session", type=Path)
+    st.add_argument("session", type=Path, help="the session directory that was calibrated")
     st.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     st.add_argument("-o", "--output", type=Path, help="output directory (default: study/ beside results.json)")
     add_selection_argument(st)
@@ -608,7 +608,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="what θ_X is measured against: 'calibrated' — the calibrated per-frame attitude ψ_n "
                          "(the published study; default); 'truth' — a simulated session's true attitudes, the one "
                          "constant rotation between the true and the estimated VF removed (truth.toml needed)")
-    st.add_argument("--quiet", action="store_true")
+    st.add_argument("--quiet", action="store_true", help="no progress messages")
     st.set_defaults(func=cmd_study)
 
     b = sub.add_parser("batch", help="calibrate many sessions, locally or on a Dask cluster",

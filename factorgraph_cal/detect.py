@@ -110,6 +110,7 @@ def read_frame(path):
         img = read_image(path)
         return img, {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(img.dtype, np.inf)
     except SessionError:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the SessionError says it
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None or raw.ndim != 3 or raw.dtype not in (np.uint8, np.uint16):
             raise

@@ -954,6 +954,7 @@ def read_image(path) -> np.ndarray:
         elif ext in (".png", ".tif", ".tiff"):
             import cv2
 
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the error below says it
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise SessionError(p, "", "expected a readable PNG or TIFF image")

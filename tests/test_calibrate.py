@@ -248,6 +248,13 @@ def sample_run(tmp_path_factory):
 
 
 def test_cli_outputs_and_schema(sample_run):
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    # staged outputs get the modes plain mkdir/open would give (tempfile's are private)
+    assert sample_run.stat().st_mode & 0o777 == 0o777 & ~mask
+    assert (sample_run / "results.json").stat().st_mode & 0o777 == 0o666 & ~mask
     res = json.loads((sample_run / "results.json").read_text())
     assert res["format"] == "factorgraph-cal-results/1" and res["reference_camera"] == "cam1"
     assert res["mode"] == "joint" and res["model"] == "full"
