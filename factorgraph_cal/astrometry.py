@@ -52,6 +52,10 @@ _IERS_SOURCE = {iers.FROM_IERS_B: "IERS-B (final)", iers.FROM_IERS_A: "IERS-A (f
                 iers.FROM_IERS_A_PREDICTION: "IERS-A (predicted)"}
 
 
+class AstrometryWarning(UserWarning):
+    """The astrometry ran on an assumption worth knowing (names it)."""
+
+
 class AstrometryError(ValueError):
     """Astrometry cannot be computed as asked (e.g. a date outside the IERS tables)."""
 
@@ -109,10 +113,16 @@ def as_utc_time(time_utc) -> Time:
         return time_utc.utc
     arr = np.atleast_1d(np.asarray(time_utc, dtype=object))
     strings = [str(s).strip().rstrip("Zz") for s in arr.ravel()]
-    try:
-        t = Time(strings, format="isot", scale="utc")
-    except ValueError:
-        t = Time(strings, scale="utc")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", erfa.ErfaWarning)
+        try:
+            t = Time(strings, format="isot", scale="utc")
+        except ValueError:
+            t = Time(strings, scale="utc")
+    if any(issubclass(w.category, erfa.ErfaWarning) and "dubious year" in str(w.message) for w in caught):
+        warnings.warn(AstrometryWarning(
+            f"times up to {max(strings)} lie beyond the leap-second table of this ERFA ({erfa.__version__}): "
+            "UTC − TAI is taken as at its end (a leap second announced since would be missed)"), stacklevel=2)
     return t.reshape(arr.shape) if np.ndim(time_utc) else t[0]
 
 
@@ -187,8 +197,11 @@ def earth_orientation(t: Time, override=None) -> EarthOrientationUsed:
         mjd = table["MJD"].value
         span = Time([mjd[0], mjd[-1]], format="mjd", scale="utc").iso
         side = "before" if np.any(status == iers.TIME_BEFORE_IERS_RANGE) else "after"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year": said once by as_utc_time
+            first_iso = first.isot
         raise AstrometryError(
-            f"time {first.isot}Z is {side} the bundled IERS Earth-orientation tables "
+            f"time {first_iso}Z is {side} the bundled IERS Earth-orientation tables "
             f"(astropy-iers-data, {span[0][:10]} … {span[1][:10]}); give UT1−UTC and polar motion in "
             f"session.toml [earth_orientation] (dut1_s, xp_arcsec, yp_arcsec), or update astropy-iers-data")
     sources = sorted({_IERS_SOURCE[int(s)] for s in np.unique(status)})

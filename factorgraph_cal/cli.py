@@ -661,8 +661,12 @@ def main(argv=None) -> int:
             ResultsError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (FileExistsError, FileNotFoundError, PermissionError, OutputError) as exc:
-        print(f"fgcal: error: {exc}", file=sys.stderr)
+    except (FileExistsError, FileNotFoundError, PermissionError, NotADirectoryError, IsADirectoryError,
+            OutputError) as exc:
+        if isinstance(exc, OSError) and exc.errno is not None and exc.filename:  # the OS's own: path first
+            print(f"fgcal: error: {exc.filename}: {exc.strerror.lower()}", file=sys.stderr)
+        else:
+            print(f"fgcal: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("fgcal: interrupted", file=sys.stderr)

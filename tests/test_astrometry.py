@@ -201,6 +201,7 @@ def test_one_second_of_ut1_moves_a_star_by_15_04_arcsec_cos_dec(dec):
 # --------------------------------------------------------------- dates, sessions, API
 
 @pytest.mark.filterwarnings("ignore::erfa.ErfaWarning")  # astropy's own "dubious year" for 2035
+@pytest.mark.filterwarnings("ignore:times up to:factorgraph_cal.astrometry.AstrometryWarning")  # 2035: expected
 def test_date_outside_the_tables_is_a_clear_error_unless_given():
     with pytest.raises(am.AstrometryError, match=r"after the bundled IERS .*\[earth_orientation\]"):
         am.observed_enu(10.0, 20.0, 0, 0, 0, 1991.25, "2035-01-01T00:00:00Z", 55.75, 37.62, 180.0)
@@ -276,3 +277,18 @@ def test_eop_table_cache_gives_astropys_values(tmp_path, monkeypatch):
         np.testing.assert_array_equal(rebuilt.ut1_utc(t).to_value("s"), ref.ut1_utc(t).to_value("s"))
     finally:
         am._eop_table.cache_clear()
+
+
+def test_times_beyond_the_leap_second_table_warn_once_in_our_words():
+    """ERFA's 'dubious year' per conversion becomes one warning that says what it means; within the
+    table nothing is said."""
+    import warnings
+
+    with pytest.warns(am.AstrometryWarning, match="beyond the leap-second table") as record:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", erfa.ErfaWarning)  # ERFA's own must not escape
+            am.as_utc_time(["2031-10-03T19:00:00Z", "2031-10-03T19:29:00Z"])
+    assert len([w for w in record if issubclass(w.category, am.AstrometryWarning)]) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        am.as_utc_time("2023-10-03T19:00:00Z")
