@@ -119,8 +119,15 @@ def as_utc_time(time_utc) -> Time:
             t = Time(strings, format="isot", scale="utc")
         except ValueError:
             t = Time(strings, scale="utc")
-    if any(issubclass(w.category, erfa.ErfaWarning) and "dubious year" in str(w.message) for w in caught):
+    dubious = [w for w in caught if issubclass(w.category, erfa.ErfaWarning) and "dubious year" in str(w.message)]
+    for w in caught:  # anything else is not ours to swallow
+        if w not in dubious:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if dubious:
+        early = min(strings) < "1960"
         warnings.warn(AstrometryWarning(
+            f"times from {min(strings)} lie before 1960, where UTC is not defined by leap seconds: ERFA's "
+            "UTC there is approximate" if early else
             f"times up to {max(strings)} lie beyond the leap-second table of this ERFA ({erfa.__version__}): "
             "UTC − TAI is taken as at its end (a leap second announced since would be missed)"), stacklevel=2)
     return t.reshape(arr.shape) if np.ndim(time_utc) else t[0]

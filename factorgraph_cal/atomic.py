@@ -17,23 +17,33 @@ class OutputPathError(ValueError):
 def refuse_input_overlap(out, inputs, what: str = "output") -> None:
     """Raise OutputPathError when ``out`` is one of ``inputs`` (files or directories) or lies inside one
     of the input directories — before any work is done."""
-    o = Path(out).resolve()
+    # both the resolved path and the literal one: staging happens beside the literal path, so a symlink
+    # inside a session that points elsewhere still writes into the session
+    outs = {Path(out).resolve(), Path(os.path.abspath(out))}
     for p in inputs:
         if p is None:
             continue
         q = Path(p).resolve()
-        if o == q:
+        qs = {q, Path(os.path.abspath(p))}
+        if outs & qs:
             raise OutputPathError(f"{out}: the {what} is the input {p}; inputs are never modified — "
-                                  "choose another output")
-        if q.is_dir() and q in o.parents:
+                                  "choose another output (-o)")
+        if any(d.is_dir() and d in o.parents for d in qs for o in outs):
             raise OutputPathError(f"{out}: the {what} lies inside the input {p}; inputs are never modified — "
-                                  "choose an output outside it")
+                                  "choose an output outside it (-o)")
+
+
+def _read_umask() -> int:
+    mask = os.umask(0o022)  # read once, at import (setting it briefly is not thread-safe)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
 
 
 def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    return _UMASK
 
 
 @contextmanager

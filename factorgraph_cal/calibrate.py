@@ -70,6 +70,8 @@ def _warn_gross_outliers_in_least_squares(f, problem, det) -> None:
     if not ok.any():
         return
     threshold = 4.0 * 1.4826 * float(np.median(np.abs(e[ok])))
+    if threshold <= 1e-9:  # noise-free data: no scale to judge by
+        return
     gross = ok & (r > GROSS_FACTOR * threshold)
     if not gross.any():
         return
@@ -732,11 +734,12 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             max_outer=options.max_outer, say=say)
     if not options.robust:
         _warn_gross_outliers_in_least_squares(f, problem, session.detections)
-    if f.options.free_intrinsics:
+    if not options.fix_intrinsics:  # estimated here, or in the sequential mode's first step
         for i, cid in enumerate(problem.camera_ids):
             cam = session.camera(cid)
-            bad = cm.sensor_problem(cm.Intrinsics.from_vector(f.values.atVector(gr.K(i)), problem.pixel_size_mm[i]),
-                                    cam.width_px, cam.height_px)
+            p_i = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
+            bad = cm.sensor_problem(cm.Intrinsics.from_vector(p_i, problem.pixel_size_mm[i]), cam.width_px,
+                                    cam.height_px)
             if bad:
                 raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
                                        "pixel_size_um and focal_length_mm in session.toml and its identifications")

@@ -232,8 +232,9 @@ def cmd_batch(args) -> int:
     from factorgraph_cal.atomic import refuse_input_overlap
 
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    for sess in args.sessions:
+    for sess in args.sessions:  # DIR itself, and DIR/<session name> where the session's results go
         refuse_input_overlap(args.output, [sess], "batch output directory")
+        refuse_input_overlap(Path(args.output) / Path(sess).resolve().name, args.sessions, "batch output directory")
     with _sigterm_interrupts():
         rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
                                jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
@@ -633,7 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
     m.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration key, e.g. noise.wrong_id_fraction=0.02 (repeatable)")
-    m.add_argument("--runs", type=_int_at_least(1), default=200, help="number of seeds (default 200)")
+    m.add_argument("--runs", type=_int_at_least(2), default=200, help="number of seeds (default 200)")
     m.add_argument("--first-seed", type=_int_at_least(0), default=1000, help="seeds are FIRST … FIRST+RUNS−1 (default 1000)")
     m.add_argument("-o", "--output", type=Path, help="output directory (default: montecarlo-PRESET/)")
     add_engine_arguments(m)

@@ -59,7 +59,9 @@ def outputs(session, cal, results_json: str, out, report: bool = True, rrd=None,
         tmp = _staged_beside(Path(out).resolve() if inside else rrd.resolve())
         try:
             viz.record(tmp, res, table, session, say=say)
-            tmp.chmod(0o644)  # as the other outputs (mkstemp makes it private)
+            from factorgraph_cal.atomic import _umask
+
+            tmp.chmod(0o666 & ~_umask())  # as the other outputs (mkstemp makes it private)
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise

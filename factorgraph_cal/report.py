@@ -451,5 +451,4 @@ def write_report(out_dir, say=None) -> Path:
     text = build_html(res, table, out_dir, say)
     with staged_file(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
-        tmp.chmod(0o644)  # as the other outputs (mkstemp makes it private)
     return path

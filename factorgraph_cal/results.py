@@ -268,7 +268,10 @@ def validate_results(res, path) -> dict:
            and all(isinstance(p, str) for p in cov["parameters"]), path, "'covariance'.parameters",
            "a list of parameter names")
     n = len(cov["parameters"])
-    _finite_array(cov.get("matrix"), (n, n), path, "'covariance'.matrix", "a square matrix over the parameters")
+    if n == 0:  # nothing estimated jointly (one camera with held intrinsics): written as []
+        _check(cov.get("matrix") in ([], [[]]), path, "'covariance'.matrix", "[] for no parameters")
+    else:
+        _finite_array(cov.get("matrix"), (n, n), path, "'covariance'.matrix", "a square matrix over the parameters")
     frames = res["frames"]
     _check(isinstance(frames, list), path, "'frames'", "a list of frame objects")
     for k, f in enumerate(frames):

@@ -123,6 +123,7 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
     return float(v)
 
 
+OPTIONAL_KEYS = {"scene.factory_values"}  # read by the simulator with a default, absent from the presets
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
 
@@ -133,6 +134,8 @@ def warn_unknown_keys(base: dict, override: dict, prefix: str = "") -> None:
 
     for k, v in override.items():
         dotted = f"{prefix}{k}"
+        if dotted in OPTIONAL_KEYS:
+            continue
         if k not in base:
             warnings.warn(ConfigWarning(f"simulation config: unknown key '{dotted}' (ignored; the preset's keys "
                                         f"here: {', '.join(sorted(base)) or 'none'})"), stacklevel=3)

@@ -182,7 +182,7 @@ def test_preflight_names_the_camera(tmp_path):
         cal.calibrate(read_session(root))
     no_ref = [det[0]] + [l for l in det[1:] if ",cam1," not in l]
     (root / "detections.csv").write_text("\n".join(no_ref) + "\n")
-    with pytest.raises(cal.CalibrationError, match="reference camera cam1 has no identified stars"):
+    with pytest.raises(cal.CalibrationError, match="reference camera cam1 has no usable identified stars"):
         cal.calibrate(read_session(root))
 
 
@@ -311,7 +311,7 @@ def test_cli_failure_leaves_no_output(tmp_path, capsys):
     (root / "detections.csv").write_text("\n".join([det[0]] + [l for l in det[1:] if ",cam1," not in l]) + "\n")
     out = tmp_path / "out"
     assert main(["calibrate", str(root), "-o", str(out), "--quiet"]) == 2
-    assert "reference camera cam1 has no identified stars" in capsys.readouterr().err
+    assert "reference camera cam1 has no usable identified stars" in capsys.readouterr().err
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["s"]
 
 
@@ -428,10 +428,14 @@ def test_sessions_that_cannot_be_calibrated_are_named(tmp_path, capsys):
     toml = (wide / "session.toml").read_text()
     assert "pixel_size_um = 6.9\n" in toml
     (wide / "session.toml").write_text(toml.replace("pixel_size_um = 6.9\n", "pixel_size_um = 69.0\n", 1))
+    wide3 = tmp_path / "pixel3"  # sequential: its first step's intrinsics, 3× the pixel, fold the image
+    shutil.copytree(helpers.SAMPLE_SESSION, wide3)
+    (wide3 / "session.toml").write_text(toml.replace("pixel_size_um = 6.9\n", "pixel_size_um = 20.0\n", 1))
     cases = [([str(one)], "no frame has at least 3 usable identified stars"),
              ([str(helpers.SAMPLE_SESSION), "--zenith-limit", "1"],
               "reference camera cam1 has no usable identified stars (2286 identified: 2286 beyond the zenith limit 1°)"),
-             ([str(wide)], "camera cam1: the estimated intrinsics are not physical — the radial distortion")]
+             ([str(wide)], "camera cam1: the estimated intrinsics are not physical — the radial distortion"),
+             ([str(wide3), "--mode", "sequential"], "camera cam1: the estimated intrinsics are not physical")]
     for k, (argv, message) in enumerate(cases):
         out = tmp_path / f"out{k}"
         assert main(["calibrate", *argv, "-o", str(out), "--quiet"]) == 2, argv

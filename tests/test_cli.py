@@ -10,6 +10,14 @@ from factorgraph_cal.cli import main
 from factorgraph_cal.session import read_session
 
 
+@pytest.fixture(scope="module")
+def sample_calibration(tmp_path_factory):
+    """The sample session calibrated here (data/sample-session-calibration is an output, not committed)."""
+    out = tmp_path_factory.mktemp("cli") / "sample-session-calibration"
+    assert main(["calibrate", str(helpers.SAMPLE_SESSION), "-o", str(out), "--quiet"]) == 0
+    return out
+
+
 def test_info_on_the_format_example(capsys):
     assert main(["info", str(helpers.VALID_SESSION)]) == 0
     out = capsys.readouterr().out
@@ -148,7 +156,7 @@ def test_sigterm_during_calibrate_leaves_nothing_half_written(tmp_path):
     ["detect", str(helpers.SAMPLE_IMAGES), "--matched-filter-sigma-px", "1e6"],
     ["detect", str(helpers.SAMPLE_IMAGES), "--max-centroids", "2"],
     ["simulate", "never-written", "--seed", "-1"],
-    ["montecarlo", "--runs", "0"],
+    ["montecarlo", "--runs", "1"],
 ])
 def test_out_of_range_options_are_refused_by_name(argv, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -157,13 +165,13 @@ def test_out_of_range_options_are_refused_by_name(argv, capsys):
     assert f"argument {argv[-2]}: expected" in capsys.readouterr().err
 
 
-def test_damaged_calibration_outputs_are_named(tmp_path, capsys):
+def test_damaged_calibration_outputs_are_named(sample_calibration, tmp_path, capsys):
     """attitude and report on a damaged results.json / residuals.csv: exit 2 with the file and the key or
     row, never a traceback (the committed sample calibration, copied and damaged one way per case)."""
     import json
     import shutil
 
-    good = helpers.REPO / "data" / "sample-session-calibration"
+    good = sample_calibration
     base = json.loads((good / "results.json").read_text())
     cam0 = base["cameras"][0]
     cases = {
@@ -203,7 +211,7 @@ def test_damaged_calibration_outputs_are_named(tmp_path, capsys):
     assert "report.html: is a directory" in capsys.readouterr().err
 
 
-def test_a_session_without_identifications_is_named_by_the_virtual_camera(tmp_path, capsys):
+def test_a_session_without_identifications_is_named_by_the_virtual_camera(sample_calibration, tmp_path, capsys):
     import csv
     import shutil
 
@@ -213,7 +221,7 @@ def test_a_session_without_identifications_is_named_by_the_virtual_camera(tmp_pa
     assert rows[0][-1] == "star_id"
     with (s / "detections.csv").open("w", newline="") as fh:
         csv.writer(fh, lineterminator="\n").writerows(r[:-1] for r in rows)
-    cal = helpers.REPO / "data" / "sample-session-calibration" / "results.json"
+    cal = sample_calibration / "results.json"
     assert main(["study", str(s), "--calibration", str(cal), "-o", str(tmp_path / "st"), "--quiet"]) == 2
     assert "detections.csv: no identified stars" in capsys.readouterr().err
     assert not (tmp_path / "st").exists()
@@ -234,3 +242,30 @@ def test_detect_refuses_an_image_of_another_size_than_its_camera(tmp_path, capsy
     err = capsys.readouterr().err
     assert f"{first}: the image is {data.shape[0]}×{data.shape[1]} px; camera cam1" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_overlap_guard_sees_batch_subdirectories_and_symlinks(tmp_path, capsys):
+    """batch writes DIR/<session name>: DIR = the sessions' parent would put each result on its session;
+    a symlink inside a session pointing elsewhere would still stage inside the session."""
+    import shutil
+
+    parent = tmp_path / "sessions"
+    s = parent / "s1"
+    shutil.copytree(helpers.SAMPLE_SESSION, s)
+    assert main(["batch", str(s), "-o", str(parent), "--quiet"]) == 2
+    assert "is the input" in capsys.readouterr().err
+    (s / "link").symlink_to(tmp_path / "elsewhere")  # dangling: calibrate would create it
+    assert main(["calibrate", str(s), "-o", str(s / "link"), "--quiet"]) == 2
+    assert "lies inside the input" in capsys.readouterr().err
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_results_without_joint_parameters_are_valid(sample_calibration):
+    """One camera with held intrinsics estimates nothing jointly: results.json then has
+    ``"covariance": {"parameters": [], "matrix": []}``, which the readers accept."""
+    import json
+
+    from factorgraph_cal.results import validate_results
+
+    res = json.loads((sample_calibration / "results.json").read_text())
+    validate_results({**res, "covariance": {"parameters": [], "matrix": []}}, "results.json")

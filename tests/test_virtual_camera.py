@@ -338,3 +338,21 @@ def test_configuration_summary_by_hand():
     assert s["excess"] == {"value": pytest.approx(0.6), "R": 6, "configuration": "a+c"}  # 3.2/2; R = 7: 50 %
     assert study.configuration_summary({("a", 6): 1.0, ("b", 6): 2.0, ("a+b", 6): 0.5}, ["a", "b"], [6]) == {
         "gain": {"value": 2.0, "R": 6, "single": "a", "multi": "a+b"}, "excess": None}
+
+
+def test_truth_prediction_calibration_term_vanishes_for_equal_jacobians():
+    """(P_fl + P_im)_sub + (J_sub − J̄_all) P_cal (J_sub − J̄_all)ᵀ: with the subset's calibration Jacobian
+    equal to the frames' mean, the calibration error is all in D and the prediction is the noise alone;
+    with a difference ΔJ it adds tr(ΔJ P ΔJᵀ)."""
+    from factorgraph_cal import study
+
+    rng = np.random.default_rng(3)
+    P_cal = np.diag(rng.uniform(1e-10, 1e-9, 5))
+    vc = synthetic_vc(cov=P_cal, params=[f"p{k}" for k in range(5)])
+    J = rng.normal(size=(3, 5))
+    parts = {"fluctuation": np.diag([1e-12, 2e-12, 3e-12]), "image_motion": np.diag([1e-13, 0.0, 1e-13]),
+             "calibration_jacobian": J}
+    noise = 6e-12 + 2e-13
+    assert study._truth_variance(vc, parts, J) == pytest.approx(noise, rel=1e-12)
+    dJ = rng.normal(size=(3, 5))
+    assert study._truth_variance(vc, parts, J - dJ) == pytest.approx(noise + np.trace(dJ @ P_cal @ dJ.T), rel=1e-12)
