@@ -741,7 +741,8 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
 
     manifest = root / "session.toml"
     if not manifest.is_file():
-        raise SessionError(manifest, "", "required file is missing")
+        raise SessionError(manifest, "", "is a directory; expected the session's TOML file" if manifest.is_dir()
+                           else "required file is missing")
     name, site, weather, eop, cameras = _parse_manifest(manifest, str(manifest), root.resolve().name, warn)
     frames = _parse_frames(_load_table(root, "frames", required=True), warn)
 
@@ -764,6 +765,8 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
     imu_t = _load_table(root, "imu", required=False)
     imu = _parse_imu(imu_t, warn) if imu_t is not None else None
     truth_p = root / "truth.toml"
+    if truth_p.exists() and not truth_p.is_file():
+        raise SessionError(truth_p, "", "is a directory; expected the simulator's TOML file (or nothing)")
     truth = _parse_truth(truth_p, str(truth_p), cameras, frames, warn) if truth_p.is_file() else None
 
     known_entries = {"session.toml", "frames.csv", "frames.parquet", "detections.csv", "detections.parquet",

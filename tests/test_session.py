@@ -198,3 +198,17 @@ def test_images_only_session_is_valid(tmp_path):
         warnings.simplefilter("error")
         s = read_session(root)
     assert s.detections is None and len(s.images) == 1
+
+
+def test_a_directory_where_a_toml_file_belongs_is_named(tmp_path):
+    import shutil
+
+    for name, message in (("session.toml", "is a directory; expected the session's TOML file"),
+                          ("truth.toml", "is a directory; expected the simulator's TOML file")):
+        s = tmp_path / name.split(".")[0]
+        shutil.copytree(helpers.SAMPLE_SESSION, s)
+        (s / name).unlink()
+        (s / name).mkdir()
+        with pytest.raises(SessionError, match=message) as exc:
+            read_session(s)
+        assert str(s / name) in str(exc.value)
