@@ -246,11 +246,9 @@ def cmd_batch(args) -> int:
 def cmd_montecarlo(args) -> int:
     """Simulate and calibrate many seeds: actual errors against predicted sigmas, NEES."""
     from factorgraph_cal import montecarlo as mc
-    from factorgraph_cal.simulate import ConfigError, load_config
+    from factorgraph_cal.simulate import load_config
 
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    if args.runs < 2:
-        raise ConfigError(f"--runs: expected at least 2 runs for statistics, got {args.runs}")
     cfg = load_config(args.preset, args.config)
     for a in args.set:
         mc.set_key(cfg, a)

@@ -129,8 +129,10 @@ def test_small_study_end_to_end_and_resumed(tmp_path, monkeypatch, capsys):
 
 
 def test_bad_montecarlo_arguments(tmp_path, capsys):
-    assert main(["montecarlo", "--runs", "1", "-o", str(tmp_path / "m")]) == 2
-    assert "--runs: expected at least 2" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # the parser's own check: statistics need two runs
+        main(["montecarlo", "--runs", "1", "-o", str(tmp_path / "m")])
+    assert exc.value.code == 2
+    assert "argument --runs: expected a whole number ≥ 2" in capsys.readouterr().err
     assert main(["montecarlo", "--runs", "5", "--set", "noise", "-o", str(tmp_path / "m")]) == 2
     assert "expected KEY=VALUE" in capsys.readouterr().err
     (tmp_path / "f.toml").write_text("[scene\n")
