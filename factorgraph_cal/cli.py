@@ -642,6 +642,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """``fgcal``: SIGTERM is Ctrl-C from the first line on (the imports of GTSAM and astropy take a while)."""
+    try:
+        with _sigterm_interrupts():
+            return _main(argv)
+    except KeyboardInterrupt:
+        print("fgcal: interrupted", file=sys.stderr)
+        return 130
+    except ImportError as exc:  # an interrupt during a lazy import surfaces as the module's ImportError
+        if isinstance(exc.__context__, KeyboardInterrupt):
+            print("fgcal: interrupted", file=sys.stderr)
+            return 130
+        raise
+
+
+def _main(argv) -> int:
     from factorgraph_cal.astrometry import AstrometryError
     from factorgraph_cal.calibrate import CalibrationError
     from factorgraph_cal.engines import EngineError
@@ -654,8 +669,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     warnings.showwarning = _print_warning
     try:
-        with _sigterm_interrupts():
-            return args.func(args)
+        return args.func(args)
     except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError, OutputPathError,
             ResultsError) as exc:
         print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
@@ -667,15 +681,6 @@ def main(argv=None) -> int:
         else:
             print(f"fgcal: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("fgcal: interrupted", file=sys.stderr)
-        return 130
-    except ImportError as exc:  # an interrupt during a lazy import surfaces as the module's ImportError
-        if isinstance(exc.__context__, KeyboardInterrupt):
-            print("fgcal: interrupted", file=sys.stderr)
-            return 130
-        raise
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -124,12 +124,13 @@ def test_outputs_never_land_on_or_inside_their_inputs(tmp_path, capsys):
 def test_sigterm_during_calibrate_leaves_nothing_half_written(tmp_path):
     """SIGTERM (a scheduler's kill) at several moments of ``fgcal calibrate … --rrd``: the run either
     finishes (exit 0, all outputs) or stops as Ctrl-C does (exit 130) and leaves no output and no staging
-    file; at least one of the moments must interrupt it."""
+    file — or, while Python itself still starts (before fgcal's handler), dies of the signal with nothing
+    written yet; at least one of the moments must interrupt a running fgcal (130)."""
     import signal
     import time
 
     interrupted = 0
-    for k, delay in enumerate((2.0, 3.5, 5.0)):
+    for k, delay in enumerate((2.5, 4.0, 5.5)):
         out, rrd = tmp_path / f"out{k}", tmp_path / f"rec{k}.rrd"
         p = subprocess.Popen([sys.executable, "-m", "factorgraph_cal", "calibrate", str(helpers.SAMPLE_SESSION),
                               "-o", str(out), "--rrd", str(rrd), "--quiet"],
@@ -142,6 +143,8 @@ def test_sigterm_during_calibrate_leaves_nothing_half_written(tmp_path):
         if p.returncode == 130:
             interrupted += 1
             assert "interrupted" in err and "Traceback" not in err, err
+            assert not out.exists() and not rrd.exists()
+        elif p.returncode == -signal.SIGTERM:  # killed while the interpreter started: nothing was begun
             assert not out.exists() and not rrd.exists()
         else:
             assert p.returncode == 0, err
