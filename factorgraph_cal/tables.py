@@ -78,12 +78,12 @@ def decode_utf8(path: Path, data: bytes) -> str:
 def read_csv(path: Path, label: str) -> RawTable:
     text = decode_utf8(label, path.read_bytes())
     reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    rows, lines, header = [], [], None
     try:
         header = next(reader, None)
         if header is None or not any(h.strip() for h in header):
             raise SessionError(label, "line 1", "expected a header row naming the columns, the file is empty")
         names = [h.strip() for h in header]
-        rows, lines = [], []
         for row in reader:
             if not row or (len(row) == 1 and not row[0].strip()):
                 continue  # blank line
@@ -93,6 +93,10 @@ def read_csv(path: Path, label: str) -> RawTable:
             rows.append(row)
             lines.append(reader.line_num)
     except csv.Error as exc:
+        if "field larger than field limit" in str(exc) or "unexpected end of data" in str(exc):  # an unclosed quote
+            start = 1 if header is None else lines[-1] + 1 if lines else 2
+            raise SessionError(label, f"line {start}", "malformed CSV: a quoted field opened here runs on "
+                                                       f"without its closing quote (to line {reader.line_num})") from None
         raise SessionError(label, f"line {reader.line_num}", f"malformed CSV: {exc}") from None
     _check_header(label, names)
     columns = {name: [r[j] for r in rows] for j, name in enumerate(names)}

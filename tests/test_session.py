@@ -212,3 +212,18 @@ def test_a_directory_where_a_toml_file_belongs_is_named(tmp_path):
         with pytest.raises(SessionError, match=message) as exc:
             read_session(s)
         assert str(s / name) in str(exc.value)
+
+
+def test_an_unclosed_quote_is_named_where_it_opens(tmp_path):
+    """csv reports an unclosed quote where the field limit or the file ends; the error names the line
+    where the quoted field opened (the line after the last complete row)."""
+    import shutil
+
+    for table, line in (("detections.csv", 11), ("frames.csv", 4)):
+        s = tmp_path / table.split(".")[0]
+        shutil.copytree(helpers.SAMPLE_SESSION, s)
+        lines = (s / table).read_text().split("\n")
+        lines[line - 1] = lines[line - 1].replace(",", ',"', 1)
+        (s / table).write_text("\n".join(lines))
+        with pytest.raises(SessionError, match=rf"{table} line {line}: malformed CSV: a quoted field opened here"):
+            read_session(s)
