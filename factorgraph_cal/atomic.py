@@ -14,9 +14,10 @@ class OutputPathError(ValueError):
     """An output would land on or inside an input: inputs are never modified."""
 
 
-def refuse_input_overlap(out, inputs, what: str = "output") -> None:
-    """Raise OutputPathError when ``out`` is one of ``inputs`` (files or directories) or lies inside one
-    of the input directories — before any work is done."""
+def refuse_input_overlap(out, inputs, what: str = "output", replaced_whole: bool = True) -> None:
+    """Raise OutputPathError when ``out`` is one of ``inputs`` (files or directories), lies inside one of
+    the input directories, or contains an input (an output directory is replaced whole) — before any work
+    is done."""
     # both the resolved path and the literal one: staging happens beside the literal path, so a symlink
     # inside a session that points elsewhere still writes into the session
     outs = {Path(out).resolve(), Path(os.path.abspath(out))}
@@ -31,6 +32,9 @@ def refuse_input_overlap(out, inputs, what: str = "output") -> None:
         if any(d.is_dir() and d in o.parents for d in qs for o in outs):
             raise OutputPathError(f"{out}: the {what} lies inside the input {p}; inputs are never modified — "
                                   "choose an output outside it (-o)")
+        if replaced_whole and any(o in d.parents for d in qs for o in outs):  # replacing it would take the input
+            raise OutputPathError(f"{out}: the {what} contains the input {p}; inputs are never modified — "
+                                  "choose an output that does not hold it (-o)")
 
 
 def _read_umask() -> int:

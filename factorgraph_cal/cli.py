@@ -149,6 +149,9 @@ def calibration_options(args):
                    zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
 
 
+OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")
+
+
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
     from factorgraph_cal import inspection  # issue 8: residuals.csv, report.html, the --rrd recording
@@ -162,9 +165,13 @@ def cmd_calibrate(args) -> int:
     out = args.output or default_output(args.session)
     refuse_input_overlap(out, [args.session], "output directory")
     if args.rrd is not None:
-        refuse_input_overlap(args.rrd, [args.session], "--rrd recording")
-        if Path(args.rrd).is_dir():
+        rrd, out_r = Path(args.rrd).resolve(), Path(out).resolve()
+        if Path(args.rrd).is_dir() or rrd == out_r:
             raise OutputPathError(f"{args.rrd}: --rrd names a directory; give a file name (e.g. session.rrd)")
+        refuse_input_overlap(args.rrd, [args.session], "--rrd recording", replaced_whole=False)
+        if out_r in rrd.parents and (rrd.parent != out_r or rrd.name in OUTPUT_FILES):
+            raise OutputPathError(f"{args.rrd}: --rrd inside the output directory must be a file of its own "
+                                  f"directly in it (not one of {', '.join(OUTPUT_FILES)}, not in a subdirectory)")
     session = load_for_calibration(args.session, say=say)
     opts = calibration_options(args)
     say(f"calibrating {session.name!r}: {len(session.cameras)} cameras, {len(session.frames)} frames "
@@ -232,9 +239,11 @@ def cmd_batch(args) -> int:
     from factorgraph_cal.atomic import refuse_input_overlap
 
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    for sess in args.sessions:  # DIR itself, and DIR/<session name> where the session's results go
-        refuse_input_overlap(args.output, [sess], "batch output directory")
+    for sess in args.sessions:  # DIR/<session name>, replaced whole, against every session
         refuse_input_overlap(Path(args.output) / Path(sess).resolve().name, args.sessions, "batch output directory")
+    # DIR itself is never replaced (only its DIR/<name>, batch.csv and the lock are written): it may hold
+    # the sessions, but not be or lie inside one
+    refuse_input_overlap(args.output, args.sessions, "batch output directory", replaced_whole=False)
     with _sigterm_interrupts():
         rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
                                jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
@@ -329,7 +338,7 @@ def cmd_attitude(args) -> int:
     from factorgraph_cal.atomic import refuse_input_overlap
 
     out = args.output or Path(args.calibration).parent / "attitude.csv"
-    refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV")
+    refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV", replaced_whole=False)
     if Path(out).is_dir():
         raise OutputPathError(f"{out}: is a directory; -o takes the CSV file to write")
     session, vc = _virtual_camera(args)

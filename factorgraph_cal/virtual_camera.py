@@ -74,7 +74,9 @@ class VirtualCamera:
             base = sc.centroid_sigma_px or 0.1
             cams[c["id"]] = CalibratedCamera(c["id"], np.array(c["rotation"]), intr, float(res["sigma0"]) * base)
         sc_arcsec = res.get("image_motion_sigma_arcsec") or 0.0
-        return cls(cams, list(res["covariance"]["parameters"]), np.array(res["covariance"]["matrix"]),
+        n_par = len(res["covariance"]["parameters"])
+        return cls(cams, list(res["covariance"]["parameters"]),
+                   np.array(res["covariance"]["matrix"], dtype=float).reshape(n_par, n_par),
                    sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res.get("refraction", True),
                    res["reference_camera"],
                    {f["frame"]: np.array(f["rotation"]) for f in res["frames"]},

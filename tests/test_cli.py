@@ -110,7 +110,7 @@ def test_outputs_never_land_on_or_inside_their_inputs(tmp_path, capsys):
         (["calibrate", str(s), "-o", str(tmp_path / "out"), "--rrd", str(s / "x.rrd")], "lies inside the input"),
         (["calibrate", str(s), "-o", str(tmp_path / "out"), "--rrd", str(tmp_path)], "names a directory"),
         (["detect", str(img), "-o", str(img / "images" / "new")], "lies inside the input"),
-        (["batch", str(s), "-o", str(s)], "is the input"),
+        (["batch", str(s), "-o", str(s)], "lies inside the input"),  # DIR/s lands inside s
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
@@ -263,6 +263,33 @@ def test_overlap_guard_sees_batch_subdirectories_and_symlinks(tmp_path, capsys):
     assert not (tmp_path / "elsewhere").exists()
 
 
+def test_an_output_that_would_replace_its_input_is_refused(sample_calibration, tmp_path, capsys):
+    """An output directory is replaced whole, so one that contains an input would delete it: calibrate
+    -o the session's parent, study -o the directory holding the session and results.json, batch where
+    DIR/<name> holds another session. Each refused, the inputs still there; batch's DIR itself may
+    hold the sessions (only DIR/<name> is replaced)."""
+    import shutil
+
+    anc = tmp_path / "anc"
+    shutil.copytree(helpers.SAMPLE_SESSION, anc / "sess")
+    shutil.copy(sample_calibration / "results.json", anc / "results.json")
+    (anc / "study.csv").write_text("configuration\n")  # looks like a study directory
+    cases = [["calibrate", str(anc / "sess"), "-o", str(anc), "--quiet"],
+             ["study", str(anc / "sess"), "--calibration", str(anc / "results.json"), "-o", str(anc), "--quiet"]]
+    b2 = tmp_path / "b2"
+    shutil.copytree(helpers.SAMPLE_SESSION, b2 / "s" / "inner")
+    s = tmp_path / "s"
+    shutil.copytree(helpers.SAMPLE_SESSION, s)
+    cases.append(["batch", str(s), str(b2 / "s" / "inner"), "-o", str(b2), "--quiet"])
+    for argv in cases:
+        assert main(argv) == 2, argv
+        assert "contains the input" in capsys.readouterr().err
+    assert (anc / "sess" / "session.toml").is_file() and (anc / "results.json").is_file()
+    assert (b2 / "s" / "inner" / "session.toml").is_file()
+    assert main(["batch", str(b2 / "s" / "inner"), "-o", str(b2), "--quiet", "--jobs", "1"]) == 0  # DIR holds it
+    assert (b2 / "inner" / "results.json").is_file() and (b2 / "s" / "inner" / "session.toml").is_file()
+
+
 def test_results_without_joint_parameters_are_valid(sample_calibration):
     """One camera with held intrinsics estimates nothing jointly: results.json then has
     ``"covariance": {"parameters": [], "matrix": []}``, which the readers accept."""
@@ -272,3 +299,24 @@ def test_results_without_joint_parameters_are_valid(sample_calibration):
 
     res = json.loads((sample_calibration / "results.json").read_text())
     validate_results({**res, "covariance": {"parameters": [], "matrix": []}}, "results.json")
+
+
+def test_one_camera_with_held_intrinsics_goes_through_attitude_and_study(tmp_path):
+    """Nothing estimated jointly (one camera, --fix-intrinsics): results.json's empty covariance is read
+    as 0 × 0 and the virtual camera's calibration parts are zero (was an IndexError)."""
+    import csv
+
+    s = tmp_path / "one"
+    s.mkdir()
+    toml = (helpers.SAMPLE_SESSION / "session.toml").read_text()
+    (s / "session.toml").write_text(toml.split("[[camera]]")[0] + "[[camera]]" + toml.split("[[camera]]")[1])
+    (s / "frames.csv").write_bytes((helpers.SAMPLE_SESSION / "frames.csv").read_bytes())
+    lines = (helpers.SAMPLE_SESSION / "detections.csv").read_text().splitlines()
+    (s / "detections.csv").write_text("\n".join([lines[0]] + [x for x in lines[1:] if ",cam1," in x]) + "\n")
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(s), "-o", str(out), "--fix-intrinsics", "--no-report", "--quiet"]) == 0
+    assert main(["attitude", str(s), "--calibration", str(out / "results.json"), "-o", str(tmp_path / "a.csv")]) == 0
+    rows = list(csv.DictReader((tmp_path / "a.csv").open()))
+    assert len(rows) == 138 and all(float(r["sigma_arcsec"]) > 0 for r in rows)
+    assert main(["study", str(s), "--calibration", str(out / "results.json"), "-o", str(tmp_path / "st"),
+                 "--quiet"]) == 0
