@@ -27,6 +27,7 @@ stars were rendered, before any centroid noise (the image supplies that).
 from __future__ import annotations
 
 import copy
+import os
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -124,6 +125,7 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
 
 
 OPTIONAL_KEYS = {"scene.factory_values"}  # read by the simulator with a default, absent from the presets
+MAX_IMAGE_BYTES = 4_000_000_000  # rendered frames are kept in memory until written: a sixth of this machine
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
 
@@ -188,13 +190,28 @@ def _true_cameras(cfg: dict) -> list[TrueCamera]:
         raise ConfigError("simulation config: expected one or more [[camera]] tables")
     out = []
     for i, c in enumerate(cams):
-        w = {"c": c}
-        k = _get(w, "c.radial_distortion")
-        pp = _get(w, "c.principal_point_px")
-        R = rotations.matrix_from_ypr_deg(_get(w, "c.ypr_deg")) if i > 0 else np.eye(3)
-        out.append(TrueCamera(str(_get(w, "c.id")), int(_get(w, "c.width_px")), int(_get(w, "c.height_px")),
-                              cm.Intrinsics(_num(w, "c.focal_length_mm", lo=0), float(pp[0]), float(pp[1]),
-                                            float(k[0]), float(k[1]), _num(w, "c.pixel_size_um", lo=0) * 1e-3), R))
+        label = f"camera[{i}]"
+        w = {label: c}
+
+        def vec(key, n):
+            v = _get(w, f"{label}.{key}")
+            if (not isinstance(v, list) or len(v) != n
+                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)):
+                raise ConfigError(f"simulation config: key '{label}.{key}' expected {n} finite numbers, got {v!r}")
+            return [float(x) for x in v]
+
+        k, pp = vec("radial_distortion", 2), vec("principal_point_px", 2)
+        R = rotations.matrix_from_ypr_deg(vec("ypr_deg", 3)) if i > 0 else np.eye(3)
+        size = [_num(w, f"{label}.{key}", lo=1, hi=100_000) for key in ("width_px", "height_px")]
+        F = _num(w, f"{label}.focal_length_mm", lo=1e-3)
+        a_mm = _num(w, f"{label}.pixel_size_um", lo=1e-3, hi=1000) * 1e-3
+        for key in ("focal_length_sigma_mm", "nominal_sigma_deg"):
+            _num(w, f"{label}.{key}", lo=0, hi=180 if key == "nominal_sigma_deg" else None)
+        vec("principal_point_sigma_px", 2), vec("radial_distortion_sigma", 2)
+        if "centroid_sigma_px" in c:
+            _num(w, f"{label}.centroid_sigma_px", lo=0)
+        out.append(TrueCamera(str(_get(w, f"{label}.id")), int(size[0]), int(size[1]),
+                              cm.Intrinsics(F, pp[0], pp[1], k[0], k[1], a_mm), R))
     return out
 
 
@@ -284,8 +301,11 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     eop = am.earth_orientation(times)
     cat = load_hipparcos().brighter_than(mag_limit)
     positions = _get(cfg, "position")
-    R_enu_vf_pos = [rotations.matrix_from_ypr_deg([float(p["heading_deg"]), float(p["tilt_deg"]), 0.0])
-                    for p in positions]
+    R_enu_vf_pos = []
+    for k, p in enumerate(positions):
+        w = {f"position[{k}]": p}
+        R_enu_vf_pos.append(rotations.matrix_from_ypr_deg([_num(w, f"position[{k}].heading_deg"),
+                                                           _num(w, f"position[{k}].tilt_deg"), 0.0]))
 
     rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": [], "x_true": [], "y_true": []}
     for p, R_enu_vf in enumerate(R_enu_vf_pos):
@@ -389,6 +409,15 @@ def render_images(session: Session, truth_cams: list[TrueCamera], cfg: dict, rng
     (``gain`` e⁻/ADU) and Gaussian read noise, clipped at saturation."""
     r = {k: _num(cfg, f"render.{k}", lo=0) for k in ("psf_sigma_px", "background_adu", "read_noise_adu",
                                                       "gain_e_per_adu", "saturation_adu")}
+    for k in ("psf_sigma_px", "gain_e_per_adu"):
+        if not r[k] > 0:
+            raise ConfigError(f"simulation config: key 'render.{k}' expected a number > 0, got {r[k]!r}")
+    n_px = sum(c.width_px * c.height_px for c in truth_cams)
+    stored = 2 * n_px * len(session.frames)  # uint16 frames, all kept until written
+    if stored > MAX_IMAGE_BYTES or 8 * max(c.width_px * c.height_px for c in truth_cams) > MAX_IMAGE_BYTES // 8:
+        raise ConfigError(f"simulation config: --images would hold {stored / 1e9:.1f} GB of 16-bit frames "
+                          f"({len(session.frames)} frames × {n_px} px); expected at most {MAX_IMAGE_BYTES / 1e9:.0f} GB "
+                          "(fewer frames, smaller sensors, or no --images)")
     det = session.detections
     out = {}
     sig = r["psf_sigma_px"]
@@ -413,4 +442,35 @@ def render_images(session: Session, truth_cams: list[TrueCamera], cfg: dict, rng
 
 
 def write_simulation(sim: Simulation, out_dir, overwrite: bool = False) -> Path:
-    return write_session(sim.session, out_dir, overwrite=overwrite, image_arrays=sim.image_arrays)
+    """Write the simulated session, after reading it back: a configuration whose session breaks a rule of
+    the format (a sensor of 0 px, a humidity of 70, …) is a ConfigError naming that rule, and nothing is
+    written."""
+    import shutil
+    import tempfile
+    import warnings
+
+    from factorgraph_cal.session import read_session
+    from factorgraph_cal.tables import SessionError
+
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: already exists; choose a new output directory")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    check = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    try:
+        staged = write_session(sim.session, check / "session", image_arrays=sim.image_arrays)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                read_session(staged)
+        except SessionError as exc:
+            f = Path(exc.file)
+            rel = f.relative_to(staged) if staged in f.parents else f.name
+            raise ConfigError(f"simulation config: the session it makes is not valid — {rel}"
+                              f"{' ' + exc.where if exc.where else ''}: {exc.detail}") from None
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(staged, out)
+    finally:
+        shutil.rmtree(check, ignore_errors=True)
+    return out

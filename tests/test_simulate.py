@@ -1,6 +1,7 @@
 """The simulator: truth reproduces the detections within the injected noise (an exact χ² test),
 determinism, prior draws, rendered images, the committed sample sessions."""
 
+import re
 import warnings
 
 import numpy as np
@@ -234,6 +235,9 @@ def test_sample_session_reads_cleanly():
     ({"noise": {"wrong_id_fraction": 2.0}}, "key 'noise.wrong_id_fraction' expected a finite number in [0, 1]"),
     ({"scene": {"site": {"latitude_deg": 200.0}}}, "key 'scene.site.latitude_deg' expected a finite number in [-90, 90]"),
     ({"scene": {"mag_limit": -5.0}}, "no star brighter than scene.mag_limit -5"),
+    ({"position": [{"heading_deg": "north", "tilt_deg": 0.0, "duration_s": 60.0}]},
+     "key 'position[0].heading_deg' expected a finite number, got 'north'"),
+    ({"position": [{"heading_deg": 0.0, "duration_s": 60.0}]}, "missing key 'position[0].tilt_deg'"),
 ])
 def test_configurations_that_cannot_make_a_session_are_named(change, message):
     cfg = sim_mod.merge_config(small_paper_config(), change)
@@ -253,3 +257,32 @@ def test_unknown_configuration_keys_are_warned_about(tmp_path):
         warnings.simplefilter("error", sim_mod.ConfigWarning)
         f.write_text("[scene]\nframe_period_s = 20.0\n")
         sim_mod.load_config("paper", f)  # a known key: silent
+
+
+def test_camera_tables_and_the_written_session_are_checked(tmp_path):
+    """A camera table's values by key (lengths, ranges, types), the rendering's by key, a budget for
+    --images, and what is left — rules of the session format — by reading the session back before it
+    is renamed into place: a ConfigError naming the key, and nothing written."""
+    for key, value, message in (("principal_point_px", [1024.0], "key 'camera[1].principal_point_px' expected 2"),
+                                ("ypr_deg", [1, 2], "key 'camera[1].ypr_deg' expected 3 finite numbers"),
+                                ("width_px", 0, "key 'camera[1].width_px' expected a finite number in [1, 100000]"),
+                                ("centroid_sigma_px", "x", "key 'camera[1].centroid_sigma_px' expected a finite")):
+        cfg = small_paper_config()
+        cfg["camera"][1][key] = value
+        with pytest.raises(sim_mod.ConfigError, match=re.escape(message)):
+            sim_mod.simulate(cfg, seed=1)
+    cfg = small_paper_config()
+    cfg["camera"][1]["id"] = "cam1"  # the format's rule: ids unique
+    with pytest.raises(sim_mod.ConfigError, match=r"the session it makes is not valid — session.toml \[\[camera\]\] #2"):
+        sim_mod.write_simulation(sim_mod.simulate(cfg, seed=1), tmp_path / "dup")
+    assert not (tmp_path / "dup").exists() and list(tmp_path.iterdir()) == []
+    cfg = small_paper_config()
+    cfg["render"] = {**sim_mod.load_config("images")["render"], "psf_sigma_px": 0.0}
+    with pytest.raises(sim_mod.ConfigError, match="key 'render.psf_sigma_px' expected a number > 0"):
+        sim_mod.simulate(cfg, seed=1, images=True)
+    cfg = small_paper_config()  # 302 frames × 3 cameras × 2048² px × 2 bytes = 7.6 GB, over the 4 GB budget
+    cfg["render"] = sim_mod.load_config("images")["render"]
+    for p in cfg["position"]:
+        p["duration_s"] = 1500.0
+    with pytest.raises(sim_mod.ConfigError, match="--images would hold .* GB of 16-bit frames"):
+        sim_mod.simulate(cfg, seed=1, images=True)
