@@ -238,6 +238,17 @@ def _finite_array(value, shape, path, where, what):
     return a
 
 
+def _number(res, key, path, where, lo=None, hi=None, optional=False, integer=False):
+    v = res.get(key)
+    if v is None and optional:
+        return
+    ok = isinstance(v, int if integer else (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+    ok = ok and (lo is None or v >= lo) and (hi is None or v <= hi)
+    rng = f" in [{lo:g}, {hi:g}]" if lo is not None and hi is not None else f" ≥ {lo:g}" if lo is not None else ""
+    _check(ok, path, where, f"{'an integer' if integer else 'a finite number'}{rng}"
+                            f"{' or null' if optional else ''}, got {v!r}")
+
+
 def validate_results(res, path) -> dict:
     """Check a loaded results.json against what the readers (virtual camera, report) use: the format,
     the cameras (id, rotation 3×3, F > 0, principal point, distortion, 8×8 covariance), the joint
@@ -253,13 +264,21 @@ def validate_results(res, path) -> dict:
     for k, c in enumerate(cams):
         w = f"'cameras'[{k}]"
         _check(isinstance(c.get("id"), str), path, f"{w}.id", "a camera id")
+        _check(c["id"] not in ids, path, f"{w}.id", f"a camera id not used before, got {c['id']!r} again")
         ids.append(c["id"])
+        _number(c, "focal_length_mm", path, f"{w}.focal_length_mm", 1e-3, 1e5)
+        _number(c, "pixel_size_um", path, f"{w}.pixel_size_um", 1e-3, 1e3, optional=True)
+        for key in ("width_px", "height_px"):  # what the report draws and tabulates, as calibrate writes it
+            _number(c, key, path, f"{w}.{key}", 1, 100_000, integer=True)
+        for key in ("mapping_sigma_arcsec", "residual_rms_px", "residual_rms_before_px"):
+            _number(c, key, path, f"{w}.{key}", 0)
+        _number(c, "n_stars", path, f"{w}.n_stars", 0, integer=True)
+        for key in ("ypr_deg", "ypr_sigma_arcsec"):
+            _finite_array(c.get(key), (3,), path, f"{w}.{key}", "three angles")
         R = _finite_array(c.get("rotation"), (3, 3), path, f"{w}.rotation", "a rotation")
         _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), path, f"{w}.rotation", "an orthonormal rotation")
-        F = c.get("focal_length_mm")
-        _check(isinstance(F, (int, float)) and not isinstance(F, bool) and np.isfinite(F) and F > 0, path,
-               f"{w}.focal_length_mm", f"a focal length > 0 (mm), got {F!r}")
-        _finite_array(c.get("principal_point_px"), (2,), path, f"{w}.principal_point_px", "a point")
+        pp = _finite_array(c.get("principal_point_px"), (2,), path, f"{w}.principal_point_px", "a point")
+        _check(np.all(np.abs(pp) < 1e6), path, f"{w}.principal_point_px", f"a point on a sensor, got {pp.tolist()}")
         _finite_array(c.get("radial_distortion"), (2,), path, f"{w}.radial_distortion", "[k1, k2]")
         _finite_array(c.get("covariance"), (8, 8), path, f"{w}.covariance", "a covariance")
     _check(res["reference_camera"] in ids, path, "'reference_camera'", f"one of the cameras {ids}")
@@ -273,15 +292,23 @@ def validate_results(res, path) -> dict:
     else:
         _finite_array(cov.get("matrix"), (n, n), path, "'covariance'.matrix", "a square matrix over the parameters")
     frames = res["frames"]
-    _check(isinstance(frames, list), path, "'frames'", "a list of frame objects")
+    _check(isinstance(frames, list) and frames, path, "'frames'", "a non-empty list of frame objects")
     for k, f in enumerate(frames):
         _check(isinstance(f, dict) and isinstance(f.get("frame"), int), path, f"'frames'[{k}].frame",
                "a frame number")
-        _finite_array(f.get("rotation"), (3, 3), path, f"'frames'[{k}].rotation", "a rotation")
-    s0 = res["sigma0"]
-    _check(isinstance(s0, (int, float)) and np.isfinite(s0) and s0 > 0, path, "'sigma0'", f"a number > 0, got {s0!r}")
-    _check(isinstance(res["outliers"], list) and all(isinstance(o, list) and len(o) == 3 for o in res["outliers"]),
+        R = _finite_array(f.get("rotation"), (3, 3), path, f"'frames'[{k}].rotation", "a rotation")
+        _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), path, f"'frames'[{k}].rotation", "an orthonormal rotation")
+    _number(res, "sigma0", path, "'sigma0'", 1e-6, 1e6)
+    _number(res, "variance_factor", path, "'variance_factor'", 0, optional=True)
+    for key in ("zenith_limit_deg", "robust_threshold_px", "image_motion_sigma_arcsec"):
+        _number(res, key, path, f"'{key}'", 0, optional=True)
+    for key in ("n_observations", "n_outliers", "iterations"):
+        _number(res, key, path, f"'{key}'", 0, optional=True, integer=True)
+    _check(all(isinstance(o, list) and len(o) == 3 and isinstance(o[0], int) and isinstance(o[1], str)
+               and isinstance(o[2], str) for o in res["outliers"]) if isinstance(res["outliers"], list) else False,
            path, "'outliers'", "a list of [frame, camera, star_id]")
+    for key in ("excluded", "earth_orientation"):
+        _check(key not in res or isinstance(res[key], dict), path, f"'{key}'", "an object")
     return res
 
 
