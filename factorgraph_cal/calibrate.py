@@ -58,9 +58,11 @@ class CalibrationWarning(UserWarning):
 GROSS_FACTOR = 10.0  # a residual beyond 10 × the robust threshold (4 × the MAD sigma) is a gross outlier
 
 
-def _warn_gross_outliers_in_least_squares(f, problem, det) -> None:
-    """Plain least squares (--no-robust) lets a misidentified star, hundreds of pixels off, drag the whole
-    solution; warn with their number and the worst, naming frame, camera and star."""
+def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squares without the robust loss",
+                                          advice: str = "calibrate with the robust loss (without --no-robust)") -> None:
+    """Plain least squares (--no-robust), or a Huber threshold so wide that it is (--robust), lets a
+    misidentified star, hundreds of pixels off, drag the whole solution; warn with their number and the
+    worst, naming frame, camera and star. Only stars that kept more than half their weight count."""
     import warnings
 
     keys = list(f.residuals_after)
@@ -72,17 +74,19 @@ def _warn_gross_outliers_in_least_squares(f, problem, det) -> None:
     threshold = 4.0 * 1.4826 * float(np.median(np.abs(e[ok])))
     if threshold <= 1e-9:  # noise-free data: no scale to judge by
         return
-    gross = ok & (r > GROSS_FACTOR * threshold)
+    weight = np.concatenate([np.broadcast_to(np.asarray(problem.blocks[k].weight, float), (len(f.residuals_after[k]),))
+                             for k in keys])
+    gross = ok & (r > GROSS_FACTOR * threshold) & (weight > 0.5)
     if not gross.any():
         return
     rows = np.concatenate([problem.block_rows[k] for k in keys])
     worst = int(rows[np.nanargmax(np.where(ok, r, -np.inf))])
     warnings.warn(CalibrationWarning(
-        f"least squares without the robust loss: {int(gross.sum())} stars have residuals beyond "
-        f"{GROSS_FACTOR:.0f} × the robust threshold ({GROSS_FACTOR * threshold:.2f} px) — the largest "
+        f"{how}: {int(gross.sum())} stars with full weight have residuals beyond "
+        f"{GROSS_FACTOR:.0f} × 4 × the MAD sigma of the residuals ({GROSS_FACTOR * threshold:.2f} px) — the largest "
         f"{float(np.nanmax(r[ok])):.0f} px, frame {int(det.frame[worst])} camera {det.camera[worst]} "
         f"{det.star_id[worst]} — and drag the solution (sigma0 {f.scale * np.sqrt(f.variance_factor):.1f}); "
-        f"check those identifications, or calibrate with the robust loss (without --no-robust)"), stacklevel=2)
+        f"check those identifications, or {advice}"), stacklevel=2)
 
 
 @dataclass
@@ -734,6 +738,10 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             max_outer=options.max_outer, say=say)
     if not options.robust:
         _warn_gross_outliers_in_least_squares(f, problem, session.detections)
+    elif options.robust_px is not None:
+        _warn_gross_outliers_in_least_squares(f, problem, session.detections,
+                                              f"the robust threshold --robust {options.robust_px:g} px",
+                                              "leave --robust to its default (4 × the robust residual sigma)")
     if not options.fix_intrinsics:  # estimated here, or in the sequential mode's first step
         for i, cid in enumerate(problem.camera_ids):
             cam = session.camera(cid)

@@ -302,6 +302,9 @@ def cmd_detect(args) -> int:
     write_session(replace(session, detections=dets), out)
     for line in report.lines():
         print(line)
+    if report.n_identified == 0:
+        print(f"fgcal: warning: no star was identified in any image ({report.n_detections} detections); "
+              "check --k-sigma, --max-centroids and the cameras' focal lengths in session.toml", file=sys.stderr)
     print(f"wrote {out} (images copied, detections.csv with star_id)")
     return EXIT_OK
 
@@ -342,6 +345,8 @@ def cmd_attitude(args) -> int:
     if Path(out).is_dir():
         raise OutputPathError(f"{out}: is a directory; -o takes the CSV file to write")
     session, vc = _virtual_camera(args)
+    if args.cameras is not None and not all(c.strip() for c in args.cameras.split(",")):
+        raise OutputPathError(f"--cameras {args.cameras!r}: expected camera ids separated by commas, e.g. cam1,cam3")
     cams = args.cameras.split(",") if args.cameras else list(vc.cameras)
     unknown = [c for c in cams if c not in vc.cameras]
     if unknown:
@@ -430,16 +435,6 @@ def cmd_study(args) -> int:
     return EXIT_OK
 
 
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text!r}")
-    return n
-
-
 def _number_in(lo: float, hi: float, *, lo_open=True, what="a number"):
     """argparse type: a finite float in (lo, hi] (or [lo, hi] with lo_open=False)."""
     def parse(text: str) -> float:
@@ -455,14 +450,15 @@ def _number_in(lo: float, hi: float, *, lo_open=True, what="a number"):
     return parse
 
 
-def _int_at_least(lo: int):
+def _int_at_least(lo: int, hi: int | None = None):
     def parse(text: str) -> int:
         try:
             n = int(text)
         except ValueError:
             n = lo - 1
-        if n < lo:
-            raise argparse.ArgumentTypeError(f"expected a whole number ≥ {lo}, got {text!r}")
+        if n < lo or (hi is not None and n > hi):
+            raise argparse.ArgumentTypeError(f"expected a whole number ≥ {lo}" + (f" and ≤ {hi}" if hi else "")
+                                             + f", got {text!r}")
         return n
     return parse
 
@@ -563,7 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "exists; otherwise serve it on localhost and print the address to open.")
     v.add_argument("target", type=Path, metavar="OUT|FILE.rrd")
     v.add_argument("--web", action="store_true", help="serve to a web browser even where a display exists")
-    v.add_argument("--port", type=int, help="web viewer port (default: a free one)")
+    v.add_argument("--port", type=_int_at_least(1, 65535), help="web viewer port (default: a free one)")
     v.set_defaults(func=cmd_view)
 
     d = sub.add_parser("detect", help="detect and identify the stars of a session's images",
@@ -596,7 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("session", type=Path, help="the session directory that was calibrated")
     a.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
     a.add_argument("--cameras", help="comma-separated camera ids (default: all calibrated cameras)")
-    a.add_argument("--brightest", type=_positive_int, metavar="R",
+    a.add_argument("--brightest", type=_int_at_least(2), metavar="R",
                    help="use R stars, the brightest first (see --selection)")
     add_selection_argument(a)
     a.add_argument("-o", "--output", type=Path, help="CSV file (default: attitude.csv beside results.json)")

@@ -128,6 +128,16 @@ def read_residuals(path) -> ResidualTable:
     bad = set(data["status"].tolist()) - set(STATUSES)
     if bad:
         raise OutputError(f"{path}: column 'status': unknown values {sorted(bad)} (expected {', '.join(STATUSES)})")
+    from factorgraph_cal.tables import parse_utc
+
+    first = {}
+    for k, t in enumerate(data["time_utc"].tolist()):  # one parse per frame time, not per star
+        first.setdefault(t, k)
+    for t, k in first.items():
+        try:
+            parse_utc(t)
+        except ValueError as exc:
+            raise OutputError(f"{path}: row {k + 2}: column 'time_utc': {exc}") from None
     used = data["status"] == "used"
     if not used.any():
         raise OutputError(f"{path}: no row with status 'used'; expected the residuals of a calibration's stars")

@@ -105,6 +105,8 @@ def test_two_percent_wrong_ids_robust_vs_not(tmp_path):
         e_plain = max(mapping(cal.calibrate(dirty, cal.Options(robust=False)), dirty)[0].values())
     import warnings
 
+    with pytest.warns(cal.CalibrationWarning, match=r"the robust threshold --robust 1e\+06 px: \d+ stars with full"):
+        cal.calibrate(dirty, cal.Options(robust_px=1e6))  # a threshold so wide it is least squares
     with warnings.catch_warnings():  # no misidentifications: least squares is fine and says nothing
         warnings.simplefilter("error", cal.CalibrationWarning)
         cal.calibrate(clean, cal.Options(robust=False))

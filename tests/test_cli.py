@@ -329,3 +329,17 @@ def test_one_camera_with_held_intrinsics_goes_through_attitude_and_study(tmp_pat
     assert len(rows) == 138 and all(float(r["sigma_arcsec"]) > 0 for r in rows)
     assert main(["study", str(s), "--calibration", str(out / "results.json"), "-o", str(tmp_path / "st"),
                  "--quiet"]) == 0
+
+
+def test_detect_warns_when_nothing_is_identified(tmp_path, capsys):
+    assert main(["detect", str(helpers.SAMPLE_IMAGES), "-o", str(tmp_path / "d"), "--k-sigma", "1000",
+                 "--quiet"]) == 0  # a valid, if useless, request: the session is written, and said to be empty
+    assert "warning: no star was identified in any image (0 detections)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["attitude", "s", "--calibration", "r.json", "--brightest", "1"],
+                                  ["view", "x", "--port", "99999"]])
+def test_more_out_of_range_options(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and f"argument {argv[-2]}: expected a whole number" in capsys.readouterr().err
