@@ -730,6 +730,12 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     if options.mode == "sequential" and not options.fix_intrinsics:
         fixed_p, intr_cov, step1_rms = _intrinsics_first(problem, options, say)
         gopt = gr.GraphOptions(False, sigma_c, fixed_p)
+        import warnings
+
+        warnings.warn(CalibrationWarning(
+            "sequential mode: the orientations' covariance is conditional on the first step's intrinsics, so it "
+            "is over-confident (actual/predicted 1.7–2.1 over 20 simulated sessions, README); use --mode joint "
+            "for an error budget"), stacklevel=2)
     elif options.fix_intrinsics:
         gopt = gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
     else:

@@ -138,7 +138,8 @@ def test_two_and_four_cameras_calibrate_as_well(tmp_path, n_cameras):
 
 def test_sequential_mode_residuals_bounded_by_the_intrinsic_step(tmp_path):
     s = session_of(tmp_path, short_paper(), 61)
-    c = cal.calibrate(s, cal.Options(mode="sequential"))
+    with pytest.warns(cal.CalibrationWarning, match="sequential mode: the orientations' covariance is conditional"):
+        c = cal.calibrate(s, cal.Options(mode="sequential"))
     assert set(c.intrinsic_step_rms_px) == {"cam1", "cam2", "cam3"}
     for r in c.cameras:
         step1 = c.intrinsic_step_rms_px[r.id]
