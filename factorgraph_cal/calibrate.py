@@ -28,6 +28,7 @@ the intrinsics held.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import gtsam
@@ -63,8 +64,6 @@ def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squ
     """Plain least squares (--no-robust), or a Huber threshold so wide that it is (--robust), lets a
     misidentified star, hundreds of pixels off, drag the whole solution; warn with their number and the
     worst, naming frame, camera and star. Only stars that kept more than half their weight count."""
-    import warnings
-
     keys = list(f.residuals_after)
     e = np.concatenate([f.residuals_after[k] for k in keys])
     r = np.linalg.norm(e, axis=1)
@@ -730,8 +729,6 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     if options.mode == "sequential" and not options.fix_intrinsics:
         fixed_p, intr_cov, step1_rms = _intrinsics_first(problem, options, say)
         gopt = gr.GraphOptions(False, sigma_c, fixed_p)
-        import warnings
-
         warnings.warn(CalibrationWarning(
             "sequential mode: the orientations' covariance is conditional on the first step's intrinsics, so it "
             "is over-confident (actual/predicted 1.7–2.1 over 20 simulated sessions, README); use --mode joint "

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal import __version__
-from factorgraph_cal.atomic import OutputPathError
+from factorgraph_cal.atomic import OutputPathError, refuse_input_overlap
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -159,8 +159,6 @@ def cmd_calibrate(args) -> int:
     from factorgraph_cal.calibrate import calibrate
     from factorgraph_cal.results import calibration_files, write_outputs
 
-    from factorgraph_cal.atomic import refuse_input_overlap
-
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
     out = args.output or default_output(args.session)
     refuse_input_overlap(out, [args.session], "output directory")
@@ -212,8 +210,8 @@ def cmd_view(args) -> int:
 
 @contextmanager
 def _sigterm_interrupts():
-    """While inside, SIGTERM (a job scheduler's or a kill's) ends a long run as Ctrl-C does: pending
-    jobs are cancelled, staging directories removed, the lock released (finished outputs stay and
+    """While inside (all of ``main``), SIGTERM (a job scheduler's or a kill's) ends a run as Ctrl-C does:
+    pending jobs are cancelled, staging directories removed, the lock released (finished outputs stay and
     --skip-done resumes). The previous handler is restored on leaving."""
     import signal
     import threading
@@ -236,17 +234,14 @@ def cmd_batch(args) -> int:
     """Calibrate many sessions, one job each, locally or on a Dask cluster."""
     from factorgraph_cal import batch
 
-    from factorgraph_cal.atomic import refuse_input_overlap
-
     say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
     for sess in args.sessions:  # DIR/<session name>, replaced whole, against every session
         refuse_input_overlap(Path(args.output) / Path(sess).resolve().name, args.sessions, "batch output directory")
     # DIR itself is never replaced (only its DIR/<name>, batch.csv and the lock are written): it may hold
     # the sessions, but not be or lie inside one
     refuse_input_overlap(args.output, args.sessions, "batch output directory", replaced_whole=False)
-    with _sigterm_interrupts():
-        rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
-                               jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
+    rows = batch.run_batch(args.sessions, args.output, calibration_options(args), engine=args.engine,
+                           jobs=args.jobs, scheduler=args.scheduler, skip_done=args.skip_done, say=say)
     print(batch.table_text(rows), end="")
     print(f"wrote {args.output}/<session>/ and {args.output}/{batch.SUMMARY}")
     return EXIT_FAILURE if any(r.get("status") == "failed" for r in rows) else EXIT_OK
@@ -265,9 +260,8 @@ def cmd_montecarlo(args) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.runs))
     label = (f"of preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
              + (f" {' '.join(args.set)}" if args.set else "") + f", seeds {seeds[0]}–{seeds[-1]}")
-    with _sigterm_interrupts():
-        stats = mc.study(cfg, calibration_options(args), seeds, out, engine=args.engine, jobs=args.jobs,
-                         scheduler=args.scheduler, skip_done=args.skip_done, say=say, label=label)
+    stats = mc.study(cfg, calibration_options(args), seeds, out, engine=args.engine, jobs=args.jobs,
+                     scheduler=args.scheduler, skip_done=args.skip_done, say=say, label=label)
     print(f"montecarlo {label}")
     print(mc.table_text(stats), end="")
     for f in stats["failed"]:
@@ -291,8 +285,6 @@ def cmd_detect(args) -> int:
         raise SessionError(args.session, "", "the session has no images/<camera>/<frame> files to detect stars in")
     src = Path(args.session).resolve()
     out = args.output or src.parent / f"{src.name}-detected"
-    from factorgraph_cal.atomic import refuse_input_overlap
-
     refuse_input_overlap(out, [src], "new session")
     say(f"detecting stars in {len(session.images)} images of {len(session.cameras)} cameras")
     dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
@@ -337,8 +329,6 @@ def cmd_attitude(args) -> int:
     from factorgraph_cal.atomic import staged_file
     from factorgraph_cal.calibrate import ypr_sigma_arcsec
     from factorgraph_cal.virtual_camera import attitude_of, frame_stars, sigma_arcsec
-
-    from factorgraph_cal.atomic import refuse_input_overlap
 
     out = args.output or Path(args.calibration).parent / "attitude.csv"
     refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV", replaced_whole=False)
@@ -390,8 +380,6 @@ def cmd_study(args) -> int:
     from factorgraph_cal import study
     from factorgraph_cal.atomic import staged_directory
     from factorgraph_cal.virtual_camera import frame_stars
-
-    from factorgraph_cal.atomic import refuse_input_overlap
 
     out = args.output or Path(args.calibration).parent / "study"
     refuse_input_overlap(out, [args.session, args.calibration], "study directory")
