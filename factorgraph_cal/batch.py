@@ -22,10 +22,18 @@ import traceback
 import warnings
 from pathlib import Path
 
+from factorgraph_cal.atomic import (
+    OutputDir,
+    OutputPathError,
+    check_claimable,
+    read_manifest,
+    read_regular_file,
+    verify_files,
+)
+
 MARKER = "batch.json"
 MARKER_FORMAT = "factorgraph-cal-batch/1"
 SUMMARY = "batch.csv"
-LOCK = ".fgcal-batch.lock"
 
 
 def load_for_calibration(path, say=None):
@@ -96,27 +104,33 @@ def marker_text(files: dict, session_path, fingerprint: str, options) -> str:
 
 def check_complete(out_dir, fingerprint: str, options) -> tuple[bool, str]:
     """Whether ``out_dir`` holds a complete, verified batch output of this session and options,
-    and if not, why."""
+    and if not, why. Only the files of the output's own manifest are read (each a regular file
+    inside it, opened without following links): a marker naming anything else is damaged."""
     out = Path(out_dir)
     if not out.exists():
         return False, "no output yet"
     try:
-        m = json.loads((out / MARKER).read_text("utf-8"))
-    except FileNotFoundError:
+        manifest = read_manifest(out)
+    except OutputPathError as exc:
+        return False, str(exc)
+    if manifest is None or manifest["kind"] != "calibration":
+        return False, f"{out}: not an fgcal calibration output"
+    same, missing, changed = verify_files(out, manifest["files"])
+    if missing or changed:
+        return False, f"{out / (missing + changed)[0]}: missing or changed since it was written"
+    if MARKER not in same:
         return False, f"{out}: no {MARKER} (not written by a finished fgcal batch)"
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    try:
+        m = json.loads(read_regular_file(out / MARKER, 16 << 20).decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         return False, f"{out / MARKER}: unreadable ({exc})"
     if not isinstance(m, dict) or m.get("format") != MARKER_FORMAT or not isinstance(m.get("files"), dict):
         return False, f"{out / MARKER}: expected format {MARKER_FORMAT!r} with a 'files' table"
     if "results.json" not in m["files"]:
         return False, f"{out / MARKER}: does not list results.json"
     for name, digest in m["files"].items():
-        try:
-            data = (out / name).read_bytes()
-        except OSError:
-            return False, f"{out / name}: missing"
-        if _sha256(data) != digest:
-            return False, f"{out / name}: changed since it was written (SHA-256 differs)"
+        if name not in same or same[name] != digest:  # names only files of the manifest, as written
+            return False, f"{out / MARKER}: damaged marker ('files' names {str(name)[:60]!r}, not a file of this output)"
     if m.get("session_sha256") != fingerprint:
         return False, "the session's files changed since it was calibrated"
     if m.get("options") != options_dict(options):
@@ -160,8 +174,7 @@ def calibrate_one(session_path: str, out_dir: str, options) -> dict:
             write_outputs(out_dir, files)
             res = json.loads(files["results.json"])
             out = {"status": "ok", **summary_of(res)}
-        except (SessionError, ConfigError, AstrometryError, CalibrationError, FileExistsError, FileNotFoundError,
-                PermissionError) as exc:
+        except (SessionError, ConfigError, AstrometryError, CalibrationError, OutputPathError, OSError) as exc:
             out = {"status": "failed", "error": " ".join(str(exc).split())}
         except Exception as exc:  # a bug or an unforeseen input: reported, the batch goes on
             out = {"status": "failed", "error": f"unexpected {type(exc).__name__}: {exc}",
@@ -189,43 +202,30 @@ def plan(sessions: list, out_dir) -> list[tuple[Path, Path]]:
     return pairs
 
 
-def _stale_staging(out: Path) -> list[Path]:
-    return [p for p in out.parent.glob(f".{out.name}.*.tmp") if p.is_dir()] + \
-        [p for p in out.parent.glob(f".{out.name}.*.old") if p.is_dir()]
-
-
 def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, scheduler=None, skip_done=False,
               say=None) -> list[dict]:
-    """Calibrate every session (one job each) and write ``DIR/batch.csv``; returns one row per session."""
-    import fcntl
-    import shutil
+    """Calibrate every session (one job each) and write ``DIR/batch.csv``; returns one row per session.
 
+    ``DIR`` is a batch output (atomic.OutputDir, locked for the whole batch); every ``DIR/<session>``
+    is a calibration output of its own, checked before any job starts."""
     from factorgraph_cal.engines import executor, run_jobs, validate
 
     say = say or (lambda m: None)
     validate(engine, jobs, scheduler)
     out_dir = Path(out_dir)
     pairs = plan(sessions, out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    lock = open(out_dir / LOCK, "w")
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        lock.close()
-        raise FileExistsError(f"{out_dir}: another fgcal batch is writing into it ({out_dir / LOCK} is locked)") \
-            from None
-    try:
+    with OutputDir(out_dir, "batch", names=[SUMMARY], say=say) as od:
+        for _, out in pairs:
+            check_claimable(out, "calibration")
+        od.commit(keep=True)  # DIR is marked ours now: a killed batch leaves DIR/<session> in a DIR of ours
         rows = [{"session": out.name, "path": str(s), "output": str(out)} for s, out in pairs]
         todo = []
         for k, (s, out) in enumerate(pairs):
-            # under the lock no other batch writes here: staging left by a killed run is ours to remove
-            for p in _stale_staging(out):
-                shutil.rmtree(p, ignore_errors=True)
             if skip_done:
                 fp = session_fingerprint(s) if s.is_dir() else ""
                 ok, why = check_complete(out, fp, options) if fp else (False, "no such session directory")
                 if ok:
-                    res = json.loads((out / "results.json").read_text("utf-8"))
+                    res = json.loads(read_regular_file(out / "results.json", 256 << 20).decode("utf-8"))
                     rows[k].update(status="skipped", **summary_of(res), seconds=0.0)
                     say(f"batch: {out.name}: skipped, complete in {out}")
                     continue
@@ -254,18 +254,15 @@ def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, sc
             with executor(engine, jobs, scheduler, say=say) as ex:
                 run_jobs(ex, calibrate_one, [(str(pairs[k][0]), str(pairs[k][1]), options) for k in todo],
                          on_done=done)
-        write_summary_csv(rows, out_dir / SUMMARY)
+        od.write(SUMMARY, summary_csv(rows))
+        od.commit()
         return rows
-    finally:
-        lock.close()
 
 
-def write_summary_csv(rows: list[dict], path) -> None:
+def summary_csv(rows: list[dict]) -> str:
     """One line per (session, camera): status, σ0, mapping σ, seconds; failed sessions with their error."""
     import csv
     import io
-
-    from factorgraph_cal.atomic import staged_file
 
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
@@ -276,8 +273,7 @@ def write_summary_csv(rows: list[dict], path) -> None:
             w.writerow([r["session"], r.get("status", "not run"),
                         "" if r.get("sigma0") is None else f"{r['sigma0']:.6g}", cam or "",
                         "" if v is None else f"{v:.6g}", f"{r.get('seconds', 0.0):.2f}", r.get("error", "")])
-    with staged_file(path) as tmp:
-        tmp.write_text(buf.getvalue(), encoding="utf-8")
+    return buf.getvalue()
 
 
 def table_text(rows: list[dict]) -> str:

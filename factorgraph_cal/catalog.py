@@ -46,7 +46,10 @@ def canonical_star_id(star_id: str) -> str:
     """``"HIP 0032349"``, ``"HIP32349"`` → ``"HIP 32349"``; other ids unchanged (stripped)."""
     s = star_id.strip()
     m = _HIP_ID.fullmatch(s)
-    return f"HIP {int(m.group(1))}" if m else s
+    if not m:
+        return s
+    digits = m.group(1)  # int() of thousands of digits is refused (and no HIP number is that long)
+    return f"HIP {int(digits) if len(digits) <= 30 else digits}"
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import unicodedata
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,13 +16,27 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal import __version__
-from factorgraph_cal.atomic import OutputPathError, refuse_input_overlap
+from factorgraph_cal.atomic import (
+    OutputDir,
+    OutputPathError,
+    check_single_file_target,
+    refuse_input_overlap,
+    refuse_interrupted,
+    staged_file,
+)
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 
+def printable(text: str) -> str:
+    """``text`` with terminal control characters (ESC, BEL, CR, …; text from input can carry them) shown
+    as escapes instead of acting on the terminal; newlines and tabs kept."""
+    return "".join(c if c in "\n\t" or (unicodedata.category(c) not in ("Cc", "Cf") or c == "\u200d")
+                   else f"\\x{ord(c):02x}" if ord(c) < 256 else f"\\u{ord(c):04x}" for c in str(text))
+
+
 def _print_warning(message, category, filename, lineno, file=None, line=None):
-    print(f"fgcal: warning: {message}", file=sys.stderr)
+    print(printable(f"fgcal: warning: {' '.join(str(message).split())}"), file=sys.stderr)
 
 
 def _utc_seconds(canonical: str) -> float:
@@ -114,7 +129,7 @@ def cmd_info(args) -> int:
                 up = (R_enu_vf @ tc.R_vf_cam)[:, 2, 2]  # ENU up-component of the boresight
                 z = np.degrees(np.arccos(np.clip(up, -1, 1)))
                 p(f"  {tc.id:<10} {z.min():6.2f}° … {z.max():6.2f}°")
-    print("\n".join(out))
+    print(printable("\n".join(out)))
     return EXIT_OK
 
 
@@ -122,13 +137,16 @@ def cmd_simulate(args) -> int:
     """Simulate a session with known truth and write it."""
     from factorgraph_cal.simulate import load_config, simulate, write_simulation
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    say = _say(args)
     cfg = load_config(args.preset, args.config)
-    if args.output.exists():
-        raise FileExistsError(f"{args.output}: already exists; choose a new output directory")
-    say(f"simulating preset {args.preset!r}" + (f" with {args.config}" if args.config else "") + f", seed {args.seed}")
-    sim = simulate(cfg, seed=args.seed, images=args.images, progress=say)
-    out = write_simulation(sim, args.output)
+    if args.config is not None:
+        refuse_input_overlap(args.output, [args.config], "new session")
+    with OutputDir(args.output, "session", say=say) as od:  # claimed before the simulation runs
+        say(f"simulating preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
+            + f", seed {args.seed}")
+        sim = simulate(cfg, seed=args.seed, images=args.images, progress=say)
+        out = write_simulation(sim, od)
+        _kept_note(od, say)
     s = sim.session
     print(f"wrote {out}: {len(s.cameras)} cameras, {len(s.frames)} frames, {len(s.detections)} detections"
           f" ({len(sim.wrong_rows)} wrong identifications)" + (f", {len(sim.image_arrays)} images" if args.images else ""))
@@ -152,52 +170,74 @@ def calibration_options(args):
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")
 
 
+def _say(args):
+    return (lambda m: None) if getattr(args, "quiet", False) else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+
+
+def _kept_note(od, say) -> None:
+    if od.kept:
+        say(f"{od.path}: kept what is not this output's ({', '.join(od.kept[:5])}{' …' if len(od.kept) > 5 else ''})")
+
+
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
+    from contextlib import ExitStack
+
     from factorgraph_cal import inspection  # issue 8: residuals.csv, report.html, the --rrd recording
     from factorgraph_cal.batch import load_for_calibration
     from factorgraph_cal.calibrate import calibrate
-    from factorgraph_cal.results import calibration_files, write_outputs
+    from factorgraph_cal.results import calibration_files
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    say = _say(args)
     out = args.output or default_output(args.session)
     refuse_input_overlap(out, [args.session], "output directory")
+    names = [n for n in OUTPUT_FILES if not (args.no_report and n == "report.html")]
+    rrd_inside = None
     if args.rrd is not None:
-        rrd, out_r = Path(args.rrd).resolve(), Path(out).resolve()
-        if Path(args.rrd).is_dir() or rrd == out_r:
-            raise OutputPathError(f"{args.rrd}: --rrd names a directory; give a file name (e.g. session.rrd)")
         refuse_input_overlap(args.rrd, [args.session], "--rrd recording", replaced_whole=False)
-        if out_r in rrd.parents and (rrd.parent != out_r or rrd.name in OUTPUT_FILES):
-            raise OutputPathError(f"{args.rrd}: --rrd inside the output directory must be a file of its own "
-                                  f"directly in it (not one of {', '.join(OUTPUT_FILES)}, not in a subdirectory)")
-    session = load_for_calibration(args.session, say=say)
-    opts = calibration_options(args)
-    say(f"calibrating {session.name!r}: {len(session.cameras)} cameras, {len(session.frames)} frames "
-        f"({opts.mode}, {opts.model} model)")
-    cal = calibrate(session, opts, say=say)
-    files = calibration_files(cal)
-    extra = inspection.outputs(session, cal, files["results.json"], out, report=not args.no_report, rrd=args.rrd,
-                               say=say)
-    files.update(extra.files)
-    try:
-        write_outputs(out, files)
-        extra.commit()
-    finally:
-        extra.discard()
-    print(files["summary.txt"], end="")
-    print(f"wrote {out}/{', '.join(files)} ({cal.seconds:.1f} s)")
-    for _, final in extra.external:
-        print(f"wrote {final}")
+        rrd_inside = inspection.rrd_target(args.rrd, out, OUTPUT_FILES)
+    with ExitStack() as stack:  # every output claimed before any work
+        od = stack.enter_context(OutputDir(out, "calibration", names=names + [rrd_inside] * bool(rrd_inside),
+                                           say=say))
+        rrd_file = None
+        if args.rrd is not None:
+            rrd_file = od.file(rrd_inside) if rrd_inside else stack.enter_context(staged_file(args.rrd))
+        session = load_for_calibration(args.session, say=say)
+        opts = calibration_options(args)
+        say(f"calibrating {session.name!r}: {_count(len(session.cameras), 'camera')}, "
+            f"{_count(len(session.frames), 'frame')} ({opts.mode}, {opts.model} model)")
+        cal = calibrate(session, opts, say=say)
+        files = calibration_files(cal)
+        for name, text in files.items():
+            od.write(name, text)
+        written = list(files) + inspection.write(od, session, cal, files["results.json"], report=not args.no_report,
+                                                 rrd_file=rrd_file, say=say)
+        od.commit()
+        _kept_note(od, say)
+    print(printable(files["summary.txt"]), end="")
+    print(f"wrote {out}/{', '.join(written + [rrd_inside] * bool(rrd_inside))} (calibration {cal.seconds:.1f} s)")
+    if args.rrd is not None and not rrd_inside:
+        print(f"wrote {args.rrd}")
     return EXIT_OK
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def cmd_report(args) -> int:
     """report.html of a calibration output directory (results.json, residuals.csv, study figures)."""
     from factorgraph_cal import report
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    path = report.write_report(args.output_dir, say=say)
-    print(f"wrote {path}")
+    say = _say(args)
+    out = Path(args.output_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"{out}: no such output directory; expected the output of fgcal calibrate")
+    res, table = report.load_output(out)  # what is wrong in results.json or residuals.csv, said first
+    with OutputDir(out, "calibration", names=[report.REPORT_FILE], say=say) as od:
+        od.write(report.REPORT_FILE, report.build_html(res, table, out, say))
+        od.commit(keep=True)
+    print(f"wrote {out / report.REPORT_FILE}")
     return EXIT_OK
 
 
@@ -275,9 +315,9 @@ def cmd_detect(args) -> int:
     from dataclasses import replace
 
     from factorgraph_cal.identify import detect_session
-    from factorgraph_cal.session import read_session, write_session
+    from factorgraph_cal.session import read_session, write_session_files
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    say = _say(args)
     session = read_session(args.session)
     if not session.images:
         from factorgraph_cal.tables import SessionError
@@ -286,12 +326,15 @@ def cmd_detect(args) -> int:
     src = Path(args.session).resolve()
     out = args.output or src.parent / f"{src.name}-detected"
     refuse_input_overlap(out, [src], "new session")
-    say(f"detecting stars in {len(session.images)} images of {len(session.cameras)} cameras")
-    dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
-                                  matched_filter_sigma_px=args.matched_filter_sigma_px,
-                                  median_background=args.median_background, keep_saturated=args.keep_saturated,
-                                  max_centroids=args.max_centroids, deblend=not args.no_deblend)
-    write_session(replace(session, detections=dets), out)
+    with OutputDir(out, "session", say=say) as od:  # claimed before the detection runs
+        say(f"detecting stars in {_count(len(session.images), 'image')} of {_count(len(session.cameras), 'camera')}")
+        dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
+                                      matched_filter_sigma_px=args.matched_filter_sigma_px,
+                                      median_background=args.median_background, keep_saturated=args.keep_saturated,
+                                      max_centroids=args.max_centroids, deblend=not args.no_deblend)
+        write_session_files(replace(session, detections=dets), od)
+        od.commit()
+        _kept_note(od, say)
     for line in report.lines():
         print(line)
     if report.n_identified == 0:
@@ -307,6 +350,7 @@ def _virtual_camera(args):
 
     from factorgraph_cal.results import ResultsError
 
+    refuse_interrupted(Path(args.calibration).parent, "calibration output")
     session = read_session(args.session)
     try:
         vc = VirtualCamera.from_results(args.calibration, session)
@@ -320,20 +364,22 @@ def _virtual_camera(args):
     return session, vc
 
 
+ATTITUDE_HEADER = ("frame,time_utc,psi_deg,theta_deg,gamma_deg,psi_sigma_arcsec,theta_sigma_arcsec,"
+                   "gamma_sigma_arcsec,sigma_arcsec,n_stars")
+
+
 def cmd_attitude(args) -> int:
     """Per-frame attitude of the virtual camera, with its 1σ from P_θ, to CSV."""
     import csv
     import io
 
     from factorgraph_cal import rotations
-    from factorgraph_cal.atomic import staged_file
     from factorgraph_cal.calibrate import ypr_sigma_arcsec
     from factorgraph_cal.virtual_camera import attitude_of, frame_stars, sigma_arcsec
 
     out = args.output or Path(args.calibration).parent / "attitude.csv"
     refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV", replaced_whole=False)
-    if Path(out).is_dir():
-        raise OutputPathError(f"{out}: is a directory; -o takes the CSV file to write")
+    check_single_file_target(out, lambda head: head.startswith(ATTITUDE_HEADER.encode()), "attitude CSV")
     session, vc = _virtual_camera(args)
     if args.cameras is not None and not all(c.strip() for c in args.cameras.split(",")):
         raise OutputPathError(f"--cameras {args.cameras!r}: expected camera ids separated by commas, e.g. cam1,cam3")
@@ -349,8 +395,7 @@ def cmd_attitude(args) -> int:
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["frame", "time_utc", "psi_deg", "theta_deg", "gamma_deg", "psi_sigma_arcsec", "theta_sigma_arcsec",
-                "gamma_sigma_arcsec", "sigma_arcsec", "n_stars"])
+    w.writerow(ATTITUDE_HEADER.split(","))
     n_ok = 0
     for f in sorted(stars):
         a = attitude_of(vc, stars[f], cams, args.brightest, args.selection)
@@ -375,31 +420,32 @@ def cmd_attitude(args) -> int:
     return EXIT_OK
 
 
+STUDY_FILES = ("study.csv", "figure2.png", "figure3.png")
+
+
 def cmd_study(args) -> int:
     """The published configuration study: σ_X(R) per camera subset, study.csv and figures."""
     from factorgraph_cal import study
-    from factorgraph_cal.atomic import staged_directory
     from factorgraph_cal.virtual_camera import frame_stars
 
+    say = _say(args)
     out = args.output or Path(args.calibration).parent / "study"
     refuse_input_overlap(out, [args.session, args.calibration], "study directory")
-    if Path(out).exists() and not (Path(out).is_dir() and (Path(out) / "study.csv").is_file()):
-        raise FileExistsError(f"{out}: already exists and is not a study directory; refusing to overwrite it "
-                              "(choose another output)")
-    session, vc = _virtual_camera(args)
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
-    truth = None
-    if args.reference == "truth":
-        truth, d_arcsec = study.truth_reference(session, vc)
-        say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
-    say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over {len(session.frames)} frames, "
-        f"selection {args.selection}, reference {args.reference}")
-    stars = frame_stars(session, vc)
-    rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth)
-    residuals = study.star_residuals_arcsec(vc, stars)
-    with staged_directory(out, replace=Path(out).is_dir() and (Path(out) / "study.csv").is_file()) as tmp:
-        (tmp / "study.csv").write_text(study.study_csv(rows), encoding="utf-8")
-        study.figures(rows, theta, residuals, tmp, selection=args.selection, reference=args.reference)
+    with OutputDir(out, "study", names=STUDY_FILES, say=say) as od:
+        session, vc = _virtual_camera(args)
+        truth = None
+        if args.reference == "truth":
+            truth, d_arcsec = study.truth_reference(session, vc)
+            say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
+        say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over "
+            f"{_count(len(session.frames), 'frame')}, selection {args.selection}, reference {args.reference}")
+        stars = frame_stars(session, vc)
+        rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth)
+        residuals = study.star_residuals_arcsec(vc, stars)
+        od.write("study.csv", study.study_csv(rows))
+        study.figures(rows, theta, residuals, od.stage, selection=args.selection, reference=args.reference)
+        od.commit()
+        _kept_note(od, say)
     table = {(r["configuration"], r["R"]): r for r in rows}
     confs = list(dict.fromkeys(r["configuration"] for r in rows))
     print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>12}" for R in (5, 10, 17)) + "   (σ_X ″ / predicted)")
@@ -502,7 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"fgcal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     info = sub.add_parser("info", help="validate a session and summarize it",
-                          description="Validate a session directory (session-format.md) and summarize it: "
+                          description="Validate a session directory (docs/session-format.md) and summarize it: "
                                       "cameras, frames, time span, detections and identified fraction per camera.")
     info.add_argument("session", type=Path, help="the session directory")
     info.set_defaults(func=cmd_info)
@@ -512,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="simulate a session with known truth",
                          description="Simulate a calibration session of the real sky (Hipparcos, full astrometry) "
                                      "with known truth (truth.toml), and write it in the session format.")
-    sim.add_argument("output", type=Path, help="the new session directory (must not exist)")
+    sim.add_argument("output", type=Path, help="the new session directory (new, empty, or an earlier fgcal session output, whose files are replaced)")
     sim.add_argument("--preset", default="paper", choices=preset_names(),
                      help="named configuration (default: paper, the published experiment)")
     sim.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
@@ -664,16 +710,20 @@ def _main(argv) -> int:
     try:
         return args.func(args)
     except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError, OutputPathError,
-            ResultsError) as exc:
-        print(f"fgcal: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            ResultsError, OutputError) as exc:
+        _error(str(exc))
         return EXIT_BAD_INPUT
-    except (FileExistsError, FileNotFoundError, PermissionError, NotADirectoryError, IsADirectoryError,
-            OutputError) as exc:
-        if isinstance(exc, OSError) and exc.errno is not None and exc.filename:  # the OS's own: path first
-            print(f"fgcal: error: {exc.filename}: {exc.strerror.lower()}", file=sys.stderr)
+    except OSError as exc:  # the OS's own (a read-only file system, a full disk, no permission …): path first
+        if exc.errno is not None and exc.filename:
+            _error(f"{exc.filename}: {(exc.strerror or str(exc)).lower()}")
         else:
-            print(f"fgcal: error: {exc}", file=sys.stderr)
+            _error(str(exc))
         return EXIT_BAD_INPUT
+
+
+def _error(message: str) -> None:
+    print(printable(f"fgcal: error: {' '.join(message.split())}"), file=sys.stderr)
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -101,20 +101,19 @@ def to_mono(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"to_mono: expected a mono or 3/4-channel colour image, got shape {img.shape}")
 
 
-def read_frame(path):
-    """``(2-D frame, saturation level)`` of an image file: mono via the session reader
-    (:func:`factorgraph_cal.session.read_image`), colour PNG/TIFF through :func:`to_mono`."""
-    from factorgraph_cal.session import SessionError, read_image
+def read_frame(path, size_px: tuple[int, int] | None = None):
+    """``(2-D frame, saturation level)`` of an image file: mono as the session reader takes it
+    (:func:`factorgraph_cal.session.read_image`), colour PNG/TIFF through :func:`to_mono`.  With
+    ``size_px = (width_px, height_px)`` an image of another size is refused from its header, before
+    decoding."""
+    from factorgraph_cal.session import decode_image, mono_image
 
-    try:
-        img = read_image(path)
-        return img, {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(img.dtype, np.inf)
-    except SessionError:
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the SessionError says it
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.ndim != 3 or raw.dtype not in (np.uint8, np.uint16):
-            raise
+    raw = decode_image(path, size_px)
+    if (raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype in (np.uint8, np.uint16)
+            and str(path).lower().endswith((".png", ".tif", ".tiff"))):
         return to_mono(raw), float(np.iinfo(raw.dtype).max)
+    img = mono_image(path, raw)
+    return img, float(np.iinfo(img.dtype).max)
 
 
 def median_frame(frames) -> np.ndarray:

@@ -368,10 +368,12 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
     detected stars by :func:`align_to_hint`.  Returns ``(Detections, DetectReport)``.
     """
     from factorgraph_cal.detect import detect_stars, median_frame, read_frame
-    from factorgraph_cal.session import Detections
+    from factorgraph_cal.session import Detections, check_image_size
 
     say = say or (lambda m: None)
     cams = {c.id: c for c in session.cameras}
+    for (cid, _), path in sorted(session.images.items()):  # from the headers, before the databases and decoding
+        check_image_size(path, (cams[cid].width_px, cams[cid].height_px), cid)
     fov = {c.id: float(np.degrees(2 * np.arctan(c.width_px * c.pixel_size_um * 1e-3 / 2 / c.focal_length_mm)))
            for c in session.cameras}
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
@@ -389,7 +391,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
             paths = [p for (c, _), p in sorted(session.images.items()) if c == cid]
             if len(paths) >= 3:
                 say(f"{cid}: median of {len(paths)} images subtracted from each")
-                background[cid] = median_frame([read_frame(p)[0] for p in paths])
+                size_px = (cams[cid].width_px, cams[cid].height_px)
+                background[cid] = median_frame([read_frame(p, size_px)[0] for p in paths])
             else:
                 say(f"{cid}: only {len(paths)} images, no median background (at least 3 needed)")
     last = {}  # camera → (frame, R_cam_icrs, R_itrs_icrs)
@@ -404,13 +407,8 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
             path = session.image_path(cid, f)
             if path is None:
                 continue
-            img, saturation = read_frame(path)
             cam = session.camera(cid)
-            if img.shape != (cam.height_px, cam.width_px):
-                from factorgraph_cal.tables import SessionError
-
-                raise SessionError(path, "", f"the image is {img.shape[1]}×{img.shape[0]} px; camera {cid} of "
-                                             f"session.toml is {cam.width_px}×{cam.height_px} px")
+            img, saturation = read_frame(path, (cam.width_px, cam.height_px))  # the size checked before decoding
             det = detect_stars(img, k_sigma=k_sigma, saturation=saturation, background_frame=background.get(cid),
                                matched_filter_sigma_px=matched_filter_sigma_px, keep_saturated=keep_saturated,
                                deblend=deblend)

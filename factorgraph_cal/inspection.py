@@ -1,46 +1,44 @@
-"""The inspection outputs of a calibration run (issue 8), staged so they appear with OUT or not at all:
-``residuals.csv`` (what ``fgcal report`` needs beyond results.json), ``report.html`` and the rerun
-recording of ``--rrd``.
+"""The inspection outputs of a calibration run (issue 8), staged with the rest of OUT so that they
+appear with it or not at all: ``residuals.csv`` (what ``fgcal report`` needs beyond results.json),
+``report.html`` and the rerun recording of ``--rrd``.
 
-A recording inside OUT is written to a temporary file beside OUT and moved in with the other
-outputs (results.write_outputs); one elsewhere is written to a temporary file beside its target and
-renamed only after OUT is in place.
+A recording inside OUT is one of OUT's files (atomic.OutputDir); one elsewhere is written to its
+own temporary beside the target (atomic.staged_file, created before the calibration runs, which
+proves the place writable) and renamed only after OUT is committed.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 
+from factorgraph_cal.atomic import OutputPathError, check_single_file_target
 
-@dataclass
-class InspectionOutputs:
-    files: dict = field(default_factory=dict)  # name in OUT → text, or the Path of a finished file
-    external: list = field(default_factory=list)  # (staged temporary Path, final Path)
-
-    def commit(self) -> None:
-        """After OUT is in place: rename the recordings that live outside it."""
-        for tmp, final in self.external:
-            os.replace(tmp, final)
-
-    def discard(self) -> None:
-        """Remove whatever staged file was not moved (after a failure; harmless after success)."""
-        for p in [v for v in self.files.values() if isinstance(v, Path)] + [t for t, _ in self.external]:
-            p.unlink(missing_ok=True)
+RRD_MAGIC = b"RRF"  # every rerun recording starts so (RRF0 … RRF2)
 
 
-def _staged_beside(target: Path) -> Path:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    os.close(fd)
-    return Path(name)
+def rrd_target(rrd, out, reserved=()) -> str | None:
+    """Check ``--rrd`` before any work: the name inside OUT it takes (a file directly in OUT, not one of
+    ``reserved``), or None for a recording outside OUT — whose target must not be a directory or someone
+    else's file."""
+    rrd = Path(rrd)
+    if rrd.is_dir():
+        raise OutputPathError(f"{rrd}: --rrd names a directory; give a file name (e.g. session.rrd)")
+    r, o = rrd.resolve(), Path(out).resolve()
+    if r == o:
+        raise OutputPathError(f"{rrd}: --rrd names the output directory; give a file name (e.g. session.rrd)")
+    if o in r.parents:
+        if r.parent != o or r.name in reserved or r.name.startswith("."):
+            raise OutputPathError(f"{rrd}: --rrd inside the output directory must be a file of its own directly "
+                                  f"in it (not one of {', '.join(reserved)}, not in a subdirectory)")
+        return r.name
+    check_single_file_target(rrd, lambda head: head.startswith(RRD_MAGIC), "rerun recording (--rrd)")
+    return None
 
 
-def outputs(session, cal, results_json: str, out, report: bool = True, rrd=None, say=None) -> InspectionOutputs:
-    """Compute the inspection outputs of ``cal`` (a Calibration of ``session``) for output directory ``out``."""
+def write(od, session, cal, results_json: str, *, report: bool = True, rrd_file=None, say=None) -> list[str]:
+    """Write residuals.csv, report.html and the recording of ``cal`` (a Calibration of ``session``): into
+    ``od`` (an atomic.OutputDir), the recording into ``rrd_file`` (a staging Path) when given."""
     from factorgraph_cal import report as rp
     from factorgraph_cal import viz
     from factorgraph_cal.residuals import RESIDUALS_FILE, residual_table
@@ -48,25 +46,13 @@ def outputs(session, cal, results_json: str, out, report: bool = True, rrd=None,
     say = say or (lambda m: None)
     say("residuals of every identified star")
     table = residual_table(session, cal)
-    result = InspectionOutputs({RESIDUALS_FILE: table.to_csv()})
+    od.write(RESIDUALS_FILE, table.to_csv())
+    names = [RESIDUALS_FILE]
     res = json.loads(results_json)  # the report shows what results.json says
     if report:
         say("report.html")
-        result.files[rp.REPORT_FILE] = rp.build_html(res, table, say=say)
-    if rrd is not None:
-        rrd = Path(rrd)
-        inside = rrd.resolve().parent == Path(out).resolve()
-        tmp = _staged_beside(Path(out).resolve() if inside else rrd.resolve())
-        try:
-            viz.record(tmp, res, table, session, say=say)
-            from factorgraph_cal.atomic import _umask
-
-            tmp.chmod(0o666 & ~_umask())  # as the other outputs (mkstemp makes it private)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        if inside:
-            result.files[rrd.name] = tmp
-        else:
-            result.external.append((tmp, rrd))
-    return result
+        od.write(rp.REPORT_FILE, rp.build_html(res, table, say=say))
+        names.append(rp.REPORT_FILE)
+    if rrd_file is not None:
+        viz.record(Path(rrd_file), res, table, session, say=say)
+    return names

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal.atomic import OutputDir, read_regular_file
+
 RUN_FORMAT = "factorgraph-cal-montecarlo-run/1"
 ARCSEC_RAD = np.pi / (180 * 3600)
 PARAMS = ("rot_x", "rot_y", "rot_z", "F_mm", "x0_px", "y0_px", "k1", "k2")
@@ -118,22 +120,38 @@ def rms_ratio_bounds(n_runs: int, level: float = 0.95) -> tuple[float, float]:
 
 
 def set_key(cfg: dict, assignment: str) -> None:
-    """``--set a.b=value``: the value as JSON (numbers, strings in quotes, arrays) or a bare string."""
-    from factorgraph_cal.simulate import ConfigError
+    """``--set a.b=value``: the value as JSON (numbers, strings in quotes, arrays) or a bare string. The key
+    must be one of the configuration's (a misspelt key would silently run the default)."""
+    from factorgraph_cal.simulate import OPTIONAL_KEYS, ConfigError
 
     if "=" not in assignment or not assignment.split("=", 1)[0]:
         raise ConfigError(f"--set {assignment!r}: expected KEY=VALUE with a dotted key, e.g. noise.wrong_id_fraction=0.02")
     key, value = assignment.split("=", 1)
     node = cfg
     parts = key.split(".")
-    for p in parts[:-1]:
-        node = node.setdefault(p, {})
+    if key in OPTIONAL_KEYS:  # known to the simulator, absent from the presets
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = None
+        node = cfg
+    for j, p in enumerate(parts):
         if not isinstance(node, dict):
-            raise ConfigError(f"--set {assignment!r}: key {p!r} is not a table")
+            raise ConfigError(f"--set {assignment!r}: {'.'.join(parts[:j])!r} is not a table")
+        if p not in node:
+            known = ", ".join(sorted(node)) or "none"
+            where = f"in {'.'.join(parts[:j])!r}" if j else "at the top level"
+            raise ConfigError(f"--set {assignment!r}: unknown key {p!r} {where} (known: {known})")
+        if j < len(parts) - 1:
+            node = node[p]
+    if isinstance(node[parts[-1]], dict):
+        raise ConfigError(f"--set {assignment!r}: {key!r} is a table; set one of its keys "
+                          f"({', '.join(sorted(node[parts[-1]]))})")
     try:
         node[parts[-1]] = json.loads(value)
     except json.JSONDecodeError:
         node[parts[-1]] = value  # a bare string
+    except (ValueError, RecursionError) as exc:
+        raise ConfigError(f"--set {assignment[:60]!r}: the value is not usable ({str(exc)[:80]})") from None
 
 
 def _truth_vector(truth_cam) -> np.ndarray:
@@ -406,42 +424,68 @@ def table_text(stats: dict) -> str:
 # ============================================================================ the study
 
 
-def _run_file(out: Path, seed: int) -> Path:
-    return out / "runs" / f"seed-{seed:06d}.json"
+def _run_name(seed: int) -> str:
+    return f"runs/seed-{seed:06d}.json"
 
 
-def _load_run(path: Path, key: str):
+def _number(v, allow_none=False) -> bool:
+    return (v is None and allow_none) or (isinstance(v, (int, float)) and not isinstance(v, bool))
+
+
+def _valid_run(r: dict) -> bool:
+    """A run file's numbers are numbers where aggregate reads them (a hand-edited file is redone)."""
     try:
-        r = json.loads(path.read_text("utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        cams = r["cameras"]
+        ok = isinstance(cams, dict) and bool(cams) and isinstance(r["joint"], dict)
+        ok = ok and _number(r["joint"]["nees"], True) and isinstance(r["joint"]["dof"], int)
+        for c in cams.values():
+            ok = ok and all(_number(c[k]) for k in ("mapping_actual_arcsec", "mapping_predicted_arcsec"))
+            ok = ok and _number(c["nees"], True) and isinstance(c["dof"], int)
+            ok = ok and all(isinstance(c[t], dict) and all(k in PARAMS and _number(v) for k, v in c[t].items())
+                            for t in ("errors", "sigmas")) and set(c["errors"]) == set(c["sigmas"])
+        return bool(ok) and all(_number(r.get(k)) for k in ("sigma0", "seconds_total"))
+    except (KeyError, TypeError, AttributeError):
+        return False
+
+
+def _load_run(out: Path, rel: str, key: str, listed: dict):
+    """A finished run of this study, only if the output's manifest lists it as written."""
+    if rel not in listed:
+        return None
+    try:
+        r = json.loads(read_regular_file(out / rel, 64 << 20).decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return None
     if not isinstance(r, dict) or r.get("format") != RUN_FORMAT or r.get("key") != key or r.get("status") != "ok":
         return None
-    return r
+    return r if _valid_run(r) else None
 
 
 def study(cfg: dict, options, seeds: list[int], out, *, engine="local", jobs=None, scheduler=None,
           skip_done=False, say=None, label="") -> dict:
     """Run (or, with ``skip_done``, reuse) one job per seed; write runs/, the CSVs and the plots into ``out``.
 
-    Every file is written under a temporary name and renamed into place, each run's as it
-    finishes, so an interrupted study keeps the runs it finished (``--skip-done`` reuses
-    them when configuration, options and software version are the same).
+    ``out`` is a montecarlo output (atomic.OutputDir, claimed before the first run): each run's file is
+    committed as it finishes, so an interrupted study keeps the runs it finished (``--skip-done`` reuses
+    them when configuration, options and software version are the same); the tables and plots last.
     """
-    from factorgraph_cal.atomic import staged_file
-    from factorgraph_cal.engines import executor, run_jobs, validate
+    from factorgraph_cal.engines import validate
 
     say = say or (lambda m: None)
     validate(engine, jobs, scheduler)
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "study.json").is_file()
-                                               and not (out / "runs").is_dir())):
-        raise FileExistsError(f"{out}: exists and is not an fgcal montecarlo output directory; choose another -o")
+    with OutputDir(Path(out), "montecarlo", say=say) as od:
+        return _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, label)
+
+
+def _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, label) -> dict:
+    from factorgraph_cal.engines import executor, run_jobs
+
+    out = od.path
     key = study_key(cfg, options)
     runs: dict[int, dict] = {}
     if skip_done:
         for seed in seeds:
-            r = _load_run(_run_file(out, seed), key)
+            r = _load_run(out, _run_name(seed), key, od.previous)
             if r is not None:
                 runs[seed] = r
         if runs:
@@ -455,27 +499,23 @@ def study(cfg: dict, options, seeds: list[int], out, *, engine="local", jobs=Non
         runs[seed] = res
         n_done[0] += 1
         if res.get("status") == "ok":
-            with staged_file(_run_file(out, seed)) as tmp:
-                tmp.write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
-            worst = max(res["cameras"].values(),
-                        key=lambda c: c["mapping_actual_arcsec"] / max(c["mapping_predicted_arcsec"], 1e-12))
+            od.write(_run_name(seed), json.dumps(res, indent=1) + "\n")
+            od.commit(keep=True)
             say(f"montecarlo: [{n_done[0]}/{len(todo)}] seed {seed}: joint NEES {res['joint']['nees']:.1f} "
                 f"(dof {res['joint']['dof']}), mapping " + ", ".join(
                     f"{cid} {c['mapping_actual_arcsec']:.3f}/{c['mapping_predicted_arcsec']:.3f}″"
                     for cid, c in res["cameras"].items()) + f" ({res['seconds_total']:.1f} s)")
         else:
-            _run_file(out, seed).unlink(missing_ok=True)  # a failed run leaves no stale success behind
+            od.commit(keep=True, remove=[_run_name(seed)])  # a failed run leaves no stale success behind
             say(f"montecarlo: [{n_done[0]}/{len(todo)}] seed {seed}: FAILED: {res.get('error')}")
 
     if todo:
-        out.mkdir(parents=True, exist_ok=True)
         say(f"montecarlo: {len(todo)} runs {label}")
         with executor(engine, jobs, scheduler, say=say) as ex:
             run_jobs(ex, run_seed, [(cfg, seed, options) for seed in todo], on_done=done)
     ordered = [runs[s] for s in seeds]
     stats = aggregate(ordered)
     stats["failed"] = [{"seed": r["seed"], "error": r.get("error")} for r in ordered if r.get("status") != "ok"]
-    out.mkdir(parents=True, exist_ok=True)
     from dataclasses import asdict
 
     opts = asdict(options)
@@ -489,9 +529,7 @@ def study(cfg: dict, options, seeds: list[int], out, *, engine="local", jobs=Non
                                   "statistics": stats}, indent=1, default=str) + "\n",
     }
     for name, text in files.items():
-        with staged_file(out / name) as tmp:
-            tmp.write_text(text, encoding="utf-8")
-    with tempfile.TemporaryDirectory(dir=out, prefix=".plots.") as tmp:
-        for name in plots(ordered, stats, Path(tmp)):
-            (Path(tmp) / name).replace(out / name)
+        od.write(name, text)
+    plots(ordered, stats, od.stage)
+    od.commit(keep=True)
     return stats

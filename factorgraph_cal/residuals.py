@@ -103,28 +103,20 @@ def read_residuals(path) -> ResidualTable:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; expected the per-star residuals that fgcal calibrate writes "
                                 f"beside results.json (re-run fgcal calibrate)")
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None or tuple(header) != COLUMNS:
-            raise OutputError(f"{path}: expected the header {','.join(COLUMNS)}, got {','.join(header or [])!r}")
-        rows = list(reader)
-    for k, r in enumerate(rows):
-        if len(r) != len(COLUMNS):
-            raise OutputError(f"{path}: row {k + 2}: expected {len(COLUMNS)} fields, got {len(r)} "
-                              "(a truncated or damaged file? re-run fgcal calibrate)")
+    from factorgraph_cal.tables import float_column, int_column, read_csv, str_column
+
+    raw = read_csv(path, str(path), lambda where, message: OutputError(f"{path}: {where + ': ' if where else ''}"
+                                                                      f"{message} (re-run fgcal calibrate)"))
+    if tuple(raw.columns) != COLUMNS:
+        raise OutputError(f"{path}: expected the header {','.join(COLUMNS)}, got {','.join(raw.columns)[:200]!r}")
     data = {}
-    for j, name in enumerate(COLUMNS):
-        col = [r[j] for r in rows]
-        try:
-            if name == "frame":
-                data[name] = np.array(col, dtype=np.int64)
-            elif name in _FLOAT_COLUMNS:
-                data[name] = np.array([float(v) if v != "" else np.nan for v in col], dtype=float)
-            else:
-                data[name] = np.array(col, dtype=str)
-        except ValueError as exc:
-            raise OutputError(f"{path}: column {name!r}: {exc}") from None
+    for name in COLUMNS:
+        if name == "frame":
+            data[name] = int_column(raw, name)
+        elif name in _FLOAT_COLUMNS:
+            data[name] = float_column(raw, name, allow_empty=True)
+        else:
+            data[name] = np.array(str_column(raw, name), dtype=str)
     bad = set(data["status"].tolist()) - set(STATUSES)
     if bad:
         raise OutputError(f"{path}: column 'status': unknown values {sorted(bad)} (expected {', '.join(STATUSES)})")

@@ -10,7 +10,7 @@ into a temporary sibling and renamed into place together.
 from __future__ import annotations
 
 import json
-import os
+import math
 import platform
 from importlib import metadata
 from pathlib import Path
@@ -20,10 +20,12 @@ import numpy as np
 from factorgraph_cal import __version__
 from factorgraph_cal import camera as cm
 from factorgraph_cal import evaluate, rotations
-from factorgraph_cal.atomic import staged_directory
+from factorgraph_cal.session import MAX_DISTORTION
+from factorgraph_cal.tables import load_json
 
 RESULTS_FORMAT = "factorgraph-cal-results/1"
 ARCSEC_RAD = np.pi / (180 * 3600)
+JOINT_PARAMETERS = ("rot_x", "rot_y", "rot_z") + cm.INTRINSICS_NAMES  # after "<camera>." in the joint covariance
 
 
 # the distributions whose versions change the numbers (recorded in results.json for the report)
@@ -188,23 +190,16 @@ def camchain_dict(res: dict) -> dict:
     return out
 
 
-def write_outputs(out_dir, files: dict[str, str | bytes | Path]) -> Path:
-    """Write ``files`` (name → text, bytes, or a finished file's Path to move in) into ``out_dir``
-    atomically: a temporary sibling directory, renamed into place. An existing ``out_dir`` is
-    replaced only if it is an earlier fgcal output (it holds results.json, or fgcal batch's completion
-    marker batch.json: a damaged batch output is repaired) or empty; otherwise it is an error."""
-    out = Path(out_dir)
-    if out.exists():
-        ours = any((out / name).is_file() for name in ("results.json", "batch.json"))
-        if not out.is_dir() or (any(out.iterdir()) and not ours):
-            raise FileExistsError(f"{out}: exists and is not an fgcal output directory; choose another -o")
-    with staged_directory(out, replace=True) as tmp:
+def write_outputs(out_dir, files: dict[str, str | bytes]) -> Path:
+    """Write ``files`` (name → text or bytes) as the calibration output ``out_dir`` (atomic.OutputDir:
+    refused unless new, empty or an earlier calibration output; only its files are replaced)."""
+    from factorgraph_cal.atomic import OutputDir
+
+    with OutputDir(out_dir, "calibration", names=list(files)) as od:
         for name, data in files.items():
-            if isinstance(data, Path):  # e.g. a rerun recording written beside the output first
-                os.replace(data, tmp / name)
-            else:
-                (tmp / name).write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
-    return out
+            od.write(name, data)
+        od.commit()
+    return Path(out_dir)
 
 
 def calibration_files(cal) -> dict[str, str]:
@@ -231,7 +226,7 @@ def _check(cond, path, where, expected):
 def _finite_array(value, shape, path, where, what):
     try:
         a = np.array(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         a = None
     _check(a is not None and a.shape == shape and np.all(np.isfinite(a)), path, where,
            f"{what} ({'×'.join(map(str, shape))} finite numbers), got {str(value)[:60]!r}")
@@ -242,7 +237,8 @@ def _number(res, key, path, where, lo=None, hi=None, optional=False, integer=Fal
     v = res.get(key)
     if v is None and optional:
         return
-    ok = isinstance(v, int if integer else (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+    ok = (isinstance(v, int if integer else (int, float)) and not isinstance(v, bool)
+          and (isinstance(v, int) or math.isfinite(v)))
     ok = ok and (lo is None or v >= lo) and (hi is None or v <= hi)
     rng = f" in [{lo:g}, {hi:g}]" if lo is not None and hi is not None else f" ≥ {lo:g}" if lo is not None else ""
     _check(ok, path, where, f"{'an integer' if integer else 'a finite number'}{rng}"
@@ -279,7 +275,13 @@ def validate_results(res, path) -> dict:
         _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), path, f"{w}.rotation", "an orthonormal rotation")
         pp = _finite_array(c.get("principal_point_px"), (2,), path, f"{w}.principal_point_px", "a point")
         _check(np.all(np.abs(pp) < 1e6), path, f"{w}.principal_point_px", f"a point on a sensor, got {pp.tolist()}")
-        _finite_array(c.get("radial_distortion"), (2,), path, f"{w}.radial_distortion", "[k1, k2]")
+        k = _finite_array(c.get("radial_distortion"), (2,), path, f"{w}.radial_distortion", "[k1, k2]")
+        _check(np.all(np.abs(k) <= MAX_DISTORTION), path, f"{w}.radial_distortion",
+               f"[k1, k2] within ±{MAX_DISTORTION:g}, got {k.tolist()}")
+        if "pixel_size_um" in c and c["pixel_size_um"] is not None:  # as calibrate checked them
+            bad = cm.sensor_problem(cm.Intrinsics(c["focal_length_mm"], *pp, *k, c["pixel_size_um"] * 1e-3),
+                                    c["width_px"], c["height_px"])
+            _check(bad is None, path, f"{w}.radial_distortion", f"intrinsics that map the sensor one to one: {bad}")
         _finite_array(c.get("covariance"), (8, 8), path, f"{w}.covariance", "a covariance")
     _check(res["reference_camera"] in ids, path, "'reference_camera'", f"one of the cameras {ids}")
     cov = res["covariance"]
@@ -291,6 +293,13 @@ def validate_results(res, path) -> dict:
         _check(cov.get("matrix") in ([], [[]]), path, "'covariance'.matrix", "[] for no parameters")
     else:
         _finite_array(cov.get("matrix"), (n, n), path, "'covariance'.matrix", "a square matrix over the parameters")
+    seen = set()
+    for j, name in enumerate(cov["parameters"]):
+        cid, dot, par = name.partition(".")
+        _check(dot and cid in ids and par in JOINT_PARAMETERS and name not in seen, path,
+               f"'covariance'.parameters[{j}]", f"a name '<camera>.<parameter>' not used before, with a camera of "
+               f"'cameras' and a parameter of {', '.join(JOINT_PARAMETERS)}, got {name[:60]!r}")
+        seen.add(name)
     frames = res["frames"]
     _check(isinstance(frames, list) and frames, path, "'frames'", "a non-empty list of frame objects")
     for k, f in enumerate(frames):
@@ -319,8 +328,5 @@ def read_results(path) -> dict:
         raise ResultsError(f"{path}: is a directory; expected the results.json file of fgcal calibrate")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; expected the results.json that fgcal calibrate writes")
-    try:
-        res = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ResultsError(f"{path}: not valid JSON ({exc}); expected fgcal calibrate's results.json") from None
+    res = load_json(path, path, lambda where, msg: ResultsError(f"{path}: {where + ': ' if where else ''}{msg}"))
     return validate_results(res, path)

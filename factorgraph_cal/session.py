@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import re
 import shutil
-import tomllib
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -24,17 +23,17 @@ from typing import Mapping
 import numpy as np
 
 from factorgraph_cal import rotations
-from factorgraph_cal.atomic import staged_directory
 from factorgraph_cal.camera import Intrinsics
 from factorgraph_cal.catalog import Catalog, canonical_star_id, load_hipparcos
 from factorgraph_cal.tables import (
     RawTable,
     SessionError,
     SessionWarning,
-    decode_utf8,
+    brief,
     float_column,
     format_float,
     int_column,
+    load_toml,
     read_csv,
     read_parquet,
     require_columns,
@@ -47,7 +46,8 @@ from factorgraph_cal.tables import (
 __all__ = [
     "SESSION_FORMAT", "SessionError", "SessionWarning", "Site", "Weather", "EarthOrientation",
     "NominalOrientation", "Camera", "Frames", "Detections", "StarTable", "Imu", "TruthCamera",
-    "TruthFrame", "Truth", "Session", "read_session", "write_session", "read_image",
+    "TruthFrame", "Truth", "Session", "read_session", "write_session", "read_image", "image_header",
+    "check_image_size", "decode_image", "mono_image",
 ]
 
 SESSION_FORMAT = "factorgraph-cal-session/1"
@@ -55,6 +55,18 @@ IMAGE_EXTENSIONS = (".fits", ".fit", ".png", ".tif", ".tiff")
 _CAMERA_ID = re.compile(r"[A-Za-z0-9_-]+")
 _ORIENTATION_KEYS = ("ypr_deg", "quaternion_wxyz", "rotation")
 _ROTATION_TOL = 1e-6  # max |RᵀR − I| accepted for a written rotation (≈ 0.2″)
+
+# physically plausible camera values (session.toml); beyond them the solvers lose their numbers
+PIXEL_SIZE_UM = (0.1, 100.0)  # pixel pitches of real sensors are 1 … 30 µm
+FOCAL_LENGTH_MM = (0.1, 100_000.0)
+MAX_DISTORTION = 1e6  # |k1|, |k2| and their sigmas (ρ = tan of the field angle, < 6 at 80°)
+MAX_CENTROID_SIGMA_PX = 100.0
+# stars.csv: beyond the extremes of Hipparcos 2 (parallax −258 … 797 mas, |μ| ≤ 10 328 mas/yr, Hp −1.1 … 14.6)
+PARALLAX_MAS = (-1000.0, 1000.0)  # Proxima Centauri: 768 mas
+MAX_PROPER_MOTION_MAS_PER_YR = 20_000.0  # Barnard's star: 10 400 mas/yr
+MAX_RADIAL_VELOCITY_KM_S = 3_000.0  # the fastest hypervelocity stars: ~1 700 km/s
+MAGNITUDE = (-5.0, 30.0)
+MAX_STAR_ID_CHARS = 64  # "HIP 120404", "Gaia DR3 5853498713190525696", "TYC 4733-1210-1"
 
 
 def _frozen(a, dtype=None):
@@ -351,6 +363,14 @@ class _Toml:
             return None
         return _check_number(self, key, v, lo, hi, lo_open, unit, what)
 
+    def plausible(self, key, bounds, unit, what):
+        """A number > 0 (the format's rule), then within the physically plausible ``bounds = (lo, hi)``."""
+        v = self.number(key, lo=0, lo_open=True, unit=unit, what=what)
+        lo, hi = bounds
+        if not lo <= v <= hi:
+            raise self.error(key, f"expected {what} of {lo:g} … {hi:g} {unit}, got {v:g}")
+        return v
+
     def integer(self, key, *, lo=1, hi=10**6):
         v = self.get(key)
         if isinstance(v, bool) or not isinstance(v, int):
@@ -427,16 +447,16 @@ def _parse_camera(file, i, raw, warn) -> Camera:
         raise t.error("reference", f"expected true or false, got {reference!r}")
     w = t.integer("width_px", lo=1, hi=100_000)
     h = t.integer("height_px", lo=1, hi=100_000)
-    a_um = t.number("pixel_size_um", lo=0, hi=1000, lo_open=True, unit="µm", what="a pixel size")
-    F = t.number("focal_length_mm", lo=0, hi=100_000, lo_open=True, unit="mm", what="a focal length")
-    F_sig = t.number("focal_length_sigma_mm", lo=0, unit="mm", what="a sigma")
+    a_um = t.plausible("pixel_size_um", PIXEL_SIZE_UM, "µm", "a pixel size")
+    F = t.plausible("focal_length_mm", FOCAL_LENGTH_MM, "mm", "a focal length")
+    F_sig = t.number("focal_length_sigma_mm", lo=0, hi=F, unit="mm", what="a sigma (at most the focal length)")
     pp = t.vector("principal_point_px", 2, unit="px")
     if not (-0.5 <= pp[0] <= w - 0.5 and -0.5 <= pp[1] <= h - 0.5):
         raise t.error("principal_point_px", f"expected a point on the {w}×{h} sensor "
                                             f"(x in [-0.5, {w - 0.5}], y in [-0.5, {h - 0.5}]), got {list(pp)}")
-    pp_sig = t.vector("principal_point_sigma_px", 2, lo=0, unit="px")
-    k = t.vector("radial_distortion", 2)
-    k_sig = t.vector("radial_distortion_sigma", 2, lo=0)
+    pp_sig = t.vector("principal_point_sigma_px", 2, lo=0, hi=max(w, h), unit="px")
+    k = t.vector("radial_distortion", 2, lo=-MAX_DISTORTION, hi=MAX_DISTORTION)
+    k_sig = t.vector("radial_distortion_sigma", 2, lo=0, hi=MAX_DISTORTION)
     present = [key for key in _ORIENTATION_KEYS if t.has(key)]
     if len(present) != 1:
         raise SessionError(file, label, "expected exactly one of ypr_deg, quaternion_wxyz, rotation "
@@ -453,7 +473,8 @@ def _parse_camera(file, i, raw, warn) -> Camera:
     else:
         values = _matrix3(t, "rotation", t.get("rotation"))
     sigma_deg = t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma")
-    c_sig = t.number("centroid_sigma_px", required=False, lo=0, lo_open=True, unit="px", what="a sigma")
+    c_sig = t.number("centroid_sigma_px", required=False, lo=0, hi=MAX_CENTROID_SIGMA_PX, lo_open=True, unit="px",
+                     what="a sigma")
     from factorgraph_cal import camera as cm
 
     bad = cm.sensor_problem(cm.Intrinsics(F, pp[0], pp[1], k[0], k[1], a_um * 1e-3), w, h)
@@ -466,11 +487,7 @@ def _parse_camera(file, i, raw, warn) -> Camera:
 
 
 def _read_toml(path: Path, label: str) -> dict:
-    text = decode_utf8(label, path.read_bytes())
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SessionError(label, "", f"expected valid TOML: {exc}") from None
+    return load_toml(path, label)
 
 
 def _parse_manifest(path: Path, label: str, default_name: str, warn):
@@ -599,7 +616,7 @@ def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, 
     flux = float_column(t, "flux", what="a finite flux", allow_empty=True) if "flux" in t.columns else None
     star_id = None
     if "star_id" in t.columns:
-        raw = str_column(t, "star_id")
+        raw = _star_ids(t)
         canonical = {s: canonical_star_id(s) if s else "" for s in set(raw)}  # each distinct id once
         star_id = [canonical[s] for s in raw]
         unknown = {s for s in set(star_id) if s and s not in catalog_ids}
@@ -616,11 +633,21 @@ def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, 
                       None if star_id is None else np.array(star_id, dtype=str))
 
 
+def _star_ids(t: RawTable) -> list[str]:
+    ids = str_column(t, "star_id")
+    long = [i for i, s in enumerate(ids) if len(s) > MAX_STAR_ID_CHARS]
+    if long:
+        i = long[0]
+        raise t.error(i, "star_id", f"expected a star identifier of at most {MAX_STAR_ID_CHARS} characters, "
+                                    f"got {brief(ids[i])}")
+    return ids
+
+
 def _parse_stars(t: RawTable, warn) -> StarTable:
     cols = ("star_id", "ra_deg", "dec_deg", "pmra_mas_per_yr", "pmdec_mas_per_yr", "parallax_mas",
             "epoch_jyear", "mag")
     require_columns(t, cols, ("radial_velocity_km_s",), warn)
-    ids = [canonical_star_id(s) for s in str_column(t, "star_id")]
+    ids = [canonical_star_id(s) for s in _star_ids(t)]
     first: dict[str, int] = {}
     for i, s in enumerate(ids):
         if not s:
@@ -629,19 +656,24 @@ def _parse_stars(t: RawTable, warn) -> StarTable:
             raise t.error(i, "star_id", f"star '{s}' is already defined at {t.where(first[s])}")
         first[s] = i
     rv = None
+    v_max = MAX_RADIAL_VELOCITY_KM_S
     if "radial_velocity_km_s" in t.columns:
-        rv = np.nan_to_num(float_column(t, "radial_velocity_km_s", what="a radial velocity in km/s",
-                                        allow_empty=True), nan=0.0)
+        rv = np.nan_to_num(float_column(t, "radial_velocity_km_s", allow_empty=True, check=lambda v: abs(v) <= v_max,
+                                        what=f"a radial velocity in [-{v_max:g}, {v_max:g}] km/s"), nan=0.0)
+    pm_max = MAX_PROPER_MOTION_MAS_PER_YR
+    (plx_lo, plx_hi), (mag_lo, mag_hi) = PARALLAX_MAS, MAGNITUDE
     return StarTable(
         tuple(ids),
         float_column(t, "ra_deg", what="a right ascension in [0, 360] deg", check=lambda v: 0 <= v <= 360),
         float_column(t, "dec_deg", what="a declination in [-90, 90] deg", check=lambda v: -90 <= v <= 90),
-        float_column(t, "pmra_mas_per_yr", what="a proper motion in mas/yr"),
-        float_column(t, "pmdec_mas_per_yr", what="a proper motion in mas/yr"),
-        float_column(t, "parallax_mas", what="a parallax in mas (0 if unknown)"),
+        *(float_column(t, c, what=f"a proper motion in [-{pm_max:g}, {pm_max:g}] mas/yr",
+                       check=lambda v: abs(v) <= pm_max) for c in ("pmra_mas_per_yr", "pmdec_mas_per_yr")),
+        float_column(t, "parallax_mas", what=f"a parallax in [{plx_lo:g}, {plx_hi:g}] mas (0 if unknown)",
+                     check=lambda v: plx_lo <= v <= plx_hi),
         float_column(t, "epoch_jyear", what="an epoch in Julian years, 1800..2200",
                      check=lambda v: 1800 <= v <= 2200),
-        float_column(t, "mag", what="a magnitude"),
+        float_column(t, "mag", what=f"a magnitude in [{mag_lo:g}, {mag_hi:g}]",
+                     check=lambda v: mag_lo <= v <= mag_hi),
         rv,
     )
 
@@ -888,40 +920,55 @@ def _table_columns(s: Session) -> dict[str, dict[str, tuple[list, list]]]:
 
 
 def write_session(session: Session, out_dir, *, overwrite: bool = False, table_format: str = "csv",
-                  image_arrays: Mapping[tuple[str, int], np.ndarray] | None = None) -> Path:
-    """Write ``session`` to ``out_dir`` in the session format, atomically.
+                  image_arrays: Mapping[tuple[str, int], np.ndarray] | None = None, say=None) -> Path:
+    """Write ``session`` to ``out_dir`` in the session format, atomically (atomic.OutputDir).
 
-    The session is assembled in a temporary sibling directory and renamed into
-    place, so a failure leaves nothing half-written.  An existing ``out_dir``
-    is an error unless ``overwrite``.  Images: ``session.images`` (paths) are
-    copied; ``image_arrays`` (2-D uint8/uint16 arrays) are written as FITS.
-    Files are named canonically (``images/<camera>/<frame:06d>.<ext>``).
+    A failure leaves nothing half-written. An existing non-empty ``out_dir`` is an error unless
+    ``overwrite`` and it is an earlier fgcal session output (then only its files are replaced).
+    """
+    from factorgraph_cal.atomic import OutputDir
+
+    out = Path(out_dir)
+    if session.path is not None and out.exists() and out.resolve() == Path(session.path).resolve():
+        raise ValueError(f"{out}: is the session's own directory; a session is never written over its input")
+    if not overwrite and out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(f"{out}: already exists; refusing to overwrite it (choose another output)")
+    with OutputDir(out, "session", say=say) as od:
+        write_session_files(session, od, table_format=table_format, image_arrays=image_arrays)
+        od.commit()
+    return out
+
+
+def write_session_files(session: Session, od, *, table_format: str = "csv",
+                        image_arrays: Mapping[tuple[str, int], np.ndarray] | None = None) -> None:
+    """Stage the files of ``session`` in ``od`` (an atomic.OutputDir); the caller commits.
+
+    Images: ``session.images`` (paths) are copied; ``image_arrays`` (2-D uint8/uint16 arrays) are
+    written as FITS, named canonically ``images/<camera>/<frame:06d>.<ext>`` (camera ids checked
+    against the format's ``[A-Za-z0-9_-]+`` before any path is made from them).
     """
     import tomlkit
 
     if table_format not in ("csv", "parquet"):
         raise ValueError(f"table_format: expected 'csv' or 'parquet', got {table_format!r}")
-    out = Path(out_dir)
-    if session.path is not None and out.exists() and out.resolve() == Path(session.path).resolve():
-        raise ValueError(f"{out}: is the session's own directory; a session is never written over its input")
-    with staged_directory(out, replace=overwrite) as tmp:
-        (tmp / "session.toml").write_bytes(tomlkit.dumps(_manifest_dict(session)).encode("utf-8"))
-        for stem, cols in _table_columns(session).items():
-            if table_format == "csv":
-                write_csv(tmp / f"{stem}.csv", {k: v[0] for k, v in cols.items()})
-            else:
-                write_parquet(tmp / f"{stem}.parquet", {k: v[1] for k, v in cols.items()})
-        if session.truth is not None:
-            (tmp / "truth.toml").write_bytes(tomlkit.dumps(_truth_dict(session.truth)).encode("utf-8"))
-        for (cam, frame), src in sorted(session.images.items()):
-            dst = tmp / "images" / cam / f"{frame:06d}{Path(src).suffix.lower()}"
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
-        for (cam, frame), arr in sorted((image_arrays or {}).items()):
-            dst = tmp / "images" / cam / f"{frame:06d}.fits"
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            _write_fits(dst, arr)
-    return out
+    keys = set(session.images) | set(image_arrays or {})
+    for cam, frame in sorted(keys, key=str):
+        if not (isinstance(cam, str) and _CAMERA_ID.fullmatch(cam)):
+            raise SessionError(od.path, "", f"camera id {cam!r}: expected [A-Za-z0-9_-]+ (it names images/<id>/)")
+        if not (isinstance(frame, (int, np.integer)) and 0 <= int(frame) < 10 ** 12):
+            raise SessionError(od.path, "", f"image frame {frame!r}: expected a frame number 0 … 10¹² − 1")
+    od.write("session.toml", tomlkit.dumps(_manifest_dict(session)).encode("utf-8"))
+    for stem, cols in _table_columns(session).items():
+        if table_format == "csv":
+            write_csv(od.file(f"{stem}.csv"), {k: v[0] for k, v in cols.items()})
+        else:
+            write_parquet(od.file(f"{stem}.parquet"), {k: v[1] for k, v in cols.items()})
+    if session.truth is not None:
+        od.write("truth.toml", tomlkit.dumps(_truth_dict(session.truth)).encode("utf-8"))
+    for (cam, frame), src in sorted(session.images.items()):
+        shutil.copyfile(src, od.file(f"images/{cam}/{int(frame):06d}{Path(src).suffix.lower()}"))
+    for (cam, frame), arr in sorted((image_arrays or {}).items()):
+        _write_fits(od.file(f"images/{cam}/{int(frame):06d}.fits"), arr)
 
 
 # ============================================================================ images
@@ -936,15 +983,102 @@ def _write_fits(path: Path, image: np.ndarray):
     fits.PrimaryHDU(img).writeto(path)
 
 
-def read_image(path) -> np.ndarray:
-    """A raw frame as a 2-D ``uint8`` or ``uint16`` array (rows = raster y).
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type → channels as OpenCV decodes it (palette → BGR)
+_TIFF_TYPES = {3: ("H", 2), 4: ("I", 4), 16: ("Q", 8)}  # SHORT, LONG, LONG8: struct code, bytes
 
-    FITS (via astropy; BZERO-offset 16-bit is read as uint16), PNG and TIFF
-    (via OpenCV, unchanged depth).  Anything else — colour, float, 32-bit, an
-    unreadable file — is a :class:`SessionError` naming the file.
+
+def _png_header(p: Path, head: bytes) -> tuple[int, int, int]:
+    import struct
+
+    if len(head) < 26 or head[12:16] != b"IHDR":
+        raise SessionError(p, "", "expected a PNG image: its IHDR header is missing")
+    w, h = struct.unpack(">II", head[16:24])
+    return w, h, _PNG_CHANNELS.get(head[25], 1)
+
+
+def _tiff_header(p: Path, fh) -> tuple[int, int, int]:
+    """Width, height and SamplesPerPixel of the first image (IFD) of a classic or Big TIFF."""
+    import struct
+
+    fh.seek(0)
+    head = fh.read(16)
+    order = "<" if head[:2] == b"II" else ">"
+    big = struct.unpack(order + "H", head[2:4])[0] == 43
+    count_fmt, entry_size, value_size = ("Q", 20, 8) if big else ("H", 12, 4)
+    ifd = struct.unpack(order + ("Q" if big else "I"), head[8:16] if big else head[4:8])[0]
+    fh.seek(ifd)
+    raw_n = fh.read(struct.calcsize(count_fmt))
+    if len(raw_n) != struct.calcsize(count_fmt):
+        raise SessionError(p, "", "expected a TIFF image: its first directory (IFD) is missing")
+    n = min(struct.unpack(order + count_fmt, raw_n)[0], 4096)
+    entries = fh.read(n * entry_size)
+    tags = {}
+    for k in range(len(entries) // entry_size):
+        e = entries[k * entry_size:(k + 1) * entry_size]
+        tag, typ = struct.unpack(order + "HH", e[:4])
+        if tag in (256, 257, 277) and typ in _TIFF_TYPES:
+            code, size = _TIFF_TYPES[typ]
+            value = e[entry_size - value_size:]
+            if size <= value_size:
+                tags[tag] = struct.unpack(order + code, value[:size])[0]
+    if 256 not in tags or 257 not in tags:
+        raise SessionError(p, "", "expected a TIFF image: ImageWidth or ImageLength is missing from its header")
+    return tags[256], tags[257], tags.get(277, 1)
+
+
+def image_header(path) -> tuple[int, int, int]:
+    """``(width_px, height_px, channels)`` of a PNG, TIFF or FITS file from its header alone: the
+    pixels are not decoded.  SessionError naming the file when there is no such header."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    try:
+        if ext in (".fits", ".fit"):
+            from astropy.io import fits
+
+            with fits.open(p, memmap=False, lazy_load_hdus=True) as hdul:
+                hdu = next((h for h in hdul if h.size > 0), None)  # h.size: bytes of data, from the header
+                if hdu is None:
+                    raise SessionError(p, "", "expected a FITS file with image data, found none")
+                shape = tuple(int(n) for n in hdu.shape)
+            if len(shape) < 2:
+                raise SessionError(p, "", f"expected a FITS image of 2 axes, got shape {shape}")
+            return shape[-1], shape[-2], int(np.prod(shape[:-2], dtype=np.int64))
+        with p.open("rb") as fh:
+            head = fh.read(32)
+            if head.startswith(_PNG_SIGNATURE):
+                return _png_header(p, head)
+            if head[:4] in (b"II*\0", b"MM\0*", b"II+\0", b"MM\0+"):
+                return _tiff_header(p, fh)
+        raise SessionError(p, "", f"expected a PNG or TIFF image (by its extension {ext}), its first bytes are "
+                                  "neither")
+    except SessionError:
+        raise
+    except Exception as exc:  # astropy and struct raise many types for a damaged header
+        raise SessionError(p, "", f"expected a readable image header: {exc}") from None
+
+
+def check_image_size(path, size_px: tuple[int, int], camera_id: str | None = None) -> None:
+    """SessionError unless the header of the image ``path`` gives ``size_px = (width_px, height_px)``."""
+    w, h, _ = image_header(path)
+    if (w, h) != tuple(size_px):
+        cam = f"camera {camera_id}" if camera_id else "its camera"
+        raise SessionError(path, "", f"the image is {w}×{h} px; {cam} of session.toml is {size_px[0]}×{size_px[1]} px "
+                                     "(width_px × height_px)")
+
+
+def decode_image(path, size_px: tuple[int, int] | None = None) -> np.ndarray:
+    """The pixels of an image file as stored: 2-D (mono) or H × W × channels (PNG, TIFF).
+
+    With ``size_px = (width_px, height_px)`` (its camera's), the header is read first and an image
+    of another size is refused before its pixels are decoded (a small file may hold a huge image).
     """
     p = Path(path)
     ext = p.suffix.lower()
+    if ext not in IMAGE_EXTENSIONS:
+        raise SessionError(p, "", f"expected one of {', '.join(IMAGE_EXTENSIONS)}")
+    if size_px is not None:
+        check_image_size(p, size_px)
     try:
         if ext in (".fits", ".fit"):
             from astropy.io import fits
@@ -954,19 +1088,23 @@ def read_image(path) -> np.ndarray:
                 if hdu is None:
                     raise SessionError(p, "", "expected a FITS file with image data, found none")
                 img = np.array(hdu.data)
-        elif ext in (".png", ".tif", ".tiff"):
+        else:
             import cv2
 
             cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the error below says it
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise SessionError(p, "", "expected a readable PNG or TIFF image")
-        else:
-            raise SessionError(p, "", f"expected one of {', '.join(IMAGE_EXTENSIONS)}")
     except SessionError:
         raise
     except Exception as exc:
         raise SessionError(p, "", f"expected a readable image: {exc}") from None
+    return img
+
+
+def mono_image(path, img: np.ndarray) -> np.ndarray:
+    """``img`` (decoded from ``path``) as a 2-D ``uint8`` or ``uint16`` frame, or SessionError."""
+    p = Path(path)
     if img.ndim != 2:
         raise SessionError(p, "", f"expected a mono (2-D) image, got shape {img.shape}")
     if img.dtype == np.int16 and img.size and img.min() >= 0:
@@ -974,3 +1112,15 @@ def read_image(path) -> np.ndarray:
     if img.dtype not in (np.uint8, np.uint16):
         raise SessionError(p, "", f"expected an 8- or 16-bit image, got {img.dtype}")
     return img
+
+
+def read_image(path, size_px: tuple[int, int] | None = None) -> np.ndarray:
+    """A raw frame as a 2-D ``uint8`` or ``uint16`` array (rows = raster y).
+
+    FITS (via astropy; BZERO-offset 16-bit is read as uint16), PNG and TIFF
+    (via OpenCV, unchanged depth).  Anything else — colour, float, 32-bit, an
+    unreadable file, another size than ``size_px = (width_px, height_px)``
+    (checked in the header, before decoding) — is a :class:`SessionError`
+    naming the file.
+    """
+    return mono_image(path, decode_image(path, size_px))

@@ -27,7 +27,6 @@ stars were rendered, before any centroid noise (the image supplies that).
 from __future__ import annotations
 
 import copy
-import os
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -41,6 +40,7 @@ from factorgraph_cal import camera as cm
 from factorgraph_cal import rotations
 from factorgraph_cal.catalog import load_hipparcos
 from factorgraph_cal.session import (
+    _CAMERA_ID,
     Camera,
     Detections,
     Frames,
@@ -51,9 +51,8 @@ from factorgraph_cal.session import (
     TruthCamera,
     TruthFrame,
     Weather,
-    write_session,
 )
-from factorgraph_cal.tables import parse_utc
+from factorgraph_cal.tables import Fail, brief, load_toml, parse_utc
 
 ARCSEC_RAD = np.pi / (180.0 * 3600.0)
 EARTH_RATE_DEG_PER_S = 360.0 / 86164.0905
@@ -81,6 +80,35 @@ def load_preset(name: str) -> dict:
     return tomllib.loads(resources.files("factorgraph_cal.presets").joinpath(f"{name}.toml").read_text("utf-8"))
 
 
+def _config_fail(label) -> Fail:
+    return lambda where, message: ConfigError(f"{label}: {where + ': ' if where else ''}{message}")
+
+
+def load_config_file(path: Path) -> dict:
+    """A user's configuration TOML (UTF-8, valid TOML, 64-bit integers, shallow nesting), or ConfigError."""
+    try:
+        return load_toml(path, path, _config_fail(path), expected="a readable TOML file")
+    except OSError as exc:
+        raise ConfigError(f"{path}: expected a readable TOML file: {exc.strerror or exc}") from None
+
+
+def check_camera_ids(cfg: dict, label: str = "simulation config") -> None:
+    """The ``[[camera]]`` ids name directories of the session (images/<id>/): the format's
+    ``[A-Za-z0-9_-]+``, checked before anything is simulated or written (the other rules of the
+    format, unique ids among them, when the session is read back)."""
+    cams = cfg.get("camera")
+    if not isinstance(cams, list):
+        return  # _true_cameras names what is wrong with it
+    for i, c in enumerate(cams):
+        key = f"key 'camera[{i}].id'"
+        if not isinstance(c, dict):
+            raise ConfigError(f"{label}: key 'camera[{i}]': expected a [[camera]] table, got {brief(c)}")
+        cid = c.get("id")
+        if not isinstance(cid, str) or not _CAMERA_ID.fullmatch(cid):
+            raise ConfigError(f"{label}: {key}: expected an id of letters, digits, '_' and '-' only "
+                              f"(it names the directory images/<id>/), got {brief(cid)}")
+
+
 def merge_config(base: dict, override: dict) -> dict:
     """Tables merge key by key; everything else (arrays of tables included) is replaced."""
     out = copy.deepcopy(base)
@@ -96,12 +124,11 @@ def load_config(preset: str = "paper", config_file: Path | None = None) -> dict:
     cfg = load_preset(preset)
     if config_file is not None:
         path = Path(config_file)
-        try:
-            user = tomllib.loads(path.read_text("utf-8"))
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"{path}: expected a readable TOML file: {exc}") from None
+        user = load_config_file(path)
+        check_camera_ids(user, str(path))
         warn_unknown_keys(cfg, user)
         cfg = merge_config(cfg, user)
+    check_camera_ids(cfg)
     return cfg
 
 
@@ -271,6 +298,7 @@ class Simulation:
 
 def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> Simulation:
     """Simulate a session from a configuration (see ``presets/paper.toml``)."""
+    check_camera_ids(cfg)
     rng = np.random.default_rng(seed)
     scene_t = _get(cfg, "scene.start_utc")
     try:
@@ -441,36 +469,33 @@ def render_images(session: Session, truth_cams: list[TrueCamera], cfg: dict, rng
     return out
 
 
-def write_simulation(sim: Simulation, out_dir, overwrite: bool = False) -> Path:
-    """Write the simulated session, after reading it back: a configuration whose session breaks a rule of
-    the format (a sensor of 0 px, a humidity of 70, …) is a ConfigError naming that rule, and nothing is
-    written."""
-    import shutil
-    import tempfile
+def write_simulation(sim: Simulation, out, overwrite: bool = False) -> Path:
+    """Write the simulated session into ``out`` (a path, or an atomic.OutputDir claimed before simulating),
+    after reading it back from the staging: a configuration whose session breaks a rule of the format (a
+    sensor of 0 px, a humidity of 70, …) is a ConfigError naming that rule, and nothing is written."""
     import warnings
 
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.atomic import OutputDir
+    from factorgraph_cal.session import read_session, write_session_files
     from factorgraph_cal.tables import SessionError
 
-    out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: already exists; choose a new output directory")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    check = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    if not isinstance(out, OutputDir):
+        path = Path(out)
+        if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
+            raise FileExistsError(f"{path}: already exists; choose a new output directory")
+        with OutputDir(path, "session") as od:
+            return write_simulation(sim, od)
+    od = out
+    write_session_files(sim.session, od, image_arrays=sim.image_arrays)
+    staged = od.stage
     try:
-        staged = write_session(sim.session, check / "session", image_arrays=sim.image_arrays)
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                read_session(staged)
-        except SessionError as exc:
-            f = Path(exc.file)
-            rel = f.relative_to(staged) if staged in f.parents else f.name
-            raise ConfigError(f"simulation config: the session it makes is not valid — {rel}"
-                              f"{' ' + exc.where if exc.where else ''}: {exc.detail}") from None
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(staged, out)
-    finally:
-        shutil.rmtree(check, ignore_errors=True)
-    return out
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            read_session(staged)
+    except SessionError as exc:
+        f = Path(exc.file)
+        rel = f.relative_to(staged) if staged in f.parents else f.name
+        raise ConfigError(f"simulation config: the session it makes is not valid — {rel}"
+                          f"{' ' + exc.where if exc.where else ''}: {exc.detail}") from None
+    od.commit()
+    return od.path

@@ -219,10 +219,11 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
                                                   labels=t.star_id[out].tolist()), int(out.sum()))
         for cid in camera_ids:
             img_path = session.image_path(cid, f) if session is not None else None
-            if img_path is not None:
-                from factorgraph_cal.session import read_image
+            if img_path is not None:  # read as detection reads it (colour averaged to mono)
+                from factorgraph_cal.detect import read_frame
 
-                log(_path(cid, "image"), _display_jpeg(read_image(img_path)), 1)
+                sc = session.camera(cid)
+                log(_path(cid, "image"), _display_jpeg(read_frame(img_path, (sc.width_px, sc.height_px))[0]), 1)
                 summary.images += 1
             if det is not None:
                 dk = [k for k in det_of_frame.get(f, []) if det.camera[k] == cid]

@@ -34,9 +34,25 @@ SAMPLE_IMAGES = REPO / "data" / "sample-images"
 SHARED = REPO.parent / "shared"
 
 
+def tree(root) -> dict:
+    """Relative path → SHA-256 (files), 'dir' (directories), '-> target' (links) of everything under root."""
+    import hashlib
+    import os
+
+    out = {}
+    for dp, dns, fns in os.walk(root):
+        for n in dns + fns:
+            p = Path(dp, n)
+            rel = p.relative_to(root).as_posix()
+            out[rel] = ("-> " + os.readlink(p) if p.is_symlink() else "dir" if p.is_dir()
+                        else hashlib.sha256(p.read_bytes()).hexdigest())
+    return out
+
+
 def same_tree(a, b) -> bool:
-    """Two directory trees with the same files, byte for byte."""
-    stack = [filecmp.dircmp(a, b)]
+    """Two directory trees with the same files, byte for byte (fgcal's output manifest aside: it names
+    the software version that wrote the files)."""
+    stack = [filecmp.dircmp(a, b, ignore=[".fgcal-output.json"])]
     while stack:
         d = stack.pop()
         if d.left_only or d.right_only:
@@ -46,6 +62,65 @@ def same_tree(a, b) -> bool:
             return False
         stack.extend(d.subdirs.values())
     return True
+
+
+# A regenerated sample may differ from the committed one in the last printed digit: numpy's SIMD kernels
+# (with or without AVX-512) sum in other orders, ~1 ulp (2e-16 relative) amplified by a few operations.
+# 1e-12 relative is four orders above that and six below anything physical (1e-6 px of a 2048-px raster).
+SAME_REL = 1e-12
+
+
+def _same_number(a: str, b: str) -> bool:
+    try:
+        x, y = float(a), float(b)
+    except ValueError:
+        return a == b
+    return x == y or abs(x - y) <= SAME_REL * max(abs(x), abs(y))
+
+
+def _same_toml(a, b) -> bool:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_toml(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_toml(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and _same_number(str(a), str(b))
+    return a == b
+
+
+def same_session(a, b) -> str | None:
+    """Why two session directories differ (None if they are the same session): the same files; CSV cells
+    and TOML values equal, numbers within SAME_REL; FITS pixels within 1 ADU (a value at .5 ADU before
+    rounding may round either way); other files byte for byte. The writer's manifest is left out."""
+    import csv
+    import tomllib
+
+    a, b = Path(a), Path(b)
+    files = lambda r: sorted(p.relative_to(r).as_posix() for p in r.rglob("*")
+                             if p.is_file() and p.name != ".fgcal-output.json")
+    if files(a) != files(b):
+        return f"other files: {sorted(set(files(a)) ^ set(files(b)))}"
+    for rel in files(a):
+        x, y = a / rel, b / rel
+        if rel.endswith(".csv"):
+            rx, ry = (list(csv.reader(open(f, newline="", encoding="utf-8"))) for f in (x, y))
+            if len(rx) != len(ry) or rx[:1] != ry[:1]:
+                return f"{rel}: other header or row count"
+            for k, (u, v) in enumerate(zip(rx, ry)):
+                if len(u) != len(v) or not all(_same_number(c, d) for c, d in zip(u, v)):
+                    return f"{rel} line {k + 1}: {u} vs {v}"
+        elif rel.endswith(".toml"):
+            if not _same_toml(tomllib.loads(x.read_text("utf-8")), tomllib.loads(y.read_text("utf-8"))):
+                return f"{rel}: other values"
+        elif rel.endswith(".fits"):
+            from astropy.io import fits
+
+            dx, dy = fits.getdata(x).astype(np.int64), fits.getdata(y).astype(np.int64)
+            if dx.shape != dy.shape or np.abs(dx - dy).max() > 1:
+                return f"{rel}: pixels differ by more than 1 ADU"
+        elif x.read_bytes() != y.read_bytes():
+            return f"{rel}: other bytes"
+    return None
 
 
 def make_camera(cid: str, form: str, values, **kw) -> Camera:

@@ -141,11 +141,11 @@ def test_skip_done_verifies_the_marker(both_engines, sessions, tmp_path):
     data = (out / "results.json").read_bytes()
     (out / "results.json").write_bytes(data[: len(data) // 2])  # truncated
     ok, why = batch.check_complete(out, fp, Options())
-    assert not ok and "results.json: changed since it was written" in why
+    assert not ok and "results.json: missing or changed since it was written" in why
     (out / "results.json").write_bytes(data)
     (out / "batch.json").unlink()  # e.g. an fgcal calibrate output: no marker
     ok, why = batch.check_complete(out, fp, Options())
-    assert not ok and "no batch.json" in why
+    assert not ok and "batch.json: missing or changed" in why
 
 
 def test_skip_done_repairs_a_damaged_output(both_engines, sessions, tmp_path, capsys):

@@ -325,7 +325,7 @@ def test_cli_refuses_to_replace_a_foreign_directory(tmp_path, capsys):
     session_of(tmp_path, short_paper(), 91)  # a valid session at tmp_path/s
     assert main(["calibrate", str(tmp_path / "s"), "-o", str(out), "--quiet", "--model", "paper"]) == 2
     assert (out / "precious.txt").read_text() == "keep me"
-    assert "not an fgcal output directory" in capsys.readouterr().err
+    assert "is not an fgcal output" in capsys.readouterr().err
 
 
 def test_a_frame_with_every_star_rejected_is_named(tmp_path):

@@ -220,7 +220,7 @@ def test_damaged_calibration_outputs_are_named(sample_calibration, tmp_path, cap
     (d / "report.html").unlink(missing_ok=True)
     (d / "report.html").mkdir()
     assert main(["report", str(d), "--quiet"]) == 2
-    assert "report.html: is a directory" in capsys.readouterr().err
+    assert "report.html: is a directory" in capsys.readouterr().err  # (fgcal wrote a file there)
 
 
 def test_a_session_without_identifications_is_named_by_the_virtual_camera(sample_calibration, tmp_path, capsys):
@@ -276,7 +276,7 @@ def test_an_output_that_would_replace_its_input_is_refused(sample_calibration, t
     """An output directory is replaced whole, so one that contains an input would delete it: calibrate
     -o the session's parent, study -o the directory holding the session and results.json, batch where
     DIR/<name> holds another session. Each refused, the inputs still there; batch's DIR itself may
-    hold the sessions (only DIR/<name> is replaced)."""
+    hold the sessions only if it is a batch output of fgcal's."""
     import shutil
 
     anc = tmp_path / "anc"
@@ -295,8 +295,10 @@ def test_an_output_that_would_replace_its_input_is_refused(sample_calibration, t
         assert "contains the input" in capsys.readouterr().err
     assert (anc / "sess" / "session.toml").is_file() and (anc / "results.json").is_file()
     assert (b2 / "s" / "inner" / "session.toml").is_file()
-    assert main(["batch", str(b2 / "s" / "inner"), "-o", str(b2), "--quiet", "--jobs", "1"]) == 0  # DIR holds it
-    assert (b2 / "inner" / "results.json").is_file() and (b2 / "s" / "inner" / "session.toml").is_file()
+    # DIR itself holding the sessions is not an fgcal output: refused as well (issue 16), nothing written
+    assert main(["batch", str(b2 / "s" / "inner"), "-o", str(b2), "--quiet", "--jobs", "1"]) == 2
+    assert "is not an fgcal output" in capsys.readouterr().err
+    assert sorted(p.name for p in b2.iterdir()) == ["s"] and (b2 / "s" / "inner" / "session.toml").is_file()
 
 
 def test_results_without_joint_parameters_are_valid(sample_calibration):

@@ -229,14 +229,14 @@ def test_no_report_flag(small, tmp_path):
     session, _ = small
     out = tmp_path / "out"
     assert main(["calibrate", str(session.path), "-o", str(out), "--no-report", "--quiet"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["camchain.yaml", "log.txt", "residuals.csv", "results.json",
-                                                     "summary.txt"]
+    assert sorted(p.name for p in out.iterdir()) == [".fgcal-output.json", "camchain.yaml", "log.txt", "residuals.csv",
+                                                     "results.json", "summary.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # nothing staged is left behind
 
 
 def test_a_failed_run_leaves_no_recording_behind(small, tmp_path, capsys):
-    """OUT is someone else's directory: the run fails, and the --rrd recording outside OUT, staged
-    beside its target, is removed rather than left half-way."""
+    """OUT is someone else's directory: the run fails before any work, and the --rrd recording outside OUT
+    is never begun (not even the directory that would hold it)."""
     session, _ = small
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -244,9 +244,9 @@ def test_a_failed_run_leaves_no_recording_behind(small, tmp_path, capsys):
     elsewhere = tmp_path / "elsewhere"
     assert main(["calibrate", str(session.path), "-o", str(foreign), "--rrd", str(elsewhere / "x.rrd"),
                  "--no-report", "--quiet"]) == 2
-    assert "not an fgcal output directory" in capsys.readouterr().err
+    assert "is not an fgcal output" in capsys.readouterr().err
     assert [p.name for p in foreign.iterdir()] == ["precious.txt"]
-    assert list(elsewhere.iterdir()) == []
+    assert not elsewhere.exists()
 
 
 # ----------------------------------------------------------------------------- the rerun recording

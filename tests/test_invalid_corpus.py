@@ -28,7 +28,7 @@ def test_committed_corpus_equals_a_fresh_generation(tmp_path):
     pairs += [(tmp_path / "invalid_sessions" / c.name, helpers.INVALID_CORPUS / c.name) for c in invalid_cases.CASES]
     for fresh, committed in pairs:
         rel = committed.name
-        cmp = filecmp.dircmp(fresh, committed)
+        cmp = filecmp.dircmp(fresh, committed, ignore=[".fgcal-output.json"])  # the writer's manifest
         stack = [cmp]
         while stack:
             d = stack.pop()

@@ -159,13 +159,13 @@ def helpers_seconds(t):
 
 def test_sample_session_is_the_paper_preset_seed_1(tmp_path):
     out = sim_mod.write_simulation(sim_mod.simulate(sim_mod.load_config("paper"), seed=1), tmp_path / "s")
-    assert helpers.same_tree(out, helpers.SAMPLE_SESSION)
+    assert helpers.same_session(out, helpers.SAMPLE_SESSION) is None
 
 
 def test_sample_images_are_the_images_preset_seed_1(tmp_path):
     out = sim_mod.write_simulation(sim_mod.simulate(sim_mod.load_config("images"), seed=1, images=True),
                                    tmp_path / "s")
-    assert helpers.same_tree(out, helpers.SAMPLE_IMAGES)
+    assert helpers.same_session(out, helpers.SAMPLE_IMAGES) is None
 
 
 def test_rendered_images_have_the_configured_background_noise_and_fluxes():
@@ -205,8 +205,14 @@ def test_cli_simulate_with_a_config_file(tmp_path, capsys):
     s = read_session(out)
     assert s.name == "mine" and len(s.frames) == 3
     assert len(s.truth.extra["wrong_identifications"]) == round(0.1 * len(s.detections))
-    assert main(["simulate", str(out), "--quiet"]) == 2  # never over an existing directory
-    assert "already exists" in capsys.readouterr().err
+    (out / "notes.txt").write_text("mine")
+    assert main(["simulate", str(out), "--quiet"]) == 0  # over its own earlier session: its files replaced
+    assert read_session(out).name != "mine" and (out / "notes.txt").read_text() == "mine"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "x.txt").write_text("x")
+    assert main(["simulate", str(other), "--quiet"]) == 2  # never over someone else's directory
+    assert "is not an fgcal output" in capsys.readouterr().err
 
 
 def test_config_errors_name_the_key(tmp_path, capsys):
