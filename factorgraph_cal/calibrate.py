@@ -56,7 +56,7 @@ class CalibrationWarning(UserWarning):
     """The calibration ran, but its result is suspect (says why and what to do)."""
 
 
-GROSS_FACTOR = 10.0  # a residual beyond 10 × the robust threshold (4 × the MAD sigma) is a gross outlier
+MAD_SIGMA = 1.4826  # σ = 1.4826 × median |r| for Gaussian residuals
 
 
 def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squares without the robust loss",
@@ -70,19 +70,19 @@ def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squ
     ok = np.isfinite(r)
     if not ok.any():
         return
-    threshold = 4.0 * 1.4826 * float(np.median(np.abs(e[ok])))
+    threshold = 4.0 * MAD_SIGMA * float(np.median(np.abs(e[ok])))
     if threshold <= 1e-9:  # noise-free data: no scale to judge by
         return
     weight = np.concatenate([np.broadcast_to(np.asarray(problem.blocks[k].weight, float), (len(f.residuals_after[k]),))
                              for k in keys])
-    gross = ok & (r > GROSS_FACTOR * threshold) & (weight > 0.5)
+    gross = ok & (r > GROSS_OUTLIER_FACTOR * threshold) & (weight > 0.5)
     if not gross.any():
         return
     rows = np.concatenate([problem.block_rows[k] for k in keys])
     worst = int(rows[np.nanargmax(np.where(ok, r, -np.inf))])
     warnings.warn(CalibrationWarning(
         f"{how}: {int(gross.sum())} stars with full weight have residuals beyond "
-        f"{GROSS_FACTOR:.0f} × 4 × the MAD sigma of the residuals ({GROSS_FACTOR * threshold:.2f} px) — the largest "
+        f"{GROSS_OUTLIER_FACTOR:.0f} × 4 × the MAD sigma of the residuals ({GROSS_OUTLIER_FACTOR * threshold:.2f} px) — the largest "
         f"{float(np.nanmax(r[ok])):.0f} px, frame {int(det.frame[worst])} camera {det.camera[worst]} "
         f"{det.star_id[worst]} — and drag the solution (sigma0 {f.scale * np.sqrt(f.variance_factor):.1f}); "
         f"check those identifications, or {advice}"), stacklevel=2)
@@ -294,6 +294,7 @@ class Fit:
     # the joint marginal covariance (unscaled) of graph.camera_keys, when the fast path computed it
     camera_covariance_unscaled: np.ndarray | None = None
     _graph: gtsam.NonlinearFactorGraph | None = None
+    converged: bool = True  # the outer loop settled before its limit
 
     @property
     def graph(self) -> gtsam.NonlinearFactorGraph:
@@ -326,16 +327,6 @@ def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
     direction, harder than the priors hold."""
     w = np.where(norms <= threshold, 1.0, threshold / np.maximum(norms, 1e-300))
     return np.where((norms > GROSS_OUTLIER_FACTOR * threshold) | ~np.isfinite(norms), 0.0, w)
-
-
-def _chi2_full_weight(problem: gr.Problem, resid: dict) -> tuple[float, int]:
-    """Σ |e_j|²/σ_j² and the count over the full-weight stars."""
-    chi2, n = 0.0, 0
-    for key, b in problem.blocks.items():
-        inl = b.weight >= 1.0
-        chi2 += float(np.sum(np.sum(resid[key][inl] ** 2, axis=1) / b.sigma_px[inl] ** 2))
-        n += int(inl.sum())
-    return chi2, n
 
 
 def _check_every_frame_has_weight(problem: gr.Problem, weight: np.ndarray | None = None) -> None:
@@ -409,182 +400,180 @@ def _aitken_sigma(history):
     return float(np.exp(x_star))
 
 
-def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
-        init_values=None, max_outer=15, say=None, fast: bool | None = None) -> Fit:
-    """Robust IRLS + variance components around LM (module docstring).  ``fast`` (default: when no
-    extra factor families are given) evaluates all stars in one numpy pass and solves the Schur-reduced
-    system with GTSAM (batched.py); ``fast=False`` is the reference path (CustomFactor graph,
-    solve.levenberg_marquardt, gtsam.Marginals).  Both give the same iterates and covariances (tested)."""
-    if fast is None:
-        fast = not families
-    if fast and families:
-        raise ValueError("the fast path holds the default factor families only; use fast=False with families")
-    if fast:
-        return _fit_fast(problem, gopt, robust=robust, robust_px=robust_px, init_values=init_values,
-                         max_outer=max_outer, say=say)
-    say = say or (lambda m: None)
-    log: list = []
-    base_sigma = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}
-    for b in problem.blocks.values():
-        b.weight = np.ones(len(b))
-    values = init_values if init_values is not None else gr.initial_values(problem, gopt)
-    residuals_before = block_residuals(problem, values, gopt)
-    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
-    M = _n_parameters(problem, gopt)
-    total_iter, threshold = 0, None
-    all_families = gr.DEFAULT_FAMILIES + tuple(families)
-    resid = residuals_before
+class _ReferencePath:
+    """The solver of the reference path: the CustomFactor graph of every family, GTSAM's LM
+    (solve.levenberg_marquardt) and gtsam.Marginals. Its stars are read and written through the same
+    flat arrays as the fast path's (StarArrays order), so the outer loop is one."""
 
-    def reweight(resid):
-        nonlocal threshold
-        if not robust:  # least squares; only a star behind the camera (no residual at all) drops out
-            change = 0.0
-            for key, b in problem.blocks.items():
-                w = np.isfinite(resid[key]).all(axis=1).astype(float)
-                change = max(change, float(np.max(np.abs(w - b.weight))))
-                b.weight = w
-            return change
-        if robust_px is None:  # 4 × the robust (MAD) sigma of the residuals per axis
-            threshold = 4.0 * 1.4826 * float(np.nanmedian(np.abs(np.concatenate(list(resid.values())))))
-        else:
-            threshold = float(robust_px)
-        change = 0.0
-        for key, b in problem.blocks.items():
-            w = _huber_weights(np.linalg.norm(resid[key], axis=1), threshold)
-            change = max(change, float(np.max(np.abs(w - b.weight))))
-            b.weight = w
-        return change
+    def __init__(self, problem, gopt, families, init_values, log):
+        self.problem, self.gopt, self.log = problem, gopt, log
+        self.families = gr.DEFAULT_FAMILIES + tuple(families)
+        self.stars = bt.StarArrays(problem)
+        self.base_sigma = self.stars.sigma_px.copy()
+        self.stars.push_weights(np.ones(len(self.stars)))
+        self.values = init_values if init_values is not None else gr.initial_values(problem, gopt)
+        self.e = self.e_before = self._residuals(gopt)
+        self.graph = None
 
-    def solve(sigma_c):
-        for key, b in problem.blocks.items():
-            b.sigma_px = base_sigma[key] * scale
-        opts = gr.GraphOptions(gopt.free_intrinsics, sigma_c, gopt.fixed_p)
-        graph = gr.build_graph(problem, opts, values, all_families)
-        res = levenberg_marquardt(graph, values, scale=lambda k, d: gr.key_scale_rad(problem, k, d), log=log.append)
-        return graph, opts, res
+    def _residuals(self, opts) -> np.ndarray:
+        r = block_residuals(self.problem, self.values, opts)
+        return np.concatenate([r[k] for k in self.stars.keys]) if r else np.zeros((0, 2))
 
-    sigma_c_history = [sigma_c] if sigma_c is not None else []
-    for outer in range(1, max_outer + 1):
-        w_change = reweight(resid)
-        _check_every_frame_has_weight(problem)
-        graph, opts, res = solve(sigma_c)
-        values, total_iter = res.values, total_iter + res.n_iterations
-        resid = block_residuals(problem, values, opts)
-        chi2_in, n_in = _chi2_full_weight(problem, resid)  # down-weighted stars are outliers
-        t_sq = tr_p = None  # the tilts and their marginal traces, when image motion is modelled
-        if sigma_c is not None:
-            marg = marginals(graph, values)
-            I = problem.n_cameras
-            t_sq, tr_p = [], []
-            for (n, i) in problem.blocks:
-                key = gr.T(n * I + i)
-                t_sq.append(float(np.sum(values.atVector(key) ** 2)))
-                tr_p.append(float(np.trace(marg.marginalCovariance(key))))
-            t_sq, tr_p = np.array(t_sq), np.array(tr_p)
-        vc = _variance_round(outer, res.n_iterations, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
-                             scale, threshold if robust else None, w_change)
-        log.append(vc.message)
-        say(vc.message)
-        done = vc.converged
-        scale, sigma_c = vc.scale, vc.sigma_c
-        if done and outer > 1:
-            break
-    # the final solve at the final weights and noise levels gives the covariance and σ̂²
-    reweight(resid)
-    graph, opts, res = solve(sigma_c)
-    values, total_iter = res.values, total_iter + res.n_iterations
-    resid = block_residuals(problem, values, opts)
-    chi2, n_in = _chi2_full_weight(problem, resid)
-    if sigma_c is not None:
-        I = problem.n_cameras
-        chi2 += sum(float(np.sum(values.atVector(gr.T(n * I + i)) ** 2)) for (n, i) in problem.blocks) / sigma_c**2
-    variance_factor = chi2 / max(2 * n_in - M, 1)
-    return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, residuals_before, resid,
-               total_iter, outer, threshold if robust else None, log, tuple(families), None, graph)
+    def set_weights(self, w: np.ndarray) -> None:
+        self.stars.push_weights(w)  # the star factors read their block's weights
+
+    def frame_weight(self) -> np.ndarray:
+        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
+
+    def solve(self, scale: float, sigma_c) -> int:
+        self.stars.sigma_px = self.base_sigma * scale
+        for key, part in self.stars.split(self.stars.sigma_px).items():
+            self.problem.blocks[key].sigma_px = part
+        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
+        self.graph = gr.build_graph(self.problem, self.opts, self.values, self.families)
+        res = levenberg_marquardt(self.graph, self.values, scale=lambda k, d: gr.key_scale_rad(self.problem, k, d),
+                                  log=self.log.append)
+        self.values = res.values
+        self.e = self._residuals(self.opts)
+        return res.n_iterations
+
+    def tilts(self, with_traces: bool):
+        """|t̂_g|² per (frame, camera) and, when asked, tr P_t,g from the marginals."""
+        I = self.problem.n_cameras
+        keys = [gr.T(n * I + i) for (n, i) in self.problem.blocks]
+        t_sq = np.array([float(np.sum(self.values.atVector(k) ** 2)) for k in keys])
+        if not with_traces:
+            return t_sq, None
+        marg = marginals(self.graph, self.values)
+        return t_sq, np.array([float(np.trace(marg.marginalCovariance(k))) for k in keys])
+
+    def result(self):
+        """(values, camera covariance if computed here, graph)."""
+        return self.values, None, self.graph
 
 
-def _fit_fast(problem: gr.Problem, gopt: gr.GraphOptions, *, robust, robust_px, init_values, max_outer, say) -> Fit:
-    """fit() on arrays: the same rounds, weights, variance components and stopping rules as the
-    reference path, each star factor evaluated in one numpy pass (batched.py)."""
-    say = say or (lambda m: None)
-    log: list = []
-    for b in problem.blocks.values():
-        b.weight = np.ones(len(b))
-    stars = bt.StarArrays(problem)
-    base_sigma = stars.sigma_px.copy()
-    values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
-    fg0 = bt.FastStarGraph(problem, gopt, stars)
-    st = fg0.state_from_values(values0)
-    e_before = stars.evaluate(st)[0]
-    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
-    M = _n_parameters(problem, gopt)
-    total_iter, threshold = 0, None
-    e = e_before
+class _FastPath:
+    """The solver of the fast path: every star in one numpy pass and the Schur-reduced system solved
+    with GTSAM (batched.py); the same iterates and covariances as the reference path (tested)."""
 
-    def reweight(e):
-        nonlocal threshold
-        if not robust:
-            w = np.isfinite(e).all(axis=1).astype(float)
-        else:
-            threshold = (4.0 * 1.4826 * float(np.nanmedian(np.abs(e)))) if robust_px is None else float(robust_px)
-            w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
-        change = float(np.max(np.abs(w - stars.weight))) if len(w) else 0.0
-        stars.weight = w  # the blocks get them at the end (push_weights)
-        return change
+    def __init__(self, problem, gopt, families, init_values, log):
+        if families:
+            raise ValueError("the fast path holds the default factor families only; use fast=False with families")
+        self.problem, self.gopt, self.log = problem, gopt, log
+        for b in problem.blocks.values():
+            b.weight = np.ones(len(b))
+        self.stars = bt.StarArrays(problem)
+        self.base_sigma = self.stars.sigma_px.copy()
+        values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
+        self.st = bt.FastStarGraph(problem, gopt, self.stars).state_from_values(values0)
+        self.e = self.e_before = self.stars.evaluate(self.st)[0]
 
-    def set_scale():
-        stars.sigma_px = base_sigma * scale
+    def set_weights(self, w: np.ndarray) -> None:
+        self.stars.weight = w  # the blocks get them at the end (result)
 
-    def solve(st, sigma_c):
-        set_scale()
-        opts = gr.GraphOptions(gopt.free_intrinsics, sigma_c, gopt.fixed_p)
-        fg = bt.FastStarGraph(problem, opts, stars)
+    def frame_weight(self) -> np.ndarray:
+        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
+
+    def solve(self, scale: float, sigma_c) -> int:
+        self.stars.sigma_px = self.base_sigma * scale
+        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
+        self.fg = bt.FastStarGraph(self.problem, self.opts, self.stars)
+        st = self.st
         if sigma_c is not None and st.t_rad is None:
             st = st.copy()
-            st.t_rad = np.zeros((len(stars.keys), 2))
-        res = bt.levenberg_marquardt_fast(fg, st, log=log.append)
-        return fg, opts, res
+            st.t_rad = np.zeros((len(self.stars.keys), 2))
+        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append)
+        self.st, self.lin = res.state, res.linearization
+        self.e = res.linearization.e
+        return res.n_iterations
 
-    def chi2_full_weight(e):
-        inl = stars.weight >= 1.0
-        return float(np.sum(np.sum(e[inl] ** 2, axis=1) / stars.sigma_px[inl] ** 2)), int(inl.sum())
+    def tilts(self, with_traces: bool):
+        t_sq = np.sum(self.st.t_rad ** 2, axis=1)
+        return t_sq, (self.fg.covariances(self.lin)[1] if with_traces else None)
+
+    def result(self):
+        P_cam, _ = self.fg.covariances(self.lin)
+        values = self.fg.values_from_state(self.st)
+        self.stars.push_weights(self.stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
+        for key, part in self.stars.split(self.stars.sigma_px).items():
+            self.problem.blocks[key].sigma_px = part
+        return values, P_cam, None
+
+
+def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
+        init_values=None, max_outer=15, say=None, fast: bool | None = None, label: str = "calibration") -> Fit:
+    """Robust IRLS + variance components around LM (module docstring): one outer loop driving either
+    solver — ``fast`` (default: when no extra factor families are given; _FastPath) or the reference
+    path (_ReferencePath, with any families). Stopping at ``max_outer`` unconverged is a
+    CalibrationWarning naming what did not settle, and ``Fit.converged`` is False."""
+    if fast is None:
+        fast = not families
+    say = say or (lambda m: None)
+    log: list = []
+    path = (_FastPath if fast else _ReferencePath)(problem, gopt, families, init_values, log)
+    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
+    M = _n_parameters(problem, gopt)
+    total_iter, threshold = 0, None
+
+    def reweight() -> float:
+        nonlocal threshold
+        e = path.e
+        if not robust:  # least squares; only a star behind the camera (no residual at all) drops out
+            w = np.isfinite(e).all(axis=1).astype(float)
+        else:  # Huber at 4 × the robust (MAD) sigma of the residuals per axis, or the user's threshold
+            threshold = (4.0 * MAD_SIGMA * float(np.nanmedian(np.abs(e)))) if robust_px is None else float(robust_px)
+            w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
+        change = float(np.max(np.abs(w - path.stars.weight))) if len(w) else 0.0
+        path.set_weights(w)
+        return change
+
+    def chi2_full_weight() -> tuple[float, int]:
+        """Σ |e_j|²/σ_j² and the count over the full-weight stars (down-weighted stars are outliers)."""
+        inl = path.stars.weight >= 1.0
+        return float(np.sum(np.sum(path.e[inl] ** 2, axis=1) / path.stars.sigma_px[inl] ** 2)), int(inl.sum())
 
     sigma_c_history = [sigma_c] if sigma_c is not None else []
+    converged, unsettled = False, ""
     for outer in range(1, max_outer + 1):
-        w_change = reweight(e)
-        _check_every_frame_has_weight(problem, np.bincount(stars.frame, weights=stars.weight,
-                                                           minlength=problem.n_frames))
-        fg, opts, res = solve(st, sigma_c)
-        st, total_iter = res.state, total_iter + res.n_iterations
-        e = res.linearization.e
-        chi2_in, n_in = chi2_full_weight(e)
-        t_sq = tr_p = None  # the tilts and their marginal traces, when image motion is modelled
-        if sigma_c is not None:
-            _, tr_p = fg.covariances(res.linearization)
-            t_sq = np.sum(st.t_rad ** 2, axis=1)
-        vc = _variance_round(outer, res.n_iterations, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
+        w_change = reweight()
+        _check_every_frame_has_weight(problem, path.frame_weight())
+        n_lm = path.solve(scale, sigma_c)
+        total_iter += n_lm
+        chi2_in, n_in = chi2_full_weight()
+        t_sq, tr_p = path.tilts(True) if sigma_c is not None else (None, None)
+        vc = _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
                              scale, threshold if robust else None, w_change)
         log.append(vc.message)
         say(vc.message)
-        done = vc.converged
+        unsettled = _unsettled(vc, scale, sigma_c, w_change)
         scale, sigma_c = vc.scale, vc.sigma_c
-        if done and outer > 1:
+        if vc.converged and outer > 1:
+            converged = True
             break
-    reweight(e)
-    fg, opts, res = solve(st, sigma_c)
-    st, total_iter = res.state, total_iter + res.n_iterations
-    e = res.linearization.e
-    chi2, n_in = chi2_full_weight(e)
+    if not converged:
+        warnings.warn(CalibrationWarning(
+            f"{label}: the outer loop stopped at its limit of {max_outer} rounds before it settled ({unsettled} in "
+            "the last round, against 0.1 % to stop); the result is reported with \"converged\": false"), stacklevel=3)
+    # the final solve at the final weights and noise levels gives the covariance and σ̂²
+    reweight()
+    total_iter += path.solve(scale, sigma_c)
+    chi2, n_in = chi2_full_weight()
     if sigma_c is not None:
-        chi2 += float(np.sum(st.t_rad ** 2)) / sigma_c**2
+        chi2 += float(np.sum(path.tilts(False)[0])) / sigma_c**2
     variance_factor = chi2 / max(2 * n_in - M, 1)
-    P_cam, _ = fg.covariances(res.linearization)
-    values = fg.values_from_state(st)
-    stars.push_weights(stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
-    for key, part in stars.split(stars.sigma_px).items():
-        problem.blocks[key].sigma_px = part
-    return Fit(problem, opts, values, scale, sigma_c, variance_factor, M, stars.split(e_before), stars.split(e),
-               total_iter, outer, threshold if robust else None, log, (), P_cam, None)
+    values, P_cam, graph = path.result()
+    return Fit(problem, path.opts, values, scale, sigma_c, variance_factor, M, path.stars.split(path.e_before),
+               path.stars.split(path.e), total_iter, outer, threshold if robust else None, log, tuple(families), P_cam,
+               graph, converged)
+
+
+def _unsettled(vc: _VarianceRound, scale: float, sigma_c, w_change: float) -> str:
+    """What still moved in a round of the outer loop, for the warning of one that did not converge."""
+    parts = [f"noise scale {100 * abs(vc.scale / scale - 1):.2g} %"]
+    if sigma_c is not None:
+        parts.insert(0, f"image motion σ_c {100 * abs(vc.sigma_c / sigma_c - 1):.2g} %")
+    parts.append(f"robust weights {w_change:.2g}")
+    return "changes: " + ", ".join(parts)
 
 
 # ============================================================================ results
@@ -633,6 +622,7 @@ class Calibration:
     seconds: float
     intrinsic_step_rms_px: dict | None = None  # sequential mode: per camera RMS after step 1
     values: gtsam.Values | None = None  # the solution, for factor families that add variables of their own
+    converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
 
 
 def _covariances(fit_: Fit, intr_cov: dict | None = None):
@@ -725,9 +715,9 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     say(f"graph: {problem.n_frames} frames, {problem.n_cameras} cameras, {problem.n_stars()} stars, "
         f"{len(problem.blocks)} (frame, camera) factors")
     sigma_c = DEFAULT_IMAGE_MOTION_ARCSEC * ARCSEC_RAD if options.image_motion else None
-    intr_cov, step1_rms = None, None
+    intr_cov, step1_rms, step1_converged = None, None, True
     if options.mode == "sequential" and not options.fix_intrinsics:
-        fixed_p, intr_cov, step1_rms = _intrinsics_first(problem, options, say)
+        fixed_p, intr_cov, step1_rms, step1_converged = _intrinsics_first(problem, options, say)
         gopt = gr.GraphOptions(False, sigma_c, fixed_p)
         warnings.warn(CalibrationWarning(
             "sequential mode: the orientations' covariance is conditional on the first step's intrinsics, so it "
@@ -787,13 +777,14 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
                                                                                                    problem),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
+        converged=f.converged and step1_converged,
     )
 
 
 def _intrinsics_first(problem: gr.Problem, options: Options, say):
     """Sequential mode, step 1: each camera alone (I = 1): its intrinsics and its own per-frame attitudes."""
     fixed_p = problem.prior_p.copy()
-    covs, rms = {}, {}
+    covs, rms, converged = {}, {}, True
     sigma_in = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}  # fit() rescales them
     for i, cid in enumerate(problem.camera_ids):
         frames_i = sorted(n for (n, j), b in problem.blocks.items() if j == i and len(b) >= MIN_STARS_PER_FRAME)
@@ -809,7 +800,8 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
             nominal_sigma_rad=problem.nominal_sigma_rad[i:i + 1], sensor_px=problem.sensor_px[i:i + 1])
         # image motion of a lone camera is its frame attitude: no separate variable in this step
         f = fit(sub, gr.GraphOptions(True, None, None), robust=options.robust, robust_px=options.robust_px,
-                max_outer=options.max_outer)
+                max_outer=options.max_outer, label=f"sequential step 1, camera {cid}")
+        converged = converged and f.converged
         fixed_p[i] = f.values.atVector(gr.K(0))
         covs[i] = f.camera_covariance() * f.variance_factor  # sub-problem: the only camera key is K(0)
         rms[cid] = _rms_px(f.residuals_after, sub)
@@ -817,7 +809,7 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
         for key, b in problem.blocks.items():  # step 2 starts from full weights and the session's sigmas
             b.weight = np.ones(len(b))
             b.sigma_px = sigma_in[key].copy()
-    return fixed_p, covs, rms
+    return fixed_p, covs, rms, converged
 
 
 def ypr_sigma_arcsec(R_vf_cam: np.ndarray, cov_rot: np.ndarray) -> np.ndarray:

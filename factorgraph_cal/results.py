@@ -101,6 +101,7 @@ def results_dict(cal) -> dict:
         },
         "earth_orientation": cal.eop,
         "iterations": cal.iterations,
+        "converged": bool(cal.converged),  # every outer loop settled before its limit (else a warning said what moved)
         "residual_rms_before_px": cal.residual_rms_before_px,
         "residual_rms_after_px": cal.residual_rms_after_px,
         "intrinsic_step_rms_px": cal.intrinsic_step_rms_px,
@@ -121,7 +122,8 @@ def summary_text(res: dict) -> str:
     sc = res["image_motion_sigma_arcsec"]
     motion = "not modelled" if sc is None else f"{sc:.3f}″"
     L.append(f"{res['n_observations']} stars, {res['n_outliers']} down-weighted (robust threshold {thr}), "
-             f"sigma0 {res['sigma0']:.4f}, image motion σ_c {motion}, {res['iterations']} LM iterations")
+             f"sigma0 {res['sigma0']:.4f}, image motion σ_c {motion}, {res['iterations']} LM iterations"
+             + ("" if res.get("converged", True) else " — NOT CONVERGED: the outer loop stopped at its limit"))
     L.append(f"residual RMS per axis: {res['residual_rms_before_px']:.4f} px before, "
              f"{res['residual_rms_after_px']:.4f} px after")
     L.append("")

@@ -1,0 +1,69 @@
+"""The one outer loop of the estimator (calibrate.fit, issue 17): both solver paths behind it, and the
+warning of a loop that stops at its limit unconverged."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from factorgraph_cal import astrometry as am
+from factorgraph_cal import calibrate as cal
+from factorgraph_cal import graph as gr
+from factorgraph_cal import simulate as sim
+
+ARCSEC = np.pi / (180 * 3600)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 60.0
+    s = sim.simulate(cfg, seed=5).session
+    pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
+    return pb
+
+
+def _fresh(problem):
+    for b in problem.blocks.values():  # fit() rescales the sigmas: each run starts from the session's
+        b.sigma_px = np.full(len(b), 0.1)
+    return problem
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_loop_stopped_at_its_limit_warns_and_says_what_moved(problem, fast):
+    opts = gr.GraphOptions(True, ARCSEC, None)
+    with pytest.warns(cal.CalibrationWarning) as caught:
+        f = cal.fit(_fresh(problem), opts, max_outer=2, fast=fast, label="test session")
+    text = str(caught[0].message)
+    assert "test session: the outer loop stopped at its limit of 2 rounds before it settled" in text
+    assert "image motion σ_c" in text and "noise scale" in text and '"converged": false' in text
+    assert f.converged is False and f.outer_iterations == 2
+
+
+def test_a_settled_loop_is_converged_and_silent(problem):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cal.CalibrationWarning)
+        f = cal.fit(_fresh(problem), gr.GraphOptions(True, ARCSEC, None))
+    assert f.converged is True and f.outer_iterations < 15
+
+
+def test_results_json_records_whether_the_loop_converged(problem):
+    """results.json's "converged": true for a settled calibration, false (and said in the summary) when
+    the outer loop hit its limit."""
+    from factorgraph_cal.results import results_dict, summary_text
+
+    s = sim.simulate(_short_paper(), seed=5).session
+    for max_outer, expected in ((15, True), (1, False)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = results_dict(cal.calibrate(s, cal.Options(max_outer=max_outer)))
+        assert res["converged"] is expected
+        assert ("NOT CONVERGED" in summary_text(res)) is (not expected)
+
+
+def _short_paper():
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 36.0
+    return cfg
