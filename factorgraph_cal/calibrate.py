@@ -40,9 +40,10 @@ from factorgraph_cal import graph as gr
 from factorgraph_cal import batched as bt
 from factorgraph_cal import rotations
 from factorgraph_cal.factors import StarBlock, star_residuals
+from factorgraph_cal.session import duplicate_id_mask
 from factorgraph_cal.solve import IndeterminateError, joint_covariance, levenberg_marquardt, marginals
+from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
 
-ARCSEC_RAD = np.pi / (180 * 3600)
 DEFAULT_CENTROID_SIGMA_PX = 0.1
 DEFAULT_IMAGE_MOTION_ARCSEC = 1.0  # starting value of σ_c; then estimated
 MIN_STARS_PER_FRAME = 3
@@ -56,7 +57,6 @@ class CalibrationWarning(UserWarning):
     """The calibration ran, but its result is suspect (says why and what to do)."""
 
 
-MAD_SIGMA = 1.4826  # σ = 1.4826 × median |r| for Gaussian residuals
 
 
 def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squares without the robust loss",
@@ -145,20 +145,15 @@ def build_problem(session, directions: am.StarDirections):
               else np.full(len(rows), "", dtype=str))
     for k in np.flatnonzero(directions.beyond_limit):
         ex.beyond_zenith.append((int(frame_of[k]), str(cam_of[k]), str(sid_of[k])))
-    # the same id twice in one (frame, camera): both out (in the order of their first occurrence)
-    _, f_code = np.unique(frame_of, return_inverse=True)
-    _, c_code = np.unique(cam_of, return_inverse=True)
-    _, s_code = np.unique(sid_of, return_inverse=True)
-    key = (f_code.astype(np.int64) * (c_code.max(initial=0) + 1) + c_code) * (s_code.max(initial=0) + 1) + s_code
-    kept = np.flatnonzero(keep)
+    # the same id twice in one (frame, camera): both out (reported in the order of their first occurrence)
+    dup = duplicate_id_mask(frame_of, cam_of, sid_of, keep)
+    groups: dict = {}
+    for k in np.flatnonzero(dup):
+        groups.setdefault((int(frame_of[k]), str(cam_of[k]), str(sid_of[k])), []).append(k)
+    for t, ks in groups.items():
+        ex.duplicate_ids.extend([t] * len(ks))
     keep_before_dup = keep.copy()
-    _, first, inv, cnt = np.unique(key[kept], return_index=True, return_inverse=True, return_counts=True)
-    dup_groups = np.flatnonzero(cnt > 1)
-    for g in dup_groups[np.argsort(first[dup_groups], kind="stable")]:
-        k0 = kept[first[g]]
-        ex.duplicate_ids.extend([(int(frame_of[k0]), str(cam_of[k0]), str(sid_of[k0]))] * int(cnt[g]))
-    if dup_groups.size:
-        keep[kept[np.isin(inv, dup_groups)]] = False
+    keep &= ~dup
     cam_ids = list(session.camera_ids)
     ref_id = session.reference_camera.id
     per_cam = {c: int(np.sum(keep & (cam_of == c))) for c in cam_ids}

@@ -72,6 +72,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from factorgraph_cal.constants import MAD_SIGMA
+
 
 @dataclass(frozen=True, eq=False)
 class Detection:
@@ -139,7 +141,7 @@ def background_map(image: np.ndarray, mesh_px: int = 32) -> np.ndarray:
 def background_noise(sub: np.ndarray) -> float:
     """σ of the background: 1.4826 × MAD; for faint quantized frames whose MAD is 0 (most pixels
     equal), the standard deviation clipped at 3σ (three rounds) instead."""
-    mad = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
+    mad = MAD_SIGMA * float(np.median(np.abs(sub - np.median(sub))))
     if mad > 0:
         return mad
     v = sub.ravel()

@@ -20,8 +20,8 @@ import numpy as np
 
 from factorgraph_cal import camera as cm
 from factorgraph_cal import rotations
+from factorgraph_cal.constants import ARCSEC_RAD
 
-ARCSEC_RAD = np.pi / (180 * 3600)
 
 
 def sensor_grid(width_px: int, height_px: int, n: int = 11):

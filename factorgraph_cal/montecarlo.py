@@ -37,9 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal.atomic import OutputDir, read_regular_file
+from factorgraph_cal.constants import ARCSEC_RAD
 
 RUN_FORMAT = "factorgraph-cal-montecarlo-run/1"
-ARCSEC_RAD = np.pi / (180 * 3600)
 PARAMS = ("rot_x", "rot_y", "rot_z", "F_mm", "x0_px", "y0_px", "k1", "k2")
 UNITS = {"rot_x": "arcsec", "rot_y": "arcsec", "rot_z": "arcsec", "F_mm": "mm", "x0_px": "px", "y0_px": "px",
          "k1": "1", "k2": "1", "mapping": "arcsec"}

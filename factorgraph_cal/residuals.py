@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal import camera as cm
+from factorgraph_cal.session import duplicate_id_mask
 
 RESIDUALS_FILE = "residuals.csv"
 
@@ -175,13 +176,7 @@ def residual_table(session, cal) -> ResidualTable:
     outliers = set(map(tuple, cal.outliers))
     status = np.full(n, "used", dtype=object)
     # the same id twice in one (frame, camera) within the zenith limit: calibrate excludes both
-    seen: dict = {}
-    for k in np.flatnonzero(~directions.beyond_limit):
-        seen.setdefault((int(frame[k]), camera[k], star_id[k]), []).append(k)
-    dup = np.zeros(n, dtype=bool)
-    for ks in seen.values():
-        if len(ks) > 1:
-            dup[ks] = True
+    dup = duplicate_id_mask(frame, camera, star_id, ~directions.beyond_limit)
     x_pred, y_pred = np.full(n, np.nan), np.full(n, np.nan)
     ex, ey, radius = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     values = cal.values

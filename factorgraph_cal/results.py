@@ -24,7 +24,6 @@ from factorgraph_cal.session import MAX_DISTORTION
 from factorgraph_cal.tables import load_json
 
 RESULTS_FORMAT = "factorgraph-cal-results/1"
-ARCSEC_RAD = np.pi / (180 * 3600)
 JOINT_PARAMETERS = ("rot_x", "rot_y", "rot_z") + cm.INTRINSICS_NAMES  # after "<camera>." in the joint covariance
 
 

@@ -208,6 +208,21 @@ class Detections:
         return self.star_id != ""
 
 
+def duplicate_id_mask(frame, camera, star_id, considered=None) -> np.ndarray:
+    """Rows (among ``considered``) whose star id appears more than once in their (frame, camera): a sure
+    sign of a misidentification, and the rule every stage applies (the calibration excludes both)."""
+    n = len(frame)
+    out = np.zeros(n, dtype=bool)
+    idx = np.flatnonzero(np.ones(n, dtype=bool) if considered is None else np.asarray(considered, dtype=bool))
+    if not len(idx):
+        return out
+    codes = [np.unique(np.asarray(a)[idx], return_inverse=True)[1].astype(np.int64) for a in (frame, camera, star_id)]
+    key = (codes[0] * (codes[1].max() + 1) + codes[1]) * (codes[2].max() + 1) + codes[2]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    out[idx[cnt[inv] > 1]] = True
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class StarTable:
     """``stars.csv``: catalog entries that override or extend the bundled catalog."""

@@ -13,7 +13,9 @@ frames are lost while it turns.  For each frame and camera:
 
 Stars behind the camera, off the sensor or beyond ``zenith_limit_deg`` are
 dropped.  A fraction ``wrong_id_fraction`` of the detections gets the id of a
-random other star.  The session's factory intrinsics are drawn around the true
+random other star; of those, a share ``wrong_id_near_fraction`` (optional, default 0) gets instead the
+id of the nearest other star detected in the same (frame, camera) — a near miss that is also a
+duplicate id, as real identifiers make them.  The session's factory intrinsics are drawn around the true
 ones with their sigmas, its nominal orientations around the true ones with
 ``nominal_sigma_deg`` (right perturbation ``R Exp(δ)``); the reference camera
 (the first) is VF itself.  Everything is drawn from one ``numpy`` generator in
@@ -53,8 +55,8 @@ from factorgraph_cal.session import (
     Weather,
 )
 from factorgraph_cal.tables import Fail, brief, load_toml, parse_utc
+from factorgraph_cal.constants import ARCSEC_RAD
 
-ARCSEC_RAD = np.pi / (180.0 * 3600.0)
 EARTH_RATE_DEG_PER_S = 360.0 / 86164.0905
 
 
@@ -151,7 +153,7 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
     return float(v)
 
 
-OPTIONAL_KEYS = {"scene.factory_values"}  # read by the simulator with a default, absent from the presets
+OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction"}  # read with a default, absent from presets
 MAX_IMAGE_BYTES = 4_000_000_000  # rendered frames are kept in memory until written: a sixth of this machine
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
@@ -317,6 +319,8 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         "image_motion_independent_arcsec", "image_motion_common_arcsec", "centroid_sigma_px", "centroid_mag_ref",
         "centroid_sigma_floor_px", "wrong_id_fraction", "flux_at_mag0")}
     _num(cfg, "noise.wrong_id_fraction", 0, 1)
+    near_fraction = (_num(cfg, "noise.wrong_id_near_fraction", 0, 1)
+                     if "wrong_id_near_fraction" in cfg.get("noise", {}) else 0.0)
 
     truth_cams = _true_cameras(cfg)
     session_cams = _session_cameras(cfg, truth_cams, rng)
@@ -394,7 +398,17 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     star_id = np.array([cat.star_id[i] for i in cat_rows], dtype=object)
     n_wrong = int(round(noise["wrong_id_fraction"] * len(star_id)))
     wrong = np.sort(rng.choice(len(star_id), size=n_wrong, replace=False)) if n_wrong else np.zeros(0, np.int64)
-    for r in wrong:
+    true_id = star_id.copy()
+    if near_fraction > 0:  # as a real identifier errs: the id of the nearest other star detected in the field
+        x_all, y_all = np.concatenate(rows["x"]), np.concatenate(rows["y"])
+        fr_all, cam_all = np.asarray(rows["frame"]), np.asarray(rows["camera"])
+        near = rng.random(len(wrong)) < near_fraction
+    for j, r in enumerate(wrong):
+        if near_fraction > 0 and near[j]:
+            same = np.flatnonzero((fr_all == fr_all[r]) & (cam_all == cam_all[r]) & (true_id != true_id[r]))
+            if len(same):
+                star_id[r] = true_id[same[np.argmin(np.hypot(x_all[same] - x_all[r], y_all[same] - y_all[r]))]]
+                continue
         other = int(rng.integers(0, len(cat) - 1))
         other += other >= cat_rows[r]  # any star but the true one
         star_id[r] = cat.star_id[other]

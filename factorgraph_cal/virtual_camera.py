@@ -34,8 +34,9 @@ import numpy as np
 
 from factorgraph_cal import camera as cm
 from factorgraph_cal import rotations
+from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.session import duplicate_id_mask
 
-ARCSEC_RAD = np.pi / (180 * 3600)
 PARTS = ("fluctuation", "image_motion", "intrinsics", "orientation", "cross")
 
 
@@ -201,6 +202,7 @@ def frame_stars(session, vc: VirtualCamera) -> dict:
     bright = det.flux[rows] if det.flux is not None else np.full(len(rows), np.nan)
     bright = np.where(np.isfinite(bright), bright, 10 ** (-0.4 * mag))
     ok = ~d.beyond_limit & np.isin(det.camera[rows], list(vc.cameras))
+    ok &= ~duplicate_id_mask(det.frame[rows], det.camera[rows], det.star_id[rows], ~d.beyond_limit)  # as calibrated
     ok &= np.array([(int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])) not in vc.outliers for r in rows])
     out = {}
     frames = det.frame[rows]

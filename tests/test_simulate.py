@@ -292,3 +292,23 @@ def test_camera_tables_and_the_written_session_are_checked(tmp_path):
         p["duration_s"] = 1500.0
     with pytest.raises(sim_mod.ConfigError, match="--images would hold .* GB of 16-bit frames"):
         sim_mod.simulate(cfg, seed=1, images=True)
+
+
+def test_near_miss_wrong_ids_name_a_neighbour_in_the_same_field():
+    """noise.wrong_id_near_fraction = 1: every wrong id is that of the nearest other star detected in the
+    same (frame, camera), so it appears twice there; the presets (without the key) draw as before."""
+    cfg = sim_mod.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 36.0
+    cfg["noise"]["wrong_id_fraction"] = 0.05
+    cfg["noise"]["wrong_id_near_fraction"] = 1.0
+    s = sim_mod.simulate(cfg, seed=4)
+    d = s.session.detections
+    assert len(s.wrong_rows) >= 30
+    for r in s.wrong_rows:
+        same = (d.frame == d.frame[r]) & (d.camera == d.camera[r])
+        assert np.sum(same & (d.star_id == d.star_id[r])) == 2  # its own row and the neighbour's
+        others = np.flatnonzero(same & (np.arange(len(d)) != r))
+        dist = np.hypot(d.x_px[others] - d.x_px[r], d.y_px[others] - d.y_px[r])
+        nearest = others[np.argmin(dist)]
+        assert d.star_id[nearest] == d.star_id[r] or nearest in s.wrong_rows

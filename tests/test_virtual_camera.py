@@ -356,3 +356,33 @@ def test_truth_prediction_calibration_term_vanishes_for_equal_jacobians():
     assert study._truth_variance(vc, parts, J) == pytest.approx(noise, rel=1e-12)
     dJ = rng.normal(size=(3, 5))
     assert study._truth_variance(vc, parts, J - dJ) == pytest.approx(noise + np.trace(dJ @ P_cal @ dJ.T), rel=1e-12)
+
+
+def test_study_with_near_miss_duplicate_ids_matches_its_prediction(tmp_path, capsys):
+    """Issue 17: a session whose misidentifications include near misses (the id of the nearest other
+    star detected in the same frame and camera, so the id appears twice there, as real identifiers err):
+    the calibration excludes both stars of such a pair, and so must the virtual camera. Before, the
+    study kept them and reported σ_X of 170–5900″ against predictions of 1–19″ on this session; now
+    every configuration's σ_X at R = 5, 10, 17 is within 25 % of its prediction (the issue's bound;
+    measured worst 24 %, cam3 at R = 17, the single camera's one-σ pessimism of issue 18)."""
+    import csv
+
+    cfg = sim.load_config("paper")
+    cfg["noise"]["wrong_id_fraction"] = 0.02
+    cfg["noise"]["wrong_id_near_fraction"] = 0.5
+    s = sim.write_simulation(sim.simulate(cfg, seed=3), tmp_path / "s")
+    det = read_session(s).detections
+    from factorgraph_cal.session import duplicate_id_mask
+
+    assert duplicate_id_mask(det.frame, det.camera, det.star_id).sum() >= 100  # the near misses made duplicates
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(s), "-o", str(out), "--no-report", "--quiet"]) == 0
+    assert main(["study", str(s), "--calibration", str(out / "results.json"), "--quiet"]) == 0
+    rows = list(csv.DictReader(open(out / "study" / "study.csv", encoding="utf-8")))
+    checked = 0
+    for r in rows:
+        if int(r["R"]) in (5, 10, 17):
+            ratio = float(r["sigma_arcsec"]) / float(r["predicted_sigma_arcsec"])
+            assert 0.75 <= ratio <= 1.25, (r["configuration"], r["R"], ratio)
+            checked += 1
+    assert checked == 7 * 3
