@@ -65,7 +65,7 @@ def simulate_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int =
 
 
 def write_synthetic_session(n_frames: int, out_dir: Path, mag_limit: float, seed: int = 1) -> Path:
-    from factorgraph_cal import simulate as sim
+    from factorgraph_cal.simulation import simulate as sim
     cfg = sim.load_config("paper")
     cfg["scene"]["frame_period_s"] = 1.0
     cfg["scene"]["turn_s"] = 1.0  # the next position starts one period later (frame numbers stay unique)
@@ -86,10 +86,10 @@ def write_synthetic_session(n_frames: int, out_dir: Path, mag_limit: float, seed
 
 def build_case(session_dir: Path, case_file: Path) -> dict:
     """The least-squares problem and its Wahba initial values, pickled for the workers."""
-    from factorgraph_cal import astrometry as am
-    from factorgraph_cal import calibrate as cal
-    from factorgraph_cal import graph as gr
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.sky import astrometry as am
+    from factorgraph_cal.estimation import calibrate as cal
+    from factorgraph_cal.estimation import graph as gr
+    from factorgraph_cal.io.session import read_session
     if case_file.exists():
         with open(case_file, "rb") as fh:
             return pickle.load(fh)
@@ -111,7 +111,7 @@ class Packing:
     """x = [δa_n (3N, R_enu_vf = R0 Exp(δa)), δc_i (3 per non-reference camera), p_i (5 per camera)]."""
 
     def __init__(self, problem, init):
-        from factorgraph_cal import graph as gr
+        from factorgraph_cal.estimation import graph as gr
         self.problem, self.init = problem, init
         N, I = problem.n_frames, problem.n_cameras
         self.nonref = [i for i in range(I) if i != problem.reference]
@@ -128,7 +128,7 @@ class Packing:
         return x
 
     def state(self, x):
-        from factorgraph_cal import batched as bt
+        from factorgraph_cal.estimation import batched as bt
         N = self.problem.n_frames
         Rf = self.init["R_enu_vf"] @ bt.exp_so3_batch(x[:3 * N].reshape(N, 3))
         Rc = self.init["R_vf_cam"].copy()
@@ -141,9 +141,9 @@ class Packing:
 def make_residual(problem, init):
     """The whitened residual vector of the common problem: stars (batched.py), intrinsics priors,
     orientation priors (as GTSAM's PriorFactor: Log(R_nominalᵀ R)/σ)."""
-    from factorgraph_cal import batched as bt
-    from factorgraph_cal import rotations as ro
-    from factorgraph_cal.graph import _MIN_PRIOR_SIGMA
+    from factorgraph_cal.estimation import batched as bt
+    from factorgraph_cal.geometry import rotations as ro
+    from factorgraph_cal.estimation.graph import _MIN_PRIOR_SIGMA
     pk = Packing(problem, init)
     stars = bt.StarArrays(problem)
     w = stars.whitening()
@@ -170,8 +170,8 @@ def solution_of(st) -> dict:
 def run_ours_solve(case):
     import gtsam
 
-    from factorgraph_cal import batched as bt
-    from factorgraph_cal import graph as gr
+    from factorgraph_cal.estimation import batched as bt
+    from factorgraph_cal.estimation import graph as gr
     problem, init = case["problem"], case["init"]
     gopt = gr.GraphOptions(True, None, None)
     t0 = time.perf_counter()
@@ -269,9 +269,9 @@ def run_seed(case):
 
 
 def run_end_to_end(session_dir: Path, robust: bool):
-    from factorgraph_cal import batched as bt
-    from factorgraph_cal import calibrate as cal
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.estimation import batched as bt
+    from factorgraph_cal.estimation import calibrate as cal
+    from factorgraph_cal.io.session import read_session
     t0 = time.perf_counter()
     s = read_session(session_dir)
     opts = cal.Options(robust=robust, image_motion=robust)
@@ -300,7 +300,7 @@ def worker(method: str, case_file: Path, session_dir: Path, sol_file: Path):
 def max_difference_arcsec(a: dict, b: dict, scale_p: np.ndarray) -> float:
     """Largest difference of two solutions as an angle on a direction (″): frame and camera rotations,
     intrinsics through their effect at the sensor corner (graph.key_scale_rad)."""
-    from factorgraph_cal import rotations as ro
+    from factorgraph_cal.geometry import rotations as ro
     d = 0.0
     for key in ("R_enu_vf", "R_vf_cam"):
         for Ra, Rb in zip(a[key], b[key]):
@@ -342,7 +342,7 @@ def main(argv=None):
     if a.worker:
         worker(a.worker, a.case, a.session, a.solution)
         return 0
-    from factorgraph_cal import graph as gr
+    from factorgraph_cal.estimation import graph as gr
     sizes = [int(s) for s in a.sizes.split(",")]
     methods = a.methods.split(",")
     a.workdir.mkdir(parents=True, exist_ok=True)

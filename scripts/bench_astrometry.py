@@ -17,8 +17,8 @@ import numpy as np
 from astropy import units as u
 from astropy.time import Time
 
-from factorgraph_cal import astrometry as am
-from factorgraph_cal.catalog import load_hipparcos
+from factorgraph_cal.sky import astrometry as am
+from factorgraph_cal.sky.catalog import load_hipparcos
 
 
 def main():

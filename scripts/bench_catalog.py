@@ -15,7 +15,7 @@ import sys
 import tempfile
 
 PROBE = (
-    "import time; t = time.perf_counter(); from factorgraph_cal.catalog import load_hipparcos; "
+    "import time; t = time.perf_counter(); from factorgraph_cal.sky.catalog import load_hipparcos; "
     "c = load_hipparcos(); print(time.perf_counter() - t, len(c))"
 )
 

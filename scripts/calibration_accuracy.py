@@ -6,11 +6,11 @@
         [--set noise.wrong_id_fraction=0.02 ...] [--json FILE]
 
 For each seed: simulate, calibrate, and compare the raster → VF mapping of every
-camera with the truth after one common rotation (factorgraph_cal.evaluate): the
+camera with the truth after one common rotation (factorgraph_cal.analysis.evaluate): the
 actual RMS error over the sensor, the error predicted by the joint covariance, and
 their ratio; with --fix-intrinsics on sessions whose factory intrinsics are the
 truth (scene.factory_values = "truth"), also each rotation error in units of its σ.
-Each seed is one ``factorgraph_cal.montecarlo.run_seed`` job, run here one after
+Each seed is one ``factorgraph_cal.analysis.montecarlo.run_seed`` job, run here one after
 the other; ``fgcal montecarlo`` runs the same jobs in parallel and adds per-parameter
 ratios and the NEES.
 """
@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal import calibrate as cal
-from factorgraph_cal import montecarlo as mc
-from factorgraph_cal import simulate as sim
+from factorgraph_cal.estimation import calibrate as cal
+from factorgraph_cal.analysis import montecarlo as mc
+from factorgraph_cal.simulation import simulate as sim
 
 set_key = mc.set_key  # --set a.b=value, as fgcal montecarlo --set
 

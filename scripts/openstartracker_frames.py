@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from factorgraph_cal import identify as idm
-from factorgraph_cal.detect import detect_stars, median_frame, to_mono
+from factorgraph_cal.images import identify as idm
+from factorgraph_cal.images.detect import detect_stars, median_frame, to_mono
 
 REPO = Path(__file__).resolve().parent.parent
 YEAR = 2018.35  # not documented ("may8"; the repository is of 2018)

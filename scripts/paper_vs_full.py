@@ -13,7 +13,7 @@ import argparse
 
 import numpy as np
 
-from factorgraph_cal import astrometry as am
+from factorgraph_cal.sky import astrometry as am
 
 SITES = [(55.75, 37.62, 180.0), (-24.63, -70.40, 2635.0), (52.08, 4.37, 5.0)]
 DATES = ["2019-07-29T20:47:26Z", "2023-10-03T20:15:07Z", "2026-03-20T02:00:00Z"]

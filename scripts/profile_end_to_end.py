@@ -16,10 +16,10 @@ from pathlib import Path
 
 
 def stages(session_dir: Path, robust: bool) -> dict:
-    from factorgraph_cal import astrometry as am
-    from factorgraph_cal import calibrate as cal
-    from factorgraph_cal import graph as gr
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.sky import astrometry as am
+    from factorgraph_cal.estimation import calibrate as cal
+    from factorgraph_cal.estimation import graph as gr
+    from factorgraph_cal.io.session import read_session
     out = {}
     t = time.perf_counter()
     s = read_session(session_dir)

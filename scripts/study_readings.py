@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal import study
-from factorgraph_cal.session import read_session
-from factorgraph_cal.virtual_camera import VirtualCamera, frame_stars, select_stars
+from factorgraph_cal.analysis import study
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.analysis.virtual_camera import VirtualCamera, frame_stars, select_stars
 
 R_CHECK = range(6, 18)
 

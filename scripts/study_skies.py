@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal import study
+from factorgraph_cal.analysis import study
 from factorgraph_cal.cli import main as fgcal
-from factorgraph_cal.session import read_session
-from factorgraph_cal.virtual_camera import VirtualCamera, frame_stars
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.analysis.virtual_camera import VirtualCamera, frame_stars
 
 R_CHECK = range(6, 18)
 DEFAULT_STARTS = ("2023-10-03T17:00:00Z,2023-10-03T18:30:00Z,2023-10-03T19:00:00Z,2023-10-03T20:00:00Z,"

@@ -13,7 +13,7 @@ settings.register_profile("default", derandomize=True, database=None, deadline=N
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
-# astropy: bundled IERS tables only, never a download (as factorgraph_cal.astrometry itself sets)
+# astropy: bundled IERS tables only, never a download (as factorgraph_cal.sky.astrometry itself sets)
 from astropy.utils import iers  # noqa: E402
 
 iers.conf.auto_download = False

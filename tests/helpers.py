@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal import rotations
-from factorgraph_cal.session import (
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.session import (
     Camera,
     Detections,
     EarthOrientation,

@@ -183,7 +183,7 @@ CASES = [
 
 def generate(dest: Path):
     """Write the valid session and every invalid case under ``dest``."""
-    from factorgraph_cal.session import write_session
+    from factorgraph_cal.io.session import write_session
 
     valid = dest / "valid_session"
     corpus = dest / "invalid_sessions"

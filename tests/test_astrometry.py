@@ -10,8 +10,8 @@ from astropy.coordinates import AltAz, Distance, EarthLocation, SkyCoord
 from astropy.time import Time
 
 import helpers
-from factorgraph_cal import astrometry as am
-from factorgraph_cal.session import EarthOrientation, read_session
+from factorgraph_cal.sky import astrometry as am
+from factorgraph_cal.io.session import EarthOrientation, read_session
 
 MAS = np.radians(1 / 3.6e6)
 ARCSEC = np.radians(1 / 3600)
@@ -201,7 +201,7 @@ def test_one_second_of_ut1_moves_a_star_by_15_04_arcsec_cos_dec(dec):
 # --------------------------------------------------------------- dates, sessions, API
 
 @pytest.mark.filterwarnings("ignore::erfa.ErfaWarning")  # astropy's own "dubious year" for 2035
-@pytest.mark.filterwarnings("ignore:times up to:factorgraph_cal.astrometry.AstrometryWarning")  # 2035: expected
+@pytest.mark.filterwarnings("ignore:times up to:factorgraph_cal.sky.astrometry.AstrometryWarning")  # 2035: expected
 def test_date_outside_the_tables_is_a_clear_error_unless_given():
     with pytest.raises(am.AstrometryError, match=r"after the bundled IERS .*\[earth_orientation\]"):
         am.observed_enu(10.0, 20.0, 0, 0, 0, 1991.25, "2035-01-01T00:00:00Z", 55.75, 37.62, 180.0)

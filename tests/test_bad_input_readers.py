@@ -172,7 +172,7 @@ def test_implausible_camera_values_are_refused_at_reading(tmp_path, capsys, old,
 
 
 def test_the_projects_own_sessions_are_plausible():
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.io.session import read_session
 
     for s in (helpers.SAMPLE_SESSION, helpers.SAMPLE_IMAGES, helpers.VALID_SESSION):
         read_session(s)
@@ -224,7 +224,7 @@ def test_results_json_the_readers_cannot_use_is_named(calibration, tmp_path, cap
 
 
 def test_validate_results_names_the_parameter(calibration):
-    from factorgraph_cal.results import ResultsError, validate_results
+    from factorgraph_cal.io.results import ResultsError, validate_results
 
     res = json.loads((calibration / "results.json").read_text(encoding="utf-8"))
     validate_results(res, "results.json")
@@ -277,8 +277,8 @@ def colour_session(tmp_path: Path) -> Path:
 def test_colour_images_are_read_alike_by_detection_and_the_recording(tmp_path, capsys):
     """Detection averages colour frames to mono (README); the rerun recording shows them the same way
     rather than failing at the end of the calibration."""
-    from factorgraph_cal.detect import read_frame
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.images.detect import read_frame
+    from factorgraph_cal.io.session import read_session
 
     s = colour_session(tmp_path)
     out, rrd = tmp_path / "cal", tmp_path / "colour.rrd"
@@ -307,8 +307,8 @@ def png_header_only(path: Path, width_px: int, height_px: int) -> None:
 def test_an_image_of_another_size_is_refused_from_its_header(tmp_path, capsys, monkeypatch):
     import cv2
 
-    from factorgraph_cal.detect import read_frame
-    from factorgraph_cal.session import SessionError, image_header, read_image
+    from factorgraph_cal.images.detect import read_frame
+    from factorgraph_cal.io.session import SessionError, image_header, read_image
 
     s = copy(helpers.SAMPLE_IMAGES, tmp_path / "s")
     (s / "images" / "cam1" / "000000.fits").unlink()
@@ -330,7 +330,7 @@ def test_image_headers_give_the_size_of_every_format(tmp_path):
     import cv2
     from astropy.io import fits
 
-    from factorgraph_cal.session import image_header, read_image
+    from factorgraph_cal.io.session import image_header, read_image
 
     img = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
     cv2.imwrite(str(tmp_path / "a.png"), img)
@@ -372,7 +372,7 @@ def test_a_quoted_cell_over_the_limit_is_named_as_such(tmp_path, capsys):
 def test_simulation_camera_ids_that_leave_the_session_are_refused_first(tmp_path, capsys, kind):
     import tomlkit
 
-    from factorgraph_cal.simulate import load_preset
+    from factorgraph_cal.simulation.simulate import load_preset
 
     escape = tmp_path / "elsewhere"
     cams = load_preset("paper")["camera"]
@@ -386,7 +386,7 @@ def test_simulation_camera_ids_that_leave_the_session_are_refused_first(tmp_path
 
 
 def test_load_config_checks_camera_ids():
-    from factorgraph_cal.simulate import ConfigError, load_config, simulate
+    from factorgraph_cal.simulation.simulate import ConfigError, load_config, simulate
 
     cfg = load_config("paper")
     cfg["camera"][0]["id"] = "cam 1"

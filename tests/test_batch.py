@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from factorgraph_cal import batch
-from factorgraph_cal import simulate as sim
-from factorgraph_cal.calibrate import Options
+from factorgraph_cal.runs import batch
+from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.estimation.calibrate import Options
 from factorgraph_cal.cli import main
 
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "batch.json")

@@ -15,13 +15,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal import astrometry as am
-from factorgraph_cal import batched as bt
-from factorgraph_cal import calibrate as cal
-from factorgraph_cal import graph as gr
-from factorgraph_cal import simulate as sim
-from factorgraph_cal.factors import star_residuals
-from factorgraph_cal.solve import _damping_dims, _dim
+from factorgraph_cal.sky import astrometry as am
+from factorgraph_cal.estimation import batched as bt
+from factorgraph_cal.estimation import calibrate as cal
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.estimation.factors import star_residuals
+from factorgraph_cal.estimation.solve import _damping_dims, _dim
 
 ARCSEC = np.pi / (180 * 3600)
 
@@ -248,7 +248,7 @@ def test_star_pairs_are_the_triu_pairs_without_forming_them():
     """rotations._star_pairs: the same hypotheses as indexing np.triu_indices(n, 1) with the fixed-seed
     choice (so solve_wahba_robust is unchanged), for small n (all pairs) and large; at n = 2·10⁵ stars
     (2·10¹⁰ pairs, 320 GB as index arrays) it returns 400 valid pairs."""
-    from factorgraph_cal.rotations import _star_pairs
+    from factorgraph_cal.geometry.rotations import _star_pairs
     for n in (4, 10, 28, 29, 50, 300, 1000):
         i, j = np.triu_indices(n, 1)
         if len(i) > 400:

@@ -9,14 +9,14 @@ import pytest
 import yaml
 
 import helpers
-from factorgraph_cal import calibrate as cal
-from factorgraph_cal import evaluate
-from factorgraph_cal import graph as gr
-from factorgraph_cal import montecarlo as mc
-from factorgraph_cal import rotations as ro
-from factorgraph_cal import simulate as sim
+from factorgraph_cal.estimation import calibrate as cal
+from factorgraph_cal.analysis import evaluate
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.analysis import montecarlo as mc
+from factorgraph_cal.geometry import rotations as ro
+from factorgraph_cal.simulation import simulate as sim
 from factorgraph_cal.cli import main
-from factorgraph_cal.session import read_session
+from factorgraph_cal.io.session import read_session
 
 ARCSEC = np.pi / (180 * 3600)
 MAPPING_LIMIT_ARCSEC = 1.0  # issue 5's acceptance limit for the raster → VF mapping
@@ -331,7 +331,7 @@ def test_cli_refuses_to_replace_a_foreign_directory(tmp_path, capsys):
 def test_a_frame_with_every_star_rejected_is_named(tmp_path):
     """If every star of a frame ends with weight 0, its attitude is undetermined: a CalibrationError that
     names the session frame number, not GTSAM's indeterminate-system exception."""
-    from factorgraph_cal import astrometry as am
+    from factorgraph_cal.sky import astrometry as am
 
     s = session_of(tmp_path, short_paper(), 41)
     problem, _ = cal.build_problem(s, am.session_star_directions(s))
@@ -351,8 +351,8 @@ def test_gtsam_indeterminate_system_becomes_an_error_with_its_key():
     GTSAM's Marginals throws its indeterminate-system exception; ours carries the key."""
     import gtsam
 
-    from factorgraph_cal import graph as gr
-    from factorgraph_cal.solve import IndeterminateError, marginals
+    from factorgraph_cal.estimation import graph as gr
+    from factorgraph_cal.estimation.solve import IndeterminateError, marginals
 
     g = gtsam.NonlinearFactorGraph()
     v = gtsam.Values()
@@ -374,9 +374,9 @@ def test_gtsam_indeterminate_system_becomes_an_error_with_its_key():
 def test_fast_path_names_a_frame_whose_attitude_is_undetermined():
     """batched._check_determined: a frame whose 3 × 3 attitude information has rank 2 (one star left)
     raises IndeterminateError with that frame's key; well-determined frames pass."""
-    from factorgraph_cal import batched
-    from factorgraph_cal import graph as gr
-    from factorgraph_cal.solve import IndeterminateError
+    from factorgraph_cal.estimation import batched
+    from factorgraph_cal.estimation import graph as gr
+    from factorgraph_cal.estimation.solve import IndeterminateError
 
     rng = np.random.default_rng(0)
     J = rng.normal(size=(4, 20, 3))
@@ -393,9 +393,9 @@ def test_fast_path_names_a_frame_whose_attitude_is_undetermined():
 def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
     """calibrate() turns an undetermined frame (found by the fast path at the covariance, or by GTSAM on
     the reference path) into a CalibrationError naming the session frame number of the key."""
-    from factorgraph_cal import batched
-    from factorgraph_cal import graph as gr
-    from factorgraph_cal.solve import IndeterminateError
+    from factorgraph_cal.estimation import batched
+    from factorgraph_cal.estimation import graph as gr
+    from factorgraph_cal.estimation.solve import IndeterminateError
 
     s = session_of(tmp_path, short_paper(), 42)
     frame_numbers = []
@@ -411,7 +411,9 @@ def test_a_singular_system_names_the_frame(tmp_path, monkeypatch):
         return problem, ex
 
     monkeypatch.setattr(batched, "_check_determined", singular)
-    monkeypatch.setattr(cal, "marginals", singular)
+    from factorgraph_cal.estimation import estimator
+
+    monkeypatch.setattr(estimator, "marginals", singular)  # the reference path's covariance
     monkeypatch.setattr(cal, "build_problem", build)
     with pytest.raises(cal.CalibrationError) as info:
         cal.calibrate(s)

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from factorgraph_cal import camera as cm
+from factorgraph_cal.geometry import camera as cm
 
 # Star cameras: 1k–4k sensors, 5–10 µm pixels, principal point near the centre, and a field whose
 # half-diagonal reaches ρ_max = tan(half field) from 0.03 to 0.3 (2° to 33° diagonal): over that range

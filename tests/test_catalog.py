@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 import pytest
 
-from factorgraph_cal import catalog as cat_mod
+from factorgraph_cal.sky import catalog as cat_mod
 
 
 @pytest.fixture(scope="module")

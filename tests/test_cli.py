@@ -7,7 +7,7 @@ import pytest
 
 import helpers
 from factorgraph_cal.cli import main
-from factorgraph_cal.session import read_session
+from factorgraph_cal.io.session import read_session
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +193,7 @@ def test_damaged_calibration_outputs_are_named(sample_calibration, tmp_path, cap
                    "key 'cameras'[0].ypr_deg: expected three angles"),
         "outlier_types": ({**base, "outliers": [[None, {}, [1]]]}, "key 'outliers': expected a list of [frame"),
         "no_frames": ({**base, "frames": []}, "key 'frames': expected a non-empty list"),
-        "sigma0_huge": ({**base, "sigma0": 1e308}, "key 'sigma0': expected a finite number in [1e-06, 1e+06]"),
+        "sigma0_huge": ({**base, "sigma0": 1e308}, "key 'sigma0': expected a finite number in [0, 1e+06]"),
         "covariance_shape": ({**base, "covariance": {"parameters": ["a"], "matrix": [[1, 2]]}},
                              "key 'covariance'.matrix: expected a square matrix"),
     }
@@ -306,7 +306,7 @@ def test_results_without_joint_parameters_are_valid(sample_calibration):
     ``"covariance": {"parameters": [], "matrix": []}``, which the readers accept."""
     import json
 
-    from factorgraph_cal.results import validate_results
+    from factorgraph_cal.io.results import validate_results
 
     res = json.loads((sample_calibration / "results.json").read_text())
     validate_results({**res, "covariance": {"parameters": [], "matrix": []}}, "results.json")
@@ -345,3 +345,16 @@ def test_more_out_of_range_options(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and f"argument {argv[-2]}: expected a whole number" in capsys.readouterr().err
+
+
+def test_a_noise_free_calibration_is_read_back(tmp_path):
+    """data/sample-images' detections.csv holds the simulator's exact centroids (its images carry the
+    noise): the calibration fits them to sigma0 ≈ 1e-12, and attitude and report must accept what
+    calibrate wrote (the reader refused sigma0 < 1e-6)."""
+    import json
+
+    out = tmp_path / "out"
+    assert main(["calibrate", str(helpers.SAMPLE_IMAGES), "-o", str(out), "--no-report", "--quiet"]) == 0
+    assert json.loads((out / "results.json").read_text())["sigma0"] < 1e-6
+    assert main(["attitude", str(helpers.SAMPLE_IMAGES), "--calibration", str(out / "results.json")]) == 0
+    assert main(["report", str(out), "--quiet"]) == 0

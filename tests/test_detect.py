@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal.detect import detect_stars
-from factorgraph_cal.session import read_image, read_session
+from factorgraph_cal.images.detect import detect_stars
+from factorgraph_cal.io.session import read_image, read_session
 
 ESA = helpers.SHARED / "data" / "real-sky" / "esa-tetra3"
 
@@ -193,7 +193,7 @@ def test_faint_frame_options_on_a_constructed_stack():
     """background_frame = median of a stack removes a fixed hot pixel and a fixed-pattern bump while the
     moving star survives; the matched filter (σ = the PSF's) finds a star too faint per pixel for the plain
     threshold; keep_saturated keeps and flags a saturated star; colour frames average to mono."""
-    from factorgraph_cal.detect import median_frame, to_mono
+    from factorgraph_cal.images.detect import median_frame, to_mono
 
     rng = np.random.default_rng(11)
     pattern = np.zeros((120, 160))

@@ -6,10 +6,10 @@ import warnings
 import numpy as np
 import pytest
 
-from factorgraph_cal import astrometry as am
-from factorgraph_cal import calibrate as cal
-from factorgraph_cal import graph as gr
-from factorgraph_cal import simulate as sim
+from factorgraph_cal.sky import astrometry as am
+from factorgraph_cal.estimation import calibrate as cal
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.simulation import simulate as sim
 
 ARCSEC = np.pi / (180 * 3600)
 
@@ -51,7 +51,7 @@ def test_a_settled_loop_is_converged_and_silent(problem):
 def test_results_json_records_whether_the_loop_converged(problem):
     """results.json's "converged": true for a settled calibration, false (and said in the summary) when
     the outer loop hit its limit."""
-    from factorgraph_cal.results import results_dict, summary_text
+    from factorgraph_cal.io.results import results_dict, summary_text
 
     s = sim.simulate(_short_paper(), seed=5).session
     for max_outer, expected in ((15, True), (1, False)):

@@ -4,8 +4,8 @@ prediction, each against a closed form that does not go through the code's Wahba
 import numpy as np
 import pytest
 
-from factorgraph_cal import evaluate
-from factorgraph_cal import rotations as ro
+from factorgraph_cal.analysis import evaluate
+from factorgraph_cal.geometry import rotations as ro
 
 ARCSEC = evaluate.ARCSEC_RAD
 A_MM = 6.9e-3

@@ -6,11 +6,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal import camera as cm
-from factorgraph_cal import graph as gr
-from factorgraph_cal import rotations as ro
-from factorgraph_cal.factors import StarBlock, StarFactorKeys, star_factor
-from factorgraph_cal.solve import levenberg_marquardt
+from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.geometry import rotations as ro
+from factorgraph_cal.estimation.factors import StarBlock, StarFactorKeys, star_factor
+from factorgraph_cal.estimation.solve import levenberg_marquardt
 
 KEYS = [(gr.A(0), 3), (gr.C(1), 3), (gr.K(1), 5), (gr.T(4), 2)]
 STEPS = {gr.A(0): [1e-6] * 3, gr.C(1): [1e-6] * 3, gr.K(1): [1e-5, 1e-4, 1e-4, 1e-6, 1e-6], gr.T(4): [1e-7] * 2}

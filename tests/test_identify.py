@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal import identify as idm
-from factorgraph_cal.detect import detect_stars
-from factorgraph_cal.session import read_image, read_session
+from factorgraph_cal.images import identify as idm
+from factorgraph_cal.images.detect import detect_stars
+from factorgraph_cal.io.session import read_image, read_session
 
 ESA = helpers.SHARED / "data" / "real-sky" / "esa-tetra3"
 POINTING_LIMIT_ARCSEC = 10.0  # issue 7: within 10″ of the reference solutions
@@ -151,8 +151,8 @@ def test_align_to_hint_brings_a_coarse_hint_within_tetra3rs_reach():
     random axes are aligned to within 0.1° (tetra3rs' hinted solve reaches about 0.1–0.3°; measured
     0.03°, the difference between tetra3rs' and our pinhole), and the hinted solve then succeeds;
     hints off by 15° or more (beyond max_error_deg = 6.5°) give None."""
-    from factorgraph_cal import rotations as ro
-    from factorgraph_cal.detect import read_frame
+    from factorgraph_cal.geometry import rotations as ro
+    from factorgraph_cal.images.detect import read_frame
 
     session = read_session(helpers.SAMPLE_IMAGES)
     cam = next(c for c in session.cameras if c.id == "cam2")
@@ -181,7 +181,7 @@ def test_detect_session_carries_a_turn_through_the_measured_relative_orientation
     only call); frames 1, 2: tracked; after the turn no track holds: cam1 lost in space, cam2 from cam1
     through the relative orientation measured in frame 2 (no alignment needed); then tracked again.
     Every id is the simulator's."""
-    from factorgraph_cal import simulate as sim
+    from factorgraph_cal.simulation import simulate as sim
 
     cfg = tmp_path / "turn.toml"
     cfg.write_text(TURN_CONFIG)
@@ -262,8 +262,8 @@ def test_esa_single_camera_intrinsic_calibration(tmp_path, capsys):
 
     import erfa
 
-    from factorgraph_cal import camera as cm
-    from factorgraph_cal.astrometry import Atmosphere
+    from factorgraph_cal.geometry import camera as cm
+    from factorgraph_cal.sky.astrometry import Atmosphere
 
     def edge_angle_rad(c, dp=np.zeros(5)):
         """Field angle of the point 512 px (width/2) from the principal point, for intrinsics p + dp."""

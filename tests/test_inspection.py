@@ -2,7 +2,6 @@
 images) and on the rendered sample (images), all headless."""
 
 import base64
-import csv
 import io
 import json
 import os
@@ -20,10 +19,10 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal import simulate as sim
+from factorgraph_cal.simulation import simulate as sim
 from factorgraph_cal.cli import main
-from factorgraph_cal.residuals import read_residuals
-from factorgraph_cal.session import read_session
+from factorgraph_cal.inspection.residuals import read_residuals
+from factorgraph_cal.io.session import read_session
 
 # the quiver/coverage/… plots are 90 dpi figures of ≥ 5 × 3.4 in: anything smaller is a broken figure
 MIN_PLOT_SIDE_PX = 300
@@ -337,7 +336,7 @@ def assert_recording_matches(rrd, session, out, images: bool):
     assert views == {("2D", f"/{c}/image") for c in session.camera_ids} | {
         ("3D", "/world"), ("TimeSeries", "/rms"), ("TimeSeries", "/attitude")}
     # and rerun itself can load and interpret every chunk
-    from factorgraph_cal.viz import rerun_command
+    from factorgraph_cal.inspection.viz import rerun_command
 
     check = subprocess.run(rerun_command() + ["rrd", "verify", str(rrd)], capture_output=True, text=True)
     assert check.returncode == 0 and "verified without error" in check.stdout + check.stderr, check.stderr[-2000:]
@@ -391,7 +390,7 @@ def test_view_errors_name_the_file(tmp_path, capsys):
 def test_view_opens_the_native_viewer_where_there_is_a_display(small, monkeypatch, capsys):
     """With a display the rerun viewer of this environment is started on the recording (the call is
     intercepted: no window in CI)."""
-    from factorgraph_cal import viz
+    from factorgraph_cal.inspection import viz
 
     _, out = small
     calls = []

@@ -10,7 +10,7 @@ import pytest
 import helpers
 import invalid_cases
 from factorgraph_cal.cli import main
-from factorgraph_cal.session import SessionError, read_session
+from factorgraph_cal.io.session import SessionError, read_session
 
 
 def test_corpus_is_large_enough_and_committed():

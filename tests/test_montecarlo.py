@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from factorgraph_cal import montecarlo as mc
+from factorgraph_cal.analysis import montecarlo as mc
 from factorgraph_cal.cli import main
 
 

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal import identify as idm
-from factorgraph_cal.detect import detect_stars, median_frame, to_mono
+from factorgraph_cal.images import identify as idm
+from factorgraph_cal.images.detect import detect_stars, median_frame, to_mono
 
 OST = helpers.SHARED / "data" / "real-sky" / "openstartracker"
 pytestmark = pytest.mark.skipif(not OST.is_dir(), reason="../shared/data/real-sky is absent (a fresh clone): "
@@ -246,7 +246,7 @@ def test_fgcal_detect_with_the_faint_frame_options(tmp_path, capsys):
     import shutil
 
     from factorgraph_cal.cli import main
-    from factorgraph_cal.session import read_session
+    from factorgraph_cal.io.session import read_session
 
     root = tmp_path / "ost"
     (root / "images" / "cam1").mkdir(parents=True)

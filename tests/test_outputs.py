@@ -18,9 +18,10 @@ from pathlib import Path
 import pytest
 
 import helpers
-from factorgraph_cal import atomic
-from factorgraph_cal import simulate as sim
-from factorgraph_cal.atomic import JOURNAL, LOCK, MANIFEST, OutputDir, OutputPathError, safe_relpath
+from factorgraph_cal.io import atomic, outputs
+from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.io.atomic import OutputPathError, safe_relpath
+from factorgraph_cal.io.outputs import JOURNAL, LOCK, MANIFEST, OutputDir
 from factorgraph_cal.cli import main
 from helpers import tree
 
@@ -46,8 +47,8 @@ def no_work(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("work started before the output was checked")
 
-    import factorgraph_cal.calibrate as calmod
-    import factorgraph_cal.identify as idmod
+    import factorgraph_cal.estimation.calibrate as calmod
+    import factorgraph_cal.images.identify as idmod
 
     monkeypatch.setattr(calmod, "calibrate", boom)
     monkeypatch.setattr(idmod, "detect_session", boom)
@@ -117,7 +118,7 @@ def test_a_file_we_wrote_and_the_user_changed_is_not_overwritten(tiny, tmp_path,
     assert main(["calibrate", str(tiny), "-o", str(out), "--no-report", "--quiet"]) == 0
     (out / "summary.txt").write_text("my annotated summary\n")
     before = tree(out)
-    import factorgraph_cal.calibrate as calmod
+    import factorgraph_cal.estimation.calibrate as calmod
 
     monkeypatch.setattr(calmod, "calibrate", lambda *a, **k: pytest.fail("calibrated before the check"))
     assert main(["calibrate", str(tiny), "-o", str(out), "--no-report", "--quiet"]) == 2
@@ -251,7 +252,7 @@ def test_two_concurrent_calibrations_one_wins_whole(tiny, tmp_path):
     for rc, err in results:
         if rc == 2:
             assert "another fgcal run is writing into it" in one_error_line(err)
-    same, missing, changed = atomic.verify_files(out, atomic.read_manifest(out)["files"])
+    same, missing, changed = outputs.verify_files(out, outputs.read_manifest(out)["files"])
     assert not missing and not changed and "results.json" in same
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [MANIFEST]
 
@@ -285,7 +286,7 @@ def test_a_manifest_naming_a_path_outside_is_damaged(tmp_path):
     (out / MANIFEST).write_text(json.dumps(m))
     with pytest.raises(OutputPathError, match="damaged fgcal manifest"):
         OutputDir(out, "calibration").__enter__()
-    from factorgraph_cal.batch import check_complete
+    from factorgraph_cal.runs.batch import check_complete
 
     ok, why = check_complete(out, "", None)
     assert not ok and "damaged fgcal manifest" in why
@@ -305,7 +306,7 @@ def test_reading_a_device_or_a_link_as_our_file_is_refused(tmp_path):
 
 WRITER = textwrap.dedent("""
     import sys
-    from factorgraph_cal.atomic import OutputDir
+    from factorgraph_cal.io.outputs import OutputDir
     out = sys.argv[1]
     g = 0
     while True:
@@ -341,7 +342,7 @@ def test_sigkill_at_any_moment_leaves_one_whole_generation(tmp_path):
         p.wait()
         said = []
         with OutputDir(out, "study", say=said.append) as od:
-            same, missing, changed = atomic.verify_files(out, od.previous)
+            same, missing, changed = outputs.verify_files(out, od.previous)
             assert not missing and not changed
             assert set(od.previous) >= {f"part/{j:02d}.txt" for j in range(40)}
             assert len(_generations(out)) == 1, _generations(out)
@@ -410,8 +411,8 @@ def test_sigterm_in_the_commit_of_a_real_calibration(tiny, tmp_path):
         _, err = p.communicate(timeout=120)
         assert p.returncode in (0, 130, -signal.SIGTERM), err
         assert "Traceback" not in err
-        m = atomic.read_manifest(out)
-        same, missing, changed = atomic.verify_files(out, m["files"])
+        m = outputs.read_manifest(out)
+        same, missing, changed = outputs.verify_files(out, m["files"])
         assert not missing and not changed and len(same) == 5
         assert sorted(x.name for x in out.iterdir() if x.name.startswith(".")) == [MANIFEST]
 

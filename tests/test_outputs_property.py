@@ -28,8 +28,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import helpers  # noqa: E402
-from factorgraph_cal import atomic  # noqa: E402
-from factorgraph_cal import simulate as sim  # noqa: E402
+from factorgraph_cal.io import atomic, outputs  # noqa: E402
+from factorgraph_cal.simulation import simulate as sim  # noqa: E402
 from factorgraph_cal.cli import main  # noqa: E402
 
 EXAMPLES = int(os.environ.get("FGCAL_PROPERTY_EXAMPLES", "500"))
@@ -53,11 +53,13 @@ def template(tmp_path_factory):
     """The working folder every example starts from, and the stubs (real results, computed once)."""
     from dataclasses import replace
 
-    from factorgraph_cal import identify, residuals, study
-    from factorgraph_cal.calibrate import Options, calibrate
-    from factorgraph_cal.montecarlo import run_seed
-    from factorgraph_cal.session import read_session
-    from factorgraph_cal.virtual_camera import VirtualCamera, frame_stars
+    from factorgraph_cal.images import identify
+    from factorgraph_cal.inspection import residuals
+    from factorgraph_cal.analysis import study
+    from factorgraph_cal.estimation.calibrate import Options, calibrate
+    from factorgraph_cal.analysis.montecarlo import run_seed
+    from factorgraph_cal.io.session import read_session
+    from factorgraph_cal.analysis.virtual_camera import VirtualCamera, frame_stars
 
     root = tmp_path_factory.mktemp("property") / "work"
     for rel, data in USER_FILES.items():
@@ -67,7 +69,7 @@ def template(tmp_path_factory):
     for name, seed in (("a", 3), ("b", 4)):
         sims[name] = sim.simulate(tiny_cfg(f"night-{name}"), seed=seed)
         sim.write_simulation(sims[name], root / "sessions" / name)
-        (root / "sessions" / name / atomic.MANIFEST).unlink()  # recorded by the user's rig: not ours
+        (root / "sessions" / name / outputs.MANIFEST).unlink()  # recorded by the user's rig: not ours
     shutil.copytree(helpers.SAMPLE_IMAGES, root / "imgs")
     imgs = read_session(root / "imgs")
     dets, report = identify.detect_session(imgs)
@@ -78,7 +80,7 @@ def template(tmp_path_factory):
         cache["calibrate"][s.name] = cal
         cache["residuals"][s.name] = residuals.residual_table(s, cal)
         d = root.parent / f"cal-{s.name}"
-        from factorgraph_cal.results import calibration_files, write_outputs
+        from factorgraph_cal.io.results import calibration_files, write_outputs
 
         write_outputs(d, calibration_files(cal))
         vc = VirtualCamera.from_results(d / "results.json", s)
@@ -121,8 +123,14 @@ def _inline(*a, **k):
 
 @pytest.fixture(scope="module")
 def stubs(template):
-    from factorgraph_cal import calibrate as calmod
-    from factorgraph_cal import engines, identify, montecarlo, report, residuals, study, viz
+    from factorgraph_cal.estimation import calibrate as calmod
+    from factorgraph_cal.runs import engines
+    from factorgraph_cal.images import identify
+    from factorgraph_cal.analysis import montecarlo
+    from factorgraph_cal.inspection import report
+    from factorgraph_cal.inspection import residuals
+    from factorgraph_cal.analysis import study
+    from factorgraph_cal.inspection import viz
 
     _, sim_a, detected, cache, run = template
     mp = pytest.MonkeyPatch()
@@ -284,10 +292,10 @@ def test_random_command_sequences_lose_nothing(template, stubs, tmp_path_factory
     # go with it), and every output's files are as its manifest says
     for dp, dns, fns in os.walk(work):
         for n in fns + dns:
-            assert not (n.startswith(atomic.STAGE_PREFIX) or n.startswith(atomic.TMP_PREFIX) or n == atomic.JOURNAL
-                        or n == atomic.LOCK or n.endswith(".tmp")), (seq, dp, n)
-        if atomic.MANIFEST in fns:
-            m = atomic.read_manifest(dp)
-            same, missing, changed = atomic.verify_files(dp, m["files"])
+            assert not (n.startswith(outputs.STAGE_PREFIX) or n.startswith(atomic.TMP_PREFIX) or n == outputs.JOURNAL
+                        or n == outputs.LOCK or n.endswith(".tmp")), (seq, dp, n)
+        if outputs.MANIFEST in fns:
+            m = outputs.read_manifest(dp)
+            same, missing, changed = outputs.verify_files(dp, m["files"])
             assert not missing and not changed, (seq, dp, missing, changed)
     shutil.rmtree(ex)

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from factorgraph_cal import rotations as rot
+from factorgraph_cal.geometry import rotations as rot
 
 angles_deg = st.floats(-179.9, 179.9)
 pitch_deg = st.floats(-89.9, 89.9)

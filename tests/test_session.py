@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal import rotations
-from factorgraph_cal.session import (
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.session import (
     SessionError,
     SessionWarning,
     read_image,
     read_session,
     write_session,
 )
-from factorgraph_cal.tables import parse_utc
+from factorgraph_cal.io.tables import parse_utc
 
 
 def test_valid_session_contents():

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import helpers
-from factorgraph_cal.session import SessionError, read_session
+from factorgraph_cal.io.session import SessionError, read_session
 
 FILES = ["session.toml", "frames.csv", "detections.csv", "stars.csv", "imu.csv", "truth.toml"]
 EXAMPLES = 500

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal import astrometry as am
-from factorgraph_cal import camera as cm
-from factorgraph_cal import rotations
-from factorgraph_cal import simulate as sim_mod
+from factorgraph_cal.sky import astrometry as am
+from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.simulation import simulate as sim_mod
 from factorgraph_cal.cli import main
-from factorgraph_cal.session import read_image, read_session
+from factorgraph_cal.io.session import read_image, read_session
 
 ARCSEC = np.pi / (180 * 3600)
 
@@ -151,7 +151,7 @@ def test_paper_preset_geometry_is_the_published_one():
 
 
 def helpers_seconds(t):
-    from factorgraph_cal.tables import parse_utc
+    from factorgraph_cal.io.tables import parse_utc
 
     days, ns = parse_utc(t)[1]
     return days * 86400 + ns * 1e-9

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 import helpers
-from factorgraph_cal import camera as cm
-from factorgraph_cal import rotations as ro
-from factorgraph_cal import simulate as sim
-from factorgraph_cal import virtual_camera as vcm
-from factorgraph_cal.calibrate import Options, calibrate
+from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.geometry import rotations as ro
+from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.analysis import virtual_camera as vcm
+from factorgraph_cal.estimation.calibrate import Options, calibrate
 from factorgraph_cal.cli import main
-from factorgraph_cal.results import calibration_files, write_outputs
-from factorgraph_cal.session import read_session
+from factorgraph_cal.io.results import calibration_files, write_outputs
+from factorgraph_cal.io.session import read_session
 
 ARCSEC = vcm.ARCSEC_RAD
 
@@ -145,7 +145,7 @@ def test_predicted_sigma_matches_the_error_against_true_attitudes(tmp_path):
         vc = vcm.VirtualCamera.from_results(out / "results.json", s)
         truth = {f.frame: f.R_enu_vf for f in s.truth.frames}
         fs = vcm.frame_stars(s, vc)
-        from factorgraph_cal.study import configurations
+        from factorgraph_cal.analysis.study import configurations
 
         for conf in configurations(vc.cameras):
             for R in (5, 10, 17):
@@ -222,7 +222,7 @@ def test_study_against_the_truth_reduces_to_the_published_study_when_psi_is_the_
     published study (against ψ_n) number for number."""
     import dataclasses
 
-    from factorgraph_cal import study
+    from factorgraph_cal.analysis import study
 
     session = read_session(helpers.SAMPLE_SESSION)
     vc = vcm.VirtualCamera.from_results(sample_calibration / "results.json", session)
@@ -246,7 +246,7 @@ def test_study_against_the_truth_matches_its_prediction(sample_calibration, tmp_
     R = 5 is left out: there a pair's five brightest stars lie in one camera in a few frames, whose
     θ² (10× the others) carry the mean, and the ratio spreads by ±35 % between sessions (measured
     0.62–1.06 for cam1+cam3 over seeds 201–203); at R ≥ 10 it spreads by ≈ ±10 % (measured 0.73–1.10)."""
-    from factorgraph_cal import study
+    from factorgraph_cal.analysis import study
 
     sessions = [(read_session(helpers.SAMPLE_SESSION), sample_calibration / "results.json")]
     s = read_session(sim.write_simulation(sim.simulate(sim.load_config("paper"), seed=201), tmp_path / "s201"))
@@ -309,7 +309,7 @@ def test_balanced_selection_spans_the_cameras_on_the_sample(sample_calibration):
             minority[sel].append(min(np.sum(cams == "cam1"), np.sum(cams == "cam3")))
     assert np.mean(np.array(minority["brightest"]) <= 1) > 0.5
     assert min(minority["balanced"]) == 3
-    from factorgraph_cal import study
+    from factorgraph_cal.analysis import study
 
     sig = {}
     for sel in ("brightest", "balanced"):
@@ -323,7 +323,7 @@ def test_balanced_selection_spans_the_cameras_on_the_sample(sample_calibration):
 def test_configuration_summary_by_hand():
     """Three cameras, two values of R: the gain is the smallest best-single / worst-multi ratio, the
     excess the largest pair / triple − 1 (numbers chosen so that each extreme sits at a different R)."""
-    from factorgraph_cal import study
+    from factorgraph_cal.analysis import study
 
     sigma = {}
     for R, singles, pairs, triple in ((6, (14.0, 16.0, 18.0), (2.0, 3.2, 2.2), 2.0),
@@ -344,7 +344,7 @@ def test_truth_prediction_calibration_term_vanishes_for_equal_jacobians():
     """(P_fl + P_im)_sub + (J_sub − J̄_all) P_cal (J_sub − J̄_all)ᵀ: with the subset's calibration Jacobian
     equal to the frames' mean, the calibration error is all in D and the prediction is the noise alone;
     with a difference ΔJ it adds tr(ΔJ P ΔJᵀ)."""
-    from factorgraph_cal import study
+    from factorgraph_cal.analysis import study
 
     rng = np.random.default_rng(3)
     P_cal = np.diag(rng.uniform(1e-10, 1e-9, 5))
@@ -372,7 +372,7 @@ def test_study_with_near_miss_duplicate_ids_matches_its_prediction(tmp_path, cap
     cfg["noise"]["wrong_id_near_fraction"] = 0.5
     s = sim.write_simulation(sim.simulate(cfg, seed=3), tmp_path / "s")
     det = read_session(s).detections
-    from factorgraph_cal.session import duplicate_id_mask
+    from factorgraph_cal.io.session import duplicate_id_mask
 
     assert duplicate_id_mask(det.frame, det.camera, det.star_id).sum() >= 100  # the near misses made duplicates
     out = tmp_path / "cal"

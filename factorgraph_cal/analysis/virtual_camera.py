@@ -1,0 +1,257 @@
+"""The virtual camera: pooled attitude from the stars of several calibrated cameras, and its
+error model P_θ (method.md §7).
+
+Directions measured by camera i are carried into VF, ``e_r = R_vf_cam,i · dir(x_r, y_r; p_i)``,
+and the attitude ``R_enu_vf`` solves Wahba's problem on the pooled bundle with weights
+``w_r = 1/σ_r²``.  Linearized, with ``R̂ = R Exp(θ)`` (θ in VF axes):
+
+    θ = −K Σ_r w_r (e_r × δe_r),        K = (Σ_r w_r (I − e_r e_rᵀ))⁻¹
+
+and the parts of ``P_θ = Cov(θ)``, returned separately:
+
+* ``fluctuation`` — independent per star (turbulence, centroid noise):
+  ``Cov(δe_r) = σ_r² (I − e_r e_rᵀ)`` gives ``K Σ w_r² σ_r² (I − e_r e_rᵀ) K = K``;
+* ``image_motion`` — the part common to one camera in one frame (method.md §5; the calibration
+  estimated its σ_c): a tilt t = (tx, ty, 0) of camera i moves its stars by ``R_i t × e_r``, so
+  ``K N_i R_i diag(σ_c², σ_c², 0) R_iᵀ N_iᵀ K`` with ``N_i = Σ_{r∈i} w_r (I − e_r e_rᵀ)``;
+* ``intrinsics`` — ``δe_r = G_r δp_i``, common to camera i: ``K M_i P_p M_jᵀ K`` over camera
+  pairs, ``M_i = Σ_{r∈i} w_r [e_r×] G_r``;
+* ``orientation`` — ``R̂_vf_cam = R_vf_cam Exp(δα)``: ``δe_r = −[e_r×] R_i δα_i``, so
+  ``K N_i R_i P_α R_jᵀ N_jᵀ K``;
+* ``cross`` — the intrinsics–orientation cross-covariance terms of the joint calibration
+  covariance (the reference camera's principal point defines VF, so they are not negligible).
+
+``total`` is their sum; ``calibration_jacobian`` is ∂θ/∂(calibration parameters), so that the
+error of the *difference* of two attitudes from the same calibration can be predicted too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.io.session import duplicate_id_mask
+
+PARTS = ("fluctuation", "image_motion", "intrinsics", "orientation", "cross")
+
+
+@dataclass(frozen=True, eq=False)
+class CalibratedCamera:
+    id: str
+    R_vf_cam: np.ndarray
+    intrinsics: cm.Intrinsics
+    sigma_px: float  # per-star noise (fluctuation) in px
+
+
+@dataclass(frozen=True, eq=False)
+class VirtualCamera:
+    cameras: dict  # id → CalibratedCamera
+    parameters: list  # joint covariance parameter names ("cam2.rot_x", "cam1.F_mm", …)
+    covariance: np.ndarray
+    image_motion_sigma_rad: float  # 0 when the calibration did not model it
+    model: str  # astrometry model of the calibration
+    zenith_limit_deg: float | None
+    refraction: bool
+    reference: str
+    frames: dict  # frame number → calibrated R_enu_vf
+    outliers: frozenset  # (frame, camera, star_id) down-weighted in the calibration
+
+    @classmethod
+    def from_results(cls, path, session) -> "VirtualCamera":
+        """From a calibration's results.json and its session (for the centroid sigmas)."""
+        from factorgraph_cal.io.results import read_results
+
+        res = read_results(path)
+        cams = {}
+        for c in res["cameras"]:
+            sc = session.camera(c["id"])
+            a = c.get("pixel_size_um", sc.pixel_size_um) * 1e-3
+            intr = cm.Intrinsics(c["focal_length_mm"], *c["principal_point_px"], *c["radial_distortion"], a)
+            base = sc.centroid_sigma_px or 0.1
+            cams[c["id"]] = CalibratedCamera(c["id"], np.array(c["rotation"]), intr, float(res["sigma0"]) * base)
+        sc_arcsec = res.get("image_motion_sigma_arcsec") or 0.0
+        n_par = len(res["covariance"]["parameters"])
+        return cls(cams, list(res["covariance"]["parameters"]),
+                   np.array(res["covariance"]["matrix"], dtype=float).reshape(n_par, n_par),
+                   sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res.get("refraction", True),
+                   res["reference_camera"],
+                   {f["frame"]: np.array(f["rotation"]) for f in res["frames"]},
+                   frozenset(tuple(o) for o in res["outliers"]))
+
+    def directions_vf(self, camera_id: str, x_px, y_px) -> np.ndarray:
+        c = self.cameras[camera_id]
+        return cm.raster_to_direction(x_px, y_px, c.intrinsics) @ c.R_vf_cam.T
+
+    def sigma_rad(self, camera_id: str) -> float:
+        c = self.cameras[camera_id]
+        return c.sigma_px / c.intrinsics.focal_length_px
+
+
+def pooled_attitude(e_vf, s_enu, sigma_rad) -> np.ndarray:
+    """``R_enu_vf`` from Wahba's problem with weights ``1/σ_r²`` (rotations.solve_wahba)."""
+    return rotations.solve_wahba(e_vf, s_enu, 1.0 / np.asarray(sigma_rad) ** 2)
+
+
+def _direction_jacobian_p(x_px, y_px, cam: cm.Intrinsics) -> np.ndarray:
+    """``∂dir/∂p`` (k, 3, 5) in the camera frame: ``dir = [u', v', 1]/‖·‖``, ``u' = m/f``, f = F/a."""
+    m = cm.measured_ideal_px(x_px, y_px, cam)
+    dm = cm.measured_ideal_px_jacobian(x_px, y_px, cam)  # (k, 2, 5)
+    f = cam.focal_length_px
+    du = dm / f
+    du[..., 0] -= m / (f * cam.focal_length_mm)  # ∂(m/f)/∂F includes −m/f² · ∂f/∂F, ∂f/∂F = 1/a
+    v = np.concatenate([m / f, np.ones(m.shape[:-1] + (1,))], axis=-1)
+    n = np.linalg.norm(v, axis=-1)
+    d = v / n[:, None]
+    P = (np.eye(3)[None] - d[:, :, None] * d[:, None, :]) / n[:, None, None]  # ∂normalize/∂v
+    return P[:, :, :2] @ du
+
+
+def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None) -> dict:
+    """P_θ (3×3, rad², VF axes) and its parts for stars ``(camera_ids[r], x_px[r], y_px[r])``."""
+    camera_ids = np.asarray(camera_ids)
+    x_px, y_px = np.asarray(x_px, float), np.asarray(y_px, float)
+    if e_vf is None:
+        e_vf = np.empty((len(x_px), 3))
+        for cid in np.unique(camera_ids):
+            m = camera_ids == cid
+            e_vf[m] = vc.directions_vf(cid, x_px[m], y_px[m])
+    sig = np.array([vc.sigma_rad(c) for c in camera_ids])
+    w = 1.0 / sig**2
+    proj = np.eye(3)[None] - e_vf[:, :, None] * e_vf[:, None, :]  # I − e eᵀ
+    K = np.linalg.inv(np.einsum("r,rij->ij", w, proj))
+    parts = {p: np.zeros((3, 3)) for p in PARTS}
+    parts["fluctuation"] = K @ np.einsum("r,rij->ij", w**2 * sig**2, proj) @ K
+    # per camera: N_i = Σ w (I − eeᵀ) R_i  and  M_i = Σ w [e×] G_r,  G_r = R_i ∂dir/∂p
+    blocks = {}
+    D = np.diag([1.0, 1.0, 0.0]) * vc.image_motion_sigma_rad**2
+    for cid in np.unique(camera_ids):
+        m = camera_ids == cid
+        c = vc.cameras[cid]
+        N = np.einsum("r,rij->ij", w[m], proj[m]) @ c.R_vf_cam
+        G = np.einsum("ij,rjk->rik", c.R_vf_cam, _direction_jacobian_p(x_px[m], y_px[m], c.intrinsics))
+        M = np.einsum("r,rij,rjk->ik", w[m], rotations.skew(e_vf[m]), G)
+        parts["image_motion"] += K @ N @ D @ N.T @ K
+        blocks[cid] = {"rot": -K @ N, "p": -K @ M}  # θ = Σ_i (blocks·δ) (the minus of θ = −K Σ …)
+    # the calibration parts from the joint covariance
+    J = np.zeros((3, len(vc.parameters)))
+    kind = []
+    for j, name in enumerate(vc.parameters):
+        cid, pname = name.split(".", 1)
+        if cid not in blocks:
+            kind.append(None)
+            continue
+        if pname.startswith("rot_"):
+            J[:, j] = blocks[cid]["rot"][:, "xyz".index(pname[-1])]
+            kind.append("rot")
+        else:
+            J[:, j] = blocks[cid]["p"][:, cm.INTRINSICS_NAMES.index(pname)]
+            kind.append("p")
+    kind = np.array(kind, dtype=object)
+    for a, b, part in (("p", "p", "intrinsics"), ("rot", "rot", "orientation")):
+        ia, ib = kind == a, kind == b
+        parts[part] = J[:, ia] @ vc.covariance[np.ix_(ia, ib)] @ J[:, ib].T
+    ip, ir = kind == "p", kind == "rot"
+    C = J[:, ip] @ vc.covariance[np.ix_(ip, ir)] @ J[:, ir].T
+    parts["cross"] = C + C.T
+    parts["total"] = sum(parts[p] for p in PARTS)
+    parts["calibration_jacobian"] = J  # ∂θ/∂(calibration parameters), for differences of two attitudes
+    return parts
+
+
+def sigma_arcsec(P: np.ndarray) -> float:
+    """The total angular sigma ``sqrt(tr P)`` in arcsec."""
+    return float(np.sqrt(max(np.trace(P), 0.0))) / ARCSEC_RAD
+
+
+# ----------------------------------------------------------------------------- per-frame stars
+
+
+@dataclass(frozen=True, eq=False)
+class FrameStars:
+    """The usable identified stars of one frame, brightest first."""
+
+    frame: int
+    camera: np.ndarray
+    x_px: np.ndarray
+    y_px: np.ndarray
+    s_enu: np.ndarray
+    brightness: np.ndarray  # flux, or 10^(−0.4 mag) where the session has no flux
+
+
+def frame_stars(session, vc: VirtualCamera) -> dict:
+    """Per frame the identified stars of the calibrated cameras, without the calibration's outliers
+    and stars beyond the zenith limit, sorted brightest first (by flux, else by catalog magnitude)."""
+    from factorgraph_cal.sky import astrometry as am
+
+    from factorgraph_cal.io.tables import SessionError
+
+    det = session.detections
+    if det is None or det.star_id is None or not np.any(det.identified):
+        raise SessionError(Path(session.path or ".") / "detections.csv", "",
+                           "no identified stars (no star_id column, or all empty): the virtual camera needs the "
+                           "stars the calibration used")
+    d = am.session_star_directions(session, vc.model, vc.zenith_limit_deg, refraction=vc.refraction)
+    cat = session.catalog()
+    rows = d.detection_index
+    mag = cat.mag[cat.index_of(det.star_id[rows])]
+    bright = det.flux[rows] if det.flux is not None else np.full(len(rows), np.nan)
+    bright = np.where(np.isfinite(bright), bright, 10 ** (-0.4 * mag))
+    ok = ~d.beyond_limit & np.isin(det.camera[rows], list(vc.cameras))
+    ok &= ~duplicate_id_mask(det.frame[rows], det.camera[rows], det.star_id[rows], ~d.beyond_limit)  # as calibrated
+    ok &= np.array([(int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])) not in vc.outliers for r in rows])
+    out = {}
+    frames = det.frame[rows]
+    for f in np.unique(frames[ok]):
+        k = np.flatnonzero(ok & (frames == f))
+        k = k[np.argsort(-bright[k], kind="stable")]
+        r = rows[k]
+        out[int(f)] = FrameStars(int(f), det.camera[r], det.x_px[r], det.y_px[r], d.s_enu[k], bright[k])
+    return out
+
+
+SELECTIONS = ("brightest", "balanced")
+
+
+def select_stars(camera: np.ndarray, R: int, selection: str = "brightest") -> np.ndarray:
+    """Indices of R stars from a brightest-first list with their camera ids.
+
+    ``brightest``: the R brightest of all cameras together (the published rule, method.md §7).
+    ``balanced``: the cameras take turns — every camera's brightest star, then every camera's second
+    brightest, … (each round brightest first) — so that R stars span every camera that has stars while
+    any camera has stars left; a camera with too few stars leaves its turns to the others."""
+    if selection == "brightest":
+        return np.arange(min(R, len(camera)))
+    if selection != "balanced":
+        raise ValueError(f"selection must be one of {SELECTIONS}, not {selection!r}")
+    rank = np.empty(len(camera), int)  # 0 for each camera's brightest star, 1 for its second, …
+    for cid in np.unique(camera):
+        m = camera == cid
+        rank[m] = np.arange(int(m.sum()))
+    return np.sort(np.lexsort((np.arange(len(camera)), rank))[:R])
+
+
+def attitude_of(vc: VirtualCamera, fs: FrameStars, cameras=None, brightest: int | None = None,
+                selection: str = "brightest"):
+    """Wahba attitude from ``brightest`` stars of ``cameras`` chosen by ``selection`` (select_stars);
+    ``(R_enu_vf, parts, n)`` or ``None`` when fewer than 2 (or than ``brightest``) stars are available."""
+    m = np.isin(fs.camera, list(cameras)) if cameras is not None else np.ones(len(fs.camera), bool)
+    idx = np.flatnonzero(m)
+    if brightest is not None:
+        if len(idx) < brightest:
+            return None
+        idx = idx[select_stars(fs.camera[idx], brightest, selection)]
+    if len(idx) < 2:
+        return None
+    cams, x, y = fs.camera[idx], fs.x_px[idx], fs.y_px[idx]
+    e = np.empty((len(idx), 3))
+    for cid in np.unique(cams):
+        mm = cams == cid
+        e[mm] = vc.directions_vf(cid, x[mm], y[mm])
+    sig = np.array([vc.sigma_rad(c) for c in cams])
+    R = pooled_attitude(e, fs.s_enu[idx], sig)
+    return R, error_model(vc, cams, x, y, e), len(idx)

@@ -1,0 +1,94 @@
+"""``fgcal calibrate``, ``fgcal report``, ``fgcal view``: a calibration and its inspection."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say, printable
+from factorgraph_cal.io.atomic import (
+    refuse_input_overlap,
+    staged_file,
+)
+from factorgraph_cal.io.outputs import OutputDir
+
+
+def default_output(session_dir: Path) -> Path:
+    p = Path(session_dir).resolve()
+    return p.parent / f"{p.name}-calibration"
+
+
+def calibration_options(args):
+    """The calibrate.Options of the shared calibration arguments (calibrate, batch, montecarlo)."""
+    from factorgraph_cal.estimation.calibrate import Options
+
+    return Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
+                   robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
+                   zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
+
+
+OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")
+
+
+def cmd_calibrate(args) -> int:
+    """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
+    from contextlib import ExitStack
+
+    from factorgraph_cal.estimation.calibrate import calibrate
+    from factorgraph_cal.inspection import outputs as inspection  # issue 8: residuals.csv, report.html, the --rrd recording
+    from factorgraph_cal.io.results import calibration_files
+    from factorgraph_cal.runs.batch import load_for_calibration
+
+    say = _say(args)
+    out = args.output or default_output(args.session)
+    refuse_input_overlap(out, [args.session], "output directory")
+    names = [n for n in OUTPUT_FILES if not (args.no_report and n == "report.html")]
+    rrd_inside = None
+    if args.rrd is not None:
+        refuse_input_overlap(args.rrd, [args.session], "--rrd recording", replaced_whole=False)
+        rrd_inside = inspection.rrd_target(args.rrd, out, OUTPUT_FILES)
+    with ExitStack() as stack:  # every output claimed before any work
+        od = stack.enter_context(OutputDir(out, "calibration", names=names + [rrd_inside] * bool(rrd_inside),
+                                           say=say))
+        rrd_file = None
+        if args.rrd is not None:
+            rrd_file = od.file(rrd_inside) if rrd_inside else stack.enter_context(staged_file(args.rrd))
+        session = load_for_calibration(args.session, say=say)
+        opts = calibration_options(args)
+        say(f"calibrating {session.name!r}: {_count(len(session.cameras), 'camera')}, "
+            f"{_count(len(session.frames), 'frame')} ({opts.mode}, {opts.model} model)")
+        cal = calibrate(session, opts, say=say)
+        files = calibration_files(cal)
+        for name, text in files.items():
+            od.write(name, text)
+        written = list(files) + inspection.write(od, session, cal, files["results.json"], report=not args.no_report,
+                                                 rrd_file=rrd_file, say=say)
+        od.commit()
+        _kept_note(od, say)
+    print(printable(files["summary.txt"]), end="")
+    print(f"wrote {out}/{', '.join(written + [rrd_inside] * bool(rrd_inside))} (calibration {cal.seconds:.1f} s)")
+    if args.rrd is not None and not rrd_inside:
+        print(f"wrote {args.rrd}")
+    return EXIT_OK
+
+
+def cmd_report(args) -> int:
+    """report.html of a calibration output directory (results.json, residuals.csv, study figures)."""
+    from factorgraph_cal.inspection import report
+
+    say = _say(args)
+    out = Path(args.output_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"{out}: no such output directory; expected the output of fgcal calibrate")
+    res, table = report.load_output(out)  # what is wrong in results.json or residuals.csv, said first
+    with OutputDir(out, "calibration", names=[report.REPORT_FILE], say=say) as od:
+        od.write(report.REPORT_FILE, report.build_html(res, table, out, say))
+        od.commit(keep=True)
+    print(f"wrote {out / report.REPORT_FILE}")
+    return EXIT_OK
+
+
+def cmd_view(args) -> int:
+    """Open a calibration's rerun recording (native viewer, or served on localhost without a display)."""
+    from factorgraph_cal.inspection import viz
+
+    return viz.view(args.target, web=args.web, web_port=args.port)

@@ -1,0 +1,139 @@
+"""``fgcal attitude`` and ``fgcal study``: the calibrated virtual camera."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say
+from factorgraph_cal.io.atomic import (
+    OutputPathError,
+    check_single_file_target,
+    refuse_input_overlap,
+    staged_file,
+)
+from factorgraph_cal.io.outputs import OutputDir, refuse_interrupted
+
+
+def _virtual_camera(args):
+    from factorgraph_cal.analysis.virtual_camera import VirtualCamera
+    from factorgraph_cal.io.results import ResultsError
+    from factorgraph_cal.io.session import read_session
+
+    refuse_interrupted(Path(args.calibration).parent, "calibration output")
+    session = read_session(args.session)
+    try:
+        vc = VirtualCamera.from_results(args.calibration, session)
+    except (ResultsError, FileNotFoundError):
+        raise
+    except (OSError, ValueError, KeyError) as exc:
+        from factorgraph_cal.io.tables import SessionError
+
+        raise SessionError(args.calibration, "", f"expected the results.json of a calibration of this session: "
+                                                 f"{exc}") from None
+    return session, vc
+
+
+ATTITUDE_HEADER = ("frame,time_utc,psi_deg,theta_deg,gamma_deg,psi_sigma_arcsec,theta_sigma_arcsec,"
+                   "gamma_sigma_arcsec,sigma_arcsec,n_stars")
+
+
+def cmd_attitude(args) -> int:
+    """Per-frame attitude of the virtual camera, with its 1σ from P_θ, to CSV."""
+    import csv
+    import io
+
+    from factorgraph_cal.analysis.virtual_camera import attitude_of, frame_stars, sigma_arcsec
+    from factorgraph_cal.estimation.calibrate import ypr_sigma_arcsec
+    from factorgraph_cal.geometry import rotations
+
+    out = args.output or Path(args.calibration).parent / "attitude.csv"
+    refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV", replaced_whole=False)
+    check_single_file_target(out, lambda head: head.startswith(ATTITUDE_HEADER.encode()), "attitude CSV")
+    session, vc = _virtual_camera(args)
+    if args.cameras is not None and not all(c.strip() for c in args.cameras.split(",")):
+        raise OutputPathError(f"--cameras {args.cameras!r}: expected camera ids separated by commas, e.g. cam1,cam3")
+    cams = args.cameras.split(",") if args.cameras else list(vc.cameras)
+    unknown = [c for c in cams if c not in vc.cameras]
+    if unknown:
+        raise FileNotFoundError(f"--cameras: {', '.join(unknown)} not in the calibration "
+                                f"(cameras: {', '.join(vc.cameras)})")
+    if args.selection != "brightest" and not args.brightest:
+        print(f"fgcal: warning: --selection {args.selection} has no effect without --brightest R "
+              "(all stars are used)", file=sys.stderr)
+    stars = frame_stars(session, vc)
+    times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(ATTITUDE_HEADER.split(","))
+    n_ok = 0
+    for f in sorted(stars):
+        a = attitude_of(vc, stars[f], cams, args.brightest, args.selection)
+        if a is None:
+            continue
+        R, parts, n = a
+        ypr = rotations.ypr_deg_from_matrix(R)
+        sig = ypr_sigma_arcsec(R, parts["total"])
+        w.writerow([f, times[f], *(f"{v:.8f}" for v in ypr), *(f"{v:.3f}" for v in sig),
+                    f"{sigma_arcsec(parts['total']):.3f}", n])
+        n_ok += 1
+    if n_ok == 0:
+        from factorgraph_cal.io.tables import SessionError
+
+        need = f"{args.brightest} " if args.brightest else "2 "
+        raise SessionError(args.session, "", f"no frame has {need}usable identified stars of {'+'.join(cams)} "
+                                             "(nothing written)")
+    with staged_file(out) as tmp:
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+    print(f"wrote {out}: {n_ok} of {len(session.frames)} frames with an attitude from {'+'.join(cams)}"
+          + (f", {args.brightest} stars ({args.selection})" if args.brightest else ""))
+    return EXIT_OK
+
+
+STUDY_FILES = ("study.csv", "figure2.png", "figure3.png")
+
+
+def cmd_study(args) -> int:
+    """The published configuration study: σ_X(R) per camera subset, study.csv and figures."""
+    from factorgraph_cal.analysis import study
+    from factorgraph_cal.analysis.virtual_camera import frame_stars
+
+    say = _say(args)
+    out = args.output or Path(args.calibration).parent / "study"
+    refuse_input_overlap(out, [args.session, args.calibration], "study directory")
+    with OutputDir(out, "study", names=STUDY_FILES, say=say) as od:
+        session, vc = _virtual_camera(args)
+        truth = None
+        if args.reference == "truth":
+            truth, d_arcsec = study.truth_reference(session, vc)
+            say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
+        say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over "
+            f"{_count(len(session.frames), 'frame')}, selection {args.selection}, reference {args.reference}")
+        stars = frame_stars(session, vc)
+        rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth)
+        residuals = study.star_residuals_arcsec(vc, stars)
+        od.write("study.csv", study.study_csv(rows))
+        study.figures(rows, theta, residuals, od.stage, selection=args.selection, reference=args.reference)
+        od.commit()
+        _kept_note(od, say)
+    table = {(r["configuration"], r["R"]): r for r in rows}
+    confs = list(dict.fromkeys(r["configuration"] for r in rows))
+    print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>12}" for R in (5, 10, 17)) + "   (σ_X ″ / predicted)")
+    for c in confs:
+        cells = []
+        for R in (5, 10, 17):
+            r = table.get((c, R))
+            cells.append(f"{r['sigma_arcsec']:.2f}/{r['predicted_sigma_arcsec']:.1f}" if r else "—")
+        print(f"{c:<18}" + "".join(f"{x:>12}" for x in cells))
+    summary = study.configuration_summary({k: r["sigma_arcsec"] for k, r in table.items()}, vc.cameras)
+    lo, hi = study.SUMMARY_R[0], study.SUMMARY_R[-1]
+    if summary["gain"]:
+        g = summary["gain"]
+        print(f"R = {lo} … {hi}: every multi-camera configuration at least {g['value']:.1f}× more accurate than every "
+              f"single camera (smallest at R = {g['R']}: {g['single']} against {g['multi']})")
+    if summary["excess"]:
+        e = summary["excess"]
+        print(f"R = {lo} … {hi}: the worst configuration short of all cameras is {100 * e['value']:.0f} % above "
+              f"{'+'.join(vc.cameras)} ({e['configuration']} at R = {e['R']})")
+    print(f"wrote {out}/study.csv, figure2.png, figure3.png")
+    return EXIT_OK

@@ -1,0 +1,567 @@
+"""The fast path: all star factors evaluated in one numpy pass, the LM step by Schur complement.
+
+Same equations as :mod:`factorgraph_cal.estimation.factors` (the reference: one ``CustomFactor`` per
+(frame, camera)), evaluated for every star of the session at once (performance-notes.md §8):
+
+    v_j = R_enu_vf,nᵀ s_enu,j,   s_j = R_vf_cam,iᵀ v_j,   o_j = s_j + [t_g, 0] × s_j,
+    e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px)
+
+whitened by ``sqrt(w_j)/σ_j``.  The Gauss–Newton system ``(JᵀJ + λI) δ = −Jᵀr`` of the whole
+graph (stars, image-motion priors, intrinsics and orientation priors) is the same as the one
+solve.levenberg_marquardt hands to GTSAM; here the variables local to one frame — its attitude
+``a_n`` (3) and its image-motion tilts ``t_g`` (2 per camera) — are eliminated in batched numpy
+(first each ``t_g``, then each ``a_n``), which leaves the Schur complement ``S δc = g_c`` on the
+calibration keys ``C(i)``, ``K(i)`` (≤ 8 per camera).  That reduced system, together with the
+prior factors linearized by GTSAM, is a ``gtsam.GaussianFactorGraph`` solved by GTSAM; the local
+corrections follow by back-substitution ``δa_n = H_aa⁻¹ (g_a − H_ac δc)``.
+
+The marginal covariance of the calibration keys is GTSAM's marginal of that reduced graph (the
+Schur complement *is* the marginal information), and the image-motion covariances follow from
+the block inverse ``P_tt = H_tt⁻¹ + E P_yy Eᵀ``, ``E = H_tt⁻¹ H_ty`` — no relinearization and no
+Python callbacks (performance-notes.md §5).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation.solve import IndeterminateError, lm_step_outcome
+
+_CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
+
+
+def _check_determined(Haa: np.ndarray, rcond: float = 1e-12) -> None:
+    """Each frame's 3 × 3 attitude information (after the tilts are eliminated) must be positive
+    definite: an eigenvalue ≤ rcond × the largest means a rotation axis no star constrains (all its
+    stars rejected, or one star left).  Raises IndeterminateError with the first such frame's key."""
+    ev = np.linalg.eigvalsh(Haa)
+    bad = np.flatnonzero(ev[:, 0] <= rcond * np.maximum(ev[:, -1], 1e-300))
+    if len(bad):
+        raise IndeterminateError(gr.A(int(bad[0])), f"frame index {int(bad[0])}: attitude information singular")
+
+
+def exp_so3_batch(w: np.ndarray) -> np.ndarray:
+    """Rodrigues ``Exp(w) = I + sin θ/θ [w×] + (1 − cos θ)/θ² [w×]²`` for (n, 3) → (n, 3, 3)."""
+    th2 = np.einsum("ki,ki->k", w, w)
+    th = np.sqrt(th2)
+    small = th2 < 1e-16
+    safe = np.where(small, 1.0, th)
+    A = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    B = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.eye(3) + A[:, None, None] * K + B[:, None, None] * (K @ K)
+
+
+@dataclass
+class State:
+    """All variables of the star graph as arrays: R_enu_vf (N,3,3), R_vf_cam (I,3,3), p (I,5), t_rad (G,2)."""
+
+    R_enu_vf: np.ndarray
+    R_vf_cam: np.ndarray
+    p: np.ndarray
+    t_rad: np.ndarray | None
+
+    def copy(self) -> "State":
+        return State(self.R_enu_vf.copy(), self.R_vf_cam.copy(), self.p.copy(),
+                     None if self.t_rad is None else self.t_rad.copy())
+
+
+class StarArrays:
+    """Every star of ``problem.blocks`` concatenated, blocks sorted by (camera, frame): each camera's
+    stars are one contiguous run (its products need no gather)."""
+
+    def __init__(self, problem: gr.Problem):
+        self.problem = problem
+        self.keys = sorted(problem.blocks, key=lambda k: (k[1], k[0]))
+        blocks = [problem.blocks[k] for k in self.keys]
+        self.sizes = np.array([len(b) for b in blocks], dtype=np.int64)
+        self.start = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
+        self.block_frame = np.array([k[0] for k in self.keys], dtype=np.int64)
+        self.block_cam = np.array([k[1] for k in self.keys], dtype=np.int64)
+        self.x_px = np.concatenate([b.x_px for b in blocks])
+        self.y_px = np.concatenate([b.y_px for b in blocks])
+        self.s_enu = np.concatenate([b.s_enu for b in blocks])
+        self.block = np.repeat(np.arange(len(blocks)), self.sizes)
+        self.frame = self.block_frame[self.block]
+        self.cam = self.block_cam[self.block]
+        self.pixel_mm = problem.pixel_size_mm[self.cam]
+        ends = np.append(self.start, len(self.x_px))
+        first = np.searchsorted(self.block_cam, np.arange(problem.n_cameras + 1))
+        self.cam_span = [(int(ends[first[i]]), int(ends[first[i + 1]])) for i in range(problem.n_cameras)]
+        self.sigma_px = np.ones(len(self.x_px))
+        self.weight = np.ones(len(self.x_px))
+        self.pull()
+        # the blocks in frame order, and where each frame's run starts (for the per-frame sums)
+        self.frame_perm = np.argsort(self.block_frame, kind="stable")
+        self.frame_block_start = np.searchsorted(self.block_frame[self.frame_perm], np.arange(problem.n_frames))
+
+    def __len__(self):
+        return len(self.x_px)
+
+    def pull(self):
+        """Read the blocks' current sigmas and IRLS weights (fit() updates them between solves)."""
+        blocks = [self.problem.blocks[k] for k in self.keys]
+        self.sigma_px = np.concatenate([b.sigma_px for b in blocks])
+        self.weight = np.concatenate([b.weight for b in blocks])
+
+    def split(self, a: np.ndarray) -> dict:
+        """Per-star array → {(n, i): rows of that block}."""
+        ends = np.append(self.start[1:], len(a)).tolist()
+        return {key: a[s0:s1] for key, s0, s1 in zip(self.keys, self.start.tolist(), ends)}
+
+    def push_weights(self, w: np.ndarray):
+        for key, part in self.split(w).items():
+            self.problem.blocks[key].weight = part.copy()
+        self.weight = w.copy()
+
+    def evaluate(self, st: State, jacobians: bool = False):
+        """Unwhitened residuals ``e`` (R, 2) px and, if asked, (J_a, J_b, J_p, J_t) per star as in
+        factors.star_residuals: ``(R,2,3)``, ``(R,2,3)``, ``(R,2,5)``, ``(R,2,2)``."""
+        if not jacobians:
+            return self._evaluate(st, None), None
+        has_t = st.t_rad is not None
+        X = np.empty((len(self), 2, (5 if has_t else 3) + 9))
+        e = self._evaluate(st, X)
+        nl = 5 if has_t else 3
+        return e, (X[:, :, :3], X[:, :, nl:nl + 3], X[:, :, nl + 3:nl + 8], X[:, :, 3:5] if has_t else None)
+
+    def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None):
+        """Residuals (R, 2); with ``X`` (R, 2, nl + 9) also the Jacobians written into its columns
+        ``[J_a | J_t | J_b | J_p | −r]`` (nl = 3 or 5 with image motion), whitened by ``w`` when given
+        (a star behind the camera gets weight 0 and zero rows), element by element:
+
+            s = (R_enu_vf R_vf_cam)ᵀ s_enu,  o = s + [t, 0] × s,  J_q = (F/a)/o_z [[1, 0, −o_x/o_z], [0, 1, −o_y/o_z]]
+            J_b = −J_q [s×],  J_a = −J_q R_vf_camᵀ [v×] = J_b R_vf_camᵀ,  J_t = (J_q [o×])[:, :2]
+        """
+        Mg = np.einsum("gij,gjk->gik", st.R_enu_vf[self.block_frame], st.R_vf_cam[self.block_cam])  # R_enu_vf R_vf_cam
+        s = np.einsum("kji,kj->ki", Mg[self.block], self.s_enu)
+        sx, sy, sz = s[:, 0], s[:, 1], s[:, 2]
+        if st.t_rad is not None:
+            t = st.t_rad[self.block]
+            tx, ty = t[:, 0], t[:, 1]
+            ox, oy, oz = sx + ty * sz, sy - tx * sz, sz + tx * sy - ty * sx
+        else:
+            ox, oy, oz = sx, sy, sz
+        p = st.p[self.cam]
+        F, x0, y0, k1, k2 = p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4]
+        dx, dy = self.x_px - x0, self.y_px - y0
+        s2 = (self.pixel_mm / F) ** 2
+        rho2 = s2 * (dx * dx + dy * dy)
+        g = 1.0 + k1 * rho2 + k2 * rho2 * rho2
+        f_px = F / self.pixel_mm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_z = 1.0 / oz
+            front = oz > 0
+            qx, qy = f_px * ox * inv_z, f_px * oy * inv_z
+        e = np.empty((len(s), 2))
+        e[:, 0] = dx * g - np.where(front, qx, np.nan)
+        e[:, 1] = dy * g - np.where(front, qy, np.nan)
+        if X is None:
+            return e
+        has_t = st.t_rad is not None
+        nl = 5 if has_t else 3
+        a_ = f_px * inv_z
+        c0, c1 = -qx * inv_z, -qy * inv_z
+        Xt = np.empty((X.shape[2], 2, len(s)))  # column-major: each write below is contiguous
+        Xt[nl, 0], Xt[nl + 1, 0], Xt[nl + 2, 0] = c0 * sy, a_ * sz - c0 * sx, -a_ * sy  # J_b
+        Xt[nl, 1], Xt[nl + 1, 1], Xt[nl + 2, 1] = c1 * sy - a_ * sz, -c1 * sx, a_ * sx
+        for i, (s0, s1) in enumerate(self.cam_span):  # J_a = J_b R_vf_camᵀ: J_a[:, l] = Σ_j J_b[:, j] R[l, j]
+            R = st.R_vf_cam[i]
+            Jb = Xt[nl:nl + 3, :, s0:s1]
+            for l in range(3):
+                Xt[l, :, s0:s1] = Jb[0] * R[l, 0] + Jb[1] * R[l, 1] + Jb[2] * R[l, 2]
+        if has_t:
+            Xt[3, 0], Xt[4, 0] = -c0 * oy, c0 * ox - a_ * oz
+            Xt[3, 1], Xt[4, 1] = a_ * oz - c1 * oy, c1 * ox
+        gp = k1 + 2.0 * k2 * rho2
+        j = nl + 3
+        for row, d, q in ((0, dx, qx), (1, dy, qy)):
+            dgp = d * gp
+            Xt[j, row] = dgp * (-2.0 * rho2 / F) - q / F
+            Xt[j + 1, row] = dgp * (-2.0 * s2 * dx)
+            Xt[j + 2, row] = dgp * (-2.0 * s2 * dy)
+            Xt[j + 3, row] = d * rho2
+            Xt[j + 4, row] = d * rho2 * rho2
+        Xt[j + 1, 0] -= g
+        Xt[j + 2, 1] -= g
+        if w is None:
+            Xt[-1] = 0.0
+        else:
+            bad = ~np.isfinite(e).all(axis=1)
+            w = np.where(bad, 0.0, w)
+            Xt[-1, 0], Xt[-1, 1] = -e[:, 0], -e[:, 1]
+            if bad.any():
+                Xt[:, :, bad] = 0.0
+            Xt *= w
+        X[...] = Xt.transpose(2, 1, 0)
+        return e
+
+    def whitening(self) -> np.ndarray:
+        """``sqrt(w_j)/σ_j`` per star."""
+        return np.sqrt(self.weight) / self.sigma_px
+
+
+@dataclass
+class Layout:
+    """The calibration vector c: per camera [rot (3, non-reference), p (5, free intrinsics)], in
+    graph.camera_keys order; ``cols[i, :]`` maps camera i's 8 local columns into c (``Mc`` = unused)."""
+
+    keys: list  # (camera, kind, key) as graph.camera_keys
+    dims: list
+    offsets: list
+    Mc: int
+    cols: np.ndarray  # (I, 8)
+
+    @classmethod
+    def of(cls, problem: gr.Problem, options: gr.GraphOptions) -> "Layout":
+        keys = gr.camera_keys(problem, options)
+        dims = [3 if kind == "rot" else 5 for _, kind, _ in keys]
+        offsets = list(np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)) if keys else []
+        Mc = int(sum(dims))
+        cols = np.full((problem.n_cameras, 8), Mc, dtype=np.int64)
+        for (i, kind, _), off, d in zip(keys, offsets, dims):
+            if kind == "rot":
+                cols[i, :3] = np.arange(off, off + 3)
+            else:
+                cols[i, 3:] = np.arange(off, off + 5)
+        return cls(keys, dims, offsets, Mc, cols)
+
+
+def _prior_graph(problem: gr.Problem, options: gr.GraphOptions) -> gtsam.NonlinearFactorGraph:
+    """The non-star factors on the calibration keys (intrinsics and orientation priors), as GTSAM factors."""
+    g = gtsam.NonlinearFactorGraph()
+    gr.IntrinsicsPriorFamily().add(g, None, problem, options)
+    gr.OrientationPriorFamily().add(g, None, problem, options)
+    return g
+
+
+class FastStarGraph:
+    """The default graph (stars, image-motion priors, intrinsics and orientation priors) on arrays."""
+
+    def __init__(self, problem: gr.Problem, options: gr.GraphOptions, stars: StarArrays | None = None):
+        self.problem, self.options = problem, options
+        self.stars = stars if stars is not None else StarArrays(problem)  # a given one keeps its sigmas/weights
+        self.layout = Layout.of(problem, options)
+        self.priors = _prior_graph(problem, options)
+        self.sigma_c = options.image_motion_sigma_rad
+        I = problem.n_cameras
+        self.scale_c = np.ones(self.layout.Mc)
+        for (i, kind, key), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
+            self.scale_c[off:off + d] = gr.key_scale_rad(problem, key, d)
+        self.I = I
+
+    # ------------------------------------------------------------------ state ⇄ gtsam.Values
+    def state_from_values(self, values: gtsam.Values) -> State:
+        pb, op = self.problem, self.options
+        Rf = np.array([values.atRot3(gr.A(n)).matrix() for n in range(pb.n_frames)])
+        Rc = np.array([np.eye(3) if i == pb.reference else values.atRot3(gr.C(i)).matrix()
+                       for i in range(pb.n_cameras)])
+        p = np.array([values.atVector(gr.K(i)) if op.free_intrinsics else op.fixed_p[i]
+                      for i in range(pb.n_cameras)], dtype=float)
+        t = None
+        if self.sigma_c is not None:
+            t = np.array([values.atVector(gr.T(n * self.I + i)) for (n, i) in self.stars.keys]).reshape(-1, 2)
+        return State(Rf, Rc, p, t)
+
+    def values_from_state(self, st: State, base: gtsam.Values | None = None) -> gtsam.Values:
+        """A ``gtsam.Values`` holding the state (other variables of ``base`` kept)."""
+        out = gtsam.Values(base) if base is not None else gtsam.Values()
+        pb = self.problem
+
+        def put(key, val):
+            if out.exists(key):
+                out.update(key, val)
+            else:
+                out.insert(key, val)
+        for n in range(pb.n_frames):
+            put(gr.A(n), gtsam.Rot3(st.R_enu_vf[n]))
+        self._put_calibration(st, put)
+        if st.t_rad is not None:
+            for g, (n, i) in enumerate(self.stars.keys):
+                put(gr.T(n * self.I + i), np.array(st.t_rad[g]))
+        return out
+
+    def _put_calibration(self, st: State, put):
+        for i, kind, key in self.layout.keys:
+            put(key, gtsam.Rot3(st.R_vf_cam[i]) if kind == "rot" else np.array(st.p[i], dtype=float))
+
+    def _calibration_values(self, st: State) -> gtsam.Values:
+        v = gtsam.Values()
+        self._put_calibration(st, v.insert)
+        return v
+
+    # ------------------------------------------------------------------ error
+    def error(self, st: State) -> float:
+        """``0.5 Σ |r|²`` over stars, image-motion priors and the prior factors (= graph.error)."""
+        e, _ = self.stars.evaluate(st)
+        w = self.stars.whitening()
+        bad = ~np.isfinite(e).all(axis=1)
+        r = np.where(bad[:, None], 0.0, e) * np.where(bad, 0.0, w)[:, None]
+        err = 0.5 * float(np.sum(r * r))
+        if st.t_rad is not None:
+            err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
+        return err + self.priors.error(self._calibration_values(st))
+
+    # ------------------------------------------------------------------ the reduced system
+    def linearize(self, st: State) -> "Linearization":
+        """One pass over all stars: residuals, Jacobians, the error, and the undamped normal-equation
+        pieces.  Per star only the products with its local columns L = [J_a, J_t] are formed
+        (5 × 14 numbers), summed per block; the camera-camera products ``J_cᵀJ_c`` are one matrix
+        product per camera."""
+        sa, lay = self.stars, self.layout
+        has_t = st.t_rad is not None
+        nl = 5 if has_t else 3  # local columns: a, t
+        X = np.empty((len(sa), 2, nl + 9))  # [J_a | J_t | J_b | J_p | −r], whitened
+        e_raw = sa._evaluate(st, X, sa.whitening())
+        r = -X[:, :, -1]
+        err = 0.5 * float(np.sum(r * r))
+        if has_t:
+            err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
+        err += self.priors.error(self._calibration_values(st))
+        L = X[:, :, :nl]
+        G = len(sa.keys)
+        W = X.shape[2]
+        P = np.empty((G, nl, W))  # per block Lᵀ [L | J_c | −r]
+        bstart = np.append(sa.start, len(sa))
+        g0 = 0
+        while g0 < G:  # chunks aligned to block boundaries (memory at 0.9 M stars)
+            g1 = int(np.searchsorted(bstart, bstart[g0] + _CHUNK_STARS, side="right")) - 1
+            g1 = min(max(g1, g0 + 1), G)
+            s0, s1 = bstart[g0], bstart[g1]
+            P[g0:g1] = np.add.reduceat(np.einsum("kri,krj->kij", L[s0:s1], X[s0:s1]), sa.start[g0:g1] - s0, axis=0)
+            g0 = g1
+        Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
+        gc = np.zeros(lay.Mc + 1)
+        for i in range(self.I):  # Σ J_cᵀJ_c and −J_cᵀr per camera: one product each (stars sorted by camera)
+            s0, s1 = sa.cam_span[i]
+            if s1 == s0:
+                continue
+            Xi = X[s0:s1, :, nl:].reshape(-1, 9)  # [J_c | −r] of camera i
+            HJ = Xi.T @ Xi[:, :8]
+            ci = lay.cols[i]
+            Hcc[np.ix_(ci, ci)] += HJ[:8]
+            np.add.at(gc, ci, HJ[8])
+        return Linearization(st, e_raw, err, P, Hcc, gc, nl)
+
+    def reduced_system(self, lin, lam: float):
+        """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated: first each
+        block's image-motion tilt, then each frame's attitude.  Returns the pieces needed to solve and
+        back-substitute, and ``(S, g_c)`` of the calibration vector (stars only)."""
+        if isinstance(lin, State):
+            lin = self.linearize(lin)
+        sa, lay, st = self.stars, self.layout, lin.state
+        P, nl, G = lin.P, lin.nl, len(sa.keys)
+        Hcc, gc = lin.Hcc.copy(), lin.gc.copy()
+        has_t = st.t_rad is not None
+        red = {}
+        Haa_b = P[:, :3, :3]
+        Hac_b8 = P[:, :3, nl:nl + 8]
+        ga_b = P[:, :3, -1]
+        if has_t:  # 1. eliminate the image-motion tilt of each block (prior t/σ_c plus damping)
+            Htt = P[:, 3:5, 3:5] + (1.0 / self.sigma_c ** 2 + lam) * np.eye(2)
+            gt = P[:, 3:5, -1] - st.t_rad / self.sigma_c ** 2
+            Htt_inv = np.linalg.inv(Htt)
+            HtY = np.concatenate([P[:, 3:5, :3], P[:, 3:5, nl:nl + 8]], axis=2)  # (G, 2, 11)
+            E = Htt_inv @ HtY
+            u = np.einsum("gij,gj->gi", Htt_inv, gt)
+            corr = np.swapaxes(HtY, 1, 2) @ E  # (G, 11, 11) = H_Yt H_tt⁻¹ H_tY
+            gcorr = np.einsum("gji,gj->gi", HtY, u)
+            Haa_b = Haa_b - corr[:, :3, :3]
+            Hac_b8 = Hac_b8 - corr[:, :3, 3:]
+            ga_b = ga_b - gcorr[:, :3]
+            for i in range(self.I):
+                sel = sa.block_cam == i
+                if sel.any():
+                    ci = lay.cols[i]
+                    Hcc[np.ix_(ci, ci)] -= corr[sel, 3:, 3:].sum(axis=0)
+                    np.add.at(gc, ci, -gcorr[sel, 3:].sum(axis=0))
+            red.update(Htt_inv=Htt_inv, E=E, gt=gt)
+        # 2. per frame: sum the blocks' attitude parts; scatter the camera parts into c
+        fb, fp = sa.frame_block_start, sa.frame_perm
+        Haa = np.add.reduceat(Haa_b[fp], fb, axis=0) + lam * np.eye(3)
+        ga = np.add.reduceat(ga_b[fp], fb, axis=0)
+        Mc1 = lay.Mc + 1
+        colsb = lay.cols[sa.block_cam]  # (G, 8)
+        Hac_b = np.zeros((G, 3, Mc1))
+        rows = np.arange(G)
+        for j in range(8):  # columns of one camera are distinct: no collisions within a block
+            Hac_b[rows, :, colsb[:, j]] += Hac_b8[:, :, j]
+        Hac = np.add.reduceat(Hac_b[fp], fb, axis=0)  # (N, 3, Mc+1)
+        if lam == 0.0:  # undamped (the covariances): a frame the stars do not determine is named
+            _check_determined(Haa)
+        Haa_inv = np.linalg.inv(Haa)
+        X = Haa_inv @ Hac  # (N, 3, Mc+1)
+        S = Hcc - np.einsum("nia,nib->ab", Hac, X)
+        gcr = gc - np.einsum("nia,ni->a", Hac, np.einsum("nij,nj->ni", Haa_inv, ga))
+        red.update(Haa_inv=Haa_inv, Hac=Hac, ga=ga, colsb=colsb, S=S[:lay.Mc, :lay.Mc], gc=gcr[:lay.Mc])
+        return red
+
+    def reduced_gaussian_graph(self, red: dict, st: State, lam: float) -> gtsam.GaussianFactorGraph:
+        """The reduced system on the calibration keys as a GTSAM ``GaussianFactorGraph``: the stars'
+        Schur complement as Hessian pieces (one per key and per key pair), the prior factors
+        linearized by GTSAM, and the damping ``√λ I`` on each calibration key."""
+        lay = self.layout
+        gfg = gtsam.GaussianFactorGraph()
+        S, gc = red["S"], red["gc"]
+        K = len(lay.keys)
+        sl = [slice(o, o + d) for o, d in zip(lay.offsets, lay.dims)]
+        for a in range(K):
+            gfg.push_back(gtsam.HessianFactor(lay.keys[a][2], S[sl[a], sl[a]], gc[sl[a]], 0.0))
+            for b in range(a + 1, K):
+                da, db = lay.dims[a], lay.dims[b]
+                gfg.push_back(gtsam.HessianFactor(lay.keys[a][2], lay.keys[b][2], np.zeros((da, da)), S[sl[a], sl[b]],
+                                                  np.zeros(da), np.zeros((db, db)), np.zeros(db), 0.0))
+        lin = self.priors.linearize(self._calibration_values(st))
+        for k in range(lin.size()):
+            gfg.push_back(lin.at(k))
+        if lam > 0:
+            root = np.sqrt(lam)
+            for (_, _, key), d in zip(lay.keys, lay.dims):
+                gfg.add(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d))
+        return gfg
+
+    def solve_step(self, lin, lam: float):
+        """The damped Gauss–Newton step of all variables: (δa (N,3), δc (Mc,), δt (G,2) or None)."""
+        if isinstance(lin, State):
+            lin = self.linearize(lin)
+        st = lin.state
+        red = self.reduced_system(lin, lam)
+        lay = self.layout
+        dc = np.zeros(lay.Mc + 1)
+        if lay.Mc:
+            gfg = self.reduced_gaussian_graph(red, st, lam)
+            try:
+                delta = gfg.optimize()
+            except RuntimeError as exc:  # GTSAM's indeterminate system, with the key it names
+                m = re.search(r"near variable\s+(\d+)", str(exc))
+                if m is None:
+                    raise
+                raise IndeterminateError(int(m.group(1)), "the reduced calibration system is singular") from None
+            for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims):
+                dc[off:off + d] = delta.at(key)
+        da = np.einsum("nij,nj->ni", red["Haa_inv"], red["ga"] - red["Hac"] @ dc)
+        dt = None
+        if st.t_rad is not None:
+            sa = self.stars
+            dY = np.concatenate([da[sa.block_frame], dc[red["colsb"]]], axis=1)  # (G, 11)
+            dt = np.einsum("gij,gj->gi", red["Htt_inv"], red["gt"]) - np.einsum("gij,gj->gi", red["E"], dY)
+        return da, dc[:lay.Mc], dt
+
+    def retract(self, st: State, da, dc, dt) -> State:
+        """``R ⊕ δ = R Exp(δ)`` for rotations, ``+`` for vectors (as gtsam.Values.retract)."""
+        out = st.copy()
+        out.R_enu_vf = st.R_enu_vf @ exp_so3_batch(da)
+        for (i, kind, _), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
+            if kind == "rot":
+                out.R_vf_cam[i] = st.R_vf_cam[i] @ exp_so3_batch(dc[None, off:off + 3])[0]
+            else:
+                out.p[i] = st.p[i] + dc[off:off + 5]
+        if dt is not None:
+            out.t_rad = st.t_rad + dt
+        return out
+
+    # ------------------------------------------------------------------ covariances
+    def covariances(self, lin):
+        """At a state or its linearization (no damping): the joint marginal covariance of the calibration
+        keys (layout order), from GTSAM's ``Marginals`` of the reduced graph, and the trace of each
+        block's image-motion marginal covariance (or None)."""
+        if isinstance(lin, State):
+            lin = self.linearize(lin)
+        st = lin.state
+        red = self.reduced_system(lin, 0.0)
+        lay = self.layout
+        Pc = np.zeros((lay.Mc + 1, lay.Mc + 1))
+        if lay.Mc:
+            gfg = self.reduced_gaussian_graph(red, st, 0.0)
+            zero = gtsam.VectorValues()
+            for (_, _, key), d in zip(lay.keys, lay.dims):
+                zero.insert(key, np.zeros(d))
+            try:
+                marg = gtsam.Marginals(gfg, zero)
+            except RuntimeError as exc:  # GTSAM's indeterminate system, with the key it names
+                m = re.search(r"near variable\s+(\d+)", str(exc))
+                if m is None:
+                    raise
+                raise IndeterminateError(int(m.group(1)), "the reduced calibration system is singular") from None
+            Pc[:lay.Mc, :lay.Mc] = marg.jointMarginalCovariance(gtsam.KeyVector([k for _, _, k in lay.keys])).fullMatrix()
+        tr_t = None
+        if st.t_rad is not None:
+            sa = self.stars
+            X = red["Haa_inv"] @ red["Hac"]  # (N, 3, Mc+1)
+            Pac = -X @ Pc  # (N, 3, Mc+1)
+            Paa = red["Haa_inv"] + np.einsum("nia,ab,njb->nij", X, Pc, X)
+            fbl, cb = sa.block_frame, red["colsb"]
+            G = len(sa.keys)
+            PY = np.empty((G, 11, 11))
+            PY[:, :3, :3] = Paa[fbl]
+            PYac = np.take_along_axis(Pac[fbl], cb[:, None, :].repeat(3, axis=1), axis=2)  # (G, 3, 8)
+            PY[:, :3, 3:] = PYac
+            PY[:, 3:, :3] = np.swapaxes(PYac, 1, 2)
+            PY[:, 3:, 3:] = Pc[cb[:, :, None], cb[:, None, :]]
+            E = red["E"]
+            Ptt = red["Htt_inv"] + E @ PY @ np.swapaxes(E, 1, 2)
+            tr_t = np.trace(Ptt, axis1=1, axis2=2)
+        return Pc[:lay.Mc, :lay.Mc], tr_t
+
+
+@dataclass
+class Linearization:
+    """The graph linearized at ``state``: residuals ``e`` (R, 2) px, ``error`` (= graph.error), per block
+    ``P = Lᵀ[L | J_c | −r]`` (G, nl, nl + 9), and the camera part ``Σ J_cᵀJ_c``, ``−Σ J_cᵀr`` (in c)."""
+
+    state: State
+    e: np.ndarray
+    error: float
+    P: np.ndarray
+    Hcc: np.ndarray
+    gc: np.ndarray
+    nl: int
+
+
+@dataclass
+class FastResult:
+    state: State
+    iterations: list = field(default_factory=list)
+    converged: bool = False
+    linearization: Linearization | None = None  # at ``state``: covariances need no further pass
+
+    @property
+    def n_iterations(self) -> int:
+        return sum(1 for it in self.iterations if it.accepted)
+
+
+def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1e-9, rel_tol: float = 1e-12,
+                             max_iterations: int = 100, lambda_initial: float = 1e-5, log=None) -> FastResult:
+    """solve.levenberg_marquardt on the reduced system: the same damping, acceptance, λ schedule and
+    stopping rule (largest correction as its effect on a direction < ``tol_rad``, or the relative
+    decrease of the error < ``rel_tol``)."""
+    lin = fg.linearize(st)
+    err = lin.error
+    lam = lambda_initial
+    out = FastResult(st)
+    for it in range(1, max_iterations + 1):
+        da, dc, dt = fg.solve_step(lin, lam)
+        corr = [np.max(np.abs(da))]
+        if dc.size:
+            corr.append(np.max(np.abs(dc * fg.scale_c)))
+        if dt is not None:
+            corr.append(np.max(np.abs(dt)))
+        max_corr = float(max(corr))
+        candidate = fg.retract(st, da, dc, dt)
+        lin_c = fg.linearize(candidate)  # the error, and the next iteration's system if accepted
+        new_err = lin_c.error
+        accepted, lam, stop = lm_step_outcome(out, it, err, new_err, lam, max_corr, tol_rad, rel_tol, log)
+        if accepted:
+            st, err, lin = candidate, new_err, lin_c
+        if stop:
+            break
+    out.state = st
+    out.linearization = lin
+    return out

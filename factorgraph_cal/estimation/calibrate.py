@@ -1,0 +1,499 @@
+"""Calibration: session → problem → graph → solve → results (method.md §5–6).
+
+Steps of :func:`calibrate`:
+
+1. apparent directions of the identified stars (astrometry, model ``full`` or ``paper``);
+2. exclusions, each counted and reported: stars beyond the zenith limit, the
+   same star twice in one (frame, camera) (both), frames with fewer than 3
+   stars, cameras with no stars;
+3. pre-flight: every non-reference camera shares frames with the reference
+   camera and its stars are not degenerate;
+4. initial values by Wahba (graph.py), then Levenberg–Marquardt (solve.py) inside
+   an outer loop that re-estimates, until stable:
+   * per-star Huber weights (IRLS on each star's 2-D residual; threshold
+     ``robust_px``, default 4 × the robust residual sigma after the first solve);
+   * the star-noise scale (variance factor) and the image-motion sigma σ_c by
+     variance-component estimation (Förstner): ``σ_c² ← Σ_g |t̂_g|² / r_t`` with the
+     priors' redundancy ``r_t = Σ_g (2 − tr P_t,g / σ_c²)``, and
+     ``scale² ← scale² · χ²_stars / r_stars`` with the stars' redundancy
+     ``r_stars = 2R − M − r_t``;
+5. the joint marginal covariance of all cameras' [rotation, intrinsics], times
+   the final variance factor ``σ̂² = (χ²_stars + χ²_t) / (2R − M)``.
+
+The sequential mode first calibrates each camera's intrinsics alone (the same
+equations with I = 1, its own per-frame attitudes), then the orientations with
+the intrinsics held.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
+from factorgraph_cal.errors import CalibrationError, CalibrationWarning
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation.estimator import (
+    GROSS_OUTLIER_FACTOR,
+    Fit,
+    _check_every_frame_has_weight,
+    _rms_px,
+    block_residuals,
+    fit,
+)
+from factorgraph_cal.estimation.factors import StarBlock
+from factorgraph_cal.estimation.solve import IndeterminateError
+from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.session import duplicate_id_mask
+from factorgraph_cal.sky import astrometry as am
+
+__all__ = ["calibrate", "Options", "Calibration", "CameraResult", "Exclusions", "build_problem", "preflight",
+           "CalibrationError", "CalibrationWarning", "fit", "Fit", "block_residuals", "_check_every_frame_has_weight",
+           "ypr_sigma_arcsec"]
+
+DEFAULT_CENTROID_SIGMA_PX = 0.1
+DEFAULT_IMAGE_MOTION_ARCSEC = 1.0  # starting value of σ_c; then estimated
+MIN_STARS_PER_FRAME = 3
+
+
+
+
+
+
+def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squares without the robust loss",
+                                          advice: str = "calibrate with the robust loss (without --no-robust)") -> None:
+    """Plain least squares (--no-robust), or a Huber threshold so wide that it is (--robust), lets a
+    misidentified star, hundreds of pixels off, drag the whole solution; warn with their number and the
+    worst, naming frame, camera and star. Only stars that kept more than half their weight count."""
+    keys = list(f.residuals_after)
+    e = np.concatenate([f.residuals_after[k] for k in keys])
+    r = np.linalg.norm(e, axis=1)
+    ok = np.isfinite(r)
+    if not ok.any():
+        return
+    threshold = 4.0 * MAD_SIGMA * float(np.median(np.abs(e[ok])))
+    if threshold <= 1e-9:  # noise-free data: no scale to judge by
+        return
+    weight = np.concatenate([np.broadcast_to(np.asarray(problem.blocks[k].weight, float), (len(f.residuals_after[k]),))
+                             for k in keys])
+    gross = ok & (r > GROSS_OUTLIER_FACTOR * threshold) & (weight > 0.5)
+    if not gross.any():
+        return
+    rows = np.concatenate([problem.block_rows[k] for k in keys])
+    worst = int(rows[np.nanargmax(np.where(ok, r, -np.inf))])
+    warnings.warn(CalibrationWarning(
+        f"{how}: {int(gross.sum())} stars with full weight have residuals beyond "
+        f"{GROSS_OUTLIER_FACTOR:.0f} × 4 × the MAD sigma of the residuals ({GROSS_OUTLIER_FACTOR * threshold:.2f} px) — the largest "
+        f"{float(np.nanmax(r[ok])):.0f} px, frame {int(det.frame[worst])} camera {det.camera[worst]} "
+        f"{det.star_id[worst]} — and drag the solution (sigma0 {f.scale * np.sqrt(f.variance_factor):.1f}); "
+        f"check those identifications, or {advice}"), stacklevel=2)
+
+
+@dataclass
+class Options:
+    mode: str = "joint"  # "joint" | "sequential"
+    model: str = "full"  # astrometry model
+    fix_intrinsics: bool = False
+    robust: bool = True
+    robust_px: float | None = None  # Huber threshold on a star's 2-D residual; None: 4 × robust sigma
+    image_motion: bool = True
+    zenith_limit_deg: float | None = None
+    refraction: bool = True  # False: the site is not known precisely; refraction is skipped
+    max_outer: int = 15
+    families: tuple = ()  # extra factor families (e.g. IMU alignment)
+
+
+@dataclass
+class Exclusions:
+    beyond_zenith: list = field(default_factory=list)  # (frame, camera, star_id)
+    duplicate_ids: list = field(default_factory=list)
+    frames_too_few_stars: list = field(default_factory=list)  # frame numbers
+    cameras_without_stars: list = field(default_factory=list)
+    unidentified: int = 0
+
+    def lines(self) -> list[str]:
+        out = []
+        if self.unidentified:
+            out.append(f"{self.unidentified} detections without star_id (not used; run fgcal detect to identify)")
+        if self.beyond_zenith:
+            out.append(f"{len(self.beyond_zenith)} stars beyond the zenith limit excluded")
+        if self.duplicate_ids:
+            out.append(f"{len(self.duplicate_ids)} stars excluded: the same id twice in one (frame, camera)")
+        if self.frames_too_few_stars:
+            out.append(f"{len(self.frames_too_few_stars)} frames with fewer than {MIN_STARS_PER_FRAME} stars "
+                       f"excluded: {', '.join(map(str, self.frames_too_few_stars[:10]))}"
+                       f"{' …' if len(self.frames_too_few_stars) > 10 else ''}")
+        if self.cameras_without_stars:
+            out.append(f"cameras without identified stars excluded: {', '.join(self.cameras_without_stars)}")
+        return out
+
+
+# ============================================================================ problem
+
+
+def build_problem(session, directions: am.StarDirections):
+    """Star blocks per (frame, camera) from the identified detections, and the exclusions."""
+    det = session.detections
+    ex = Exclusions()
+    if det is None or len(det) == 0:
+        raise CalibrationError(f"session {session.name!r} has no detections; run fgcal detect first")
+    ex.unidentified = int((~det.identified).sum())
+    rows = directions.detection_index
+    keep = ~directions.beyond_limit
+    frame_of = np.asarray(det.frame)[rows].astype(np.int64)
+    cam_of = np.asarray(det.camera)[rows].astype(str)
+    sid_of = (np.asarray(det.star_id)[rows].astype(str) if det.star_id is not None
+              else np.full(len(rows), "", dtype=str))
+    for k in np.flatnonzero(directions.beyond_limit):
+        ex.beyond_zenith.append((int(frame_of[k]), str(cam_of[k]), str(sid_of[k])))
+    # the same id twice in one (frame, camera): both out (reported in the order of their first occurrence)
+    dup = duplicate_id_mask(frame_of, cam_of, sid_of, keep)
+    groups: dict = {}
+    for k in np.flatnonzero(dup):
+        groups.setdefault((int(frame_of[k]), str(cam_of[k]), str(sid_of[k])), []).append(k)
+    for t, ks in groups.items():
+        ex.duplicate_ids.extend([t] * len(ks))
+    keep_before_dup = keep.copy()
+    keep &= ~dup
+    cam_ids = list(session.camera_ids)
+    ref_id = session.reference_camera.id
+    per_cam = {c: int(np.sum(keep & (cam_of == c))) for c in cam_ids}
+    ex.cameras_without_stars = [c for c in cam_ids if per_cam[c] == 0]
+    if ref_id in ex.cameras_without_stars:
+        mine = cam_of == ref_id
+        n_beyond, n_dup = int(np.sum(mine & directions.beyond_limit)), int(np.sum(mine & keep_before_dup & ~keep))
+        why = [f"{n_beyond} beyond the zenith limit {directions.zenith_limit_deg:g}°" if n_beyond else "",
+               f"{n_dup} duplicate ids in one (frame, camera)" if n_dup else ""]
+        why = [w for w in why if w]
+        raise CalibrationError(f"the reference camera {ref_id} has no usable identified stars "
+                               f"({int(mine.sum())} identified" + (": " + ", ".join(why) if why else "") +
+                               "): VF is defined by it")
+    used_cams = [c for c in cam_ids if per_cam[c] > 0]
+    # frames with too few stars (over all used cameras)
+    fr, fc = np.unique(frame_of[keep], return_counts=True)
+    counts = dict(zip(fr.tolist(), fc.tolist()))
+    frames_sorted = [int(f) for f in session.frames.frame.tolist()]
+    used_frames = [f for f in frames_sorted if counts.get(f, 0) >= MIN_STARS_PER_FRAME]
+    ex.frames_too_few_stars = [f for f in frames_sorted if 0 < counts.get(f, 0) < MIN_STARS_PER_FRAME]
+    if not used_frames:
+        raise CalibrationError(f"no frame has at least {MIN_STARS_PER_FRAME} usable identified stars "
+                               f"({int(keep.sum())} usable stars in {len(counts)} frames): nothing to calibrate")
+    cams = [session.camera(c) for c in used_cams]
+    sig = np.array([c.centroid_sigma_px or DEFAULT_CENTROID_SIGMA_PX for c in cams])
+    # blocks per (frame, camera) in sorted order, the stars of each in detection-index order
+    fpos_of = np.full(len(frame_of), -1, dtype=np.int64)
+    used_f = np.array(used_frames, dtype=np.int64)
+    if used_f.size:
+        order_f = np.argsort(used_f)
+        pos = np.searchsorted(used_f[order_f], frame_of)
+        pos = np.minimum(pos, len(used_f) - 1)
+        hit = used_f[order_f][pos] == frame_of
+        fpos_of[hit] = order_f[pos[hit]]
+    cpos_of = np.full(len(cam_of), -1, dtype=np.int64)
+    for i, c in enumerate(used_cams):
+        cpos_of[cam_of == c] = i
+    sel = np.flatnonzero(keep & (fpos_of >= 0) & (cpos_of >= 0))
+    sel = sel[np.lexsort((sel, cpos_of[sel], fpos_of[sel]))]
+    bf, bc = fpos_of[sel], cpos_of[sel]
+    cuts = np.flatnonzero((np.diff(bf) != 0) | (np.diff(bc) != 0)) + 1
+    x_all, y_all = np.asarray(det.x_px), np.asarray(det.y_px)
+    blocks, block_rows = {}, {}
+    for ks in np.split(sel, cuts) if sel.size else []:
+        n, i = int(fpos_of[ks[0]]), int(cpos_of[ks[0]])
+        r = rows[ks]
+        blocks[(n, i)] = StarBlock(x_all[r].copy(), y_all[r].copy(), directions.s_enu[ks].copy(),
+                                   np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
+        block_rows[(n, i)] = r
+    cpos = {c: i for i, c in enumerate(used_cams)}
+    problem = gr.Problem(
+        camera_ids=tuple(used_cams), reference=cpos[ref_id], frame_numbers=np.array(used_frames, dtype=np.int64),
+        blocks=blocks, block_rows=block_rows,
+        pixel_size_mm=np.array([c.pixel_size_um * 1e-3 for c in cams]),
+        prior_p=np.array([c.intrinsics_prior.vector for c in cams]),
+        prior_p_sigma=np.array([c.intrinsics_sigma for c in cams]),
+        nominal_R_vf_cam=np.array([c.R_vf_cam_nominal for c in cams]),
+        nominal_sigma_rad=np.radians([c.nominal_sigma_deg for c in cams]),
+        sensor_px=np.array([[c.width_px, c.height_px] for c in cams], dtype=float),
+    )
+    return problem, ex
+
+
+def preflight(problem: gr.Problem) -> None:
+    """Every non-reference camera must share frames with the reference camera, and see stars that
+    fix all three axes of its orientation (not a single direction)."""
+    ref = problem.reference
+    ref_frames = {n for (n, i) in problem.blocks if i == ref}
+    for i, cid in enumerate(problem.camera_ids):
+        mine = {n for (n, j) in problem.blocks if j == i}
+        if not mine:
+            raise CalibrationError(f"camera {cid} has identified stars only in frames with fewer than "
+                                   f"{MIN_STARS_PER_FRAME} usable stars: nothing of it to calibrate")
+        if i != ref and not (mine & ref_frames):
+            raise CalibrationError(
+                f"camera {cid} shares no frame with the reference camera {problem.camera_ids[ref]} "
+                "(no synchronized identified stars): its orientation relative to VF is not observable")
+        x = np.concatenate([problem.blocks[(n, i)].x_px for n in sorted(mine)])
+        y = np.concatenate([problem.blocks[(n, i)].y_px for n in sorted(mine)])
+        e = cm.raster_to_direction(x, y, cm.Intrinsics.from_vector(problem.prior_p[i], problem.pixel_size_mm[i]))
+        if len(e) < 3:
+            raise CalibrationError(f"camera {cid} has only {len(e)} identified stars; at least 3 are needed")
+        sv = np.linalg.svd(e - e.mean(axis=0), compute_uv=False)
+        if sv[1] < 1e-6 * max(sv[0], 1e-300):
+            raise CalibrationError(f"camera {cid}: all its stars lie on one line in the image; the geometry "
+                                   "does not determine its orientation")
+
+
+
+
+# ============================================================================ results
+
+
+@dataclass
+class CameraResult:
+    id: str
+    R_vf_cam: np.ndarray
+    intrinsics: np.ndarray  # [F, x0, y0, k1, k2]
+    covariance: np.ndarray  # 8×8 [rot(3), p(5)], scaled
+    residual_rms_px: float
+    residual_rms_before_px: float
+    n_stars: int
+    reference: bool
+    pixel_size_mm: float
+    width_px: int
+    height_px: int
+
+    @property
+    def camera_model(self) -> cm.Intrinsics:
+        return cm.Intrinsics.from_vector(self.intrinsics, self.pixel_size_mm)
+
+
+@dataclass
+class Calibration:
+    session_name: str
+    options: Options
+    cameras: list  # CameraResult
+    joint_parameters: list
+    joint_covariance: np.ndarray
+    frames: list  # (frame number, R_enu_vf, n_stars)
+    sigma0: float
+    variance_factor: float
+    image_motion_sigma_arcsec: float | None
+    n_observations: int
+    outliers: list  # (frame, camera, star_id)
+    exclusions: Exclusions
+    eop: dict
+    zenith_limit_deg: float
+    iterations: int
+    robust_threshold_px: float | None
+    residual_rms_before_px: float
+    residual_rms_after_px: float
+    log: list
+    seconds: float
+    intrinsic_step_rms_px: dict | None = None  # sequential mode: per camera RMS after step 1
+    values: gtsam.Values | None = None  # the solution, for factor families that add variables of their own
+    converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
+
+
+def _covariances(fit_: Fit, intr_cov: dict | None = None):
+    """Per-camera 8×8 blocks and the joint matrix of all cameras' parameters (results order)."""
+    problem, opts = fit_.problem, fit_.options
+    keys = gr.camera_keys(problem, opts)
+    P = fit_.camera_covariance() * fit_.variance_factor
+    slices, pos = {}, 0
+    for i, kind, _ in keys:
+        d = 3 if kind == "rot" else 5
+        slices[(i, kind)] = slice(pos, pos + d)
+        pos += d
+    # the joint matrix in the order of the results: per camera [rot (non-ref)], then p
+    order, full_names = [], []
+    cid = problem.camera_ids
+    for i in range(problem.n_cameras):
+        if (i, "rot") in slices:
+            order.extend(range(slices[(i, "rot")].start, slices[(i, "rot")].stop))
+            full_names += [f"{cid[i]}.rot_x", f"{cid[i]}.rot_y", f"{cid[i]}.rot_z"]
+        if (i, "p") in slices:
+            order.extend(range(slices[(i, "p")].start, slices[(i, "p")].stop))
+            full_names += [f"{cid[i]}.{n}" for n in cm.INTRINSICS_NAMES]
+    order = np.array(order, dtype=int)
+    P_joint = P[np.ix_(order, order)] if order.size else np.zeros((0, 0))
+    per_cam = []
+    for i in range(problem.n_cameras):
+        B = np.zeros((8, 8))
+        idx = []
+        if (i, "rot") in slices:
+            idx += [(list(range(3)), slices[(i, "rot")])]
+        if (i, "p") in slices:
+            idx += [(list(range(3, 8)), slices[(i, "p")])]
+        for a_dst, a_src in idx:
+            for b_dst, b_src in idx:
+                B[np.ix_(a_dst, b_dst)] = P[a_src, b_src]
+        if intr_cov is not None and i in intr_cov:
+            B[3:, 3:] = intr_cov[i]
+        per_cam.append(B)
+    return per_cam, full_names, P_joint
+
+
+def _describe_key(problem: gr.Problem, key: int) -> str:
+    """What a graph key stands for, in the session's terms (frame numbers, camera ids)."""
+    s = gtsam.Symbol(key)
+    kind, j = chr(s.chr()), int(s.index())
+    cid, I = problem.camera_ids, problem.n_cameras
+    if kind == "a" and j < problem.n_frames:
+        return f"the attitude of frame {int(problem.frame_numbers[j])}"
+    if kind == "c" and j < I:
+        return f"the orientation of camera {cid[j]}"
+    if kind == "k" and j < I:
+        return f"the intrinsics of camera {cid[j]}"
+    if kind == "t" and j // I < problem.n_frames:
+        return f"the image motion of frame {int(problem.frame_numbers[j // I])}, camera {cid[j % I]}"
+    return f"variable {gtsam.DefaultKeyFormatter(key)}"
+
+
+def calibrate(session, options: Options = Options(), say=None) -> Calibration:
+    """Calibrate a session (see the module docstring); a singular system is a CalibrationError that
+    names the frame or camera whose variable the stars do not determine."""
+    problem_box: list = []
+    try:
+        return _calibrate(session, options, say, problem_box)
+    except IndeterminateError as exc:
+        if problem_box and exc.key is not None and options.mode == "joint":
+            what = _describe_key(problem_box[0], exc.key)
+        else:  # the sequential mode's first step numbers its variables per camera
+            what = f"variable {gtsam.DefaultKeyFormatter(exc.key)}" if exc.key is not None else "a variable"
+        raise CalibrationError(
+            f"{what} is not determined by the stars (the linear system is singular there): too few "
+            "stars with weight left after the robust loss, or stars on one line; check that frame's "
+            "or camera's identifications, or calibrate with the robust loss on") from None
+
+
+def _calibrate(session, options: Options, say, problem_box: list) -> Calibration:
+    say = say or (lambda m: None)
+    t0 = time.perf_counter()
+    if options.mode not in ("joint", "sequential"):
+        raise ValueError(f"mode: expected 'joint' or 'sequential', got {options.mode!r}")
+    say(f"astrometry ({options.model} model) for {int(session.detections.identified.sum()) if session.detections is not None else 0} identified detections")
+    if not options.refraction:
+        say("warning: refraction skipped (site not known precisely); the per-frame attitudes absorb the rest")
+    directions = am.session_star_directions(session, options.model, options.zenith_limit_deg,
+                                            refraction=options.refraction)
+    problem, ex = build_problem(session, directions)
+    problem_box.append(problem)
+    for line in ex.lines():
+        say(line)
+    preflight(problem)
+    say(f"graph: {problem.n_frames} frames, {problem.n_cameras} cameras, {problem.n_stars()} stars, "
+        f"{len(problem.blocks)} (frame, camera) factors")
+    sigma_c = DEFAULT_IMAGE_MOTION_ARCSEC * ARCSEC_RAD if options.image_motion else None
+    intr_cov, step1_rms, step1_converged = None, None, True
+    if options.mode == "sequential" and not options.fix_intrinsics:
+        fixed_p, intr_cov, step1_rms, step1_converged = _intrinsics_first(problem, options, say)
+        gopt = gr.GraphOptions(False, sigma_c, fixed_p)
+        warnings.warn(CalibrationWarning(
+            "sequential mode: the orientations' covariance is conditional on the first step's intrinsics, so it "
+            "is over-confident (actual/predicted 1.7–2.1 over 20 simulated sessions, README); use --mode joint "
+            "for an error budget"), stacklevel=2)
+    elif options.fix_intrinsics:
+        gopt = gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
+    else:
+        gopt = gr.GraphOptions(True, sigma_c, None)
+    f = fit(problem, gopt, robust=options.robust, robust_px=options.robust_px, families=options.families,
+            max_outer=options.max_outer, say=say)
+    if not options.robust:
+        _warn_gross_outliers_in_least_squares(f, problem, session.detections)
+    elif options.robust_px is not None:
+        _warn_gross_outliers_in_least_squares(f, problem, session.detections,
+                                              f"the robust threshold --robust {options.robust_px:g} px",
+                                              "leave --robust to its default (4 × the robust residual sigma)")
+    if not options.fix_intrinsics:  # estimated here, or in the sequential mode's first step
+        for i, cid in enumerate(problem.camera_ids):
+            cam = session.camera(cid)
+            p_i = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
+            bad = cm.sensor_problem(cm.Intrinsics.from_vector(p_i, problem.pixel_size_mm[i]), cam.width_px,
+                                    cam.height_px)
+            if bad:
+                raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
+                                       "pixel_size_um and focal_length_mm in session.toml and its identifications")
+    per_cam_cov, names, P_joint = _covariances(f, intr_cov)
+    stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
+    stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)
+    for (n, i), b in problem.blocks.items():
+        stars_per_cam[i] += len(b)
+        stars_per_frame[n] += len(b)
+    cams = []
+    for i, cid in enumerate(problem.camera_ids):
+        R = np.eye(3) if i == problem.reference else f.values.atRot3(gr.C(i)).matrix()
+        p = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
+        n_i = int(stars_per_cam[i])
+        cam = session.camera(cid)
+        cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, problem, i),
+                                 _rms_px(f.residuals_before, problem, i), n_i, i == problem.reference,
+                                 problem.pixel_size_mm[i], cam.width_px, cam.height_px))
+    frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
+               int(stars_per_frame[n])) for n in range(problem.n_frames)]
+    outliers = []
+    det = session.detections
+    if f.robust_threshold_px is not None:
+        for key, b in problem.blocks.items():
+            for r in problem.block_rows[key][b.weight < 1.0]:
+                outliers.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
+    outliers.sort()
+    return Calibration(
+        session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
+        frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
+        image_motion_sigma_arcsec=None if f.sigma_c_rad is None else f.sigma_c_rad / ARCSEC_RAD,
+        n_observations=problem.n_stars(), outliers=outliers, exclusions=ex,
+        eop={**directions.eop.summary()}, zenith_limit_deg=directions.zenith_limit_deg, iterations=f.iterations, robust_threshold_px=f.robust_threshold_px,
+        residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
+                                                                                                   problem),
+        log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
+        converged=f.converged and step1_converged,
+    )
+
+
+def _intrinsics_first(problem: gr.Problem, options: Options, say):
+    """Sequential mode, step 1: each camera alone (I = 1): its intrinsics and its own per-frame attitudes."""
+    fixed_p = problem.prior_p.copy()
+    covs, rms, converged = {}, {}, True
+    sigma_in = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}  # fit() rescales them
+    for i, cid in enumerate(problem.camera_ids):
+        frames_i = sorted(n for (n, j), b in problem.blocks.items() if j == i and len(b) >= MIN_STARS_PER_FRAME)
+        if not frames_i:
+            say(f"sequential: camera {cid} has no frame with {MIN_STARS_PER_FRAME} stars; factory intrinsics kept")
+            continue
+        sub = gr.Problem(
+            camera_ids=(cid,), reference=0, frame_numbers=problem.frame_numbers[frames_i],
+            blocks={(k, 0): problem.blocks[(n, i)] for k, n in enumerate(frames_i)},
+            block_rows={(k, 0): problem.block_rows[(n, i)] for k, n in enumerate(frames_i)},
+            pixel_size_mm=problem.pixel_size_mm[i:i + 1], prior_p=problem.prior_p[i:i + 1],
+            prior_p_sigma=problem.prior_p_sigma[i:i + 1], nominal_R_vf_cam=np.eye(3)[None],
+            nominal_sigma_rad=problem.nominal_sigma_rad[i:i + 1], sensor_px=problem.sensor_px[i:i + 1])
+        # image motion of a lone camera is its frame attitude: no separate variable in this step
+        f = fit(sub, gr.GraphOptions(True, None, None), robust=options.robust, robust_px=options.robust_px,
+                max_outer=options.max_outer, label=f"sequential step 1, camera {cid}")
+        converged = converged and f.converged
+        fixed_p[i] = f.values.atVector(gr.K(0))
+        covs[i] = f.camera_covariance() * f.variance_factor  # sub-problem: the only camera key is K(0)
+        rms[cid] = _rms_px(f.residuals_after, sub)
+        say(f"sequential: {cid} intrinsics from {len(frames_i)} frames, residual RMS {rms[cid]:.4f} px")
+        for key, b in problem.blocks.items():  # step 2 starts from full weights and the session's sigmas
+            b.weight = np.ones(len(b))
+            b.sigma_px = sigma_in[key].copy()
+    return fixed_p, covs, rms, converged
+
+
+def ypr_sigma_arcsec(R_vf_cam: np.ndarray, cov_rot: np.ndarray) -> np.ndarray:
+    """1σ of (ψ, ϑ, γ) in arcsec from the right-perturbation covariance of R_vf_cam."""
+    J = np.zeros((3, 3))
+    h = 1e-7
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        plus = rotations.ypr_rad_from_matrix(R_vf_cam @ rotations.exp_so3(d))
+        minus = rotations.ypr_rad_from_matrix(R_vf_cam @ rotations.exp_so3(-d))
+        J[:, k] = np.angle(np.exp(1j * (plus - minus))) / (2 * h)
+    return np.sqrt(np.maximum(np.diag(J @ cov_rot @ J.T), 0)) / ARCSEC_RAD

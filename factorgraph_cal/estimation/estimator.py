@@ -1,0 +1,350 @@
+"""The estimator (method.md §5–6): one outer loop — robust IRLS weights, variance components of the
+star noise and of the image motion (Förstner, with Aitken's Δ²), the convergence test — around
+Levenberg–Marquardt, driving one of two solvers of the same equations: the fast path (batched numpy
++ the Schur-reduced GTSAM system) or the reference path (a CustomFactor graph of every factor family,
+GTSAM's LM and Marginals)."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
+from factorgraph_cal.errors import CalibrationError, CalibrationWarning
+from factorgraph_cal.estimation import batched as bt
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation.factors import star_residuals
+from factorgraph_cal.estimation.solve import joint_covariance, levenberg_marquardt, marginals
+
+# ============================================================================ residuals
+
+
+def block_residuals(problem: gr.Problem, values: gtsam.Values, options: gr.GraphOptions) -> dict:
+    """Unwhitened residuals (k, 2) px per block at ``values``."""
+    out = {}
+    I = problem.n_cameras
+    for (n, i), b in problem.blocks.items():
+        R = values.atRot3(gr.A(n)).matrix()
+        C = np.eye(3) if i == problem.reference else values.atRot3(gr.C(i)).matrix()
+        p = values.atVector(gr.K(i)) if options.free_intrinsics else options.fixed_p[i]
+        t = values.atVector(gr.T(n * I + i)) if options.image_motion_sigma_rad is not None else None
+        out[(n, i)] = star_residuals(b, R, C, p, t)[0]
+    return out
+
+
+def _rms_px(res: dict, problem: gr.Problem, camera: int | None = None) -> float:
+    """RMS per axis (px) over the full-weight stars (the outliers' residuals would swamp it)."""
+    parts = [r[problem.blocks[key].weight >= 1.0] for key, r in res.items() if camera is None or key[1] == camera]
+    if not parts:
+        return float("nan")
+    r = np.concatenate(parts)
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1) / 2))) if len(r) else float("nan")
+
+
+# ============================================================================ the solve
+
+
+@dataclass
+class Fit:
+    problem: gr.Problem
+    options: gr.GraphOptions
+    values: gtsam.Values
+    scale: float  # star-noise scale relative to the centroid sigmas
+    sigma_c_rad: float | None
+    variance_factor: float
+    n_parameters: int
+    residuals_before: dict
+    residuals_after: dict
+    iterations: int
+    outer_iterations: int
+    robust_threshold_px: float | None
+    log: list
+    families: tuple = ()
+    # the joint marginal covariance (unscaled) of graph.camera_keys, when the fast path computed it
+    camera_covariance_unscaled: np.ndarray | None = None
+    _graph: gtsam.NonlinearFactorGraph | None = None
+    converged: bool = True  # the outer loop settled before its limit
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """The GTSAM graph of the final solve (one CustomFactor per (frame, camera)), built on first use:
+        the fast path never needs it."""
+        if self._graph is None:
+            self._graph = gr.build_graph(self.problem, self.options, gtsam.Values(self.values),
+                                         gr.DEFAULT_FAMILIES + tuple(self.families))
+        return self._graph
+
+    def camera_covariance(self) -> np.ndarray:
+        """Unscaled joint marginal covariance of the camera keys (graph.camera_keys order)."""
+        if self.camera_covariance_unscaled is not None:
+            return self.camera_covariance_unscaled
+        return joint_covariance(self.graph, self.values, [k for _, _, k in gr.camera_keys(self.problem, self.options)])
+
+
+def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
+    return 3 * problem.n_frames + 3 * (problem.n_cameras - 1) + (5 * problem.n_cameras if options.free_intrinsics
+                                                                 else 0)
+
+
+GROSS_OUTLIER_FACTOR = 10.0  # residuals beyond this × the Huber threshold get weight 0
+
+
+def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
+    """IRLS weights of Huber's loss on a star's 2-D residual norm: 1 inside, threshold/|r| outside;
+    0 beyond ``GROSS_OUTLIER_FACTOR`` × threshold.  Huber's bounded influence is not zero: a few
+    misidentified stars hundreds of pixels off would still pull, along the weak principal-point/tilt
+    direction, harder than the priors hold."""
+    w = np.where(norms <= threshold, 1.0, threshold / np.maximum(norms, 1e-300))
+    return np.where((norms > GROSS_OUTLIER_FACTOR * threshold) | ~np.isfinite(norms), 0.0, w)
+
+
+def _check_every_frame_has_weight(problem: gr.Problem, weight: np.ndarray | None = None) -> None:
+    """A frame whose stars were all rejected (weight 0) leaves its attitude undetermined: say which.
+    ``weight``: the per-frame sums of the IRLS weights (default: from the blocks)."""
+    if weight is None:
+        weight = np.zeros(problem.n_frames)
+        for (n, _), b in problem.blocks.items():
+            weight[n] += float(np.sum(b.weight))
+    dead = problem.frame_numbers[weight == 0]
+    if len(dead):
+        raise CalibrationError(
+            f"frame(s) {', '.join(str(int(f)) for f in dead[:10])}{' …' if len(dead) > 10 else ''}: every "
+            "star was rejected as a gross outlier (residual beyond 10 × the robust threshold), so the frame's "
+            "attitude is undetermined; check those frames' time stamps and identifications")
+
+
+@dataclass
+class _VarianceRound:
+    scale: float
+    sigma_c: float | None
+    message: str
+    converged: bool
+
+
+def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M, scale, threshold,
+                    w_change) -> _VarianceRound:
+    """One round of variance-component estimation (both solve paths): Förstner's σ_c² = Σ|t̂|² / r_t with
+    the priors' redundancy r_t = Σ(2 − tr P_t / σ_c²) — the same fixed point as the EM step
+    σ_c² ← mean(|t̂|² + tr P_t)/2, but it does not crawl when σ_c is small against the star noise —
+    then Aitken's Δ² on the σ_c iterates (``history``, updated), and scale² ← scale² χ²_stars / r_stars,
+    r_stars = 2R − M − r_t.  Converged when scale, σ_c and the weights change by < 1e-3."""
+    absorbed, new_sigma_c = 0.0, sigma_c
+    if sigma_c is not None:
+        absorbed = float(np.sum(2 - tr_p / sigma_c**2))
+        new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
+                       else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
+    r_stars = max(2 * n_in - M - absorbed, 1.0)
+    new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+    accelerated = ""
+    if sigma_c is not None:
+        history.append(new_sigma_c)
+        jump = _aitken_sigma(history)
+        if jump is not None:
+            new_sigma_c, accelerated = jump, " (Aitken Δ²)"
+            history.clear()
+            history.append(new_sigma_c)
+    message = (f"outer {outer}: {n_lm} LM iterations, noise scale {new_scale:.4f}"
+               + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
+               + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}"
+                  if threshold is not None else ""))
+    converged = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
+                 and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
+    return _VarianceRound(new_scale, new_sigma_c, message, converged)
+
+
+def _aitken_sigma(history):
+    """Aitken's Δ² on the last three σ_c iterates, in log σ_c: the variance-component fixed point
+    converges linearly, slowly when the (frame, camera) tilts are weakly determined by their stars;
+    for a linear rate ρ, ``x* = x₂ − (Δx₂)² / (Δx₂ − Δx₁)``.  Only for a steady, monotone approach
+    (0 < ρ < 0.95) and a jump of at most a factor 2; otherwise ``None``."""
+    if len(history) < 3:
+        return None
+    x0, x1, x2 = np.log(history[-3:])
+    d1, d2 = x1 - x0, x2 - x1
+    if d1 == 0 or not 0 < d2 / d1 < 0.95:
+        return None
+    x_star = x2 - d2 * d2 / (d2 - d1)
+    if abs(x_star - x2) > np.log(2.0):
+        return None
+    return float(np.exp(x_star))
+
+
+class _ReferencePath:
+    """The solver of the reference path: the CustomFactor graph of every family, GTSAM's LM
+    (solve.levenberg_marquardt) and gtsam.Marginals. Its stars are read and written through the same
+    flat arrays as the fast path's (StarArrays order), so the outer loop is one."""
+
+    def __init__(self, problem, gopt, families, init_values, log):
+        self.problem, self.gopt, self.log = problem, gopt, log
+        self.families = gr.DEFAULT_FAMILIES + tuple(families)
+        self.stars = bt.StarArrays(problem)
+        self.base_sigma = self.stars.sigma_px.copy()
+        self.stars.push_weights(np.ones(len(self.stars)))
+        self.values = init_values if init_values is not None else gr.initial_values(problem, gopt)
+        self.e = self.e_before = self._residuals(gopt)
+        self.graph = None
+
+    def _residuals(self, opts) -> np.ndarray:
+        r = block_residuals(self.problem, self.values, opts)
+        return np.concatenate([r[k] for k in self.stars.keys]) if r else np.zeros((0, 2))
+
+    def set_weights(self, w: np.ndarray) -> None:
+        self.stars.push_weights(w)  # the star factors read their block's weights
+
+    def frame_weight(self) -> np.ndarray:
+        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
+
+    def solve(self, scale: float, sigma_c) -> int:
+        self.stars.sigma_px = self.base_sigma * scale
+        for key, part in self.stars.split(self.stars.sigma_px).items():
+            self.problem.blocks[key].sigma_px = part
+        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
+        self.graph = gr.build_graph(self.problem, self.opts, self.values, self.families)
+        res = levenberg_marquardt(self.graph, self.values, scale=lambda k, d: gr.key_scale_rad(self.problem, k, d),
+                                  log=self.log.append)
+        self.values = res.values
+        self.e = self._residuals(self.opts)
+        return res.n_iterations
+
+    def tilts(self, with_traces: bool):
+        """|t̂_g|² per (frame, camera) and, when asked, tr P_t,g from the marginals."""
+        I = self.problem.n_cameras
+        keys = [gr.T(n * I + i) for (n, i) in self.problem.blocks]
+        t_sq = np.array([float(np.sum(self.values.atVector(k) ** 2)) for k in keys])
+        if not with_traces:
+            return t_sq, None
+        marg = marginals(self.graph, self.values)
+        return t_sq, np.array([float(np.trace(marg.marginalCovariance(k))) for k in keys])
+
+    def result(self):
+        """(values, camera covariance if computed here, graph)."""
+        return self.values, None, self.graph
+
+
+class _FastPath:
+    """The solver of the fast path: every star in one numpy pass and the Schur-reduced system solved
+    with GTSAM (batched.py); the same iterates and covariances as the reference path (tested)."""
+
+    def __init__(self, problem, gopt, families, init_values, log):
+        if families:
+            raise ValueError("the fast path holds the default factor families only; use fast=False with families")
+        self.problem, self.gopt, self.log = problem, gopt, log
+        for b in problem.blocks.values():
+            b.weight = np.ones(len(b))
+        self.stars = bt.StarArrays(problem)
+        self.base_sigma = self.stars.sigma_px.copy()
+        values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
+        self.st = bt.FastStarGraph(problem, gopt, self.stars).state_from_values(values0)
+        self.e = self.e_before = self.stars.evaluate(self.st)[0]
+
+    def set_weights(self, w: np.ndarray) -> None:
+        self.stars.weight = w  # the blocks get them at the end (result)
+
+    def frame_weight(self) -> np.ndarray:
+        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
+
+    def solve(self, scale: float, sigma_c) -> int:
+        self.stars.sigma_px = self.base_sigma * scale
+        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
+        self.fg = bt.FastStarGraph(self.problem, self.opts, self.stars)
+        st = self.st
+        if sigma_c is not None and st.t_rad is None:
+            st = st.copy()
+            st.t_rad = np.zeros((len(self.stars.keys), 2))
+        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append)
+        self.st, self.lin = res.state, res.linearization
+        self.e = res.linearization.e
+        return res.n_iterations
+
+    def tilts(self, with_traces: bool):
+        t_sq = np.sum(self.st.t_rad ** 2, axis=1)
+        return t_sq, (self.fg.covariances(self.lin)[1] if with_traces else None)
+
+    def result(self):
+        P_cam, _ = self.fg.covariances(self.lin)
+        values = self.fg.values_from_state(self.st)
+        self.stars.push_weights(self.stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
+        for key, part in self.stars.split(self.stars.sigma_px).items():
+            self.problem.blocks[key].sigma_px = part
+        return values, P_cam, None
+
+
+def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
+        init_values=None, max_outer=15, say=None, fast: bool | None = None, label: str = "calibration") -> Fit:
+    """Robust IRLS + variance components around LM (module docstring): one outer loop driving either
+    solver — ``fast`` (default: when no extra factor families are given; _FastPath) or the reference
+    path (_ReferencePath, with any families). Stopping at ``max_outer`` unconverged is a
+    CalibrationWarning naming what did not settle, and ``Fit.converged`` is False."""
+    if fast is None:
+        fast = not families
+    say = say or (lambda m: None)
+    log: list = []
+    path = (_FastPath if fast else _ReferencePath)(problem, gopt, families, init_values, log)
+    scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
+    M = _n_parameters(problem, gopt)
+    total_iter, threshold = 0, None
+
+    def reweight() -> float:
+        nonlocal threshold
+        e = path.e
+        if not robust:  # least squares; only a star behind the camera (no residual at all) drops out
+            w = np.isfinite(e).all(axis=1).astype(float)
+        else:  # Huber at 4 × the robust (MAD) sigma of the residuals per axis, or the user's threshold
+            threshold = (4.0 * MAD_SIGMA * float(np.nanmedian(np.abs(e)))) if robust_px is None else float(robust_px)
+            w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
+        change = float(np.max(np.abs(w - path.stars.weight))) if len(w) else 0.0
+        path.set_weights(w)
+        return change
+
+    def chi2_full_weight() -> tuple[float, int]:
+        """Σ |e_j|²/σ_j² and the count over the full-weight stars (down-weighted stars are outliers)."""
+        inl = path.stars.weight >= 1.0
+        return float(np.sum(np.sum(path.e[inl] ** 2, axis=1) / path.stars.sigma_px[inl] ** 2)), int(inl.sum())
+
+    sigma_c_history = [sigma_c] if sigma_c is not None else []
+    converged, unsettled = False, ""
+    for outer in range(1, max_outer + 1):
+        w_change = reweight()
+        _check_every_frame_has_weight(problem, path.frame_weight())
+        n_lm = path.solve(scale, sigma_c)
+        total_iter += n_lm
+        chi2_in, n_in = chi2_full_weight()
+        t_sq, tr_p = path.tilts(True) if sigma_c is not None else (None, None)
+        vc = _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
+                             scale, threshold if robust else None, w_change)
+        log.append(vc.message)
+        say(vc.message)
+        unsettled = _unsettled(vc, scale, sigma_c, w_change)
+        scale, sigma_c = vc.scale, vc.sigma_c
+        if vc.converged and outer > 1:
+            converged = True
+            break
+    if not converged:
+        warnings.warn(CalibrationWarning(
+            f"{label}: the outer loop stopped at its limit of {max_outer} rounds before it settled ({unsettled} in "
+            "the last round, against 0.1 % to stop); the result is reported with \"converged\": false"), stacklevel=3)
+    # the final solve at the final weights and noise levels gives the covariance and σ̂²
+    reweight()
+    total_iter += path.solve(scale, sigma_c)
+    chi2, n_in = chi2_full_weight()
+    if sigma_c is not None:
+        chi2 += float(np.sum(path.tilts(False)[0])) / sigma_c**2
+    variance_factor = chi2 / max(2 * n_in - M, 1)
+    values, P_cam, graph = path.result()
+    return Fit(problem, path.opts, values, scale, sigma_c, variance_factor, M, path.stars.split(path.e_before),
+               path.stars.split(path.e), total_iter, outer, threshold if robust else None, log, tuple(families), P_cam,
+               graph, converged)
+
+
+def _unsettled(vc: _VarianceRound, scale: float, sigma_c, w_change: float) -> str:
+    """What still moved in a round of the outer loop, for the warning of one that did not converge."""
+    parts = [f"noise scale {100 * abs(vc.scale / scale - 1):.2g} %"]
+    if sigma_c is not None:
+        parts.insert(0, f"image motion σ_c {100 * abs(vc.sigma_c / sigma_c - 1):.2g} %")
+    parts.append(f"robust weights {w_change:.2g}")
+    return "changes: " + ", ".join(parts)
+
+

@@ -1,0 +1,225 @@
+"""The calibration graph: the one place that knows the key scheme.
+
+Variables (method.md §5):
+
+* ``A(n)`` — ``Rot3`` ``R_enu_vf`` of used frame n (VF → ENU);
+* ``C(i)`` — ``Rot3`` ``R_vf_cam`` of non-reference camera i (CF_i → VF);
+  the reference camera's is the identity, a constant;
+* ``K(i)`` — ``Vector5`` intrinsics ``[F_mm, x0_px, y0_px, k1, k2]`` of camera i
+  (absent when the intrinsics are held);
+* ``T(n·I + i)`` — ``Vector2`` image-motion tilt (rad) of (frame n, camera i),
+  with a zero-mean prior of sigma σ_c (the correlated image motion of method.md §5).
+
+The graph is composed of *factor families* (:class:`FactorFamily`): stars,
+intrinsics priors, orientation priors, image-motion priors.  A later step (the
+IMU alignment) adds its own family — its own variables and factors — to the
+same graph without touching these.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.estimation.factors import StarFactorKeys, star_factor
+
+A = gtsam.symbol_shorthand.A  # frame attitude R_enu_vf
+C = gtsam.symbol_shorthand.C  # camera orientation R_vf_cam
+K = gtsam.symbol_shorthand.K  # camera intrinsics
+T = gtsam.symbol_shorthand.T  # image motion of a (frame, camera)
+
+_MIN_PRIOR_SIGMA = 1e-9  # a zero sigma in session.toml holds the value; GTSAM needs a finite one
+
+
+@dataclass(eq=False)
+class Problem:
+    """What the graph is built from: per (frame, camera) star blocks and the cameras' priors."""
+
+    camera_ids: tuple[str, ...]
+    reference: int  # index of the reference camera
+    frame_numbers: np.ndarray  # session frame numbers of the used frames, in graph order
+    blocks: dict  # (n, i) → StarBlock
+    block_rows: dict  # (n, i) → detection rows of the block's stars
+    pixel_size_mm: np.ndarray  # per camera
+    prior_p: np.ndarray  # (I, 5) factory intrinsics
+    prior_p_sigma: np.ndarray  # (I, 5)
+    nominal_R_vf_cam: np.ndarray  # (I, 3, 3)
+    nominal_sigma_rad: np.ndarray  # (I,)
+    sensor_px: np.ndarray  # (I, 2) width, height
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_numbers)
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.camera_ids)
+
+    def n_stars(self) -> int:
+        return sum(len(b) for b in self.blocks.values())
+
+
+@dataclass
+class GraphOptions:
+    free_intrinsics: bool = True
+    image_motion_sigma_rad: float | None = None  # None: no image-motion variables
+    fixed_p: np.ndarray | None = None  # (I, 5) held intrinsics when not free
+
+
+class FactorFamily:
+    """A set of variables and factors added to the graph by one concept."""
+
+    name = "family"
+
+    def add(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, problem: Problem,
+            options: GraphOptions) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class StarFamily(FactorFamily):
+    name = "stars"
+
+    def add(self, graph, values, problem, options):
+        I = problem.n_cameras
+        for (n, i), block in problem.blocks.items():
+            keys = StarFactorKeys(
+                frame=A(n),
+                camera=None if i == problem.reference else C(i),
+                intrinsics=K(i) if options.free_intrinsics else None,
+                image_motion=T(n * I + i) if options.image_motion_sigma_rad is not None else None,
+                fixed_p=None if options.free_intrinsics else options.fixed_p[i],
+            )
+            graph.add(star_factor(block, keys))
+
+
+class IntrinsicsPriorFamily(FactorFamily):
+    name = "intrinsics priors"
+
+    def add(self, graph, values, problem, options):
+        if not options.free_intrinsics:
+            return
+        for i in range(problem.n_cameras):
+            sig = np.maximum(problem.prior_p_sigma[i], _MIN_PRIOR_SIGMA)
+            graph.add(gtsam.PriorFactorVector(K(i), problem.prior_p[i], gtsam.noiseModel.Diagonal.Sigmas(sig)))
+
+
+class OrientationPriorFamily(FactorFamily):
+    name = "orientation priors"
+
+    def add(self, graph, values, problem, options):
+        for i in range(problem.n_cameras):
+            if i == problem.reference:
+                continue
+            graph.add(gtsam.PriorFactorRot3(C(i), gtsam.Rot3(problem.nominal_R_vf_cam[i]),
+                                            gtsam.noiseModel.Isotropic.Sigma(3, problem.nominal_sigma_rad[i])))
+
+
+class ImageMotionFamily(FactorFamily):
+    name = "image motion"
+
+    def add(self, graph, values, problem, options):
+        if options.image_motion_sigma_rad is None:
+            return
+        noise = gtsam.noiseModel.Isotropic.Sigma(2, options.image_motion_sigma_rad)
+        I = problem.n_cameras
+        for (n, i) in problem.blocks:
+            graph.add(gtsam.PriorFactorVector(T(n * I + i), np.zeros(2), noise))
+
+
+DEFAULT_FAMILIES = (StarFamily(), IntrinsicsPriorFamily(), OrientationPriorFamily(), ImageMotionFamily())
+
+
+def build_graph(problem: Problem, options: GraphOptions, values: gtsam.Values,
+                families=DEFAULT_FAMILIES) -> gtsam.NonlinearFactorGraph:
+    """Compose the graph from ``families``; a family may insert initial values of its own variables."""
+    graph = gtsam.NonlinearFactorGraph()
+    for fam in families:
+        fam.add(graph, values, problem, options)
+    return graph
+
+
+# ----------------------------------------------------------------------------- initial values
+
+
+def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_vf_cam=None) -> gtsam.Values:
+    """Per-frame Wahba (method.md §5) with the reference camera when it sees ≥ 3 stars, else all cameras
+    through the nominal orientations; then each camera's orientation by Wahba over all its stars.
+    Both with gross outliers (misidentifications) gated out (rotations.solve_wahba_robust)."""
+    I = problem.n_cameras
+    p = problem.prior_p if init_p is None else init_p
+    R_cam = problem.nominal_R_vf_cam.copy() if init_R_vf_cam is None else init_R_vf_cam.copy()
+    R_cam[problem.reference] = np.eye(3)
+    dirs = _block_directions(problem, p)
+    # per frame: the reference camera when it sees ≥ 3 stars, else all cameras through R_cam
+    R_frame = {}
+    for n in range(problem.n_frames):
+        ref = problem.blocks.get((n, problem.reference))
+        if ref is not None and len(ref) >= 3:
+            e_vf, s_enu = dirs[(n, problem.reference)], ref.s_enu
+        else:
+            parts = [(dirs[(n, i)] @ R_cam[i].T, problem.blocks[(n, i)].s_enu) for i in range(I) if (n, i) in dirs]
+            e_vf = np.concatenate([a for a, _ in parts])
+            s_enu = np.concatenate([b for _, b in parts])
+        R_frame[n] = rotations.solve_wahba_robust(e_vf, s_enu)[0]  # R_enu_vf
+    for i in range(I):
+        if i == problem.reference:
+            continue
+        e_cam = np.concatenate([dirs[(n, i)] for n in range(problem.n_frames) if (n, i) in dirs])
+        v_vf = np.concatenate([problem.blocks[(n, i)].s_enu @ R_frame[n]
+                               for n in range(problem.n_frames) if (n, i) in dirs])
+        if len(e_cam) >= 2:
+            R_cam[i] = rotations.solve_wahba_robust(e_cam, v_vf)[0]
+    values = gtsam.Values()
+    for n, R in R_frame.items():
+        values.insert(A(n), gtsam.Rot3(R))
+    for i in range(I):
+        if i != problem.reference:
+            values.insert(C(i), gtsam.Rot3(R_cam[i]))
+        if options.free_intrinsics:
+            values.insert(K(i), np.asarray(p[i], dtype=float))
+    if options.image_motion_sigma_rad is not None:
+        for (n, i) in problem.blocks:
+            values.insert(T(n * I + i), np.zeros(2))
+    return values
+
+
+def _block_directions(problem: Problem, p) -> dict:
+    """Raster → CF unit direction of every star with intrinsics ``p`` (one vectorized call per camera)."""
+    out = {}
+    for i in range(problem.n_cameras):
+        keys = [key for key in problem.blocks if key[1] == i]
+        if not keys:
+            continue
+        x = np.concatenate([problem.blocks[k].x_px for k in keys])
+        y = np.concatenate([problem.blocks[k].y_px for k in keys])
+        e = cm.raster_to_direction(x, y, cm.Intrinsics.from_vector(p[i], problem.pixel_size_mm[i]))
+        sizes = np.cumsum([len(problem.blocks[k]) for k in keys])[:-1]
+        out.update(zip(keys, np.split(e, sizes)))
+    return out
+
+
+def camera_keys(problem: Problem, options: GraphOptions) -> list[tuple[int, str, int]]:
+    """The camera parameter keys in results order: ``(camera index, kind, key)`` with kind 'rot' or 'p'."""
+    out = []
+    for i in range(problem.n_cameras):
+        if i != problem.reference:
+            out.append((i, "rot", C(i)))
+        if options.free_intrinsics:
+            out.append((i, "p", K(i)))
+    return out
+
+
+def key_scale_rad(problem: Problem, key: int, dim: int) -> np.ndarray:
+    """Converts a tangent correction of ``key`` into its effect on a direction (rad), for convergence tests."""
+    sym = gtsam.Symbol(key)
+    if chr(sym.chr()) != "k":
+        return np.ones(dim)
+    i = sym.index()
+    F = problem.prior_p[i, 0]
+    a = problem.pixel_size_mm[i]
+    rho = 0.5 * np.hypot(*problem.sensor_px[i]) * a / F  # normalized radius of the corner
+    return np.array([rho / F, a / F, a / F, rho**3, rho**5])

@@ -1,0 +1,1 @@
+"""Raw frames: star detection and identification."""

@@ -1,0 +1,1 @@
+"""Inspection: the per-detection residual table, report.html and the rerun recording."""

@@ -1,1 +1,0 @@
-"""Named simulation presets (TOML), read by factorgraph_cal.simulate."""

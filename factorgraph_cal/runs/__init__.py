@@ -1,0 +1,1 @@
+"""Many jobs: batch calibration and the engines (local process pool, Dask)."""

@@ -1,0 +1,1 @@
+"""Simulated sessions with known truth, and the presets."""

@@ -1,0 +1,1 @@
+"""Named simulation presets (TOML), read by factorgraph_cal.simulation.simulate."""

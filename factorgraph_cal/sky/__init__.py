@@ -1,0 +1,1 @@
+"""The sky: the star catalog and the astrometry that carries it to apparent ENU directions."""

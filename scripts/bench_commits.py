@@ -1,0 +1,67 @@
+"""Two commits side by side in one run (issue 17: a restructuring must not cost time).
+
+    python scripts/bench_commits.py --old REV [--sizes 600,5000] [--repeats 3] [--methods ours_end_to_end,ours_solve]
+
+``REV`` is checked out into a temporary git worktree; each repeat runs ``scripts/bench.py`` of the
+old tree and of this working tree (each with its own package first on ``PYTHONPATH``, alternating
+old/new so that the machine's load drifts over both alike), one repeat each time; the table gives
+the medians per size and method and the new/old ratio. Sessions are simulated once per tree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def run_bench(root: Path, sizes: str, methods: str, workdir: Path) -> list[dict]:
+    out = workdir / "rows.json"
+    env = dict(os.environ, PYTHONPATH=str(root))
+    subprocess.run([sys.executable, str(root / "scripts" / "bench.py"), "--sizes", sizes, "--methods", methods,
+                    "--repeats", "1", "--workdir", str(workdir), "--json", str(out)], check=True, env=env,
+                   stdout=subprocess.DEVNULL)
+    return json.loads(out.read_text())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--old", required=True, help="the commit to compare with (e.g. a512f67)")
+    ap.add_argument("--sizes", default="600,5000")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--methods", default="ours_end_to_end,ours_solve")
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="fgcal-bench-commits-") as tmp:
+        tmp = Path(tmp)
+        old = tmp / "old"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(old), a.old], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            times: dict = {}
+            for r in range(a.repeats):
+                for label, root in (("old", old), ("new", REPO)):
+                    for row in run_bench(root, a.sizes, a.methods, tmp / f"work-{label}"):
+                        if row.get("seconds") is not None:
+                            times.setdefault((row["method"], row["n_frames"], label), []).append(row["seconds"])
+                print(f"repeat {r + 1}/{a.repeats} done", file=sys.stderr, flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(old)], check=False)
+    print(f"{'method':<18}{'frames':>7}{'old s':>10}{'new s':>10}{'new/old':>9}   (medians of {a.repeats}; old = {a.old})")
+    for method in a.methods.split(","):
+        for n in [int(s) for s in a.sizes.split(",")]:
+            o, w = times.get((method, n, "old")), times.get((method, n, "new"))
+            if o and w:
+                mo, mw = statistics.median(o), statistics.median(w)
+                print(f"{method:<18}{n:>7}{mo:>10.3f}{mw:>10.3f}{mw / mo:>9.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
