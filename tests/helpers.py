@@ -185,3 +185,18 @@ def make_small_session() -> Session:
         imu=imu,
         truth=truth,
     )
+
+
+def paper_problem(duration_s: float = 60.0, seed: int = 5):
+    """The calibration problem of the paper preset with short positions (60 s: ≈ 18 frames, 3 cameras,
+    ≈ 1000 stars, 0.5 % wrong ids), for the estimator's tests."""
+    from factorgraph_cal.estimation import calibrate as cal
+    from factorgraph_cal.simulation import simulate as sim
+    from factorgraph_cal.sky import astrometry as am
+
+    cfg = sim.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = duration_s
+    s = sim.simulate(cfg, seed=seed).session
+    pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
+    return pb

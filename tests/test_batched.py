@@ -15,6 +15,8 @@ import gtsam
 import numpy as np
 import pytest
 
+import helpers
+
 from factorgraph_cal.sky import astrometry as am
 from factorgraph_cal.estimation import batched as bt
 from factorgraph_cal.estimation import calibrate as cal
@@ -28,13 +30,7 @@ ARCSEC = np.pi / (180 * 3600)
 
 @pytest.fixture(scope="module")
 def problem():
-    """The paper preset with 1-minute positions (≈ 18 frames, 3 cameras, ≈ 1000 stars, 0.5 % wrong ids)."""
-    cfg = sim.load_config("paper")
-    for p in cfg["position"]:
-        p["duration_s"] = 60.0
-    s = sim.simulate(cfg, seed=5).session
-    pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
-    return pb
+    return helpers.paper_problem()
 
 
 def options(kind, problem):

@@ -6,7 +6,8 @@ import warnings
 import numpy as np
 import pytest
 
-from factorgraph_cal.sky import astrometry as am
+import helpers
+
 from factorgraph_cal.estimation import calibrate as cal
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.simulation import simulate as sim
@@ -16,12 +17,7 @@ ARCSEC = np.pi / (180 * 3600)
 
 @pytest.fixture(scope="module")
 def problem():
-    cfg = sim.load_config("paper")
-    for p in cfg["position"]:
-        p["duration_s"] = 60.0
-    s = sim.simulate(cfg, seed=5).session
-    pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
-    return pb
+    return helpers.paper_problem()
 
 
 def _fresh(problem):
