@@ -34,7 +34,7 @@ def cmd_calibrate(args) -> int:
     from contextlib import ExitStack
 
     from factorgraph_cal.estimation.calibrate import calibrate
-    from factorgraph_cal.inspection import outputs as inspection  # issue 8: residuals.csv, report.html, the --rrd recording
+    from factorgraph_cal.inspection import files as inspection  # issue 8: residuals.csv, report.html, the --rrd recording
     from factorgraph_cal.io.results import calibration_files
     from factorgraph_cal.runs.batch import load_for_calibration
 
