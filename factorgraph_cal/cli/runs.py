@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from factorgraph_cal.cli.calibrate import calibration_options
-from factorgraph_cal.cli.common import EXIT_FAILURE, EXIT_OK
+from factorgraph_cal.cli.common import EXIT_FAILURE, EXIT_OK, _say
 from factorgraph_cal.io.atomic import (
     refuse_input_overlap,
 )
@@ -16,7 +15,7 @@ def cmd_batch(args) -> int:
     """Calibrate many sessions, one job each, locally or on a Dask cluster."""
     from factorgraph_cal.runs import batch
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    say = _say(args)
     for sess in args.sessions:  # DIR/<session name>, replaced whole, against every session
         refuse_input_overlap(Path(args.output) / Path(sess).resolve().name, args.sessions, "batch output directory")
     # DIR itself is never replaced (only its DIR/<name>, batch.csv and the lock are written): it may hold
@@ -34,7 +33,7 @@ def cmd_montecarlo(args) -> int:
     from factorgraph_cal.analysis import montecarlo as mc
     from factorgraph_cal.simulation.simulate import load_config
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    say = _say(args)
     cfg = load_config(args.preset, args.config)
     for a in args.set:
         mc.set_key(cfg, a)

@@ -160,6 +160,7 @@ class OutputDir:
         self._decided = None
         self._created: list[Path] = []
         self.previous: dict = {}  # rel → sha256 of the earlier run's files still as written
+        self._stamps: dict = {}  # rel → (size, mtime_ns, inode) when last verified
         self.kept: list[str] = []  # what the last commit left in place that is not this output's
 
     # ---------------------------------------------------------------- claim
@@ -214,8 +215,16 @@ class OutputDir:
             self.say(f"{p}: {len(missing)} of its files are missing ({', '.join(missing[:3])}"
                      f"{' …' if len(missing) > 3 else ''}); they are written anew")
         self.previous = same
+        self._stamps = {r: self._stamp(r) for r in same}
         for rel in self.names:
             self._refuse_foreign(PurePosixPath(rel))
+
+    def _stamp(self, rel: str):
+        try:
+            st = os.lstat(self.path / rel)
+        except FileNotFoundError:
+            return None
+        return st.st_size, st.st_mtime_ns, st.st_ino
 
     def _refuse_foreign(self, rel: PurePosixPath) -> None:
         """A name we are about to write must not be someone else's file (or directory) in the output."""
@@ -399,7 +408,11 @@ class OutputDir:
             safe_relpath(rel)
             self._refuse_foreign(PurePosixPath(rel))
         # the earlier files must still be ours (unchanged since the claim) to be replaced or removed
-        same, _, changed = verify_files(self.path, self.previous)
+        # (a file whose size, mtime and inode are as at the claim or the last commit is not read again: a
+        # Monte Carlo study commits once per run and would otherwise re-hash every earlier run each time)
+        moved = {r: d for r, d in self.previous.items() if self._stamp(r) != self._stamps.get(r)}
+        same_moved, _, changed = verify_files(self.path, moved)
+        same = {r: d for r, d in self.previous.items() if r not in moved or r in same_moved}
         if changed:
             raise OutputPathError(f"{self.path / changed[0]}: changed while this run was working; nothing was "
                                   "replaced — move it out of the output and run again")
@@ -418,6 +431,7 @@ class OutputDir:
             self._stage = None
             self._created = []
         self.previous = files
+        self._stamps = {r: self._stamp(r) for r in files}
         ours = set(files) | {MANIFEST, LOCK}
         top = {r.split("/")[0] for r in ours}
         self.kept = sorted(e.name + ("/" if e.is_dir() else "") for e in os.scandir(self.path) if e.name not in top)
