@@ -562,3 +562,41 @@ def test_a_hand_edited_montecarlo_run_is_refused_or_redone(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "Traceback" not in err and "1 of 2 runs already done" in err
     assert isinstance(json.loads(run.read_text())["joint"]["nees"], float)
+
+
+def test_sigterm_while_taking_the_lock_strands_no_lock(tmp_path, monkeypatch):
+    """The property test found a SIGTERM landing between the lock's creation and its holding: the lock
+    file stayed behind (in a folder that was not even ours). Signals now wait while the lock is taken —
+    also with other threads running, which a signal mask would not cover — and a foreign folder is
+    refused before any lock is written into it."""
+    from factorgraph_cal.io import outputs as outputs_mod
+
+    def interrupt(*a):
+        raise KeyboardInterrupt
+
+    import threading
+
+    threading.Thread(target=time.sleep, args=(2.0,), daemon=True).start()  # fgcal has threads too
+    previous = signal.signal(signal.SIGTERM, interrupt)  # as fgcal's main turns SIGTERM into Ctrl-C
+    real_flock = outputs_mod.fcntl.flock
+
+    def flock_then_term(fd, op):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real_flock(fd, op)
+
+    try:
+        monkeypatch.setattr(outputs_mod.fcntl, "flock", flock_then_term)
+        out = tmp_path / "out"
+        out.mkdir()
+        with pytest.raises(KeyboardInterrupt):
+            with OutputDir(out, "study"):
+                pytest.fail("the interrupt did not arrive")
+        assert list(out.iterdir()) == []
+        foreign = tmp_path / "foreign"
+        foreign.mkdir()
+        (foreign / "mine.txt").write_text("x")
+        with pytest.raises(OutputPathError, match="not an fgcal output"):
+            OutputDir(foreign, "session").__enter__()
+        assert [p.name for p in foreign.iterdir()] == ["mine.txt"]
+    finally:
+        signal.signal(signal.SIGTERM, previous)

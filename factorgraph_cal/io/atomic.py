@@ -151,19 +151,32 @@ def _replace_atomic(path: Path, data: bytes) -> None:
 
 @contextmanager
 def signals_deferred():
-    """SIGTERM and SIGINT wait (pending, delivered on leaving) while a commit or a release runs: its few
-    renames are not left half done by a Ctrl-C or a scheduler's kill (SIGKILL is the journal's job)."""
+    """SIGTERM and SIGINT wait while a commit, a release or the taking of a lock runs, and are handled
+    on leaving: their few renames are not left half done by a Ctrl-C or a scheduler's kill (SIGKILL is
+    the journal's job). Python's handlers are swapped for a recorder rather than the signals masked: a
+    mask covers one thread, and the OS hands a process's signal to any thread (OpenBLAS, rerun …)."""
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    pending: list = []
+    sigs = (signal.SIGTERM, signal.SIGINT)
+    old = {s: signal.getsignal(s) for s in sigs}
+    for s in sigs:
+        signal.signal(s, lambda signum, frame: pending.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s in sigs:
+            signal.signal(s, old[s] if old[s] is not None else signal.SIG_DFL)
+        if pending:
+            handler = old[pending[0]]
+            if callable(handler):
+                handler(pending[0], None)
+            elif handler in (signal.SIG_DFL, None):
+                os.kill(os.getpid(), pending[0])  # the default action, now that it is back
 
 
 def _pid_alive(pid: int) -> bool:
@@ -183,16 +196,18 @@ def staged_file(out):
     The temporary is ``.<name>.fgcal-<pid>.tmp`` beside ``out``, created exclusively (never through a
     link); one left by a killed run (its process is gone) is removed by the next run writing ``out``."""
     out = Path(out)
-    created = _make_parents(out.parent)
-    for old in out.parent.glob(f".{glob_escape(out.name)}.fgcal-*.tmp"):
-        pid = old.name[len(out.name) + 8:-4]
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)) and not old.is_symlink():
-            old.unlink(missing_ok=True)
+    with signals_deferred():  # the directories and the temporary are made and recorded as one step
+        created = _make_parents(out.parent)
     tmp = out.parent / f".{out.name}.fgcal-{os.getpid()}.tmp"
-    if os.path.lexists(tmp):  # this process's own, left by an interrupted call (a link is removed, not followed)
-        os.unlink(tmp)
-    _write_new(tmp, b"")
     try:
+        for old in out.parent.glob(f".{glob_escape(out.name)}.fgcal-*.tmp"):
+            pid = old.name[len(out.name) + 8:-4]
+            if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)) and not old.is_symlink():
+                old.unlink(missing_ok=True)
+        if os.path.lexists(tmp):  # this process's own, left by an interrupted call (a link is removed, not followed)
+            os.unlink(tmp)
+        with signals_deferred():
+            _write_new(tmp, b"")
         yield tmp
         with signals_deferred():
             os.replace(tmp, out)

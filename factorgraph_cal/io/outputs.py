@@ -185,15 +185,19 @@ class OutputDir:
             if not stat.S_ISDIR(st.st_mode):
                 raise OutputPathError(f"{p}: exists and is not a directory; choose another output")
         except FileNotFoundError:
-            self._created = _make_parents(p)
-        self._lock()
+            with signals_deferred():
+                self._created = _make_parents(p)
+        else:
+            if not os.path.lexists(p / JOURNAL):
+                self._foreign(read_manifest(p))  # before the lock: nothing is written into someone's folder
+        with signals_deferred():  # an interrupt between creating the lock and holding it would strand it
+            self._lock()
         self._recover()
         self._ownership()
 
-    def _ownership(self) -> None:
-        """Refuse a directory that is not ours, of another kind, or whose files changed."""
+    def _foreign(self, m) -> None:
+        """Refuse a directory that is not ours (no manifest and not empty) or of another kind."""
         p = self.path
-        m = read_manifest(p)
         if m is None:
             others = [e.name for e in os.scandir(p) if not _our_own(e.name)]
             if others:
@@ -204,6 +208,14 @@ class OutputDir:
         if m["kind"] not in self.compatible:
             raise OutputPathError(f"{p}: is an fgcal {m['kind']} output, not a {self.kind} output; choose another "
                                   "output")
+
+    def _ownership(self) -> None:
+        """Refuse a directory that is not ours, of another kind, or whose files changed."""
+        p = self.path
+        m = read_manifest(p)
+        self._foreign(m)
+        if m is None:
+            return
         same, missing, changed = verify_files(p, m["files"])
         if changed and os.path.isdir(p / changed[0]) and not os.path.islink(p / changed[0]):
             raise OutputPathError(f"{p / changed[0]}: is a directory; fgcal wrote a file there — move it away")
@@ -373,7 +385,8 @@ class OutputDir:
     def stage(self) -> Path:
         """The staging directory of the next commit (created on first use, inside the output)."""
         if self._stage is None:
-            self._stage = Path(tempfile.mkdtemp(dir=self.path, prefix=STAGE_PREFIX))
+            with signals_deferred():  # made and recorded as one step, so that an interrupt cannot strand it
+                self._stage = Path(tempfile.mkdtemp(dir=self.path, prefix=STAGE_PREFIX))
             self._stage.chmod(0o777 & ~_umask())
         return self._stage
 
