@@ -228,9 +228,16 @@ def _make_parents(d: Path) -> list[Path]:
     while not os.path.lexists(q):
         missing.append(q)
         q = q.parent
+    made = []
     for m in reversed(missing):
-        os.mkdir(m, 0o777)
-    return list(reversed(missing))
+        try:
+            os.mkdir(m, 0o777)
+        except FileExistsError:  # another run made it in between: not ours to remove
+            if not os.path.isdir(m) or os.path.islink(m):
+                raise
+            continue
+        made.append(m)
+    return made
 
 
 def glob_escape(name: str) -> str:
