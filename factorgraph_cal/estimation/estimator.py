@@ -18,6 +18,7 @@ from factorgraph_cal.estimation import batched as bt
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation.factors import star_residuals
 from factorgraph_cal.estimation.solve import joint_covariance, levenberg_marquardt, marginals
+from factorgraph_cal.estimation.stars import StarArrays
 
 # ============================================================================ residuals
 
@@ -180,7 +181,7 @@ class _ReferencePath:
     def __init__(self, problem, gopt, families, init_values, log):
         self.problem, self.gopt, self.log = problem, gopt, log
         self.families = gr.DEFAULT_FAMILIES + tuple(families)
-        self.stars = bt.StarArrays(problem)
+        self.stars = StarArrays(problem)
         self.base_sigma = self.stars.sigma_px.copy()
         self.stars.push_weights(np.ones(len(self.stars)))
         self.values = init_values if init_values is not None else gr.initial_values(problem, gopt)
@@ -234,7 +235,7 @@ class _FastPath:
         self.problem, self.gopt, self.log = problem, gopt, log
         for b in problem.blocks.values():
             b.weight = np.ones(len(b))
-        self.stars = bt.StarArrays(problem)
+        self.stars = StarArrays(problem)
         self.base_sigma = self.stars.sigma_px.copy()
         values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
         self.st = bt.FastStarGraph(problem, gopt, self.stars).state_from_values(values0)
