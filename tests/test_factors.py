@@ -9,7 +9,9 @@ import pytest
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.geometry import rotations as ro
-from factorgraph_cal.estimation.factors import StarBlock, StarFactorKeys, star_factor
+from factorgraph_cal.estimation.factors import StarBlock, StarFactorKeys, star_factor, star_residuals
+from factorgraph_cal.estimation.stars import StarArrays, State, exp_so3_batch
+from factorgraph_cal.geometry.camera import CAMERA_MODEL
 from factorgraph_cal.estimation.solve import levenberg_marquardt
 
 KEYS = [(gr.A(0), 3), (gr.C(1), 3), (gr.K(1), 5), (gr.T(4), 2)]
@@ -142,3 +144,52 @@ def test_behind_the_camera_stars_carry_no_weight(scene):
     f = star_factor(block, StarFactorKeys(gr.A(0), gr.C(1), gr.K(1), gr.T(4)))
     e = f.unwhitenedError(values_at(R, C, cam.vector, [0, 0]))
     assert np.all(np.isfinite(e)) and np.all(e[4:6] == 0)
+
+
+def _two_camera_problem(rng, cam, R_enu_vf, C):
+    """Frames at the attitudes ``R_enu_vf``, 6 stars per (frame, camera), the second camera at ``C``."""
+    blocks = {}
+    for n, Rn in enumerate(R_enu_vf):
+        for i, Ci in ((0, np.eye(3)), (1, C)):
+            blocks[(n, i)] = make_block(rng, cam, Rn, Ci, k=6, noise_rad=1e-5)
+    blocks[(1, 1)].s_enu[2] *= -1  # behind the camera: NaN residual, weight 0 in the whitened system
+    return gr.Problem(camera_ids=("a", "b"), reference=0, frame_numbers=np.arange(len(R_enu_vf)), blocks=blocks,
+                      block_rows={}, pixel_size_mm=np.full(2, cam.pixel_size_mm), prior_p=np.tile(cam.vector, (2, 1)),
+                      prior_p_sigma=np.tile([0.1, 1.0, 1.0, 0.01, 0.1], (2, 1)),
+                      nominal_R_vf_cam=np.array([np.eye(3), C]), nominal_sigma_rad=np.full(2, 0.01),
+                      sensor_px=np.tile([2048, 2048], (2, 1)))
+
+
+def test_reference_and_fast_paths_are_the_one_measurement_equation(scene):
+    """factors.star_residuals (per block) and stars.StarArrays (all stars, columns written into X) both call
+    CAMERA_MODEL: equal residuals (NaN behind the camera in both) and Jacobians, to rounding (1e-12 of each
+    Jacobian's largest entry: the two chain the same products in another order); whitened, the star behind
+    the camera has zero rows."""
+    rng, cam, R, C = scene
+    R_enu_vf = np.array([R @ ro.exp_so3(rng.normal(scale=0.3, size=3)) for _ in range(3)])
+    problem = _two_camera_problem(rng, cam, R_enu_vf, C)
+    sa = StarArrays(problem)
+    R_enu_vf = R_enu_vf @ exp_so3_batch(rng.normal(scale=1e-3, size=(3, 3)))  # away from the truth
+    p = problem.prior_p + [[0.05, 2.0, -1.5, 0.002, 0.1], [-0.03, -1.0, 0.5, -0.001, 0.05]]
+    t_rad = rng.normal(scale=3e-5, size=(len(sa.keys), 2))
+    st = State(R_enu_vf, problem.nominal_R_vf_cam.copy(), p, t_rad)
+    e, J = sa.evaluate(st, jacobians=True)
+    assert J[2].shape == (len(sa), 2, CAMERA_MODEL.dim)
+    for g, key in enumerate(sa.keys):
+        n, i = key
+        rows = slice(sa.start[g], sa.start[g] + sa.sizes[g])
+        e_ref, J_ref = star_residuals(problem.blocks[key], R_enu_vf[n], st.R_vf_cam[i], p[i], t_rad[g], True)
+        # px, NaN in the same places: the two rotation chains round s differently, ~1e-16 rad × F/a ≈ 1.5e4 px/rad
+        # is ~1e-12 px (measured 2e-12); 1e-9 px leaves room and is still far below any effect (σ = 0.1 px)
+        np.testing.assert_allclose(e[rows], e_ref, rtol=0, atol=1e-9)
+        for J_fast, J_slow in zip(J, J_ref):
+            ok = np.isfinite(e_ref).all(axis=1)
+            scale = np.max(np.abs(J_slow[ok]))
+            assert np.max(np.abs(J_fast[rows][ok] - J_slow[ok])) <= 1e-12 * scale
+    assert np.isnan(e[sa.start[sa.keys.index((1, 1))] + 2]).all()
+    X = np.empty((len(sa), 2, 5 + 3 + CAMERA_MODEL.dim + 1))
+    sa._evaluate(st, X, sa.whitening())
+    bad = ~np.isfinite(e).all(axis=1)
+    assert bad.sum() == 1 and not X[bad].any() and np.isfinite(X).all()
+    w = sa.whitening()[~bad]
+    np.testing.assert_allclose(X[~bad, :, -1], -e[~bad] * w[:, None], rtol=1e-15)

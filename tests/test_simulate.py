@@ -312,3 +312,36 @@ def test_near_miss_wrong_ids_name_a_neighbour_in_the_same_field():
         dist = np.hypot(d.x_px[others] - d.x_px[r], d.y_px[others] - d.y_px[r])
         nearest = others[np.argmin(dist)]
         assert d.star_id[nearest] == d.star_id[r] or nearest in s.wrong_rows
+
+
+def test_the_simulators_rasters_satisfy_the_models_measurement_equation(monkeypatch):
+    """The simulator makes rasters by inverting the camera model (direction → raster, Newton on the radial
+    correction); the model's measurement equation, run forward on them (raster → direction, and the
+    residual m − q), gives back the simulated directions.  Recorded on every (frame, camera) of a session.
+
+    Tolerances: Newton stops at a step below 1e-9 px and converges quadratically, so what is left is the
+    rounding of ~1e3 px coordinates (ulp(2048 px) = 4.5e-13 px, a few of them through m = (x − x0) g):
+    1e-9 px bounds it with room.  A direction 1e-9 px off is 1e-9 · a/F = 6.5e-14 rad off for F = 106 mm,
+    a = 6.9 µm; the unit vectors' own rounding is ~1e-16: 1e-12 rad bounds both."""
+    seen = []
+    raster_of = sim_mod._raster_of
+
+    def recording(s_cam, cam):
+        xy = raster_of(s_cam, cam)
+        seen.append((s_cam, cam, xy))
+        return xy
+
+    monkeypatch.setattr(sim_mod, "_raster_of", recording)
+    cfg = small_paper_config()
+    cfg["position"] = cfg["position"][:1]
+    sim = sim_mod.simulate(cfg, seed=2)
+    assert len(seen) == 3 * len(sim.session.frames.frame) and sum(len(s) for s, _, _ in seen) > 500
+    worst_px, worst_rad = 0.0, 0.0
+    for s_cam, cam, xy in seen:
+        p, a = cam.intrinsics.vector, cam.intrinsics.pixel_size_mm
+        e = cm.CAMERA_MODEL.residual(xy[:, 0], xy[:, 1], s_cam, p, a)
+        d = cm.CAMERA_MODEL.raster_to_direction(xy[:, 0], xy[:, 1], p, a)
+        worst_px = max(worst_px, float(np.max(np.abs(e))))
+        worst_rad = max(worst_rad, float(np.max(np.linalg.norm(d - s_cam / np.linalg.norm(s_cam, axis=1)[:, None],
+                                                                axis=1))))
+    assert worst_px < 1e-9 and worst_rad < 1e-12, (worst_px, worst_rad)

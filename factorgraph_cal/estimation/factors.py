@@ -6,14 +6,14 @@ k stars (method.md §5):
     v_j = R_enu_vfᵀ s_enu,j                 (VF)
     s_j = R_vf_camᵀ v_j                     (camera frame)
     o_j = Exp([t, 0]) s_j                   (optional image motion t = (tx, ty) of the (frame, camera), rad)
-    e_j = m(x_j, y_j; p) − q(o_j; p)        (ideal plane, px; camera.py)
+    e_j = m(x_j, y_j; p) − q(o_j; p)        (ideal plane, px; camera.CAMERA_MODEL.residual)
 
 whitened per star by ``sqrt(w_j) / σ_j`` (σ_j the centroid sigma in px, w_j the
 robust IRLS weight, updated in place between solves).  Rotations are perturbed
 on the right, ``R ⊕ a = R Exp(a)``:
 
     ∂v/∂a = [v×],   ∂s/∂a = R_vf_camᵀ [v×],   ∂s/∂b = [s×],   ∂o/∂t = −[o×][:, :2] (to first order)
-    ∂e/∂· = −(∂q/∂o)(∂o/∂·),   ∂e/∂p = ∂m/∂p − ∂q/∂F
+    ∂e/∂· = J_o (∂o/∂·),   J_o = ∂e/∂o = −∂q/∂o,   J_p = ∂e/∂p = ∂m/∂p − ∂q/∂p   (from the camera model)
 
 One Python callback per (frame, camera), vectorized over its stars: a callback
 per star is far too slow (performance-notes.md).
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factorgraph_cal.geometry import camera as cm
+from factorgraph_cal.geometry.camera import CAMERA_MODEL
 from factorgraph_cal.geometry.rotations import skew
 
 
@@ -55,27 +55,24 @@ class StarBlock:
 
 def star_residuals(block: StarBlock, R_enu_vf, R_vf_cam, p, t=None, jacobians=False):
     """Unwhitened residuals ``(k, 2)`` px and, if asked, Jacobians w.r.t. (a, b, p, t):
-    shapes ``(k, 2, 3)``, ``(k, 2, 3)``, ``(k, 2, 5)``, ``(k, 2, 2)``."""
-    cam = cm.Intrinsics.from_vector(p, block.pixel_size_mm)
+    shapes ``(k, 2, 3)``, ``(k, 2, 3)``, ``(k, 2, dim)``, ``(k, 2, 2)``.
+
+    ``e = m(x, y; p) − q(o; p)`` is CAMERA_MODEL.residual; the chain here is the rotations':
+    ``J_a = J_o R_vf_camᵀ [v×]``, ``J_b = J_o [s×]``, ``J_t = J_o (−[o×])[:, :2]`` (∂o/∂s ≈ I: the
+    image-motion rotation is tiny)."""
     v = block.s_enu @ R_enu_vf  # rows: R_enu_vfᵀ s
-    s = v @ R_vf_cam  # rows: R_vf_camᵀ v
+    s_cam = v @ R_vf_cam  # rows: R_vf_camᵀ v
     if t is not None:
-        o = s + np.cross(np.array([t[0], t[1], 0.0]), s)  # Exp([t, 0]) s to first order (|t| ~ 1e-5 rad)
+        o_cam = s_cam + np.cross(np.array([t[0], t[1], 0.0]), s_cam)  # Exp([t, 0]) s to first order (|t| ~ 1e-5 rad)
     else:
-        o = s
-    m = cm.measured_ideal_px(block.x_px, block.y_px, cam)
-    J_q, dq_dF = cm.project_ideal_px_jacobians(o, cam)
-    q = cm.project_ideal_px(o, cam)
-    e = m - q
+        o_cam = s_cam
     if not jacobians:
-        return e, None
-    # ∂o/∂s ≈ I (the image-motion rotation is tiny)
-    dS_da = np.einsum("ij,kjl->kil", R_vf_cam.T, skew(v))  # R_vf_camᵀ [v×]
-    J_a = -np.einsum("kij,kjl->kil", J_q, dS_da)
-    J_b = -np.einsum("kij,kjl->kil", J_q, skew(s))
-    J_p = cm.measured_ideal_px_jacobian(block.x_px, block.y_px, cam)
-    J_p[..., 0] -= dq_dF
-    J_t = np.einsum("kij,kjl->kil", J_q, skew(o))[:, :, :2] if t is not None else None
+        return CAMERA_MODEL.residual(block.x_px, block.y_px, o_cam, p, block.pixel_size_mm), None
+    e, J_o, J_p = CAMERA_MODEL.residual(block.x_px, block.y_px, o_cam, p, block.pixel_size_mm, jacobians=True)
+    dS_da = np.einsum("ij,kjl->kil", R_vf_cam.T, skew(v))  # ∂s/∂a = R_vf_camᵀ [v×]
+    J_a = np.einsum("kij,kjl->kil", J_o, dS_da)
+    J_b = np.einsum("kij,kjl->kil", J_o, skew(s_cam))  # ∂s/∂b = [s×]
+    J_t = np.einsum("kij,kjl->kil", J_o, skew(-o_cam)[:, :, :2]) if t is not None else None  # ∂o/∂t = −[o×][:, :2]
     return e, (J_a, J_b, J_p, J_t)
 
 
@@ -119,7 +116,7 @@ def star_factor(block: StarBlock, keys: StarFactorKeys) -> gtsam.CustomFactor:
             if "b" in slots:
                 H[slots["b"]] = J_b.reshape(-1, 3) * wsq[:, None]
             if "p" in slots:
-                H[slots["p"]] = J_p.reshape(-1, 5) * wsq[:, None]
+                H[slots["p"]] = J_p.reshape(-1, CAMERA_MODEL.dim) * wsq[:, None]
             if "t" in slots:
                 H[slots["t"]] = J_t.reshape(-1, 2) * wsq[:, None]
         return e.ravel() * wsq

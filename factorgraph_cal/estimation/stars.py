@@ -2,7 +2,7 @@
 evaluated on them in one numpy pass (the fast path's residuals and Jacobians; method.md §5):
 
     v_j = R_enu_vf,nᵀ s_enu,j,   s_j = R_vf_cam,iᵀ v_j,   o_j = s_j + [t_g, 0] × s_j,
-    e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px)
+    e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px; camera.CAMERA_MODEL)
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.geometry.camera import CAMERA_MODEL, is_structural_zero
 
 
 def exp_so3_batch(w: np.ndarray) -> np.ndarray:
@@ -26,6 +27,22 @@ def exp_so3_batch(w: np.ndarray) -> np.ndarray:
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
     return np.eye(3) + A[:, None, None] * K + B[:, None, None] * (K @ K)
+
+
+def _mul_sub(a, b, c, d):
+    """``a b − c d`` where ``a`` or ``c`` may be a structural zero of the camera model's column-form
+    Jacobians (camera.is_structural_zero): no array operation is spent on it."""
+    if is_structural_zero(a):
+        return -(c * d)
+    if is_structural_zero(c):
+        return a * b
+    return a * b - c * d
+
+
+def _row_cross(u, s):
+    """``u [s×] = u × s`` for a Jacobian row ``u`` (3 columns) and a direction ``s`` (3 columns)."""
+    (u0, u1, u2), (sx, sy, sz) = u, s
+    return _mul_sub(u1, sz, u2, sy), _mul_sub(u2, sx, u0, sz), _mul_sub(u0, sy, u1, sx)
 
 
 @dataclass
@@ -92,22 +109,24 @@ class StarArrays:
 
     def evaluate(self, st: State, jacobians: bool = False):
         """Unwhitened residuals ``e`` (R, 2) px and, if asked, (J_a, J_b, J_p, J_t) per star as in
-        factors.star_residuals: ``(R,2,3)``, ``(R,2,3)``, ``(R,2,5)``, ``(R,2,2)``."""
+        factors.star_residuals: ``(R,2,3)``, ``(R,2,3)``, ``(R,2,dim)``, ``(R,2,2)``."""
         if not jacobians:
             return self._evaluate(st, None), None
         has_t = st.t_rad is not None
-        X = np.empty((len(self), 2, (5 if has_t else 3) + 9))
+        nl, dim = (5 if has_t else 3), CAMERA_MODEL.dim
+        X = np.empty((len(self), 2, nl + 3 + dim + 1))
         e = self._evaluate(st, X)
-        nl = 5 if has_t else 3
-        return e, (X[:, :, :3], X[:, :, nl:nl + 3], X[:, :, nl + 3:nl + 8], X[:, :, 3:5] if has_t else None)
+        return e, (X[:, :, :3], X[:, :, nl:nl + 3], X[:, :, nl + 3:nl + 3 + dim], X[:, :, 3:5] if has_t else None)
 
     def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None):
-        """Residuals (R, 2); with ``X`` (R, 2, nl + 9) also the Jacobians written into its columns
-        ``[J_a | J_t | J_b | J_p | −r]`` (nl = 3 or 5 with image motion), whitened by ``w`` when given
-        (a star behind the camera gets weight 0 and zero rows), element by element:
+        """Residuals (R, 2); with ``X`` (R, 2, nl + 3 + dim + 1) also the Jacobians written into its
+        columns ``[J_a | J_t | J_b | J_p | −r]`` (nl = 3 or 5 with image motion, dim the camera model's),
+        whitened by ``w`` when given (a star behind the camera gets weight 0 and zero rows).  The camera
+        part, ``e = m − q`` with ``J_o = ∂e/∂o`` and ``J_p = ∂e/∂p``, is CAMERA_MODEL.residual_columns;
+        the rotation chain, column by column:
 
-            s = (R_enu_vf R_vf_cam)ᵀ s_enu,  o = s + [t, 0] × s,  J_q = (F/a)/o_z [[1, 0, −o_x/o_z], [0, 1, −o_y/o_z]]
-            J_b = −J_q [s×],  J_a = −J_q R_vf_camᵀ [v×] = J_b R_vf_camᵀ,  J_t = (J_q [o×])[:, :2]
+            s = (R_enu_vf R_vf_cam)ᵀ s_enu,  o = s + [t, 0] × s,
+            J_b = J_o [s×],  J_a = J_o R_vf_camᵀ [v×] = J_b R_vf_camᵀ,  J_t = J_o (−[o×])[:, :2]
         """
         Mg = np.einsum("gij,gjk->gik", st.R_enu_vf[self.block_frame], st.R_vf_cam[self.block_cam])  # R_enu_vf R_vf_cam
         s = np.einsum("kji,kj->ki", Mg[self.block], self.s_enu)
@@ -118,48 +137,30 @@ class StarArrays:
             ox, oy, oz = sx + ty * sz, sy - tx * sz, sz + tx * sy - ty * sx
         else:
             ox, oy, oz = sx, sy, sz
-        p = st.p[self.cam]
-        F, x0, y0, k1, k2 = p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4]
-        dx, dy = self.x_px - x0, self.y_px - y0
-        s2 = (self.pixel_mm / F) ** 2
-        rho2 = s2 * (dx * dx + dy * dy)
-        g = 1.0 + k1 * rho2 + k2 * rho2 * rho2
-        f_px = F / self.pixel_mm
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_z = 1.0 / oz
-            front = oz > 0
-            qx, qy = f_px * ox * inv_z, f_px * oy * inv_z
+        e_cols, J_o, J_p = CAMERA_MODEL.residual_columns(self.x_px, self.y_px, (ox, oy, oz), st.p.T[:, self.cam],
+                                                         self.pixel_mm, jacobians=X is not None)
         e = np.empty((len(s), 2))
-        e[:, 0] = dx * g - np.where(front, qx, np.nan)
-        e[:, 1] = dy * g - np.where(front, qy, np.nan)
+        e[:, 0], e[:, 1] = e_cols
         if X is None:
             return e
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3
-        a_ = f_px * inv_z
-        c0, c1 = -qx * inv_z, -qy * inv_z
         Xt = np.empty((X.shape[2], 2, len(s)))  # column-major: each write below is contiguous
-        Xt[nl, 0], Xt[nl + 1, 0], Xt[nl + 2, 0] = c0 * sy, a_ * sz - c0 * sx, -a_ * sy  # J_b
-        Xt[nl, 1], Xt[nl + 1, 1], Xt[nl + 2, 1] = c1 * sy - a_ * sz, -c1 * sx, a_ * sx
+        for r in (0, 1):  # J_b = J_o [s×]
+            Xt[nl, r], Xt[nl + 1, r], Xt[nl + 2, r] = _row_cross(J_o[r], (sx, sy, sz))
         for i, (s0, s1) in enumerate(self.cam_span):  # J_a = J_b R_vf_camᵀ: J_a[:, l] = Σ_j J_b[:, j] R[l, j]
             R = st.R_vf_cam[i]
             Jb = Xt[nl:nl + 3, :, s0:s1]
             for l in range(3):
                 Xt[l, :, s0:s1] = Jb[0] * R[l, 0] + Jb[1] * R[l, 1] + Jb[2] * R[l, 2]
-        if has_t:
-            Xt[3, 0], Xt[4, 0] = -c0 * oy, c0 * ox - a_ * oz
-            Xt[3, 1], Xt[4, 1] = a_ * oz - c1 * oy, c1 * ox
-        gp = k1 + 2.0 * k2 * rho2
+        if has_t:  # J_t = J_o ∂o/∂t, ∂o/∂t = −[o×][:, :2] to first order: (o × J_o row)[:2]
+            for r in (0, 1):
+                u0, u1, u2 = J_o[r]
+                Xt[3, r], Xt[4, r] = _mul_sub(u2, oy, u1, oz), _mul_sub(u0, oz, u2, ox)
         j = nl + 3
-        for row, d, q in ((0, dx, qx), (1, dy, qy)):
-            dgp = d * gp
-            Xt[j, row] = dgp * (-2.0 * rho2 / F) - q / F
-            Xt[j + 1, row] = dgp * (-2.0 * s2 * dx)
-            Xt[j + 2, row] = dgp * (-2.0 * s2 * dy)
-            Xt[j + 3, row] = d * rho2
-            Xt[j + 4, row] = d * rho2 * rho2
-        Xt[j + 1, 0] -= g
-        Xt[j + 2, 1] -= g
+        for r in (0, 1):
+            for c in range(CAMERA_MODEL.dim):
+                Xt[j + c, r] = J_p[r][c]
         if w is None:
             Xt[-1] = 0.0
         else:

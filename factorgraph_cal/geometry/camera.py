@@ -17,6 +17,11 @@ formed in the ideal image plane, in pixels, relative to the principal point
     predicted:  q = (F/a)(s_x/s_z, s_y/s_z)
     residual:   m − q
 
+:class:`RadialCamera` is this model as a type (GTSAM's ``Cal3_S2``/``Cal3DS2`` role): names, dimension,
+priors, the measurement equation with its Jacobians, projection and inverse; ``CAMERA_MODEL`` is the
+instance the project uses (the factors, the fast path and the simulator call it; the rest asks it for
+its size).  The functions of an :class:`Intrinsics` below are that model applied to one camera.
+
 Plain NumPy, vectorized over stars.
 """
 
@@ -64,7 +69,7 @@ def _as_xy(x_px, y_px):
     return np.asarray(x_px, dtype=float), np.asarray(y_px, dtype=float)
 
 
-def distortion_factor(rho2, k1: float, k2: float):
+def distortion_factor(rho2, k1, k2):
     """``g(ρ²) = 1 + k1 ρ² + k2 ρ⁴``."""
     return 1.0 + k1 * rho2 + k2 * rho2 * rho2
 
@@ -93,61 +98,251 @@ def sensor_problem(cam: Intrinsics, width_px: int, height_px: int) -> str | None
     return None
 
 
+# --------------------------------------------------------------------------- the camera model as a type
+
+
+def is_structural_zero(v) -> bool:
+    """An entry of a Jacobian in column form that is identically zero: the Python float 0.0 (the other
+    entries are arrays), so that a chain rule spends no array operation on it."""
+    return type(v) is float and v == 0.0
+
+
+def _stack_xy(cols) -> np.ndarray:
+    """``(a_x, a_y)`` → ``(..., 2)`` (broadcast first when their shapes differ)."""
+    if np.shape(cols[0]) != np.shape(cols[1]):
+        cols = np.broadcast_arrays(*cols)
+    return np.stack(cols, axis=-1)
+
+
+def _assemble(rows, shape, n_cols: int) -> np.ndarray:
+    """Jacobian rows in column form (2 rows of ``n_cols`` arrays or structural zeros) → ``shape + (2, n_cols)``."""
+    J = np.empty(tuple(shape) + (2, n_cols))
+    for r, row in enumerate(rows):
+        for c, v in enumerate(row):
+            J[..., r, c] = v
+    return J
+
+
+class RadialCamera:
+    """Pinhole with a two-term radial correction of the *measured* raster (GTSAM's ``Cal3_S2``/``Cal3DS2``
+    role): the measurement equation of a star, its Jacobians, projection and inverse, in one place.
+
+    ``p = [F_mm, x0_px, y0_px, k1, k2]``, pixel size ``a`` (mm) a constant of the sensor, ``o`` a
+    direction in the camera frame (any norm):
+
+        m(x, y; p) = (x − x0, y − y0) · g(ρ²),  g = 1 + k1 ρ² + k2 ρ⁴,  ρ² = (a/F)² ((x − x0)² + (y − y0)²)
+        q(o; p)    = (F/a) (o_x/o_z, o_y/o_z)                 (NaN for o_z ≤ 0: behind the camera)
+        e          = m − q                                    (ideal image plane, px)
+
+    Stateless: ``p`` is one vector ``(dim,)`` or one per star ``(k, dim)``; ``pixel_size_mm`` a
+    scalar or ``(k,)``.  The ``*_columns`` methods are the kernels (tuples of 1-D arrays, the fast
+    path's layout); the others stack them into ``(..., 2)`` / ``(..., 2, n)`` arrays.
+    """
+
+    names = INTRINSICS_NAMES
+    dim = len(INTRINSICS_NAMES)
+    units = ("mm", "px", "px", "1", "1")
+
+    # ------------------------------------------------------------------ parameters
+
+    @staticmethod
+    def columns(p) -> tuple:
+        """``p`` (dim,) or (k, dim) → its columns ``(F_mm, x0_px, y0_px, k1, k2)`` (scalars or (k,))."""
+        p = np.asarray(p, dtype=float)
+        return tuple(p[..., j] for j in range(p.shape[-1]))
+
+    def intrinsics(self, p, pixel_size_mm: float) -> Intrinsics:
+        return Intrinsics.from_vector(p, pixel_size_mm)
+
+    def prior(self, camera) -> tuple[np.ndarray, np.ndarray]:
+        """Factory ``p`` and its 1σ from a session ``[[camera]]`` (io.model.Camera), in ``names`` order."""
+        p = np.array([camera.focal_length_mm, *camera.principal_point_px, *camera.radial_distortion], dtype=float)
+        sigma = np.array([camera.focal_length_sigma_mm, *camera.principal_point_sigma_px,
+                          *camera.radial_distortion_sigma], dtype=float)
+        return p, sigma
+
+    def convergence_scale(self, p_prior, pixel_size_mm: float, sensor_px) -> np.ndarray:
+        """A tangent correction's effect on a direction (rad per unit of each parameter), at the corner
+        radius ``ρ = ½ hypot(w, h) a/F``: ``[ρ/F, a/F, a/F, ρ³, ρ⁵]`` (for convergence tests)."""
+        F = p_prior[0]
+        a = pixel_size_mm
+        rho = 0.5 * np.hypot(*sensor_px) * a / F  # normalized radius of the corner
+        return np.array([rho / F, a / F, a / F, rho**3, rho**5])
+
+    # ------------------------------------------------------------------ kernels (column form)
+
+    def measured_columns(self, x_px, y_px, p_cols, pixel_size_mm, jacobian: bool = False):
+        """``m = (x − x0, y − y0) g(ρ²)`` px as ``(m_x, m_y)`` and, if asked, ``∂m/∂p`` as 2 rows of
+        ``dim`` columns.  With ``s² = (a/F)²``, ``g' = k1 + 2 k2 ρ²``, ``d`` = dx or dy:
+        ``∂m/∂F = d g' (−2ρ²/F)``, ``∂m/∂x0 = d g' (−2 s² dx) − g [row x]``, ``∂m/∂y0 = d g' (−2 s² dy)
+        − g [row y]``, ``∂m/∂k1 = d ρ²``, ``∂m/∂k2 = d ρ⁴``."""
+        F, x0, y0, k1, k2 = p_cols
+        dx, dy = x_px - x0, y_px - y0
+        s2 = (pixel_size_mm / F) ** 2
+        rho2 = s2 * (dx * dx + dy * dy)
+        g = 1.0 + k1 * rho2 + k2 * rho2 * rho2
+        m = (dx * g, dy * g)
+        if not jacobian:
+            return m, None
+        gp = k1 + 2.0 * k2 * rho2
+        c_F, c_x0, c_y0 = -2.0 * rho2 / F, -2.0 * s2 * dx, -2.0 * s2 * dy  # ∂ρ²/∂(F, x0, y0)
+        rows = []
+        for d in (dx, dy):
+            dgp = d * gp
+            rows.append([dgp * c_F, dgp * c_x0, dgp * c_y0, d * rho2, d * rho2 * rho2])
+        rows[0][1] -= g
+        rows[1][2] -= g
+        return m, rows
+
+    @staticmethod
+    def _pinhole(o_cols, F, pixel_size_mm):
+        """``(q_x, q_y)``, ``j = (F/a)/o_z`` and ``1/o_z`` (inf/negative behind the camera: not masked)."""
+        ox, oy, oz = o_cols
+        f_px = F / pixel_size_mm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_z = 1.0 / oz
+            return (f_px * ox * inv_z, f_px * oy * inv_z), f_px * inv_z, inv_z
+
+    def project_columns(self, o_cols, p_cols, pixel_size_mm, jacobians: bool = False):
+        """``q = (F/a)(o_x/o_z, o_y/o_z)`` px as ``(q_x, q_y)``, *not* masked behind the camera, and if
+        asked ``∂q/∂o = (F/a)/o_z [[1, 0, −o_x/o_z], [0, 1, −o_y/o_z]]`` (2 rows of 3, structural zeros
+        0.0) and ``∂q/∂p`` (2 rows of dim: only ``∂q/∂F = q/F``)."""
+        F = p_cols[0]
+        q, j, inv_z = self._pinhole(o_cols, F, pixel_size_mm)
+        if not jacobians:
+            return q, None, None
+        J_o = [[j, 0.0, -q[0] * inv_z], [0.0, j, -q[1] * inv_z]]
+        J_p = [[q[0] / F] + [0.0] * (self.dim - 1), [q[1] / F] + [0.0] * (self.dim - 1)]
+        return q, J_o, J_p
+
+    def residual_columns(self, x_px, y_px, o_cols, p_cols, pixel_size_mm, jacobians: bool = False):
+        """THE measurement equation in column form: ``e = m(x, y; p) − q(o; p)`` px as ``(e_x, e_y)``
+        (NaN where ``o_z ≤ 0``), and if asked ``∂e/∂o = −∂q/∂o`` (2 rows of 3; the structural zeros are
+        the float 0.0) and ``∂e/∂p = ∂m/∂p − ∂q/∂p`` (2 rows of dim; q depends on F only).  The
+        Jacobians are not masked: a caller gives the stars behind the camera weight 0."""
+        m, J_m = self.measured_columns(x_px, y_px, p_cols, pixel_size_mm, jacobians)
+        F = p_cols[0]
+        q, j, inv_z = self._pinhole(o_cols, F, pixel_size_mm)
+        front = o_cols[2] > 0
+        e = (m[0] - np.where(front, q[0], np.nan), m[1] - np.where(front, q[1], np.nan))
+        if not jacobians:
+            return e, None, None
+        minus_j = -j
+        J_o = [[minus_j, 0.0, q[0] * inv_z], [0.0, minus_j, q[1] * inv_z]]
+        J_m[0][0] -= q[0] / F
+        J_m[1][0] -= q[1] / F
+        return e, J_o, J_m
+
+    # ------------------------------------------------------------------ array form
+
+    def measured(self, x_px, y_px, p, pixel_size_mm, jacobian: bool = False):
+        """``m`` (..., 2) px; with ``jacobian`` also ``∂m/∂p`` (..., 2, dim)."""
+        x, y = _as_xy(x_px, y_px)
+        m, J = self.measured_columns(x, y, self.columns(p), pixel_size_mm, jacobian)
+        m = _stack_xy(m)
+        return (m, _assemble(J, m.shape[:-1], self.dim)) if jacobian else m
+
+    def project(self, o_cam, p, pixel_size_mm, jacobians: bool = False):
+        """``q = (F/a)(o_x/o_z, o_y/o_z)`` (..., 2) px, NaN behind the camera; with ``jacobians`` also
+        ``∂q/∂o`` (..., 2, 3) and ``∂q/∂p`` (..., 2, dim) (not masked)."""
+        o = np.asarray(o_cam, dtype=float)
+        q, J_o, J_p = self.project_columns((o[..., 0], o[..., 1], o[..., 2]), self.columns(p), pixel_size_mm,
+                                           jacobians)
+        q = _stack_xy(q)
+        q_masked = np.where((o[..., 2] > 0)[..., None], q, np.nan)
+        if not jacobians:
+            return q_masked
+        return q_masked, _assemble(J_o, q.shape[:-1], 3), _assemble(J_p, q.shape[:-1], self.dim)
+
+    def residual(self, x_px, y_px, o_cam, p, pixel_size_mm, jacobians: bool = False):
+        """THE measurement equation ``e = m(x, y; p) − q(o; p)`` (k, 2) px, NaN for ``o_z ≤ 0``; with
+        ``jacobians`` the tuple ``(e, J_o, J_p)``: ``∂e/∂o`` (k, 2, 3) and ``∂e/∂p`` (k, 2, dim)."""
+        x, y = _as_xy(x_px, y_px)
+        o = np.asarray(o_cam, dtype=float)
+        e, J_o, J_p = self.residual_columns(x, y, (o[..., 0], o[..., 1], o[..., 2]), self.columns(p),
+                                            pixel_size_mm, jacobians)
+        e = _stack_xy(e)
+        if not jacobians:
+            return e
+        return e, _assemble(J_o, e.shape[:-1], 3), _assemble(J_p, e.shape[:-1], self.dim)
+
+    # ------------------------------------------------------------------ raster ↔ direction
+
+    def raster_to_direction(self, x_px, y_px, p, pixel_size_mm):
+        """Raster centroid → unit direction in CF: ``[m/(F/a), 1] / ‖·‖`` (the distortion corrected)."""
+        m = self.measured(x_px, y_px, p, pixel_size_mm)
+        f_px = np.asarray(self.columns(p)[0] / pixel_size_mm)[..., None]
+        e = np.concatenate([m / f_px, np.ones(m.shape[:-1] + (1,))], axis=-1)
+        return e / np.linalg.norm(e, axis=-1, keepdims=True)
+
+    def _undistort_radius_px(self, r_ideal_px, p_cols, pixel_size_mm):
+        """Solve ``r g(s² r²) = r_ideal`` for the measured radius r (px) by Newton."""
+        F, _, _, k1, k2 = p_cols
+        s2 = (pixel_size_mm / F) ** 2
+        r = np.array(r_ideal_px, dtype=float, copy=True)
+        for _ in range(_INVERSE_MAX_ITER):
+            r2 = s2 * r * r
+            f = r * distortion_factor(r2, k1, k2) - r_ideal_px
+            fp = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
+            if np.any(fp <= 0):
+                raise ValueError(
+                    "direction_to_raster: the distortion polynomial is not monotonic at this radius "
+                    f"(k1={k1}, k2={k2}); the measured position is not unique"
+                )
+            step = f / fp
+            r = r - step
+            if not np.any(np.abs(step) >= _INVERSE_TOL_PX):  # NaN rows (behind the camera) stay NaN
+                break
+        else:
+            raise ValueError("direction_to_raster: Newton iteration did not converge")
+        return r
+
+    def direction_to_raster(self, s_cam, p, pixel_size_mm):
+        """Direction → *measured* raster (x, y) (..., 2): the ideal projection ``q``, then the inverse of
+        the radial correction (``r g(ρ²) = |q|`` by Newton, to ≪ 1e-6 px), plus (x0, y0).  NaN behind."""
+        cols = self.columns(p)
+        q = self.project(s_cam, p, pixel_size_mm)
+        r_ideal = np.linalg.norm(q, axis=-1)
+        r = self._undistort_radius_px(r_ideal, cols, pixel_size_mm)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.where(r_ideal > 0, r / np.where(r_ideal > 0, r_ideal, 1.0), 1.0)
+        return q * ratio[..., None] + _stack_xy(cols[1:3])
+
+    to_raster = direction_to_raster
+
+    def direction_to_ideal_raster(self, s_cam, p, pixel_size_mm):
+        """Direction → *ideal* raster ``(x0, y0) + q`` (no distortion)."""
+        cols = self.columns(p)
+        return self.project(s_cam, p, pixel_size_mm) + _stack_xy(cols[1:3])
+
+
+#: the camera model of the project: everything that needs the intrinsics' size, names or equation asks it
+CAMERA_MODEL = RadialCamera()
+
+
+# --------------------------------------------------------------------------- the functions of Intrinsics
+# (the model applied to one Intrinsics; kept for their callers)
+
+
 def measured_ideal_px(x_px, y_px, cam: Intrinsics):
     """Measured ideal-plane coordinates ``m = (x − x0, y − y0) · g(ρ²)`` in px."""
-    x, y = _as_xy(x_px, y_px)
-    dx, dy = x - cam.x0_px, y - cam.y0_px
-    s2 = (cam.pixel_size_mm / cam.focal_length_mm) ** 2
-    g = distortion_factor(s2 * (dx * dx + dy * dy), cam.k1, cam.k2)
-    return np.stack([dx * g, dy * g], axis=-1)
+    return CAMERA_MODEL.measured(x_px, y_px, cam.vector, cam.pixel_size_mm)
 
 
 def measured_ideal_px_jacobian(x_px, y_px, cam: Intrinsics):
-    """``∂m/∂p`` for ``p = [F, x0, y0, k1, k2]``: shape ``(n, 2, 5)``.
-
-    With ``s = a/F``, ``ρ² = s²(dx² + dy²)``, ``g = 1 + k1ρ² + k2ρ⁴``,
-    ``g' = dg/dρ² = k1 + 2k2ρ²``:
-    ``∂m_x/∂F = dx g' (−2ρ²/F)``,
-    ``∂m_x/∂x0 = −g + dx g' (−2s² dx)``, ``∂m_x/∂y0 = dx g' (−2s² dy)``,
-    ``∂m_x/∂k1 = dx ρ²``, ``∂m_x/∂k2 = dx ρ⁴`` (likewise for y).
-    """
+    """``∂m/∂p`` for ``p = [F, x0, y0, k1, k2]``: shape ``(n, 2, 5)`` (RadialCamera.measured_columns)."""
     x, y = _as_xy(x_px, y_px)
-    x, y = np.atleast_1d(x), np.atleast_1d(y)
-    F = cam.focal_length_mm
-    dx, dy = x - cam.x0_px, y - cam.y0_px
-    s2 = (cam.pixel_size_mm / F) ** 2
-    rho2 = s2 * (dx * dx + dy * dy)
-    g = distortion_factor(rho2, cam.k1, cam.k2)
-    gp = cam.k1 + 2.0 * cam.k2 * rho2
-    J = np.empty(x.shape + (2, 5))
-    for row, d in ((0, dx), (1, dy)):
-        J[..., row, 0] = d * gp * (-2.0 * rho2 / F)
-        J[..., row, 1] = d * gp * (-2.0 * s2 * dx)
-        J[..., row, 2] = d * gp * (-2.0 * s2 * dy)
-        J[..., row, 3] = d * rho2
-        J[..., row, 4] = d * rho2 * rho2
-    J[..., 0, 1] -= g
-    J[..., 1, 2] -= g
-    return J
+    return CAMERA_MODEL.measured(np.atleast_1d(x), np.atleast_1d(y), cam.vector, cam.pixel_size_mm, True)[1]
 
 
 def raster_to_direction(x_px, y_px, cam: Intrinsics):
     """Raster centroid → unit direction ``e`` in CF, with the distortion correction."""
-    m = measured_ideal_px(x_px, y_px, cam)
-    f_px = cam.focal_length_px
-    e = np.concatenate([m / f_px, np.ones(m.shape[:-1] + (1,))], axis=-1)
-    return e / np.linalg.norm(e, axis=-1, keepdims=True)
+    return CAMERA_MODEL.raster_to_direction(x_px, y_px, cam.vector, cam.pixel_size_mm)
 
 
 def project_ideal_px(s_cam, cam: Intrinsics):
-    """Predicted ideal-plane coordinates ``q = (F/a)(s_x/s_z, s_y/s_z)`` in px.
-
-    Directions with ``s_z ≤ 0`` (behind the camera) give NaN.
-    """
-    s = np.asarray(s_cam, dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sz = np.where(s[..., 2] > 0, s[..., 2], np.nan)
-        return cam.focal_length_px * s[..., :2] / sz[..., None]
+    """Predicted ideal-plane coordinates ``q = (F/a)(s_x/s_z, s_y/s_z)`` in px; NaN for ``s_z ≤ 0``."""
+    return CAMERA_MODEL.project(s_cam, cam.vector, cam.pixel_size_mm)
 
 
 def project_ideal_px_jacobians(s_cam, cam: Intrinsics):
@@ -156,68 +351,32 @@ def project_ideal_px_jacobians(s_cam, cam: Intrinsics):
     ``∂q/∂s = (F/a) [[1/s_z, 0, −s_x/s_z²], [0, 1/s_z, −s_y/s_z²]]``, ``∂q/∂F = q/F``.
     """
     s = np.atleast_2d(np.asarray(s_cam, dtype=float))
-    f_px = cam.focal_length_px
-    inv_z = 1.0 / s[..., 2]
-    J_s = np.zeros(s.shape[:-1] + (2, 3))
-    J_s[..., 0, 0] = f_px * inv_z
-    J_s[..., 1, 1] = f_px * inv_z
-    J_s[..., 0, 2] = -f_px * s[..., 0] * inv_z * inv_z
-    J_s[..., 1, 2] = -f_px * s[..., 1] * inv_z * inv_z
-    q = f_px * s[..., :2] * inv_z[..., None]
-    return J_s, q / cam.focal_length_mm
+    _, J_s, J_p = CAMERA_MODEL.project(s, cam.vector, cam.pixel_size_mm, jacobians=True)
+    return J_s, J_p[..., 0]
 
 
 def direction_to_ideal_raster(s_cam, cam: Intrinsics):
     """Direction → *ideal* raster coordinates ``(x0, y0) + q`` (no distortion)."""
-    return project_ideal_px(s_cam, cam) + np.array([cam.x0_px, cam.y0_px])
-
-
-def _undistort_radius_px(r_ideal_px, cam: Intrinsics):
-    """Solve ``r g(s² r²) = r_ideal`` for the measured radius r (px) by Newton."""
-    s2 = (cam.pixel_size_mm / cam.focal_length_mm) ** 2
-    k1, k2 = cam.k1, cam.k2
-    r = np.array(r_ideal_px, dtype=float, copy=True)
-    for _ in range(_INVERSE_MAX_ITER):
-        r2 = s2 * r * r
-        f = r * distortion_factor(r2, k1, k2) - r_ideal_px
-        fp = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
-        if np.any(fp <= 0):
-            raise ValueError(
-                "direction_to_raster: the distortion polynomial is not monotonic at this radius "
-                f"(k1={k1}, k2={k2}); the measured position is not unique"
-            )
-        step = f / fp
-        r = r - step
-        if not np.any(np.abs(step) >= _INVERSE_TOL_PX):  # NaN rows (behind the camera) stay NaN
-            break
-    else:
-        raise ValueError("direction_to_raster: Newton iteration did not converge")
-    return r
+    return CAMERA_MODEL.direction_to_ideal_raster(s_cam, cam.vector, cam.pixel_size_mm)
 
 
 def direction_to_raster(s_cam, cam: Intrinsics):
     """Direction → *measured* raster coordinates (x, y): ideal projection, then the
     inverse of the radial correction, solved by Newton to ≪ 1e-6 px.  NaN behind the camera.
     """
-    q = project_ideal_px(s_cam, cam)
-    r_ideal = np.linalg.norm(q, axis=-1)
-    r = _undistort_radius_px(r_ideal, cam)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.where(r_ideal > 0, r / np.where(r_ideal > 0, r_ideal, 1.0), 1.0)
-    return q * ratio[..., None] + np.array([cam.x0_px, cam.y0_px])
+    return CAMERA_MODEL.direction_to_raster(s_cam, cam.vector, cam.pixel_size_mm)
 
 
 def residual_px(x_px, y_px, s_cam, cam: Intrinsics):
     """Ideal-plane residual ``m(x, y; p) − q(s; p)`` in px (method.md §3)."""
-    return measured_ideal_px(x_px, y_px, cam) - project_ideal_px(s_cam, cam)
+    return CAMERA_MODEL.residual(x_px, y_px, s_cam, cam.vector, cam.pixel_size_mm)
 
 
 def residual_jacobian_intrinsics(x_px, y_px, s_cam, cam: Intrinsics):
     """``∂(m − q)/∂p``, shape ``(n, 2, 5)``: only F enters q."""
-    J = measured_ideal_px_jacobian(x_px, y_px, cam)
-    _, dq_dF = project_ideal_px_jacobians(s_cam, cam)
-    J[..., 0] -= dq_dF
-    return J
+    x, y = _as_xy(x_px, y_px)
+    s = np.atleast_2d(np.asarray(s_cam, dtype=float))
+    return CAMERA_MODEL.residual(np.atleast_1d(x), np.atleast_1d(y), s, cam.vector, cam.pixel_size_mm, True)[2]
 
 
 # --------------------------------------------------------------------------- OpenCV

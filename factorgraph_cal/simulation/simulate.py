@@ -8,7 +8,7 @@ frames are lost while it turns.  For each frame and camera:
     s_cam = R_vf_camᵀ R_enu_vfᵀ s_enu                            (true direction)
     s_cam' = Exp([δ_c + δ_r, 0]) s_cam                            (image motion: δ_c common to the
                                                                   (frame, camera), δ_r per star; rad)
-    (x, y) = direction_to_raster(s_cam'; true intrinsics) + ε     (ε: centroid noise,
+    (x, y) = direction_to_raster(s_cam'; true intrinsics) + ε     (camera.CAMERA_MODEL; ε: centroid noise,
                                                                   σ = √(σ_floor² + (σ_ref 10^(0.2 (m − m_ref)))²))
 
 Stars behind the camera, off the sensor or beyond ``zenith_limit_deg`` are
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import tomllib
+import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -40,7 +41,9 @@ from astropy import units as u
 from factorgraph_cal.sky import astrometry as am
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
+from factorgraph_cal.geometry.camera import CAMERA_MODEL
 from factorgraph_cal.sky.catalog import load_hipparcos
+from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.session import (
     _CAMERA_ID,
     Camera,
@@ -53,8 +56,10 @@ from factorgraph_cal.io.session import (
     TruthCamera,
     TruthFrame,
     Weather,
+    read_session,
+    write_session_files,
 )
-from factorgraph_cal.io.tables import Fail, brief, load_toml, parse_utc
+from factorgraph_cal.io.tables import Fail, SessionError, brief, load_toml, parse_utc
 from factorgraph_cal.constants import ARCSEC_RAD
 
 EARTH_RATE_DEG_PER_S = 360.0 / 86164.0905
@@ -161,8 +166,6 @@ MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configurat
 def warn_unknown_keys(base: dict, override: dict, prefix: str = "") -> None:
     """A key of ``override`` that the preset does not have is ignored by the simulator: say so (a typo
     would otherwise pass silently). Arrays of tables are compared with the keys of the preset's entries."""
-    import warnings
-
     for k, v in override.items():
         dotted = f"{prefix}{k}"
         if dotted in OPTIONAL_KEYS:
@@ -282,6 +285,13 @@ def _boresight_enu(R_enu_vf, cam: TrueCamera):
     return R_enu_vf @ cam.R_vf_cam @ np.array([0.0, 0.0, 1.0])
 
 
+def _raster_of(s_cam, cam: TrueCamera) -> np.ndarray:
+    """Measured raster (x, y) px of camera-frame directions (k, 3) under the true intrinsics: the model's
+    projection, then the inverse of its radial correction (CAMERA_MODEL.direction_to_raster, the
+    inverse of the measurement equation ``m(x, y; p) = q(s; p)``); NaN behind the camera."""
+    return CAMERA_MODEL.direction_to_raster(s_cam, cam.intrinsics.vector, cam.intrinsics.pixel_size_mm)
+
+
 def _half_diagonal_deg(cam: TrueCamera) -> float:
     f_px = cam.intrinsics.focal_length_px
     return float(np.degrees(np.arctan(0.5 * np.hypot(cam.width_px, cam.height_px) / f_px)))
@@ -373,7 +383,7 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                 delta = np.zeros((len(stars), 3))
                 delta[:, :2] = common + indep
                 s_obs = np.einsum("kij,kj->ki", rotations.exp_so3(delta), s_cam)
-                xy_true = cm.direction_to_raster(s_obs, c.intrinsics)
+                xy_true = _raster_of(s_obs, c)
                 mag = cat.mag[stars]
                 sig = np.hypot(noise["centroid_sigma_floor_px"],
                                noise["centroid_sigma_px"] * 10 ** (0.2 * (mag - noise["centroid_mag_ref"])))
@@ -487,12 +497,6 @@ def write_simulation(sim: Simulation, out, overwrite: bool = False) -> Path:
     """Write the simulated session into ``out`` (a path, or an outputs.OutputDir claimed before simulating),
     after reading it back from the staging: a configuration whose session breaks a rule of the format (a
     sensor of 0 px, a humidity of 70, …) is a ConfigError naming that rule, and nothing is written."""
-    import warnings
-
-    from factorgraph_cal.io.outputs import OutputDir
-    from factorgraph_cal.io.session import read_session, write_session_files
-    from factorgraph_cal.io.tables import SessionError
-
     if not isinstance(out, OutputDir):
         path = Path(out)
         if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
