@@ -3,7 +3,7 @@
     python scripts/bench_commits.py --old REV [--sizes 600,5000] [--repeats 3] [--methods ours_end_to_end,ours_solve]
 
 ``REV`` is checked out into a temporary git worktree; each repeat runs ``scripts/bench.py`` of the
-old tree and of this working tree (each with its own package first on ``PYTHONPATH``, alternating
+old tree and of this working tree (each importing its own package, trees.py; alternating
 old/new so that the machine's load drifts over both alike), one repeat each time; the table gives
 the medians per size and method and the new/old ratio. Sessions are simulated once per tree.
 """
@@ -12,21 +12,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+from trees import check_tree, tree_env
+
 REPO = Path(__file__).resolve().parent.parent
 
 
 def run_bench(root: Path, sizes: str, methods: str, workdir: Path) -> list[dict]:
     out = workdir / "rows.json"
-    env = dict(os.environ, PYTHONPATH=str(root))
+    env = tree_env(root, workdir / "site")
+    check_tree(root, env)
     subprocess.run([sys.executable, str(root / "scripts" / "bench.py"), "--sizes", sizes, "--methods", methods,
-                    "--repeats", "1", "--workdir", str(workdir), "--json", str(out)], check=True, env=env,
+                    "--repeats", "1", "--workdir", str(workdir), "--json", str(out)], check=True, env=env, cwd=root,
                    stdout=subprocess.DEVNULL)
     return json.loads(out.read_text())
 

@@ -5,8 +5,8 @@ and with this working tree, and compare rotations, intrinsics and covariances.
 
 Sessions: data/sample-session (joint and sequential) and the paper preset with 2-minute positions and
 1 % wrong ids (some duplicate ids among them) for each seed, simulated once by the new tree. ``REV``
-is checked out into a temporary git worktree; each tree calibrates in its own process with its
-package first on PYTHONPATH. Prints, per session, the largest difference of the rotations (rad), of
+is checked out into a temporary git worktree; each tree calibrates in its own process that imports
+that tree's package (trees.py: not the current directory's, not the editable install's). Prints, per session, the largest difference of the rotations (rad), of
 the intrinsics (relative), of the per-camera and joint covariances (relative to their largest entry).
 """
 
@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from trees import check_tree, tree_env
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -48,8 +49,9 @@ Path(sys.argv[2]).write_text(json.dumps(out))
 
 
 def calibrations(root: Path, sessions: dict, out: Path) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(root))
-    subprocess.run([sys.executable, "-c", WORKER, json.dumps(sessions), str(out)], check=True, env=env,
+    env = tree_env(root, out.parent / f"site-{out.stem}")
+    check_tree(root, env)
+    subprocess.run([sys.executable, "-c", WORKER, json.dumps(sessions), str(out)], check=True, env=env, cwd=root,
                    stderr=subprocess.DEVNULL)
     return json.loads(out.read_text())
 
