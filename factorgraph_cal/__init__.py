@@ -4,9 +4,12 @@ Data flow: session (io) → detection and identification (images) → astrometry
 and solvers (estimation) → results (io) → virtual camera and studies (analysis) → report and rerun
 (inspection). The numeric core (geometry) is plain NumPy, free of astropy.
 
-The facade below names what a script needs; each name is imported on first use (the package's own
-import stays light: ``fgcal`` handles SIGTERM before GTSAM and astropy load).
+The facade below names what a script needs; each name is imported on first use: every import of a
+submodule runs this file first, so it imports none of them (``import factorgraph_cal.io.tables`` loads
+neither GTSAM nor the estimation, and no submodule's import can come back here in a cycle).
 """
+
+import importlib
 
 __version__ = "0.1.0"
 
@@ -18,7 +21,7 @@ _FACADE = {
     "calibrate": "factorgraph_cal.estimation.calibrate",
     "Options": "factorgraph_cal.estimation.calibrate",
     "Calibration": "factorgraph_cal.estimation.calibrate",
-    "CalibrationError": "factorgraph_cal.estimation.calibrate",
+    "CalibrationError": "factorgraph_cal.errors",
     "read_results": "factorgraph_cal.io.results",
     "VirtualCamera": "factorgraph_cal.analysis.virtual_camera",
     "simulate": "factorgraph_cal.simulation.simulate",
@@ -31,7 +34,5 @@ __all__ = ["__version__", *_FACADE]
 
 def __getattr__(name):
     if name in _FACADE:
-        import importlib
-
         return getattr(importlib.import_module(_FACADE[name]), name)
     raise AttributeError(f"module 'factorgraph_cal' has no attribute {name!r}")

@@ -26,19 +26,30 @@ freedom), and the fraction of runs whose NEES lies within ``χ²_{0.025, 0.975}(
 
 from __future__ import annotations
 
+import csv
 import hashlib
+import io
 import json
 import math
 import tempfile
 import time
 import warnings
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal import __version__
+from factorgraph_cal.analysis import evaluate
+from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.estimation import calibrate as calmod
+from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.atomic import read_regular_file
 from factorgraph_cal.io.outputs import OutputDir
-from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.runs import engines
+from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.simulation.simulate import OPTIONAL_KEYS, ConfigError
 
 RUN_FORMAT = "factorgraph-cal-montecarlo-run/1"
 PARAMS = ("rot_x", "rot_y", "rot_z", "F_mm", "x0_px", "y0_px", "k1", "k2")
@@ -123,8 +134,6 @@ def rms_ratio_bounds(n_runs: int, level: float = 0.95) -> tuple[float, float]:
 def set_key(cfg: dict, assignment: str) -> None:
     """``--set a.b=value``: the value as JSON (numbers, strings in quotes, arrays) or a bare string. The key
     must be one of the configuration's (a misspelt key would silently run the default)."""
-    from factorgraph_cal.simulation.simulate import OPTIONAL_KEYS, ConfigError
-
     if "=" not in assignment or not assignment.split("=", 1)[0]:
         raise ConfigError(f"--set {assignment!r}: expected KEY=VALUE with a dotted key, e.g. noise.wrong_id_fraction=0.02")
     key, value = assignment.split("=", 1)
@@ -169,9 +178,6 @@ def _nees(e: np.ndarray, P: np.ndarray) -> float:
 
 def run_statistics(cal, truth) -> dict:
     """Errors of a calibration against a simulated session's truth, and what its covariance predicts."""
-    from factorgraph_cal.analysis import evaluate
-    from factorgraph_cal.geometry import rotations
-
     tru = {t.id: t for t in truth.cameras}
     est = [{"id": r.id, "R_vf_cam": r.R_vf_cam, "p": r.intrinsics, "pixel_size_mm": r.pixel_size_mm,
             "width_px": r.width_px, "height_px": r.height_px} for r in cal.cameras]
@@ -213,10 +219,6 @@ def run_seed(cfg: dict, seed: int, options) -> dict:
     Returns a small JSON-able dict; the session is removed. A seed that cannot be
     simulated or calibrated returns ``{"status": "failed", "error": ...}``.
     """
-    from factorgraph_cal.estimation import calibrate as cal
-    from factorgraph_cal.simulation import simulate as sim
-    from factorgraph_cal.io.session import read_session
-
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings(record=True) as caught, \
@@ -225,7 +227,7 @@ def run_seed(cfg: dict, seed: int, options) -> dict:
             out = sim.write_simulation(sim.simulate(cfg, seed=seed), Path(tmp) / f"s{seed}")
             s = read_session(out)
             t1 = time.perf_counter()
-            c = cal.calibrate(s, options)
+            c = calmod.calibrate(s, options)
             secs = time.perf_counter() - t1
             stats = run_statistics(c, s.truth)
     except Exception as exc:
@@ -239,13 +241,7 @@ def run_seed(cfg: dict, seed: int, options) -> dict:
 
 def study_key(cfg: dict, options) -> str:
     """What a run depends on besides its seed: the configuration, the options, the software version."""
-    from dataclasses import asdict
-
-    from factorgraph_cal import __version__
-
-    opts = asdict(options)
-    opts.pop("families", None)
-    text = json.dumps({"config": cfg, "options": opts, "software": __version__}, sort_keys=True, default=str)
+    text = json.dumps({"config": cfg, "options": _options_dict(options), "software": __version__}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -294,10 +290,14 @@ def aggregate(runs: list[dict]) -> dict:
     return out
 
 
-def _csv(rows: list[dict], columns: list[str]) -> str:
-    import csv
-    import io
+def _options_dict(options) -> dict:
+    """The options as recorded (their ``families``, the code of a caller, left out)."""
+    opts = asdict(options)
+    opts.pop("families", None)
+    return opts
 
+
+def _csv(rows: list[dict], columns: list[str]) -> str:
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(columns)
@@ -333,7 +333,7 @@ def runs_csv(runs: list[dict]) -> str:
 
 def plots(runs: list[dict], stats: dict, out_dir: Path) -> list[str]:
     """normalized_errors.png (e/σ per camera and parameter, against N(0, 1)), nees.png, mapping.png."""
-    import matplotlib
+    import matplotlib  # heavy (≈ 0.7 s with pyplot) and only the study's last step draws: loaded here
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -471,17 +471,13 @@ def study(cfg: dict, options, seeds: list[int], out, *, engine="local", jobs=Non
     committed as it finishes, so an interrupted study keeps the runs it finished (``--skip-done`` reuses
     them when configuration, options and software version are the same); the tables and plots last.
     """
-    from factorgraph_cal.runs.engines import validate
-
     say = say or (lambda m: None)
-    validate(engine, jobs, scheduler)
+    engines.validate(engine, jobs, scheduler)
     with OutputDir(Path(out), "montecarlo", say=say) as od:
         return _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, label)
 
 
 def _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, label) -> dict:
-    from factorgraph_cal.runs.engines import executor, run_jobs
-
     out = od.path
     key = study_key(cfg, options)
     runs: dict[int, dict] = {}
@@ -513,15 +509,12 @@ def _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, lab
 
     if todo:
         say(f"montecarlo: {len(todo)} runs {label}")
-        with executor(engine, jobs, scheduler, say=say) as ex:
-            run_jobs(ex, run_seed, [(cfg, seed, options) for seed in todo], on_done=done)
+        with engines.executor(engine, jobs, scheduler, say=say) as ex:
+            engines.run_jobs(ex, run_seed, [(cfg, seed, options) for seed in todo], on_done=done)
     ordered = [runs[s] for s in seeds]
     stats = aggregate(ordered)
     stats["failed"] = [{"seed": r["seed"], "error": r.get("error")} for r in ordered if r.get("status") != "ok"]
-    from dataclasses import asdict
-
-    opts = asdict(options)
-    opts.pop("families", None)
+    opts = _options_dict(options)
     files = {
         "montecarlo.csv": _csv(stats["parameters"], PARAM_COLUMNS),
         "nees.csv": _csv(stats["nees"], NEES_COLUMNS),

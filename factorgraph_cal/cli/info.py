@@ -5,20 +5,19 @@ from __future__ import annotations
 import numpy as np
 
 from factorgraph_cal.cli.common import EXIT_OK, printable
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.io.tables import parse_utc
+from factorgraph_cal.sky.astrometry import AstrometryError, as_utc_time, earth_orientation
 
 
 def _utc_seconds(canonical: str) -> float:
-    from factorgraph_cal.io.tables import parse_utc
-
     _, (days, ns) = parse_utc(canonical)
     return days * 86400.0 + ns * 1e-9
 
 
 def cmd_info(args) -> int:
     """Validate a session and summarize it."""
-    from factorgraph_cal.geometry import rotations
-    from factorgraph_cal.io.session import read_session
-
     s = read_session(args.session)
     out = []
     p = out.append
@@ -38,8 +37,6 @@ def cmd_info(args) -> int:
         e = s.earth_orientation
         p(f"EOP         given in session.toml: UT1−UTC {e.dut1_s:+.4f} s, xp {e.xp_arcsec:.4f}″, yp {e.yp_arcsec:.4f}″")
     else:
-        from factorgraph_cal.sky.astrometry import AstrometryError, as_utc_time, earth_orientation
-
         try:
             eop = earth_orientation(as_utc_time(list(s.frames.time_utc))).summary()
             p(f"EOP         {eop['source']}: UT1−UTC {eop['dut1_s'][0]:+.4f} … {eop['dut1_s'][1]:+.4f} s, "

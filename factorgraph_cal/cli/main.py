@@ -7,7 +7,9 @@ Exit status: 0 success, 2 invalid input (one line on stderr, no traceback),
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,15 +17,22 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal import __version__
+from factorgraph_cal.analysis.study import REFERENCES
+from factorgraph_cal.analysis.virtual_camera import SELECTIONS
 from factorgraph_cal.cli.calibrate import cmd_calibrate, cmd_report, cmd_view
 from factorgraph_cal.cli.common import EXIT_BAD_INPUT, _print_warning, printable
 from factorgraph_cal.cli.info import cmd_info
 from factorgraph_cal.cli.runs import cmd_batch, cmd_montecarlo
 from factorgraph_cal.cli.sessions import cmd_detect, cmd_simulate
 from factorgraph_cal.cli.virtual import cmd_attitude, cmd_study
-from factorgraph_cal.io.atomic import (
-    OutputPathError,
-)
+from factorgraph_cal.errors import CalibrationError
+from factorgraph_cal.estimation.detections import OutputError
+from factorgraph_cal.io.atomic import OutputPathError
+from factorgraph_cal.io.results import ResultsError
+from factorgraph_cal.io.tables import SessionError
+from factorgraph_cal.runs.engines import EngineError
+from factorgraph_cal.simulation.simulate import ConfigError, preset_names
+from factorgraph_cal.sky.astrometry import AstrometryError
 
 
 @contextmanager
@@ -31,9 +40,6 @@ def _sigterm_interrupts():
     """While inside (all of ``main``), SIGTERM (a job scheduler's or a kill's) ends a run as Ctrl-C does:
     pending jobs are cancelled, staging directories removed, the lock released (finished outputs stay and
     --skip-done resumes). The previous handler is restored on leaving."""
-    import signal
-    import threading
-
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -77,8 +83,6 @@ def _int_at_least(lo: int, hi: int | None = None):
 
 
 def add_selection_argument(c) -> None:
-    from factorgraph_cal.analysis.virtual_camera import SELECTIONS
-
     c.add_argument("--selection", choices=SELECTIONS, default="brightest",
                    help="which R stars: 'brightest' — the R brightest of the cameras together (the published rule; "
                         "default); 'balanced' — the cameras take turns, each one's brightest first, so that the R "
@@ -116,7 +120,32 @@ def add_engine_arguments(p) -> None:
                         "every worker")
     p.add_argument("--skip-done", action="store_true",
                    help="keep the outputs that are complete and verified from an earlier run; do the rest")
+    add_quiet_argument(p)
+
+
+def add_quiet_argument(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress messages")
+
+
+def add_preset_arguments(p, help: str) -> None:
+    """The simulation configuration (simulate, montecarlo): a preset and a TOML file overriding it."""
+    p.add_argument("--preset", default="paper", choices=preset_names(), help=help)
+    p.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
+
+
+def _command(sub, name: str, func, help: str, description: str, session: str | None = None,
+             output: str | None = None, calibration: bool = False) -> argparse.ArgumentParser:
+    """The parser of ``fgcal NAME``, which runs ``func(args)``; its first arguments, where given, the session
+    directory (``session`` their help), ``--calibration`` (results.json) and ``-o/--output`` (``output``)."""
+    p = sub.add_parser(name, help=help, description=description)
+    p.set_defaults(func=func)
+    if session is not None:
+        p.add_argument("session", type=Path, help=session)
+    if calibration:
+        p.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
+    if output is not None:
+        p.add_argument("-o", "--output", type=Path, help=output)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -126,61 +155,49 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"fgcal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    info = sub.add_parser("info", help="validate a session and summarize it",
-                          description="Validate a session directory (docs/session-format.md) and summarize it: "
-                                      "cameras, frames, time span, detections and identified fraction per camera.")
-    info.add_argument("session", type=Path, help="the session directory")
-    info.set_defaults(func=cmd_info)
+    _command(sub, "info", cmd_info, "validate a session and summarize it",
+             "Validate a session directory (docs/session-format.md) and summarize it: cameras, frames, time "
+             "span, detections and identified fraction per camera.", session="the session directory")
 
-    from factorgraph_cal.simulation.simulate import preset_names
-
-    sim = sub.add_parser("simulate", help="simulate a session with known truth",
-                         description="Simulate a calibration session of the real sky (Hipparcos, full astrometry) "
-                                     "with known truth (truth.toml), and write it in the session format.")
+    sim = _command(sub, "simulate", cmd_simulate, "simulate a session with known truth",
+                   "Simulate a calibration session of the real sky (Hipparcos, full astrometry) with known truth "
+                   "(truth.toml), and write it in the session format.")
     sim.add_argument("output", type=Path, help="the new session directory (new, empty, or an earlier fgcal session output, whose files are replaced)")
-    sim.add_argument("--preset", default="paper", choices=preset_names(),
-                     help="named configuration (default: paper, the published experiment)")
-    sim.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
+    add_preset_arguments(sim, "named configuration (default: paper, the published experiment)")
     sim.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0); same seed, same bytes")
     sim.add_argument("--images", action="store_true", help="also render 16-bit FITS frames")
-    sim.add_argument("--quiet", action="store_true", help="no progress messages")
-    sim.set_defaults(func=cmd_simulate)
+    add_quiet_argument(sim)
 
-    c = sub.add_parser("calibrate", help="calibrate the cameras' orientations and intrinsics",
-                       description="Estimate every camera's orientation relative to the reference camera (VF) and "
-                                   "its intrinsics from the identified stars of a session, with a GTSAM factor graph "
-                                   "solved by Levenberg–Marquardt, and their joint covariance.")
-    c.add_argument("session", type=Path, help="the session directory")
-    c.add_argument("-o", "--output", type=Path, help="output directory (default: SESSION-calibration/ beside it)")
+    c = _command(sub, "calibrate", cmd_calibrate, "calibrate the cameras' orientations and intrinsics",
+                 "Estimate every camera's orientation relative to the reference camera (VF) and its intrinsics "
+                 "from the identified stars of a session, with a GTSAM factor graph solved by "
+                 "Levenberg–Marquardt, and their joint covariance.", session="the session directory",
+                 output="output directory (default: SESSION-calibration/ beside it)")
     add_calibration_arguments(c)
     c.add_argument("--no-report", action="store_true", help="do not write OUT/report.html (fgcal report OUT later)")
     c.add_argument("--rrd", type=Path, metavar="FILE",
                    help="also save a rerun recording of the residuals (e.g. OUT/session.rrd; fgcal view OUT)")
-    c.add_argument("--quiet", action="store_true", help="no progress messages")
-    c.set_defaults(func=cmd_calibrate)
+    add_quiet_argument(c)
 
-    rp = sub.add_parser("report", help="write report.html of a calibration output directory",
-                        description="Plots and tables of a calibration (results.json and residuals.csv of fgcal "
-                                    "calibrate; figures 2 and 3 of fgcal study when OUT/study/ holds them) into "
-                                    "OUT/report.html, self-contained.")
+    rp = _command(sub, "report", cmd_report, "write report.html of a calibration output directory",
+                  "Plots and tables of a calibration (results.json and residuals.csv of fgcal calibrate; figures "
+                  "2 and 3 of fgcal study when OUT/study/ holds them) into OUT/report.html, self-contained.")
     rp.add_argument("output_dir", type=Path, metavar="OUT", help="output directory of fgcal calibrate")
-    rp.add_argument("--quiet", action="store_true", help="no progress messages")
-    rp.set_defaults(func=cmd_report)
+    add_quiet_argument(rp)
 
-    v = sub.add_parser("view", help="open the rerun recording of a calibration",
-                       description="Open OUT/session.rrd (or an .rrd file) in the rerun viewer where a display "
-                                   "exists; otherwise serve it on localhost and print the address to open.")
+    v = _command(sub, "view", cmd_view, "open the rerun recording of a calibration",
+                 "Open OUT/session.rrd (or an .rrd file) in the rerun viewer where a display exists; otherwise "
+                 "serve it on localhost and print the address to open.")
     v.add_argument("target", type=Path, metavar="OUT|FILE.rrd")
     v.add_argument("--web", action="store_true", help="serve to a web browser even where a display exists")
     v.add_argument("--port", type=_int_at_least(1, 65535), help="web viewer port (default: a free one)")
-    v.set_defaults(func=cmd_view)
 
-    d = sub.add_parser("detect", help="detect and identify the stars of a session's images",
-                       description="Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in "
-                                   "space, then tracking frame to frame with the Earth's rotation), and write a new "
-                                   "session whose detections.csv has star_id. The input is never modified.")
-    d.add_argument("session", type=Path, help="the session directory with images/<camera>/<frame> files")
-    d.add_argument("-o", "--output", type=Path, help="the new session (default: SESSION-detected beside it)")
+    d = _command(sub, "detect", cmd_detect, "detect and identify the stars of a session's images",
+                 "Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in space, then "
+                 "tracking frame to frame with the Earth's rotation), and write a new session whose "
+                 "detections.csv has star_id. The input is never modified.",
+                 session="the session directory with images/<camera>/<frame> files",
+                 output="the new session (default: SESSION-detected beside it)")
     d.add_argument("--k-sigma", type=_number_in(0, 1e3, what="a threshold in σ"), default=5.0, help="detection threshold in σ of the noise (default 5)")
     d.add_argument("--matched-filter-sigma-px", type=_number_in(0, 20, what="a PSF σ in px"), default=None,
                    metavar="SIGMA_PX",
@@ -196,58 +213,45 @@ def build_parser() -> argparse.ArgumentParser:
                         "measured as one)")
     d.add_argument("--max-centroids", type=_int_at_least(4), default=30,
                    help="brightest detections given to the lost-in-space solver (default 30; ≥ 4, a pattern)")
-    d.add_argument("--quiet", action="store_true", help="no progress messages")
-    d.set_defaults(func=cmd_detect)
+    add_quiet_argument(d)
 
-    a = sub.add_parser("attitude", help="per-frame attitude of the calibrated virtual camera",
-                       description="Attitude R_enu_vf of every frame from the pooled stars of the calibrated cameras "
-                                   "(Wahba), with its 1σ from the error model P_θ, to CSV.")
-    a.add_argument("session", type=Path, help="the session directory that was calibrated")
-    a.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
+    a = _command(sub, "attitude", cmd_attitude, "per-frame attitude of the calibrated virtual camera",
+                 "Attitude R_enu_vf of every frame from the pooled stars of the calibrated cameras (Wahba), with "
+                 "its 1σ from the error model P_θ, to CSV.", session="the session directory that was calibrated",
+                 calibration=True, output="CSV file (default: attitude.csv beside results.json)")
     a.add_argument("--cameras", help="comma-separated camera ids (default: all calibrated cameras)")
     a.add_argument("--brightest", type=_int_at_least(2), metavar="R",
                    help="use R stars, the brightest first (see --selection)")
     add_selection_argument(a)
-    a.add_argument("-o", "--output", type=Path, help="CSV file (default: attitude.csv beside results.json)")
-    a.set_defaults(func=cmd_attitude)
 
-    st = sub.add_parser("study", help="the published camera-configuration study",
-                        description="For every non-empty subset of cameras and R = 4 … 17 brightest stars: the "
-                                    "attitude error against the calibrated per-frame attitude, study.csv and the "
-                                    "figures 2 and 3 of the source.")
-    st.add_argument("session", type=Path, help="the session directory that was calibrated")
-    st.add_argument("--calibration", type=Path, required=True, help="results.json of fgcal calibrate")
-    st.add_argument("-o", "--output", type=Path, help="output directory (default: study/ beside results.json)")
+    st = _command(sub, "study", cmd_study, "the published camera-configuration study",
+                  "For every non-empty subset of cameras and R = 4 … 17 brightest stars: the attitude error "
+                  "against the calibrated per-frame attitude, study.csv and the figures 2 and 3 of the source.",
+                  session="the session directory that was calibrated", calibration=True,
+                  output="output directory (default: study/ beside results.json)")
     add_selection_argument(st)
-    from factorgraph_cal.analysis.study import REFERENCES
-
     st.add_argument("--reference", choices=REFERENCES, default="calibrated",
                     help="what θ_X is measured against: 'calibrated' — the calibrated per-frame attitude ψ_n "
                          "(the published study; default); 'truth' — a simulated session's true attitudes, the one "
                          "constant rotation between the true and the estimated VF removed (truth.toml needed)")
-    st.add_argument("--quiet", action="store_true", help="no progress messages")
-    st.set_defaults(func=cmd_study)
+    add_quiet_argument(st)
 
-    b = sub.add_parser("batch", help="calibrate many sessions, locally or on a Dask cluster",
-                       description="Calibrate every SESSION as fgcal calibrate does, one job each, into "
-                                   "DIR/<session directory name>/ (atomically, with the completion marker "
-                                   "batch.json); a failing session is reported and the others go on. Closing table "
-                                   "on stdout and DIR/batch.csv. Exit 1 if any session failed.")
+    b = _command(sub, "batch", cmd_batch, "calibrate many sessions, locally or on a Dask cluster",
+                 "Calibrate every SESSION as fgcal calibrate does, one job each, into DIR/<session directory "
+                 "name>/ (atomically, with the completion marker batch.json); a failing session is reported and "
+                 "the others go on. Closing table on stdout and DIR/batch.csv. Exit 1 if any session failed.")
     b.add_argument("sessions", type=Path, nargs="+", metavar="SESSION", help="session directories")
     b.add_argument("-o", "--output", type=Path, default=Path("batch-calibration"),
                    help="output directory (default: batch-calibration/)")
     add_engine_arguments(b)
     add_calibration_arguments(b)
-    b.set_defaults(func=cmd_batch)
 
-    m = sub.add_parser("montecarlo", help="simulate and calibrate many seeds: actual error against predicted",
-                       description="Simulate and calibrate RUNS seeds of a preset (each in a temporary directory, "
-                                   "removed after); per camera and parameter the actual error against the truth, "
-                                   "the predicted sigma, their ratio, and the NEES with its chi-square bounds; "
-                                   "montecarlo.csv, nees.csv, runs.csv, study.json and plots in DIR. "
-                                   "Exit 1 if any run failed.")
-    m.add_argument("--preset", default="paper", choices=preset_names(), help="simulation preset (default: paper)")
-    m.add_argument("--config", type=Path, help="TOML file whose tables override the preset's")
+    m = _command(sub, "montecarlo", cmd_montecarlo, "simulate and calibrate many seeds: actual error against predicted",
+                 "Simulate and calibrate RUNS seeds of a preset (each in a temporary directory, removed after); "
+                 "per camera and parameter the actual error against the truth, the predicted sigma, their ratio, "
+                 "and the NEES with its chi-square bounds; montecarlo.csv, nees.csv, runs.csv, study.json and "
+                 "plots in DIR. Exit 1 if any run failed.")
+    add_preset_arguments(m, "simulation preset (default: paper)")
     m.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration key, e.g. noise.wrong_id_fraction=0.02 (repeatable)")
     m.add_argument("--runs", type=_int_at_least(2), default=200, help="number of seeds (default 200)")
@@ -255,19 +259,19 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("-o", "--output", type=Path, help="output directory (default: montecarlo-PRESET/)")
     add_engine_arguments(m)
     add_calibration_arguments(m)
-    m.set_defaults(func=cmd_montecarlo)
     return parser
 
 
 def main(argv=None) -> int:
-    """``fgcal``: SIGTERM is Ctrl-C from the first line on (the imports of GTSAM and astropy take a while)."""
+    """``fgcal``: SIGTERM is Ctrl-C from here on. The modules (GTSAM, astropy) are loaded before, when this
+    one is imported: a SIGTERM then ends the process before it has begun anything."""
     try:
         with _sigterm_interrupts():
             return _main(argv)
     except KeyboardInterrupt:
         print("fgcal: interrupted", file=sys.stderr)
         return 130
-    except ImportError as exc:  # an interrupt during a lazy import surfaces as the module's ImportError
+    except ImportError as exc:  # an interrupt inside a deferred import (rerun, matplotlib …) surfaces so
         if isinstance(exc.__context__, KeyboardInterrupt):
             print("fgcal: interrupted", file=sys.stderr)
             return 130
@@ -275,14 +279,6 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from factorgraph_cal.estimation.calibrate import CalibrationError
-    from factorgraph_cal.inspection.residuals import OutputError
-    from factorgraph_cal.io.results import ResultsError
-    from factorgraph_cal.io.tables import SessionError
-    from factorgraph_cal.runs.engines import EngineError
-    from factorgraph_cal.simulation.simulate import ConfigError
-    from factorgraph_cal.sky.astrometry import AstrometryError
-
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.showwarning = _print_warning

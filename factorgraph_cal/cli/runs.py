@@ -4,17 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from factorgraph_cal.analysis import montecarlo as mc
 from factorgraph_cal.cli.calibrate import calibration_options
 from factorgraph_cal.cli.common import EXIT_FAILURE, EXIT_OK, _say
-from factorgraph_cal.io.atomic import (
-    refuse_input_overlap,
-)
+from factorgraph_cal.io.atomic import refuse_input_overlap
+from factorgraph_cal.runs import batch
+from factorgraph_cal.simulation.simulate import load_config
 
 
 def cmd_batch(args) -> int:
     """Calibrate many sessions, one job each, locally or on a Dask cluster."""
-    from factorgraph_cal.runs import batch
-
     say = _say(args)
     for sess in args.sessions:  # DIR/<session name>, replaced whole, against every session
         refuse_input_overlap(Path(args.output) / Path(sess).resolve().name, args.sessions, "batch output directory")
@@ -30,9 +29,6 @@ def cmd_batch(args) -> int:
 
 def cmd_montecarlo(args) -> int:
     """Simulate and calibrate many seeds: actual errors against predicted sigmas, NEES."""
-    from factorgraph_cal.analysis import montecarlo as mc
-    from factorgraph_cal.simulation.simulate import load_config
-
     say = _say(args)
     cfg = load_config(args.preset, args.config)
     for a in args.set:

@@ -3,54 +3,48 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say
-from factorgraph_cal.io.atomic import (
-    refuse_input_overlap,
-)
+from factorgraph_cal.images import identify
+from factorgraph_cal.io.atomic import refuse_input_overlap
 from factorgraph_cal.io.outputs import OutputDir
+from factorgraph_cal.io.session import read_session, write_session_files
+from factorgraph_cal.io.tables import SessionError
+from factorgraph_cal.simulation import simulate as sim
 
 
 def cmd_simulate(args) -> int:
     """Simulate a session with known truth and write it."""
-    from factorgraph_cal.simulation.simulate import load_config, simulate, write_simulation
-
     say = _say(args)
-    cfg = load_config(args.preset, args.config)
+    cfg = sim.load_config(args.preset, args.config)
     if args.config is not None:
         refuse_input_overlap(args.output, [args.config], "new session")
     with OutputDir(args.output, "session", say=say) as od:  # claimed before the simulation runs
         say(f"simulating preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
             + f", seed {args.seed}")
-        sim = simulate(cfg, seed=args.seed, images=args.images, progress=say)
-        out = write_simulation(sim, od)
+        result = sim.simulate(cfg, seed=args.seed, images=args.images, progress=say)
+        out = sim.write_simulation(result, od)
         _kept_note(od, say)
-    s = sim.session
+    s = result.session
     print(f"wrote {out}: {len(s.cameras)} cameras, {len(s.frames)} frames, {len(s.detections)} detections"
-          f" ({len(sim.wrong_rows)} wrong identifications)" + (f", {len(sim.image_arrays)} images" if args.images else ""))
+          f" ({len(result.wrong_rows)} wrong identifications)" + (f", {len(result.image_arrays)} images" if args.images else ""))
     return EXIT_OK
 
 
 def cmd_detect(args) -> int:
     """Detect and identify the stars of a session's images; write a new session with detections.csv."""
-    from dataclasses import replace
-
-    from factorgraph_cal.images.identify import detect_session
-    from factorgraph_cal.io.session import read_session, write_session_files
-
     say = _say(args)
     session = read_session(args.session)
     if not session.images:
-        from factorgraph_cal.io.tables import SessionError
-
         raise SessionError(args.session, "", "the session has no images/<camera>/<frame> files to detect stars in")
     src = Path(args.session).resolve()
     out = args.output or src.parent / f"{src.name}-detected"
     refuse_input_overlap(out, [src], "new session")
     with OutputDir(out, "session", say=say) as od:  # claimed before the detection runs
         say(f"detecting stars in {_count(len(session.images), 'image')} of {_count(len(session.cameras), 'camera')}")
-        dets, report = detect_session(session, say=say, k_sigma=args.k_sigma,
+        dets, report = identify.detect_session(session, say=say, k_sigma=args.k_sigma,
                                       matched_filter_sigma_px=args.matched_filter_sigma_px,
                                       median_background=args.median_background, keep_saturated=args.keep_saturated,
                                       max_centroids=args.max_centroids, deblend=not args.no_deblend)

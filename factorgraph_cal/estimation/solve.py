@@ -13,10 +13,13 @@ the error's change is round-off, and raising λ further only wastes iterations.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+
+from factorgraph_cal.errors import IndeterminateError
 
 
 @dataclass
@@ -107,22 +110,12 @@ def _damping_dims(dims: dict, lam: float) -> gtsam.GaussianFactorGraph:
     return damp
 
 
-class IndeterminateError(ValueError):
-    """The linearized system is singular near ``key`` (a variable no factor determines)."""
-
-    def __init__(self, key: int | None, message: str):
-        super().__init__(message)
-        self.key = key
-
-
 def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Marginals:
     """``gtsam.Marginals``, with GTSAM's indeterminate-system exception turned into an
     :class:`IndeterminateError` that carries the key it names."""
     try:
         return gtsam.Marginals(graph, values)
     except RuntimeError as exc:
-        import re
-
         m = re.search(r"Indeterminate linear system detected while working near variable\s+(\d+)", str(exc))
         if m is None:
             raise

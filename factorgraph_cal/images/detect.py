@@ -73,6 +73,7 @@ import cv2
 import numpy as np
 
 from factorgraph_cal.constants import MAD_SIGMA
+from factorgraph_cal.io.session import decode_image, mono_image
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,8 +109,6 @@ def read_frame(path, size_px: tuple[int, int] | None = None):
     (:func:`factorgraph_cal.io.session.read_image`), colour PNG/TIFF through :func:`to_mono`.  With
     ``size_px = (width_px, height_px)`` an image of another size is refused from its header, before
     decoding."""
-    from factorgraph_cal.io.session import decode_image, mono_image
-
     raw = decode_image(path, size_px)
     if (raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype in (np.uint8, np.uint16)
             and str(path).lower().endswith((".png", ".tif", ".tiff"))):

@@ -23,10 +23,16 @@ from pathlib import Path
 
 import erfa
 import numpy as np
+import tetra3rs
 
+from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.geometry.rotations import solve_wahba
+from factorgraph_cal.images.detect import detect_stars, median_frame, read_frame
+from factorgraph_cal.io.session import Detections, check_image_size
+from factorgraph_cal.sky.astrometry import _tt_parts, _utc_parts, as_utc_time
 from factorgraph_cal.sky.catalog import default_cache_dir, load_hipparcos
 
-_MAS_RAD = np.pi / (180 * 3600e3)
+_MAS_RAD = ARCSEC_RAD / 1e3
 _DB_PARAMS = dict(patterns_per_lattice_field=200, verification_stars_per_fov=300)
 MIN_CENTROIDS = 4
 
@@ -78,8 +84,6 @@ def align_to_hint(x_px, y_px, rank, width_px: int, height_px: int, R_hint, focal
     half-diagonal field angle) covers the corners.  Its pairs (one per detection, nearest to the winning shift)
     then give the attitude by Wahba (``c_i ∝ (x_i, y_i, f)``).  Returns ``R_cam_icrs`` or ``None``;
     the caller verifies it (tetra3rs' hinted solve, with its false-match probability)."""
-    from factorgraph_cal.geometry.rotations import solve_wahba
-
     X = np.stack([np.asarray(x_px, float) - width_px / 2, np.asarray(y_px, float) - height_px / 2], axis=1)
     X = X[np.argsort(-np.asarray(rank, float), kind="stable")[:n_detections]]
     f = float(focal_length_px)
@@ -136,8 +140,6 @@ def hipparcos_gdr3_bytes(mag_limit: float = 9.0) -> bytes:
 
 def solver_database(fov_deg: float, year: float, *, mag_limit: float = 9.0, cache_dir: Path | None = None):
     """A tetra3rs database for fields of 0.85–1.15 × ``fov_deg`` at ``year`` (rounded), cached."""
-    import tetra3rs
-
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     lo, hi = round(0.85 * fov_deg, 2), round(1.15 * fov_deg, 2)
     yr = round(float(year), 0)
@@ -208,16 +210,14 @@ def identify(x_px, y_px, flux, width_px: int, height_px: int, fov_deg: float, da
     ra, dec = np.degrees(np.arctan2(R[2, 1], R[2, 0])) % 360.0, np.degrees(np.arcsin(np.clip(R[2, 2], -1, 1)))
     return Identification("match_found", ids.astype(str), float(ra), float(dec), out.roll_deg,
                           float(np.degrees(2 * np.arctan(width_px / 2 / f))), n,
-                          float(np.degrees(rms_px / f) * 3600), out.false_match_probability, True, R,
-                          float(np.degrees(centre_sigma_px / f) * 3600))
+                          float(rms_px / f / ARCSEC_RAD), out.false_match_probability, True, R,
+                          float(centre_sigma_px / f / ARCSEC_RAD))
 
 
 def _solve(x_px, y_px, flux, w, h, fov_deg, db, *, hint=None, max_centroids: int = 30, hint_deg: float = 1.0,
            fov_max_error_deg: float | None = None, pattern_checking_stars: int | None = None):
     """One tetra3rs solve (lost in space, or tracking from ``hint`` = R_cam_icrs with ``strict_hint``):
     ``(star ids per detection, R_cam_icrs, result)`` or ``None``."""
-    import tetra3rs
-
     order = np.argsort(-np.asarray(flux), kind="stable")[:max_centroids]
     cents = [tetra3rs.Centroid(float(x_px[i] - w / 2), float(y_px[i] - h / 2), float(flux[i])) for i in order]
     kw = dict(fov_estimate_deg=fov_deg, image_width=int(w), image_height=int(h),
@@ -334,8 +334,6 @@ class DetectReport:
 
 def _R_itrs_icrs(time_utc) -> np.ndarray:
     """ICRS → ITRS (UT1 ≈ UTC, no polar motion: good to ~15″, enough for a tracking hint)."""
-    from factorgraph_cal.sky.astrometry import _tt_parts, _utc_parts, as_utc_time
-
     utc1, utc2 = _utc_parts(as_utc_time(time_utc))
     tt1, tt2 = _tt_parts(utc1, utc2)
     with warnings.catch_warnings():
@@ -367,9 +365,6 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
     by up to 3 (σ_i + σ_j) + 0.5° of the cameras' ``nominal_sigma_deg``) is first aligned to the
     detected stars by :func:`align_to_hint`.  Returns ``(Detections, DetectReport)``.
     """
-    from factorgraph_cal.images.detect import detect_stars, median_frame, read_frame
-    from factorgraph_cal.io.session import Detections, check_image_size
-
     say = say or (lambda m: None)
     cams = {c.id: c for c in session.cameras}
     for (cid, _), path in sorted(session.images.items()):  # from the headers, before the databases and decoding
@@ -476,8 +471,6 @@ def detect_session(session, *, say=None, k_sigma: float = 5.0, matched_filter_si
 
 
 def _jd(t: str) -> float:
-    from factorgraph_cal.sky.astrometry import as_utc_time
-
     return float(as_utc_time(t).jd)
 
 

@@ -12,6 +12,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from factorgraph_cal.inspection import report as rp
+from factorgraph_cal.estimation import detections as residuals
+from factorgraph_cal.inspection import viz
+from factorgraph_cal.estimation.detections import RESIDUALS_FILE
 from factorgraph_cal.io.atomic import OutputPathError, check_single_file_target
 
 RRD_MAGIC = b"RRF"  # every rerun recording starts so (RRF0 … RRF2)
@@ -39,13 +43,9 @@ def rrd_target(rrd, out, reserved=()) -> str | None:
 def write(od, session, cal, results_json: str, *, report: bool = True, rrd_file=None, say=None) -> list[str]:
     """Write residuals.csv, report.html and the recording of ``cal`` (a Calibration of ``session``): into
     ``od`` (an outputs.OutputDir), the recording into ``rrd_file`` (a staging Path) when given."""
-    from factorgraph_cal.inspection import report as rp
-    from factorgraph_cal.inspection import viz
-    from factorgraph_cal.inspection.residuals import RESIDUALS_FILE, residual_table
-
     say = say or (lambda m: None)
     say("residuals of every identified star")
-    table = residual_table(session, cal)
+    table = residuals.residual_table(session, cal)
     od.write(RESIDUALS_FILE, table.to_csv())
     names = [RESIDUALS_FILE]
     res = json.loads(results_json)  # the report shows what results.json says

@@ -11,8 +11,10 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
+import signal
 import stat
 import tempfile
+import threading
 from contextlib import contextmanager
 from pathlib import Path, PurePosixPath
 
@@ -155,9 +157,6 @@ def signals_deferred():
     on leaving: their few renames are not left half done by a Ctrl-C or a scheduler's kill (SIGKILL is
     the journal's job). Python's handlers are swapped for a recorder rather than the signals masked: a
     mask covers one thread, and the OS hands a process's signal to any thread (OpenBLAS, rerun …)."""
-    import signal
-    import threading
-
     if threading.current_thread() is not threading.main_thread():
         yield
         return

@@ -3,9 +3,11 @@ from FITS, PNG and TIFF, and FITS writing for simulated frames."""
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
+from astropy.io import fits
 
 from factorgraph_cal.io.model import IMAGE_EXTENSIONS
 from factorgraph_cal.io.tables import (
@@ -16,8 +18,6 @@ from factorgraph_cal.io.tables import (
 
 
 def _write_fits(path: Path, image: np.ndarray):
-    from astropy.io import fits
-
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"{path}: expected a 2-D uint8 or uint16 image, got {img.dtype} {img.shape}")
@@ -30,8 +30,6 @@ _TIFF_TYPES = {3: ("H", 2), 4: ("I", 4), 16: ("Q", 8)}  # SHORT, LONG, LONG8: st
 
 
 def _png_header(p: Path, head: bytes) -> tuple[int, int, int]:
-    import struct
-
     if len(head) < 26 or head[12:16] != b"IHDR":
         raise SessionError(p, "", "expected a PNG image: its IHDR header is missing")
     w, h = struct.unpack(">II", head[16:24])
@@ -40,8 +38,6 @@ def _png_header(p: Path, head: bytes) -> tuple[int, int, int]:
 
 def _tiff_header(p: Path, fh) -> tuple[int, int, int]:
     """Width, height and SamplesPerPixel of the first image (IFD) of a classic or Big TIFF."""
-    import struct
-
     fh.seek(0)
     head = fh.read(16)
     order = "<" if head[:2] == b"II" else ">"
@@ -75,8 +71,6 @@ def image_header(path) -> tuple[int, int, int]:
     ext = p.suffix.lower()
     try:
         if ext in (".fits", ".fit"):
-            from astropy.io import fits
-
             with fits.open(p, memmap=False, lazy_load_hdus=True) as hdul:
                 hdu = next((h for h in hdul if h.size > 0), None)  # h.size: bytes of data, from the header
                 if hdu is None:
@@ -122,15 +116,13 @@ def decode_image(path, size_px: tuple[int, int] | None = None) -> np.ndarray:
         check_image_size(p, size_px)
     try:
         if ext in (".fits", ".fit"):
-            from astropy.io import fits
-
             with fits.open(p, memmap=False) as hdul:
                 hdu = next((h for h in hdul if getattr(h, "data", None) is not None), None)
                 if hdu is None:
                     raise SessionError(p, "", "expected a FITS file with image data, found none")
                 img = np.array(hdu.data)
         else:
-            import cv2
+            import cv2  # OpenCV is heavy and only PNG/TIFF frames need it: loaded on the first one
 
             cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the error below says it
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)

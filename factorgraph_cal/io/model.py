@@ -14,18 +14,15 @@ import numpy as np
 
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.geometry.camera import Intrinsics
-from factorgraph_cal.sky.catalog import Catalog, load_hipparcos
+from factorgraph_cal.sky.catalog import Catalog, freeze_fields, frozen_array, load_hipparcos
 
 SESSION_FORMAT = "factorgraph-cal-session/1"
 IMAGE_EXTENSIONS = (".fits", ".fit", ".png", ".tif", ".tiff")
 _CAMERA_ID = re.compile(r"[A-Za-z0-9_-]+")
 _IMU_COLUMNS = ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2")
-
-
-def _frozen(a, dtype=None):
-    arr = np.array(a, dtype=dtype)
-    arr.setflags(write=False)
-    return arr
+# the numeric columns of stars.csv, in the order they are written (star_id first)
+_STAR_COLUMNS = ("ra_deg", "dec_deg", "pmra_mas_per_yr", "pmdec_mas_per_yr", "parallax_mas", "radial_velocity_km_s",
+                 "epoch_jyear", "mag")
 
 
 # ============================================================================ objects
@@ -120,12 +117,7 @@ class Frames:
     position: np.ndarray | None = None  # int64
 
     def __post_init__(self):
-        object.__setattr__(self, "frame", _frozen(self.frame, np.int64))
-        object.__setattr__(self, "time_utc", tuple(self.time_utc))
-        if self.exposure_s is not None:
-            object.__setattr__(self, "exposure_s", _frozen(self.exposure_s, float))
-        if self.position is not None:
-            object.__setattr__(self, "position", _frozen(self.position, np.int64))
+        freeze_fields(self, {"frame": np.int64, "time_utc": tuple, "exposure_s": float, "position": np.int64})
 
     def __len__(self):
         return len(self.frame)
@@ -141,14 +133,8 @@ class Detections:
     star_id: np.ndarray | None = None  # str, "" = not identified
 
     def __post_init__(self):
-        object.__setattr__(self, "frame", _frozen(self.frame, np.int64))
-        object.__setattr__(self, "camera", _frozen(self.camera, str))
-        object.__setattr__(self, "x_px", _frozen(self.x_px, float))
-        object.__setattr__(self, "y_px", _frozen(self.y_px, float))
-        if self.flux is not None:
-            object.__setattr__(self, "flux", _frozen(self.flux, float))
-        if self.star_id is not None:
-            object.__setattr__(self, "star_id", _frozen(self.star_id, str))
+        freeze_fields(self, {"frame": np.int64, "camera": str, "x_px": float, "y_px": float, "flux": float,
+                             "star_id": str})
 
     def __len__(self):
         return len(self.frame)
@@ -191,12 +177,7 @@ class StarTable:
     radial_velocity_km_s: np.ndarray | None = None
 
     def __post_init__(self):
-        for name in ("ra_deg", "dec_deg", "pmra_mas_per_yr", "pmdec_mas_per_yr", "parallax_mas",
-                     "epoch_jyear", "mag"):
-            object.__setattr__(self, name, _frozen(getattr(self, name), float))
-        if self.radial_velocity_km_s is not None:
-            object.__setattr__(self, "radial_velocity_km_s", _frozen(self.radial_velocity_km_s, float))
-        object.__setattr__(self, "star_id", tuple(self.star_id))
+        freeze_fields(self, {"star_id": tuple, **dict.fromkeys(_STAR_COLUMNS, float)})
 
     def __len__(self):
         return len(self.star_id)
@@ -214,8 +195,8 @@ class Imu:
     acc_m_s2: np.ndarray  # (n, 3) in MF
 
     def __post_init__(self):
-        object.__setattr__(self, "gyro_rad_s", _frozen(np.reshape(self.gyro_rad_s, (-1, 3)), float))
-        object.__setattr__(self, "acc_m_s2", _frozen(np.reshape(self.acc_m_s2, (-1, 3)), float))
+        object.__setattr__(self, "gyro_rad_s", frozen_array(np.reshape(self.gyro_rad_s, (-1, 3)), float))
+        object.__setattr__(self, "acc_m_s2", frozen_array(np.reshape(self.acc_m_s2, (-1, 3)), float))
         object.__setattr__(self, "time_utc", tuple(self.time_utc))
 
     def __len__(self):

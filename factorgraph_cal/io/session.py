@@ -17,6 +17,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.images import check_image_size, decode_image, image_header, mono_image, read_image
 from factorgraph_cal.io.model import (
@@ -224,8 +225,6 @@ def _parse_camera(file, i, raw, warn) -> Camera:
     sigma_deg = t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma")
     c_sig = t.number("centroid_sigma_px", required=False, lo=0, hi=MAX_CENTROID_SIGMA_PX, lo_open=True, unit="px",
                      what="a sigma")
-    from factorgraph_cal.geometry import camera as cm
-
     bad = cm.sensor_problem(cm.Intrinsics(F, pp[0], pp[1], k[0], k[1], a_um * 1e-3), w, h)
     if bad:
         raise SessionError(file, label, f"focal_length_mm, pixel_size_um and radial_distortion: {bad}; expected "

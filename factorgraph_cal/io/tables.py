@@ -24,7 +24,10 @@ from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Callable
 
+import erfa
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 
 class SessionError(ValueError):
@@ -269,8 +272,6 @@ def read_csv(path: Path, label: str, fail: Fail | None = None) -> RawTable:
 
 def read_parquet(path: Path, label: str) -> RawTable:
     try:
-        import pyarrow.parquet as pq
-
         table = pq.read_table(path)
         names = [str(n) for n in table.column_names]
         columns = {n: table.column(i).to_pylist() for i, n in enumerate(names)}
@@ -485,8 +486,6 @@ def parse_utc(text: str) -> tuple[str, tuple[int, int]]:
 
 
 def _has_leap_second(y: int, m: int, d: int) -> bool:
-    import erfa
-
     nxt = datetime(y, m, d) + timedelta(days=1)
     try:
         return erfa.dat(nxt.year, nxt.month, nxt.day, 0.0) - erfa.dat(y, m, d, 0.0) > 0.5
@@ -539,7 +538,4 @@ def write_csv(path: Path, columns: dict[str, list[str]]):
 
 
 def write_parquet(path: Path, columns: dict[str, list]):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     pq.write_table(pa.table(columns), path)

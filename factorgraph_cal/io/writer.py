@@ -8,9 +8,11 @@ from pathlib import Path
 from typing import Mapping
 
 import numpy as np
+import tomlkit
 
 from factorgraph_cal.io.images import _write_fits
-from factorgraph_cal.io.model import _CAMERA_ID, _IMU_COLUMNS, SESSION_FORMAT, Session, Truth
+from factorgraph_cal.io.model import _CAMERA_ID, _IMU_COLUMNS, _STAR_COLUMNS, SESSION_FORMAT, Session, Truth
+from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.tables import (
     SessionError,
     format_float,
@@ -80,32 +82,17 @@ def _table_columns(s: Session) -> dict[str, dict[str, tuple[list, list]]]:
     ints = lambda a: ([str(int(v)) for v in a], [int(v) for v in a])  # noqa: E731
     floats = lambda a: ([format_float(v) for v in a], [None if v != v else float(v) for v in a])  # noqa: E731
     strs = lambda a: ([str(v) for v in a], [str(v) if str(v) else None for v in a])  # noqa: E731
-    out = {}
-    f = s.frames
-    cols = {"frame": ints(f.frame), "time_utc": strs(f.time_utc)}
-    if f.exposure_s is not None:
-        cols["exposure_s"] = floats(f.exposure_s)
-    if f.position is not None:
-        cols["position"] = ints(f.position)
-    out["frames"] = cols
+
+    def columns(table, spec):  # the attributes of the columns' names, in order; an absent (None) one left out
+        return {name: cells(v) for name, cells in spec if (v := getattr(table, name)) is not None}
+
+    out = {"frames": columns(s.frames, [("frame", ints), ("time_utc", strs), ("exposure_s", floats),
+                                        ("position", ints)])}
     if s.detections is not None:
-        d = s.detections
-        cols = {"frame": ints(d.frame), "camera": strs(d.camera), "x_px": floats(d.x_px), "y_px": floats(d.y_px)}
-        if d.flux is not None:
-            cols["flux"] = floats(d.flux)
-        if d.star_id is not None:
-            cols["star_id"] = strs(d.star_id)
-        out["detections"] = cols
+        out["detections"] = columns(s.detections, [("frame", ints), ("camera", strs), ("x_px", floats),
+                                                   ("y_px", floats), ("flux", floats), ("star_id", strs)])
     if s.stars is not None:
-        st = s.stars
-        cols = {"star_id": strs(st.star_id), "ra_deg": floats(st.ra_deg), "dec_deg": floats(st.dec_deg),
-                "pmra_mas_per_yr": floats(st.pmra_mas_per_yr), "pmdec_mas_per_yr": floats(st.pmdec_mas_per_yr),
-                "parallax_mas": floats(st.parallax_mas)}
-        if st.radial_velocity_km_s is not None:
-            cols["radial_velocity_km_s"] = floats(st.radial_velocity_km_s)
-        cols["epoch_jyear"] = floats(st.epoch_jyear)
-        cols["mag"] = floats(st.mag)
-        out["stars"] = cols
+        out["stars"] = columns(s.stars, [("star_id", strs), *((c, floats) for c in _STAR_COLUMNS)])
     if s.imu is not None:
         m = s.imu
         cols = {"time_utc": strs(m.time_utc)}
@@ -124,8 +111,6 @@ def write_session(session: Session, out_dir, *, overwrite: bool = False, table_f
     A failure leaves nothing half-written. An existing non-empty ``out_dir`` is an error unless
     ``overwrite`` and it is an earlier fgcal session output (then only its files are replaced).
     """
-    from factorgraph_cal.io.outputs import OutputDir
-
     out = Path(out_dir)
     if session.path is not None and out.exists() and out.resolve() == Path(session.path).resolve():
         raise ValueError(f"{out}: is the session's own directory; a session is never written over its input")
@@ -145,8 +130,6 @@ def write_session_files(session: Session, od, *, table_format: str = "csv",
     written as FITS, named canonically ``images/<camera>/<frame:06d>.<ext>`` (camera ids checked
     against the format's ``[A-Za-z0-9_-]+`` before any path is made from them).
     """
-    import tomlkit
-
     if table_format not in ("csv", "parquet"):
         raise ValueError(f"table_format: expected 'csv' or 'parquet', got {table_format!r}")
     keys = set(session.images) | set(image_arrays or {})

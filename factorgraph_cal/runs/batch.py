@@ -15,15 +15,30 @@ others go on.
 
 from __future__ import annotations
 
+import csv
 import hashlib
+import io
 import json
 import time
 import traceback
 import warnings
+from dataclasses import asdict, replace
 from pathlib import Path
 
+from factorgraph_cal import __version__
+from factorgraph_cal.errors import CalibrationError
+from factorgraph_cal.estimation import calibrate as calmod
+from factorgraph_cal.images import identify
+from factorgraph_cal.estimation import detections as residuals
+from factorgraph_cal.estimation.detections import RESIDUALS_FILE
 from factorgraph_cal.io.atomic import OutputPathError, read_regular_file
 from factorgraph_cal.io.outputs import OutputDir, check_claimable, read_manifest, verify_files
+from factorgraph_cal.io.results import calibration_files, write_outputs
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.io.tables import SessionError
+from factorgraph_cal.runs import engines
+from factorgraph_cal.simulation.simulate import ConfigError
+from factorgraph_cal.sky.astrometry import AstrometryError
 
 MARKER = "batch.json"
 MARKER_FORMAT = "factorgraph-cal-batch/1"
@@ -34,18 +49,11 @@ def load_for_calibration(path, say=None):
     """The session as ``fgcal calibrate`` calibrates it: read, and when it has images but no
     detections, detect and identify its stars first. Raises ``SessionError`` when nothing
     identified is left to calibrate with."""
-    from dataclasses import replace
-
-    from factorgraph_cal.io.session import read_session
-    from factorgraph_cal.io.tables import SessionError
-
     say = say or (lambda m: None)
     session = read_session(path)
     if (session.detections is None or len(session.detections) == 0) and session.images:
-        from factorgraph_cal.images.identify import detect_session
-
         say(f"no detections.csv: detecting and identifying the stars of {len(session.images)} images first")
-        dets, report = detect_session(session, say=say)
+        dets, report = identify.detect_session(session, say=say)
         for line in report.lines():
             say(f"detect: {line}")
         session = replace(session, detections=dets)
@@ -74,8 +82,6 @@ def session_fingerprint(path) -> str:
 
 
 def options_dict(options) -> dict:
-    from dataclasses import asdict
-
     d = asdict(options)
     if d.pop("families", ()):
         raise ValueError("batch: Options.families cannot be recorded in batch.json")
@@ -83,8 +89,6 @@ def options_dict(options) -> dict:
 
 
 def marker_text(files: dict, session_path, fingerprint: str, options) -> str:
-    from factorgraph_cal import __version__
-
     return json.dumps({
         "format": MARKER_FORMAT,
         "software": f"factorgraph_cal {__version__}",
@@ -144,13 +148,6 @@ def calibrate_one(session_path: str, out_dir: str, options) -> dict:
 
     Never raises for a bad session: returns ``{"status": "failed", "error": ...}``.
     """
-    from factorgraph_cal.sky.astrometry import AstrometryError
-    from factorgraph_cal.estimation.calibrate import CalibrationError, calibrate
-    from factorgraph_cal.inspection.residuals import RESIDUALS_FILE, residual_table
-    from factorgraph_cal.io.results import calibration_files, write_outputs
-    from factorgraph_cal.simulation.simulate import ConfigError
-    from factorgraph_cal.io.tables import SessionError
-
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -159,11 +156,11 @@ def calibrate_one(session_path: str, out_dir: str, options) -> dict:
                 raise FileNotFoundError(f"{session_path}: no such session directory")
             fingerprint = session_fingerprint(session_path)
             session = load_for_calibration(session_path)
-            cal = calibrate(session, options)
+            cal = calmod.calibrate(session, options)
             files = calibration_files(cal)
             # residuals.csv as fgcal calibrate writes it, so that `fgcal report DIR/<session>` works later
             # (the report itself is left out: a batch is about throughput)
-            files[RESIDUALS_FILE] = residual_table(session, cal).to_csv()
+            files[RESIDUALS_FILE] = residuals.residual_table(session, cal).to_csv()
             files[MARKER] = marker_text(files, session_path, fingerprint, options)  # last: the dict keeps order
             write_outputs(out_dir, files)
             res = json.loads(files["results.json"])
@@ -202,10 +199,8 @@ def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, sc
 
     ``DIR`` is a batch output (outputs.OutputDir, locked for the whole batch); every ``DIR/<session>``
     is a calibration output of its own, checked before any job starts."""
-    from factorgraph_cal.runs.engines import executor, run_jobs, validate
-
     say = say or (lambda m: None)
-    validate(engine, jobs, scheduler)
+    engines.validate(engine, jobs, scheduler)
     out_dir = Path(out_dir)
     pairs = plan(sessions, out_dir)
     with OutputDir(out_dir, "batch", names=[SUMMARY], say=say) as od:
@@ -245,8 +240,8 @@ def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, sc
                     say(res["traceback"].rstrip())
 
         if todo:
-            with executor(engine, jobs, scheduler, say=say) as ex:
-                run_jobs(ex, calibrate_one, [(str(pairs[k][0]), str(pairs[k][1]), options) for k in todo],
+            with engines.executor(engine, jobs, scheduler, say=say) as ex:
+                engines.run_jobs(ex, calibrate_one, [(str(pairs[k][0]), str(pairs[k][1]), options) for k in todo],
                          on_done=done)
         od.write(SUMMARY, summary_csv(rows))
         od.commit()
@@ -255,9 +250,6 @@ def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, sc
 
 def summary_csv(rows: list[dict]) -> str:
     """One line per (session, camera): status, σ0, mapping σ, seconds; failed sessions with their error."""
-    import csv
-    import io
-
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["session", "status", "sigma0", "camera", "mapping_sigma_arcsec", "seconds", "error"])

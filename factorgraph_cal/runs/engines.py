@@ -19,8 +19,11 @@ the same on every worker (a shared file system).
 
 from __future__ import annotations
 
+import importlib
+import logging
+import multiprocessing
 import os
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 
 ENGINES = ("local", "dask")
@@ -43,8 +46,8 @@ def validate(engine: str, jobs: int | None, scheduler: str | None) -> None:
     if scheduler and engine != "dask":
         raise EngineError("--scheduler needs --engine dask")
     if engine == "dask":
-        try:
-            import distributed  # noqa: F401
+        try:  # dask is an optional extra, and heavy: imported here (and only for it) to check it is there
+            importlib.import_module("distributed")
         except ImportError:
             raise EngineError("--engine dask needs dask.distributed, an optional extra: "
                               "pip install 'factorgraph_cal[dask]'") from None
@@ -57,8 +60,6 @@ def executor(engine: str = "local", jobs: int | None = None, scheduler: str | No
     say = say or (lambda m: None)
     validate(engine, jobs, scheduler)
     if engine == "local":
-        import multiprocessing
-
         n = jobs or default_jobs()
         say(f"engine local: {n} worker process{'es' if n > 1 else ''}")
         with _single_threaded_blas():
@@ -103,9 +104,7 @@ def _single_threaded_blas():
 
 @contextmanager
 def _dask_executor(jobs, scheduler, say):
-    try:
-        import logging
-
+    try:  # dask is an optional extra, and heavy: loaded only for --engine dask
         from dask.distributed import Client, LocalCluster
     except ImportError:
         raise EngineError("--engine dask needs dask.distributed, an optional extra: "
@@ -145,8 +144,6 @@ def run_jobs(ex: Executor, fn, jobs: list[tuple], on_done=None) -> list:
     job itself did not catch (a worker that died, a task the cluster gave up on) yields
     ``{"status": "failed", "error": ...}`` in its place instead of ending the others.
     """
-    from concurrent.futures import as_completed
-
     futures = {ex.submit(fn, *args): k for k, args in enumerate(jobs)}
     results = [None] * len(jobs)
     for fut in as_completed(futures):

@@ -29,17 +29,21 @@ from __future__ import annotations
 
 import functools
 import os
+import pickle
 import tempfile
 import warnings
 from dataclasses import dataclass
 from types import SimpleNamespace
 
+import astropy
+import astropy_iers_data
 import erfa
 import numpy as np
 from astropy.time import Time
 from astropy.utils import iers
 
 from factorgraph_cal.io.session import Site
+from factorgraph_cal.sky.catalog import default_cache_dir
 
 iers.conf.auto_download = False
 iers.conf.auto_max_age = None
@@ -155,13 +159,6 @@ def _eop_table():
     cache directory: parsing the bundled text tables costs ≈ 1 s per process, unpickling ≈ 15 ms.  The
     cache is keyed by the astropy and astropy-iers-data versions, so an update
     of either is picked up; a cache that does not load is rebuilt, never trusted."""
-    import pickle
-
-    import astropy
-    import astropy_iers_data
-
-    from factorgraph_cal.sky.catalog import default_cache_dir
-
     key = f"astropy {astropy.__version__} | astropy-iers-data {astropy_iers_data.__version__}"
     cache_file = default_cache_dir() / "iers-table.pkl"
     try:
