@@ -21,7 +21,7 @@ import pytest
 import helpers
 from factorgraph_cal.simulation import simulate as sim
 from factorgraph_cal.cli import main
-from factorgraph_cal.inspection.residuals import read_residuals
+from factorgraph_cal.estimation.detections import read_residuals
 from factorgraph_cal.io.session import read_session
 
 # the quiver/coverage/… plots are 90 dpi figures of ≥ 5 × 3.4 in: anything smaller is a broken figure
@@ -62,9 +62,12 @@ def with_images(tmp_path_factory):
 
 
 def test_residuals_reproduce_the_solver(small):
-    """The recomputed residuals are the solver's: the used-star RMS per camera equals results.json's
+    """The record's residuals are the solver's: the used-star RMS per camera equals results.json's
     residual_rms_px (both float64 from the same equation; CSV floats round-trip exactly, so 1e-12
-    relative is rounding in the sums), and the status counts equal results.json's."""
+    relative is rounding in the sums), and its weights and statuses tell what results.json counts: the
+    stars in the fit (finite weight) per camera, the down-weighted ones (weight < 1: outliers and the
+    misidentified the fit kept at weight 0), and those beyond the zenith limit (beyond_zenith, or
+    misidentified beyond it)."""
     session, out = small
     res = json.loads((out / "results.json").read_text())
     t = read_residuals(out / "residuals.csv")
@@ -73,13 +76,18 @@ def test_residuals_reproduce_the_solver(small):
         m = (t.camera == cam["id"]) & (t.status == "used")
         rms = np.sqrt(np.mean((t.ex_px[m] ** 2 + t.ey_px[m] ** 2) / 2))
         assert rms == pytest.approx(cam["residual_rms_px"], rel=1e-12)
-        n_cam = int(np.sum((t.camera == cam["id"]) & np.isin(t.status, ["used", "outlier"])))
+        n_cam = int(np.sum((t.camera == cam["id"]) & np.isfinite(t.weight)))
         assert n_cam == cam["n_stars"]
-    assert int(np.sum(t.status == "outlier")) == res["n_outliers"] >= 1
+        assert np.all(t.weight[m] == 1.0) and np.all(t.sigma_px[m] > 0)
+    down = t.weight < 1.0
+    assert int(np.sum((t.status == "misidentified") & down)) >= 1  # the 2 % wrong ids: some fall in the fit
+    assert set(t.status[down]) <= {"outlier", "misidentified"} and np.all(down[t.status == "outlier"])
+    assert int(np.sum(down)) == res["n_outliers"]
     assert sorted(map(tuple, res["outliers"])) == sorted(
-        (int(f), c, s) for f, c, s in zip(t.frame[t.status == "outlier"], t.camera[t.status == "outlier"],
-                                          t.star_id[t.status == "outlier"]))
-    assert int(np.sum(t.status == "beyond_zenith")) == len(res["excluded"]["beyond_zenith_limit"])
+        (int(f), c, s) for f, c, s in zip(t.frame[down], t.camera[down], t.star_id[down]))
+    beyond = (t.status == "beyond_zenith") | ((t.status == "misidentified") & (t.zenith_deg > res["zenith_limit_deg"]))
+    assert int(np.sum(beyond)) == len(res["excluded"]["beyond_zenith_limit"])
+    assert np.all(np.isnan(t.weight[beyond]))
     # predicted positions: within 1 px of the measured centroid for the used stars (residuals ~0.1 px)
     used = t.status == "used"
     assert np.max(np.hypot(t.x_px[used] - t.x_pred_px[used], t.y_px[used] - t.y_pred_px[used])) < 1.0
@@ -280,7 +288,7 @@ def read_rrd(path):
     return reader, info
 
 
-def _expected_entities(camera_ids, images: bool, outlier_cams=()):
+def _expected_entities(camera_ids, images: bool, outlier_cams=(), misidentified_cams=()):
     ents = {"/info", "/world/sphere", "/world/axes", "/world/stars", "/world/vf", "/attitude/psi_deg",
             "/attitude/theta_deg", "/attitude/gamma_deg"}
     for c in camera_ids:
@@ -290,6 +298,8 @@ def _expected_entities(camera_ids, images: bool, outlier_cams=()):
             ents.add(f"/{c}/image")
     for c in outlier_cams:
         ents.add(f"/{c}/image/outliers")
+    for c in misidentified_cams:
+        ents.add(f"/{c}/image/misidentified")
     if outlier_cams:
         ents.add("/world/outliers")
     return ents
@@ -301,7 +311,8 @@ def assert_recording_matches(rrd, session, out, images: bool):
     reader, info = read_rrd(rrd)
     assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # the default blueprint is embedded
     outlier_cams = sorted(set(t.camera[t.status == "outlier"].tolist()))
-    assert set(info["rows"]) == _expected_entities(session.camera_ids, images, outlier_cams)
+    misidentified_cams = sorted(set(t.camera[t.status == "misidentified"].tolist()))
+    assert set(info["rows"]) == _expected_entities(session.camera_ids, images, outlier_cams, misidentified_cams)
     static = {"/info", "/world/sphere", "/world/axes"} | {f"/{c}/image/sensor" for c in session.camera_ids} | {
         f"/world/vf/{c}" for c in session.camera_ids} | {f"/world/vf/{c}/boresight" for c in session.camera_ids}
     assert info["static"] == static
@@ -323,6 +334,8 @@ def assert_recording_matches(rrd, session, out, images: bool):
         assert info["rows"][f"/rms/{c}"] == len(np.unique(t.frame[mc & (t.status == "used")]))
         if c in outlier_cams:
             assert info["instances"][f"/{c}/image/outliers"] == int(np.sum(mc & (t.status == "outlier")))
+        if c in misidentified_cams:
+            assert info["instances"][f"/{c}/image/misidentified"] == int(np.sum(mc & (t.status == "misidentified")))
         if images:
             assert info["rows"][f"/{c}/image"] == sum(1 for k in session.images if k[0] == c)
     assert info["instances"]["/world/stars"] == len(t)

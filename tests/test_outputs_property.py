@@ -54,7 +54,7 @@ def template(tmp_path_factory):
     from dataclasses import replace
 
     from factorgraph_cal.images import identify
-    from factorgraph_cal.inspection import residuals
+    from factorgraph_cal.estimation import detections as residuals
     from factorgraph_cal.analysis import study
     from factorgraph_cal.estimation.calibrate import Options, calibrate
     from factorgraph_cal.analysis.montecarlo import run_seed
@@ -128,7 +128,7 @@ def stubs(template):
     from factorgraph_cal.images import identify
     from factorgraph_cal.analysis import montecarlo
     from factorgraph_cal.inspection import report
-    from factorgraph_cal.inspection import residuals
+    from factorgraph_cal.estimation import detections as residuals
     from factorgraph_cal.analysis import study
     from factorgraph_cal.inspection import viz
 

@@ -20,6 +20,11 @@ angle of ``R̂ᵀ R_true D``, D the one constant rotation between the true and t
 averaged over the frames, is left out). Nested estimates share their errors, so the difference to ψ_n
 has the variance Var(sub) − Var(ψ_n) and is not the error of the subset where ψ_n is not much better
 than the subset — the case for the multi-camera configurations at ≈ 1″.
+
+The stars are ``virtual_camera.frame_stars``: on the calibrated session the calibration's detection
+record (residuals.csv, status ``used``: the misidentified, duplicate-id, beyond-zenith and outlier
+stars the calibration excluded stay excluded, no astrometry is run again); on another session one run
+of the astrometry under the same rules.
 """
 
 from __future__ import annotations
@@ -31,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.geometry import rotations
 from factorgraph_cal.analysis import virtual_camera as vcm
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.tables import SessionError
 
 R_RANGE = range(4, 18)
 
@@ -64,8 +70,6 @@ def truth_reference(session, vc: vcm.VirtualCamera) -> tuple[dict, float]:
     ``D`` is the rotation nearest to ``Σ_n R_true,nᵀ R_ψ,n`` (SVD): the one constant rotation between the
     true VF and the VF the calibration defines (through the reference camera's estimated orientation and
     principal point), which every configuration shares and which no attitude can see."""
-    from factorgraph_cal.io.tables import SessionError
-
     truth_file = Path(session.path or ".") / "truth.toml"
     if session.truth is None:
         raise SessionError(truth_file, "", "the study against the truth needs a simulated session (truth.toml, "
@@ -185,7 +189,7 @@ def _angles(a, b):
 
 def figures(rows, theta_series, residuals, out_dir, selection="brightest", reference="calibrated") -> list:
     """figure3.png (a: σ_X(R) per configuration; b: θ_X per frame at R = 5) and figure2.png."""
-    import matplotlib
+    import matplotlib  # deferred: the figures alone need it, and it is slow to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -23,6 +23,16 @@ and the parts of ``P_θ = Cov(θ)``, returned separately:
 
 ``total`` is their sum; ``calibration_jacobian`` is ∂θ/∂(calibration parameters), so that the
 error of the *difference* of two attitudes from the same calibration can be predicted too.
+
+The stars of each frame (:func:`frame_stars`): on the session that was calibrated they come from the
+calibration's detection record (``residuals.csv`` beside results.json, estimation/detections.py) —
+the rows of status ``used``, with the catalog directions the calibration computed — so the stars the
+calibration excluded (misidentified, beyond the zenith limit, duplicate ids, outliers) stay excluded
+and the astrometry is not run again. The record is the session's when every identified detection is
+in it with the same frame time and centroid (residuals.session_rows). On any other session the
+astrometry runs once, with the calibration's model, zenith limit and refraction, and the same rules
+are applied: the zenith limit, the duplicate-id rule (io.session.duplicate_id_mask) and the
+calibration's outliers.
 """
 
 from __future__ import annotations
@@ -32,10 +42,14 @@ from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
-from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.estimation import detections as rs
+from factorgraph_cal.io.results import read_results
 from factorgraph_cal.io.session import duplicate_id_mask
+from factorgraph_cal.io.tables import SessionError
+from factorgraph_cal.sky import astrometry as am
 
 PARTS = ("fluctuation", "image_motion", "intrinsics", "orientation", "cross")
 
@@ -60,12 +74,13 @@ class VirtualCamera:
     reference: str
     frames: dict  # frame number → calibrated R_enu_vf
     outliers: frozenset  # (frame, camera, star_id) down-weighted in the calibration
+    detections: rs.DetectionTable | None = None  # the calibration's record (residuals.csv), None if not there
 
     @classmethod
     def from_results(cls, path, session) -> "VirtualCamera":
-        """From a calibration's results.json and its session (for the centroid sigmas)."""
-        from factorgraph_cal.io.results import read_results
-
+        """From a calibration's results.json and its session (for the centroid sigmas); with the
+        detection record ``residuals.csv`` beside it when there is one and ``session`` has the calibrated
+        session's name (frame_stars checks the rest)."""
         res = read_results(path)
         cams = {}
         for c in res["cameras"]:
@@ -81,15 +96,26 @@ class VirtualCamera:
                    sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res.get("refraction", True),
                    res["reference_camera"],
                    {f["frame"]: np.array(f["rotation"]) for f in res["frames"]},
-                   frozenset(tuple(o) for o in res["outliers"]))
+                   frozenset(tuple(o) for o in res["outliers"]), _record_beside(path, res, session))
 
     def directions_vf(self, camera_id: str, x_px, y_px) -> np.ndarray:
+        """Unit directions in VF of raster centroids of camera ``camera_id`` (calibrated intrinsics), (k, 3)."""
         c = self.cameras[camera_id]
         return cm.raster_to_direction(x_px, y_px, c.intrinsics) @ c.R_vf_cam.T
 
     def sigma_rad(self, camera_id: str) -> float:
+        """The per-star noise of camera ``camera_id`` as an angle, rad."""
         c = self.cameras[camera_id]
         return c.sigma_px / c.intrinsics.focal_length_px
+
+
+def _record_beside(results_path, res: dict, session) -> rs.DetectionTable | None:
+    """The detection record residuals.csv beside ``results_path`` when there is one and ``session`` is
+    named as the calibrated session (a record that is there but malformed is an OutputError)."""
+    path = Path(results_path).parent / rs.RESIDUALS_FILE
+    if not path.is_file() or res.get("session") != session.name:
+        return None
+    return rs.read_residuals(path)
 
 
 def pooled_attitude(e_vf, s_enu, sigma_rad) -> np.ndarray:
@@ -183,34 +209,43 @@ class FrameStars:
     brightness: np.ndarray  # flux, or 10^(−0.4 mag) where the session has no flux
 
 
-def frame_stars(session, vc: VirtualCamera) -> dict:
-    """Per frame the identified stars of the calibrated cameras, without the calibration's outliers
-    and stars beyond the zenith limit, sorted brightest first (by flux, else by catalog magnitude)."""
-    from factorgraph_cal.sky import astrometry as am
-
-    from factorgraph_cal.io.tables import SessionError
-
+def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
+    """Per frame the identified stars of the calibrated cameras that the calibration used, sorted
+    brightest first (by flux, else by catalog magnitude; ties in detection order): from the calibration's
+    record when it is this session's, else from one run of the astrometry with the calibration's rules
+    (module docstring). ``say`` is told which."""
+    say = say or (lambda m: None)
     det = session.detections
     if det is None or det.star_id is None or not np.any(det.identified):
         raise SessionError(Path(session.path or ".") / "detections.csv", "",
                            "no identified stars (no star_id column, or all empty): the virtual camera needs the "
                            "stars the calibration used")
-    d = am.session_star_directions(session, vc.model, vc.zenith_limit_deg, refraction=vc.refraction)
-    cat = session.catalog()
-    rows = d.detection_index
-    mag = cat.mag[cat.index_of(det.star_id[rows])]
+    table = vc.detections
+    rows = rs.session_rows(table, session) if table is not None else None
+    if rows is not None:
+        say(f"stars from the calibration's record ({rs.RESIDUALS_FILE}): {int(np.sum(table.status == 'used'))} used")
+        ok = (table.status == "used") & np.isin(table.camera, list(vc.cameras))
+        s_enu, mag = table.s_enu, table.mag
+    else:
+        say(f"astrometry ({vc.model} model) for {int(np.sum(det.identified))} identified detections: no record of "
+            "the calibration for this session")
+        d = am.session_star_directions(session, vc.model, vc.zenith_limit_deg, refraction=vc.refraction)
+        rows, s_enu = d.detection_index, d.s_enu
+        cat = session.catalog()
+        mag = cat.mag[cat.index_of(det.star_id[rows])]
+        ok = ~d.beyond_limit & np.isin(det.camera[rows], list(vc.cameras))
+        ok &= ~duplicate_id_mask(det.frame[rows], det.camera[rows], det.star_id[rows], ~d.beyond_limit)  # as calibrated
+        ok &= np.array([(int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])) not in vc.outliers for r in rows])
     bright = det.flux[rows] if det.flux is not None else np.full(len(rows), np.nan)
-    bright = np.where(np.isfinite(bright), bright, 10 ** (-0.4 * mag))
-    ok = ~d.beyond_limit & np.isin(det.camera[rows], list(vc.cameras))
-    ok &= ~duplicate_id_mask(det.frame[rows], det.camera[rows], det.star_id[rows], ~d.beyond_limit)  # as calibrated
-    ok &= np.array([(int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])) not in vc.outliers for r in rows])
+    bright = np.where(np.isfinite(bright), bright, 10 ** (-0.4 * np.asarray(mag, float)))
     out = {}
     frames = det.frame[rows]
     for f in np.unique(frames[ok]):
         k = np.flatnonzero(ok & (frames == f))
+        k = k[np.argsort(rows[k], kind="stable")]  # detection order, then brightest first
         k = k[np.argsort(-bright[k], kind="stable")]
         r = rows[k]
-        out[int(f)] = FrameStars(int(f), det.camera[r], det.x_px[r], det.y_px[r], d.s_enu[k], bright[k])
+        out[int(f)] = FrameStars(int(f), det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k])
     return out
 
 

@@ -1,15 +1,26 @@
-"""``fgcal calibrate``, ``fgcal report``, ``fgcal view``: a calibration and its inspection."""
+"""``fgcal calibrate``, ``fgcal report``, ``fgcal view``: a calibration and its inspection.
+
+The calibration carries its detection record (``Calibration.detections``, estimation/detections.py),
+written as residuals.csv; ``fgcal report`` and the recording read it, nothing recomputes the astrometry.
+"""
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say, printable
+from factorgraph_cal.estimation.calibrate import Options, calibrate
+from factorgraph_cal.inspection import files as inspection  # residuals.csv, report.html, the --rrd recording
+from factorgraph_cal.inspection import report, viz
+from factorgraph_cal.estimation.detections import MISIDENTIFIED_DEG
 from factorgraph_cal.io.atomic import (
     refuse_input_overlap,
     staged_file,
 )
 from factorgraph_cal.io.outputs import OutputDir
+from factorgraph_cal.io.results import calibration_files
+from factorgraph_cal.runs.batch import load_for_calibration
 
 
 def default_output(session_dir: Path) -> Path:
@@ -19,8 +30,6 @@ def default_output(session_dir: Path) -> Path:
 
 def calibration_options(args):
     """The calibrate.Options of the shared calibration arguments (calibrate, batch, montecarlo)."""
-    from factorgraph_cal.estimation.calibrate import Options
-
     return Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
                    robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
                    zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
@@ -29,15 +38,18 @@ def calibration_options(args):
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")
 
 
+def _record_line(table) -> str:
+    """The detection record in one line: rows per status (a misidentified star's catalog direction lies
+    more than MISIDENTIFIED_DEG from its detection)."""
+    counts = table.counts()
+    text = ", ".join(f"{n} {s.replace('_', ' ')}" for s, n in counts.items())
+    mis = "misidentified" in counts
+    note = f" (catalog star > {MISIDENTIFIED_DEG:g}° from its detection: a wrong id)" if mis else ""
+    return f"detections: {text}{note}"
+
+
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
-    from contextlib import ExitStack
-
-    from factorgraph_cal.estimation.calibrate import calibrate
-    from factorgraph_cal.inspection import files as inspection  # issue 8: residuals.csv, report.html, the --rrd recording
-    from factorgraph_cal.io.results import calibration_files
-    from factorgraph_cal.runs.batch import load_for_calibration
-
     say = _say(args)
     out = args.output or default_output(args.session)
     refuse_input_overlap(out, [args.session], "output directory")
@@ -57,6 +69,7 @@ def cmd_calibrate(args) -> int:
         say(f"calibrating {session.name!r}: {_count(len(session.cameras), 'camera')}, "
             f"{_count(len(session.frames), 'frame')} ({opts.mode}, {opts.model} model)")
         cal = calibrate(session, opts, say=say)
+        say(_record_line(cal.detections))
         files = calibration_files(cal)
         for name, text in files.items():
             od.write(name, text)
@@ -73,8 +86,6 @@ def cmd_calibrate(args) -> int:
 
 def cmd_report(args) -> int:
     """report.html of a calibration output directory (results.json, residuals.csv, study figures)."""
-    from factorgraph_cal.inspection import report
-
     say = _say(args)
     out = Path(args.output_dir)
     if not out.is_dir():
@@ -89,6 +100,4 @@ def cmd_report(args) -> int:
 
 def cmd_view(args) -> int:
     """Open a calibration's rerun recording (native viewer, or served on localhost without a display)."""
-    from factorgraph_cal.inspection import viz
-
     return viz.view(args.target, web=args.web, web_port=args.port)

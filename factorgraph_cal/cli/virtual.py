@@ -1,11 +1,22 @@
-"""``fgcal attitude`` and ``fgcal study``: the calibrated virtual camera."""
+"""``fgcal attitude`` and ``fgcal study``: the calibrated virtual camera.
+
+Both read the calibration's results.json and, on the session that was calibrated, its detection record
+``residuals.csv`` beside it: the stars are the record's ``used`` ones, and the astrometry is not run
+again (analysis/virtual_camera.py, frame_stars). On another session the astrometry runs once.
+"""
 
 from __future__ import annotations
 
+import csv
+import io
 import sys
 from pathlib import Path
 
+from factorgraph_cal.analysis import study
+from factorgraph_cal.analysis.virtual_camera import VirtualCamera, attitude_of, frame_stars, sigma_arcsec
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say
+from factorgraph_cal.estimation.calibrate import ypr_sigma_arcsec
+from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.atomic import (
     OutputPathError,
     check_single_file_target,
@@ -13,13 +24,13 @@ from factorgraph_cal.io.atomic import (
     staged_file,
 )
 from factorgraph_cal.io.outputs import OutputDir, refuse_interrupted
+from factorgraph_cal.io.results import ResultsError
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.io.tables import SessionError
 
 
 def _virtual_camera(args):
-    from factorgraph_cal.analysis.virtual_camera import VirtualCamera
-    from factorgraph_cal.io.results import ResultsError
-    from factorgraph_cal.io.session import read_session
-
+    """The session and the VirtualCamera of ``args.calibration`` (with its detection record when there)."""
     refuse_interrupted(Path(args.calibration).parent, "calibration output")
     session = read_session(args.session)
     try:
@@ -27,8 +38,6 @@ def _virtual_camera(args):
     except (ResultsError, FileNotFoundError):
         raise
     except (OSError, ValueError, KeyError) as exc:
-        from factorgraph_cal.io.tables import SessionError
-
         raise SessionError(args.calibration, "", f"expected the results.json of a calibration of this session: "
                                                  f"{exc}") from None
     return session, vc
@@ -40,13 +49,7 @@ ATTITUDE_HEADER = ("frame,time_utc,psi_deg,theta_deg,gamma_deg,psi_sigma_arcsec,
 
 def cmd_attitude(args) -> int:
     """Per-frame attitude of the virtual camera, with its 1σ from P_θ, to CSV."""
-    import csv
-    import io
-
-    from factorgraph_cal.analysis.virtual_camera import attitude_of, frame_stars, sigma_arcsec
-    from factorgraph_cal.estimation.calibrate import ypr_sigma_arcsec
-    from factorgraph_cal.geometry import rotations
-
+    say = _say(args)
     out = args.output or Path(args.calibration).parent / "attitude.csv"
     refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV", replaced_whole=False)
     check_single_file_target(out, lambda head: head.startswith(ATTITUDE_HEADER.encode()), "attitude CSV")
@@ -61,7 +64,7 @@ def cmd_attitude(args) -> int:
     if args.selection != "brightest" and not args.brightest:
         print(f"fgcal: warning: --selection {args.selection} has no effect without --brightest R "
               "(all stars are used)", file=sys.stderr)
-    stars = frame_stars(session, vc)
+    stars = frame_stars(session, vc, say)
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
@@ -78,8 +81,6 @@ def cmd_attitude(args) -> int:
                     f"{sigma_arcsec(parts['total']):.3f}", n])
         n_ok += 1
     if n_ok == 0:
-        from factorgraph_cal.io.tables import SessionError
-
         need = f"{args.brightest} " if args.brightest else "2 "
         raise SessionError(args.session, "", f"no frame has {need}usable identified stars of {'+'.join(cams)} "
                                              "(nothing written)")
@@ -95,9 +96,6 @@ STUDY_FILES = ("study.csv", "figure2.png", "figure3.png")
 
 def cmd_study(args) -> int:
     """The published configuration study: σ_X(R) per camera subset, study.csv and figures."""
-    from factorgraph_cal.analysis import study
-    from factorgraph_cal.analysis.virtual_camera import frame_stars
-
     say = _say(args)
     out = args.output or Path(args.calibration).parent / "study"
     refuse_input_overlap(out, [args.session, args.calibration], "study directory")
@@ -109,7 +107,7 @@ def cmd_study(args) -> int:
             say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
         say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over "
             f"{_count(len(session.frames), 'frame')}, selection {args.selection}, reference {args.reference}")
-        stars = frame_stars(session, vc)
+        stars = frame_stars(session, vc, say)
         rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth)
         residuals = study.star_residuals_arcsec(vc, stars)
         od.write("study.csv", study.study_csv(rows))

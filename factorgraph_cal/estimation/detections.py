@@ -1,21 +1,47 @@
-"""Per-star residuals of a calibration: the table that the report and the rerun recording read.
+"""The detection record of a calibration: one row per identified detection, built once by the
+calibration from what it knew (``Calibration.detections``), written as ``residuals.csv`` beside
+results.json, and read by every later stage — ``fgcal report``, the rerun recording, the virtual
+camera (``fgcal attitude``, ``fgcal study``) — instead of recomputing the astrometry.
 
-Recomputed from the session and the solved :class:`~factorgraph_cal.estimation.calibrate.Calibration`
-with the measurement equation of factors.py (method.md §5), star by star:
+:func:`detection_table` takes the calibration's star directions (the one astrometry run), its problem
+(the star blocks with their final IRLS weights and sigmas) and its fit. The residual of a star in the
+fit is the fit's own (``Fit.residuals_after``); a star left out of the fit but in a calibrated
+(frame, camera) gets one from the same measurement equation, ``factors.star_residuals``, at the
+solution (method.md §5):
 
     s_cam = R_vf_camᵀ R_enu_vfᵀ s_enu         (catalog star into the camera frame)
-    o     = Exp([t, 0]) s_cam                  (the (frame, camera)'s estimated image motion t, rad)
+    o     = Exp([t, 0]) s_cam                  (the (frame, camera)'s estimated image motion t, rad; 0 if none)
     e     = m(x, y; p) − q(o; p)               (ideal-plane residual, px: what the solver minimized)
     (x_pred, y_pred) = direction_to_raster(o)  (where the catalog star is predicted on the raster, px)
 
-Every identified detection of the session is a row, with a ``status``: ``used`` (full weight),
-``outlier`` (down-weighted by the robust loss), ``beyond_zenith``, ``duplicate_id``,
-``frame_excluded`` (its frame was not calibrated), ``camera_excluded``.  Rows whose frame and
-camera were calibrated carry a residual even when excluded; the others have NaN there (so does the
-predicted position of a star whose ideal point lies beyond the sensor diagonal, e.g. a misidentified one).
+Columns (``COLUMNS``): frame, time_utc, t_s, camera, star_id, mag, zenith_deg, s_enu_{x,y,z}, x_px, y_px,
+x_pred_px, y_pred_px, ex_px, ey_px, radius_px, ``weight`` (the final IRLS weight, 1 full; NaN when not
+in the fit), ``sigma_px`` (the star's noise sigma in the final solve: the centroid sigma times the
+estimated noise scale; NaN when not in the fit), status.
 
-Written by ``fgcal calibrate`` as ``residuals.csv`` beside results.json, so ``fgcal report OUT``
-works later without the session.
+``status`` says why, the first that applies:
+
+* ``misidentified`` — in a calibrated (frame, camera), the catalog star, through the calibrated
+  solution, lies more than ``MISIDENTIFIED_DEG`` (1°) from the measured direction (or behind the
+  camera). No error of the astrometry or of a calibration comes near: all of the refraction at the
+  horizon is 35′, and the sample's misidentifications lie 5° and more off (its true stars within
+  10″). So a wrong id is called so whether the calibration excluded it as beyond the zenith limit (a
+  wrong id's catalog star is anywhere on the sky), as one of a duplicate pair (its partner stays
+  ``duplicate_id``) or gave it weight 0 in the fit; a wrong id within 1° of its detection shows as
+  an ``outlier``;
+* ``beyond_zenith`` — beyond the zenith limit (left out of the fit), not misidentified;
+* ``duplicate_id`` — the same id twice in one (frame, camera): the calibration excludes both;
+* ``camera_excluded`` / ``frame_excluded`` — its camera (no usable star) or its frame (fewer than 3
+  usable stars) was not calibrated: there is no solution to judge the star by;
+* ``outlier`` — in the fit, down-weighted by the robust loss (weight < 1);
+* ``used`` — in the fit at full weight.
+
+Which are in the fit is told by ``weight`` (finite), not by the status: a misidentified star that the
+calibration kept (weight 0 from the robust loss, or 1 without it) has its weight there.
+
+Rows of a calibrated (frame, camera) carry a residual whatever their status; the others have NaN
+there (so does the predicted position of a star whose ideal point lies beyond the sensor diagonal).
+Files of an earlier version (no weight, sigma_px, no ``misidentified``) are still read, with NaN weights.
 """
 
 from __future__ import annotations
@@ -27,25 +53,32 @@ from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import factors
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.io.session import duplicate_id_mask
+from factorgraph_cal.io.tables import float_column, int_column, parse_utc, read_csv, str_column
 
 RESIDUALS_FILE = "residuals.csv"
+MISIDENTIFIED_DEG = 1.0  # catalog star this far from its detection: a wrong id (module docstring)
 
 
 class OutputError(ValueError):
     """A file of a calibration output directory is not what fgcal wrote (the message names it)."""
 
 
-STATUSES = ("used", "outlier", "beyond_zenith", "duplicate_id", "frame_excluded", "camera_excluded")
+STATUSES = ("used", "outlier", "misidentified", "beyond_zenith", "duplicate_id", "frame_excluded",
+            "camera_excluded")
+EXCLUDED = ("misidentified", "beyond_zenith", "duplicate_id", "frame_excluded", "camera_excluded")
 COLUMNS = ("frame", "time_utc", "t_s", "camera", "star_id", "mag", "zenith_deg", "s_enu_x", "s_enu_y", "s_enu_z",
-           "x_px", "y_px", "x_pred_px", "y_pred_px", "ex_px", "ey_px", "radius_px", "status")
+           "x_px", "y_px", "x_pred_px", "y_pred_px", "ex_px", "ey_px", "radius_px", "weight", "sigma_px", "status")
+OLD_COLUMNS = tuple(c for c in COLUMNS if c not in ("weight", "sigma_px"))  # residuals.csv before the record
 _FLOAT_COLUMNS = ("t_s", "mag", "zenith_deg", "s_enu_x", "s_enu_y", "s_enu_z", "x_px", "y_px", "x_pred_px",
-                  "y_pred_px", "ex_px", "ey_px", "radius_px")
+                  "y_pred_px", "ex_px", "ey_px", "radius_px", "weight", "sigma_px")
 
 
 @dataclass
-class ResidualTable:
+class DetectionTable:
     """Column arrays, one row per identified detection (see the module docstring)."""
 
     frame: np.ndarray  # int64
@@ -65,13 +98,15 @@ class ResidualTable:
     ex_px: np.ndarray  # ideal-plane residual m − q
     ey_px: np.ndarray
     radius_px: np.ndarray  # |(x, y) − principal point|
+    weight: np.ndarray  # final IRLS weight (1 full), NaN when not in the fit
+    sigma_px: np.ndarray  # noise sigma of the final solve, NaN when not in the fit
     status: np.ndarray  # str, one of STATUSES
 
     def __len__(self) -> int:
         return len(self.frame)
 
-    def select(self, mask) -> "ResidualTable":
-        return ResidualTable(**{c: getattr(self, c)[mask] for c in COLUMNS})
+    def select(self, mask) -> "DetectionTable":
+        return DetectionTable(**{c: getattr(self, c)[mask] for c in COLUMNS})
 
     @property
     def s_enu(self) -> np.ndarray:
@@ -80,6 +115,10 @@ class ResidualTable:
     @property
     def norm_px(self) -> np.ndarray:
         return np.hypot(self.ex_px, self.ey_px)
+
+    def counts(self) -> dict[str, int]:
+        """Rows per status, in the order of STATUSES, the statuses present only."""
+        return {s: int(np.sum(self.status == s)) for s in STATUSES if np.any(self.status == s)}
 
     def to_csv(self) -> str:
         buf = io.StringIO(newline="")
@@ -91,28 +130,31 @@ class ResidualTable:
         return buf.getvalue()
 
 
+ResidualTable = DetectionTable  # the name before the record carried weights and statuses of its own
+
+
 def _cell(name: str, v) -> str:
     if name in _FLOAT_COLUMNS:
         return "" if not np.isfinite(v) else repr(float(v))
     return str(v)
 
 
-def read_residuals(path) -> ResidualTable:
-    """Read ``residuals.csv``; a missing file is FileNotFoundError, a malformed one OutputError, both naming
-    the file and what was expected."""
+def read_residuals(path) -> DetectionTable:
+    """Read ``residuals.csv`` (also one of an earlier version, without weight and sigma_px: NaN there); a
+    missing file is FileNotFoundError, a malformed one OutputError, both naming the file and what was expected."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; expected the per-star residuals that fgcal calibrate writes "
                                 f"beside results.json (re-run fgcal calibrate)")
-    from factorgraph_cal.io.tables import float_column, int_column, read_csv, str_column
-
     raw = read_csv(path, str(path), lambda where, message: OutputError(f"{path}: {where + ': ' if where else ''}"
                                                                       f"{message} (re-run fgcal calibrate)"))
-    if tuple(raw.columns) != COLUMNS:
+    if tuple(raw.columns) not in (COLUMNS, OLD_COLUMNS):
         raise OutputError(f"{path}: expected the header {','.join(COLUMNS)}, got {','.join(raw.columns)[:200]!r}")
     data = {}
     for name in COLUMNS:
-        if name == "frame":
+        if name not in raw.columns:
+            data[name] = np.full(raw.n_rows, np.nan)
+        elif name == "frame":
             data[name] = int_column(raw, name)
         elif name in _FLOAT_COLUMNS:
             data[name] = float_column(raw, name, allow_empty=True)
@@ -121,8 +163,6 @@ def read_residuals(path) -> ResidualTable:
     bad = set(data["status"].tolist()) - set(STATUSES)
     if bad:
         raise OutputError(f"{path}: column 'status': unknown values {sorted(bad)} (expected {', '.join(STATUSES)})")
-    from factorgraph_cal.io.tables import parse_utc
-
     first = {}
     for k, t in enumerate(data["time_utc"].tolist()):  # one parse per frame time, not per star
         first.setdefault(t, k)
@@ -139,95 +179,147 @@ def read_residuals(path) -> ResidualTable:
         if nonfinite.size:
             raise OutputError(f"{path}: row {int(nonfinite[0]) + 2}: column {name!r}: expected a finite number "
                               "for a used star")
-    return ResidualTable(**data)
+    w = data["weight"]
+    off = np.flatnonzero(np.isfinite(w) & ((w < 0) | (w > 1)))
+    if off.size:
+        raise OutputError(f"{path}: row {int(off[0]) + 2}: column 'weight': expected an IRLS weight in [0, 1]")
+    return DetectionTable(**data)
 
 
 def _utc_seconds(canonical: str) -> float:
-    from factorgraph_cal.io.tables import parse_utc
-
     _, (days, ns) = parse_utc(canonical)
     return days * 86400.0 + ns * 1e-9
 
 
-def residual_table(session, cal) -> ResidualTable:
-    """Recompute every identified detection's residual from ``session`` and the solved ``cal``."""
-    from factorgraph_cal.sky import astrometry as am
-    from factorgraph_cal.estimation import graph as gr
-
+def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionTable:
+    """The record of every identified detection of ``session`` (module docstring), from the calibration's
+    ``directions`` (astrometry.StarDirections), its ``problem`` (graph.Problem: blocks with the final IRLS
+    weights and sigmas, their detection rows) and its ``fit`` (estimator.Fit: residuals and solution)."""
     det = session.detections
-    o = cal.options
-    directions = am.session_star_directions(session, o.model, cal.zenith_limit_deg, refraction=o.refraction)
     rows = directions.detection_index
     n = len(rows)
+    pos = np.full(len(det) if det is not None else 0, -1, dtype=np.int64)  # detection row → table row
+    pos[rows] = np.arange(n)
     cat = session.catalog()
-    frame = det.frame[rows].astype(np.int64)
-    camera = det.camera[rows].astype(str)
-    star_id = det.star_id[rows].astype(str)
-    mag = cat.mag[cat.index_of(star_id)] if n else np.zeros(0)
+    frame = det.frame[rows].astype(np.int64) if n else np.zeros(0, dtype=np.int64)
+    camera = det.camera[rows].astype(str) if n else np.zeros(0, dtype=str)
+    star_id = det.star_id[rows].astype(str) if n else np.zeros(0, dtype=str)
+    x_px = det.x_px[rows].astype(float) if n else np.zeros(0)
+    y_px = det.y_px[rows].astype(float) if n else np.zeros(0)
+    mag = np.asarray(cat.mag[cat.index_of(star_id)], dtype=float) if n else np.zeros(0)
     times = list(session.frames.time_utc)
     secs = np.array([_utc_seconds(t) for t in times])
     t0 = secs.min() if len(secs) else 0.0
     time_utc = np.array([times[i] for i in directions.frame_index], dtype=str) if n else np.zeros(0, dtype=str)
     t_s = secs[directions.frame_index] - t0 if n else np.zeros(0)
+    s_enu = np.asarray(directions.s_enu, dtype=float).reshape(n, 3)
 
-    cams = {c.id: (i, c) for i, c in enumerate(cal.cameras)}
-    frames = {f: (k, R) for k, (f, R, _) in enumerate(cal.frames)}
-    I = len(cal.cameras)
-    outliers = set(map(tuple, cal.outliers))
-    status = np.full(n, "used", dtype=object)
-    # the same id twice in one (frame, camera) within the zenith limit: calibrate excludes both
-    dup = duplicate_id_mask(frame, camera, star_id, ~directions.beyond_limit)
-    x_pred, y_pred = np.full(n, np.nan), np.full(n, np.nan)
-    ex, ey, radius = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
-    values = cal.values
-    groups: dict = {}
-    for k in range(n):
-        groups.setdefault((int(frame[k]), camera[k]), []).append(k)
-    for (f, cid), ks in groups.items():
-        ks = np.array(ks)
-        if cid not in cams or f not in frames:
-            continue
-        i, c = cams[cid]
-        nf, R_enu_vf = frames[f]
-        model = c.camera_model
-        s_cam = directions.s_enu[ks] @ R_enu_vf @ c.R_vf_cam  # rows: R_vf_camᵀ R_enu_vfᵀ s_enu
+    nan = lambda: np.full(n, np.nan)  # noqa: E731
+    x_pred, y_pred, ex, ey, radius, weight, sigma, miss_deg = (nan() for _ in range(8))
+    for key, b in problem.blocks.items():  # the fit's own residuals, weights and sigmas
+        k = pos[problem.block_rows[key]]
+        e = fit.residuals_after[key]
+        ex[k], ey[k] = e[:, 0], e[:, 1]
+        weight[k] = np.broadcast_to(np.asarray(b.weight, float), (len(k),))
+        sigma[k] = np.broadcast_to(np.asarray(b.sigma_px, float), (len(k),))
+    in_fit = np.isfinite(weight)
+
+    cam_pos = {c: i for i, c in enumerate(problem.camera_ids)}
+    frame_pos = {int(f): j for j, f in enumerate(problem.frame_numbers.tolist())}
+    I = problem.n_cameras
+    values, opts = fit.values, fit.options
+    nf_of = np.array([frame_pos.get(int(f), -1) for f in frame.tolist()], dtype=np.int64)  # graph frame, −1: none
+    i_of = np.array([cam_pos.get(str(c), -1) for c in camera.tolist()], dtype=np.int64)  # graph camera, −1: none
+    calibrated = (nf_of >= 0) & (i_of >= 0)
+    R_enu_vf = np.array([values.atRot3(gr.A(j)).matrix() for j in range(problem.n_frames)]).reshape(-1, 3, 3)
+
+    def tilt(nf: int, i: int):
+        """The image motion t (rad) of (graph frame nf, camera i), None where it has none."""
         key = gr.T(nf * I + i)
-        if values is not None and cal.image_motion_sigma_arcsec is not None and values.exists(key):
-            t = values.atVector(key)
-            s_cam = s_cam + np.cross(np.array([t[0], t[1], 0.0]), s_cam)  # Exp([t, 0]) s to first order
-        x, y = det.x_px[rows[ks]], det.y_px[rows[ks]]
-        e = cm.residual_px(x, y, s_cam, model)
-        ex[ks], ey[ks] = e[:, 0], e[:, 1]
+        return values.atVector(key) if opts.image_motion_sigma_rad is not None and values.exists(key) else None
+
+    for i, cid in enumerate(problem.camera_ids):  # one pass per camera, its frames' rotations gathered per star
+        ks = np.flatnonzero(calibrated & (i_of == i))
+        if not ks.size:
+            continue
+        R_vf_cam = np.eye(3) if i == problem.reference else values.atRot3(gr.C(i)).matrix()
+        p = values.atVector(gr.K(i)) if opts.free_intrinsics else opts.fixed_p[i]
+        a_mm = float(problem.pixel_size_mm[i])
+        model = cm.Intrinsics.from_vector(p, a_mm)
+        nfs = nf_of[ks]
+        for nf in np.unique(nfs[~in_fit[ks]]).tolist():  # left out of the fit: the one measurement equation
+            out = ks[(nfs == nf) & ~in_fit[ks]]
+            block = factors.StarBlock(x_px[out], y_px[out], s_enu[out], np.ones(out.size), a_mm)
+            e = factors.star_residuals(block, R_enu_vf[nf], R_vf_cam, p, tilt(nf, i))[0]
+            ex[out], ey[out] = e[:, 0], e[:, 1]
+        v = np.einsum("kji,kj->ki", R_enu_vf[nfs], s_enu[ks])  # R_enu_vfᵀ s_enu per star
+        o = v @ R_vf_cam  # rows: R_vf_camᵀ v
+        t_rad = np.zeros((ks.size, 3))
+        for nf in np.unique(nfs).tolist():
+            t = tilt(nf, i)
+            if t is not None:
+                t_rad[nfs == nf, :2] = t
+        o = o + np.cross(t_rad, o)  # Exp([t, 0]) s to first order, as star_residuals
+        o = o / np.linalg.norm(o, axis=1, keepdims=True)
+        e_cam = cm.raster_to_direction(x_px[ks], y_px[ks], model)  # measured direction, camera frame
+        miss_deg[ks] = np.degrees(np.arctan2(np.linalg.norm(np.cross(e_cam, o), axis=1), np.sum(e_cam * o, axis=1)))
         # the predicted position only where the ideal point is near the sensor: a misidentified star's
         # direction may lie far outside, where the distortion polynomial need not be invertible
-        q = cm.project_ideal_px(s_cam, model)
-        near = np.linalg.norm(q, axis=1) <= np.hypot(c.width_px, c.height_px)
+        q = cm.project_ideal_px(o, model)
+        near = np.linalg.norm(q, axis=1) <= np.hypot(*problem.sensor_px[i])
         if near.any():
-            pred = cm.direction_to_raster(s_cam[near], model)
+            pred = cm.direction_to_raster(o[near], model)
             x_pred[ks[near]], y_pred[ks[near]] = pred[:, 0], pred[:, 1]
-        radius[ks] = np.hypot(x - model.x0_px, y - model.y0_px)
-    for k in range(n):
-        key = (int(frame[k]), camera[k], star_id[k])
-        if directions.beyond_limit[k]:
-            status[k] = "beyond_zenith"
-        elif dup[k]:
-            status[k] = "duplicate_id"
-        elif camera[k] not in cams:
-            status[k] = "camera_excluded"
-        elif int(frame[k]) not in frames:
-            status[k] = "frame_excluded"
-        elif key in outliers:
-            status[k] = "outlier"
-    order = np.lexsort((star_id, camera, frame))
-    s_enu = directions.s_enu.astype(float)
-    table = ResidualTable(frame, time_utc, t_s, camera, star_id, np.asarray(mag, dtype=float),
-                          directions.zenith_deg.astype(float), s_enu[:, 0], s_enu[:, 1], s_enu[:, 2],
-                          det.x_px[rows].astype(float), det.y_px[rows].astype(float), x_pred, y_pred, ex, ey, radius,
-                          status.astype(str))
-    return table.select(order)
+        radius[ks] = np.hypot(x_px[ks] - model.x0_px, y_px[ks] - model.y0_px)
+
+    beyond = np.asarray(directions.beyond_limit, dtype=bool)
+    dup = duplicate_id_mask(frame, camera, star_id, ~beyond)  # as build_problem: among the stars within the limit
+    status = np.full(n, "used", dtype=object)  # the module docstring's precedence, lowest first
+    status[in_fit & (weight < 1.0)] = "outlier"
+    status[nf_of < 0] = "frame_excluded"
+    status[i_of < 0] = "camera_excluded"
+    status[dup] = "duplicate_id"
+    status[beyond] = "beyond_zenith"
+    status[calibrated & ~(miss_deg <= MISIDENTIFIED_DEG)] = "misidentified"  # NaN (no direction) too
+    table = DetectionTable(frame, time_utc, t_s, camera, star_id, mag, np.asarray(directions.zenith_deg, float),
+                           s_enu[:, 0], s_enu[:, 1], s_enu[:, 2], x_px, y_px, x_pred, y_pred, ex, ey, radius,
+                           weight, sigma, status.astype(str))
+    return table.select(np.lexsort((star_id, camera, frame)))
 
 
-def rms_px(table: ResidualTable, camera: str | None = None) -> float:
+def residual_table(session, cal) -> DetectionTable:
+    """The detection record of ``cal`` (a Calibration of ``session``): the one ``calibrate`` built,
+    ``cal.detections`` — nothing is recomputed."""
+    table = getattr(cal, "detections", None)
+    if table is None:
+        raise ValueError(f"the calibration of {session.name!r} carries no detection record (Calibration.detections);"
+                         " it is made by estimation.calibrate.calibrate")
+    return table
+
+
+def session_rows(table: DetectionTable, session) -> np.ndarray | None:
+    """Per row of ``table`` its row in ``session.detections`` when ``table`` is the record of this session
+    (every identified detection once, the same frame times, centroids equal to the last bit); else None."""
+    det = session.detections
+    if det is None or det.star_id is None or len(table) != int(np.sum(det.identified)):
+        return None
+    times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
+    for f, t in dict(zip(table.frame.tolist(), table.time_utc.tolist())).items():
+        if times.get(f) != t:
+            return None
+    ident = np.flatnonzero(det.identified)
+    where = {k: r for r, k in zip(ident.tolist(), zip(det.frame[ident].tolist(), det.camera[ident].tolist(),
+                                                       det.star_id[ident].tolist(), det.x_px[ident].tolist(),
+                                                       det.y_px[ident].tolist()))}
+    out = [where.get(k, -1) for k in zip(table.frame.tolist(), table.camera.tolist(), table.star_id.tolist(),
+                                         table.x_px.tolist(), table.y_px.tolist())]
+    out = np.array(out, dtype=np.int64)
+    if np.any(out < 0) or len(np.unique(out)) != len(out):
+        return None
+    return out
+
+
+def rms_px(table: DetectionTable, camera: str | None = None) -> float:
     """RMS per axis (px) over the ``used`` (full-weight) stars, as results.json's ``residual_rms_px``."""
     m = table.status == "used"
     if camera is not None:
@@ -237,7 +329,7 @@ def rms_px(table: ResidualTable, camera: str | None = None) -> float:
     return float(np.sqrt(np.mean((table.ex_px[m] ** 2 + table.ey_px[m] ** 2) / 2)))
 
 
-def per_frame_rms_px(table: ResidualTable, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def per_frame_rms_px(table: DetectionTable, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frame numbers, t_s, RMS per axis px) over the used stars of ``camera`` in each frame."""
     m = (table.status == "used") & (table.camera == camera)
     frames = np.unique(table.frame[m])

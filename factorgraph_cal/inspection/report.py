@@ -1,16 +1,20 @@
 """The calibration report: ``report.html``, self-contained (PNG plots embedded as base64).
 
-Reads only an output directory of ``fgcal calibrate``: ``results.json``, ``residuals.csv``
-(residuals.py) and, when ``fgcal study`` has written them, ``study/figure2.png`` and
-``study/figure3.png``.  Contents, in the order a navigation engineer signs a calibration off:
+Reads only an output directory of ``fgcal calibrate``: ``results.json``, ``residuals.csv`` (the
+calibration's detection record, residuals.py: one row per identified detection with its weight and
+status; a file of an earlier version, without weights or the status ``misidentified``, is read too)
+and, when ``fgcal study`` has written them, ``study/figure2.png`` and ``study/figure3.png``.
+Contents, in the order a navigation engineer signs a calibration off:
 
-* summary (session, mode, σ0, residual RMS before and after, outliers, exclusions);
+* summary (session, mode, σ0, residual RMS before and after, outliers, exclusions, the detections
+  per status of the record);
 * the parameter table with 1σ (every number is also in a ``data-value`` attribute, full precision);
 * per camera: residual quiver over the sensor (arrows from the predicted to the measured position,
   ideal-plane residual m − q, scaled up; binned means bold) and the coverage map;
 * residual histograms; residual RMS against radius, magnitude and time; per-frame RMS against UTC;
 * the correlation matrix of each camera's [rotation, intrinsics];
 * figures 2 and 3 of the configuration study when present;
+* the down-weighted and the misidentified stars by frame, camera and id;
 * the Earth orientation and software versions used.
 """
 
@@ -23,7 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.inspection.residuals import RESIDUALS_FILE, OutputError, ResidualTable, per_frame_rms_px, read_residuals
+from factorgraph_cal.estimation.detections import (
+    MISIDENTIFIED_DEG,
+    RESIDUALS_FILE,
+    DetectionTable,
+    OutputError,
+    per_frame_rms_px,
+    read_residuals,
+)
+from factorgraph_cal.io.atomic import staged_file
+from factorgraph_cal.io.results import ResultsError, read_results, software_versions
 
 REPORT_FILE = "report.html"
 STUDY_FIGURES = (("figure2", "study/figure2.png", "Figure 2 of the configuration study: per-star residual angles "
@@ -38,7 +51,7 @@ DPI = 90
 # ============================================================================ inputs
 
 
-def load_output(out_dir) -> tuple[dict, ResidualTable]:
+def load_output(out_dir) -> tuple[dict, DetectionTable]:
     """results.json and residuals.csv of ``out_dir``; a clear error naming the file when either is
     missing or not what fgcal calibrate writes."""
     out = Path(out_dir)
@@ -48,8 +61,6 @@ def load_output(out_dir) -> tuple[dict, ResidualTable]:
     if not rp.exists():
         raise FileNotFoundError(f"{rp}: not found; expected the results.json that fgcal calibrate writes "
                                 f"(is {out} a calibration output?)")
-    from factorgraph_cal.io.results import ResultsError, read_results
-
     try:
         res = read_results(rp)
     except ResultsError as exc:
@@ -62,7 +73,7 @@ def load_output(out_dir) -> tuple[dict, ResidualTable]:
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # deferred: only the plots need it, and it is slow to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -86,7 +97,7 @@ def _nice(x: float) -> float:
     return float((5 if m >= 5 else 2 if m >= 2 else 1) * 10**e)
 
 
-def quiver_png(cam: dict, t: ResidualTable) -> bytes:
+def quiver_png(cam: dict, t: DetectionTable) -> bytes:
     """Residual arrows over the sensor: per star (coloured by |e|), binned means (black, 10× longer)."""
     plt = _plt()
     W, H = cam["width_px"], cam["height_px"]
@@ -122,6 +133,10 @@ def quiver_png(cam: dict, t: ResidualTable) -> bytes:
                          coordinates="axes")
     if out.any():
         ax.plot(t.x_px[out], t.y_px[out], "x", color="red", ms=6, label=f"outliers ({int(out.sum())})")
+    mis = t.status == "misidentified"  # at the measured centroid: the catalog star lies far off
+    if mis.any():
+        ax.plot(t.x_px[mis], t.y_px[mis], "+", color="magenta", ms=8, label=f"misidentified ({int(mis.sum())})")
+    if out.any() or mis.any():
         ax.legend(loc="lower right", fontsize=8)
     ax.set_xlim(-0.5, W - 0.5)
     ax.set_ylim(H - 0.5, -0.5)  # raster y down
@@ -133,7 +148,7 @@ def quiver_png(cam: dict, t: ResidualTable) -> bytes:
     return _png(fig)
 
 
-def coverage_png(cam: dict, t: ResidualTable) -> bytes:
+def coverage_png(cam: dict, t: DetectionTable) -> bytes:
     """Where the used stars fell: counts per cell of a 16 × 16 grid over the sensor."""
     plt = _plt()
     W, H = cam["width_px"], cam["height_px"]
@@ -152,7 +167,7 @@ def coverage_png(cam: dict, t: ResidualTable) -> bytes:
     return _png(fig)
 
 
-def histograms_png(cams: list[dict], t: ResidualTable) -> bytes:
+def histograms_png(cams: list[dict], t: DetectionTable) -> bytes:
     plt = _plt()
     fig, axes = plt.subplots(1, len(cams), figsize=(4.2 * len(cams), 3.4), squeeze=False)
     for ax, cam in zip(axes[0], cams):
@@ -183,7 +198,7 @@ def _binned_rms(x, ex, ey, nbins=12):
     return np.array(cx), np.array(r)
 
 
-def against_png(cams: list[dict], t: ResidualTable, column: str, xlabel: str) -> bytes:
+def against_png(cams: list[dict], t: DetectionTable, column: str, xlabel: str) -> bytes:
     """|residual| per star (dots) and the RMS per axis in bins of equal counts (lines), per camera."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
@@ -216,9 +231,9 @@ def _datetimes(start_utc: str, t_s: np.ndarray):
     return (base + (np.asarray(t_s) * 1e9).astype("timedelta64[ns]")).astype("datetime64[ms]").astype(object)
 
 
-def frame_rms_png(cams: list[dict], t: ResidualTable) -> bytes:
+def frame_rms_png(cams: list[dict], t: DetectionTable) -> bytes:
     plt = _plt()
-    import matplotlib.dates as mdates
+    import matplotlib.dates as mdates  # deferred with matplotlib (_plt)
 
     fig, ax = plt.subplots(figsize=(7.5, 3.4))
     start = t.time_utc[int(np.argmin(t.t_s))] if len(t) else None  # the earliest frame with a star
@@ -314,7 +329,7 @@ text-align:right}th{background:#eee}td.l,th.l{text-align:left}figure{display:inl
 vertical-align:top}figcaption{font-size:0.8em;max-width:640px}img{max-width:100%}h2{border-bottom:1px solid #ccc}"""
 
 
-def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
+def build_html(res: dict, table: DetectionTable, out_dir=None, say=None) -> str:
     """The report as one HTML string; ``out_dir`` is searched for the study figures."""
     say = say or (lambda m: None)
     cams = res["cameras"]
@@ -328,7 +343,9 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
         t = table.select(table.camera == cam["id"])
         add(f"quiver-{cam['id']}", f"{cam['id']}: residuals m − q (ideal plane, px) drawn at the predicted "
             f"positions, arrows from predicted to measured, scaled up (key above); black: means of 8 × 8 sensor "
-            f"cells, another 10× longer; red ×: down-weighted stars.", lambda c=cam, t=t: quiver_png(c, t))
+            f"cells, another 10× longer; red ×: down-weighted stars; magenta +: misidentified stars (their catalog "
+            f"star more than {MISIDENTIFIED_DEG:g}° off), at the measured centroid.",
+            lambda c=cam, t=t: quiver_png(c, t))
         add(f"coverage-{cam['id']}", f"{cam['id']}: where the used stars fell on the sensor (16 × 16 cells). "
             f"Empty corners leave the distortion unobserved there.", lambda c=cam, t=t: coverage_png(c, t))
     add("histograms", "Residual histograms per camera and axis (used stars, px).", lambda: histograms_png(cams, table))
@@ -374,7 +391,9 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
                               f"({res['zenith_limit_deg']:g}°), {len(ex['duplicate_star_ids'])} duplicate ids, "
                               f"{len(ex['frames_with_too_few_stars'])} frames with too few stars, "
                               f"{ex['unidentified_detections']} unidentified detections, cameras without stars: "
-                              f"{', '.join(ex['cameras_without_stars']) or 'none'}")):
+                              f"{', '.join(ex['cameras_without_stars']) or 'none'}"),
+                 ("detections by status", ", ".join(f"{n} {st.replace('_', ' ')}"
+                                                     for st, n in table.counts().items()))):
         H.append(f'<tr><th class="l">{e(k)}</th><td class="l">{e(v)}</td></tr>')
     H.append("</table>")
 
@@ -417,6 +436,14 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
         H.append(f"<h2>Down-weighted stars ({len(res['outliers'])})</h2><p>" + "; ".join(
             f"frame {e(f)} {e(c)} {e(s)}" for f, c, s in shown) + (" …" if len(res["outliers"]) > 200 else "") +
             "</p>")
+    mis = np.flatnonzero(table.status == "misidentified")
+    if mis.size:
+        shown = mis[:200]
+        H.append(f"<h2>Misidentified stars ({mis.size})</h2><p>The catalog star lies more than "
+                 f"{MISIDENTIFIED_DEG:g}° from the detection through the calibrated solution: a wrong id, "
+                 "excluded whatever its weight.</p><p>" +
+                 "; ".join(f"frame {e(table.frame[k])} {e(table.camera[k])} {e(table.star_id[k])}" for k in shown) +
+                 (" …" if mis.size > 200 else "") + "</p>")
     eo = res["earth_orientation"]
     H.append('<h2>Earth orientation and software</h2><table id="provenance">')
     H.append(f'<tr><th class="l">Earth orientation</th><td class="l">{e(eo.get("source"))}: UT1−UTC '
@@ -429,9 +456,7 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
             H.append(f'<tr><th class="l">{e(k)}</th><td class="l">{e(v)}</td></tr>')
     else:
         H.append('<tr><th class="l">versions</th><td class="l">not recorded in results.json</td></tr>')
-    from factorgraph_cal.io.results import software_versions
-
-    import matplotlib
+    import matplotlib  # deferred: see _plt
 
     now = software_versions()
     H.append(f'<tr><th class="l">report made with</th><td class="l">factorgraph_cal {e(now["factorgraph_cal"])}, '
@@ -442,8 +467,6 @@ def build_html(res: dict, table: ResidualTable, out_dir=None, say=None) -> str:
 
 def write_report(out_dir, say=None) -> Path:
     """``fgcal report OUT``: OUT/report.html from OUT's results.json and residuals.csv, atomically."""
-    from factorgraph_cal.io.atomic import staged_file
-
     path = Path(out_dir) / REPORT_FILE
     if path.is_dir():
         raise OutputError(f"{path}: is a directory; fgcal report writes the file report.html there (move it away)")

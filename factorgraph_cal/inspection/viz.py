@@ -1,7 +1,8 @@
 """Interactive residual inspection in rerun: a recording (.rrd) of a calibration, and its viewer.
 
-:func:`record` writes, headless, from the per-star residual table (residuals.py), the results
-dict (results.json) and, when given, the session (for its images and its unidentified detections).
+:func:`record` writes, headless, from the calibration's detection record (residuals.py: one row per
+identified detection with its residual, weight and status; nothing is recomputed), the results dict
+(results.json) and, when given, the session (for its images and its unidentified detections).
 
 Time lines: ``frame`` (sequence: the session's frame number) and ``utc`` (timestamp of the frame).
 Entity paths (``<cam>`` is a camera id; rerun's 2-D image space has pixel *corners* at integers, so
@@ -16,8 +17,11 @@ of the first pixel):
   direction through R_enu_vf, R_vf_cam, image motion and intrinsics);
 * ``<cam>/image/residuals`` — arrows from predicted to measured, the ideal-plane residual m − q
   times ``arrow_scale`` (recorded in ``/info``; default so that the 90th-percentile residual is 4 %
-  of the sensor width); grey used, red down-weighted, orange excluded;
-* ``<cam>/image/outliers`` — the down-weighted stars (measured centroid), labelled with their id;
+  of the sensor width); grey used, red down-weighted, magenta misidentified, orange otherwise excluded;
+* ``<cam>/image/outliers`` — the down-weighted stars (status ``outlier``; measured centroid), labelled
+  with their id;
+* ``<cam>/image/misidentified`` — the misidentified stars (status ``misidentified``: the catalog star
+  more than 1° from the detection; measured centroid), labelled with their id;
 * ``rms/<cam>`` — per-frame residual RMS per axis (px) of the used stars;
 * ``attitude/psi_deg``, ``attitude/theta_deg``, ``attitude/gamma_deg`` — ψ, ϑ, γ of R_enu_vf per frame;
 * ``world`` — the 3-D view, ENU coordinates (x East, y North, z Up), unit sphere:
@@ -50,21 +54,22 @@ import numpy as np
 
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
-from factorgraph_cal.inspection.residuals import OutputError, ResidualTable
+from factorgraph_cal.estimation.detections import MISIDENTIFIED_DEG, DetectionTable, OutputError
 
 RRD_FILE = "session.rrd"
 APPLICATION_ID = "fgcal"
 COLORS = {"detected": (200, 200, 200), "predicted": (60, 200, 80), "used": (230, 230, 230),
-          "outlier": (255, 40, 40), "excluded": (255, 160, 0), "star": (255, 230, 120)}
+          "outlier": (255, 40, 40), "misidentified": (230, 60, 230), "excluded": (255, 160, 0),
+          "star": (255, 230, 120)}
 
 
 def _path(*parts: str) -> str:
-    import rerun as rr
+    import rerun as rr  # deferred here and below: only the recording needs rerun, and it is slow to import
 
     return "/".join(rr.escape_entity_path_part(p) for p in parts)  # camera ids may hold any character
 
 
-def default_arrow_scale(res: dict, table: ResidualTable) -> float:
+def default_arrow_scale(res: dict, table: DetectionTable) -> float:
     """Scale so that the 90th-percentile used residual spans 4 % of the widest sensor."""
     used = table.status == "used"
     if not used.any():
@@ -132,7 +137,7 @@ def blueprint(camera_ids):
     )
 
 
-def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: float | None = None,
+def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: float | None = None,
            say=None) -> RecordingSummary:
     """Write the recording to ``path`` (the caller makes it atomic: inspection.py); see the module docstring."""
     import rerun as rr
@@ -156,7 +161,8 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
     log("info", rr.TextDocument(
         f"# fgcal calibration of {res['session']}\n\n"
         f"Residual arrows (`<cam>/image/residuals`) are the ideal-plane residual m − q times **{scale:.4g}**, "
-        "from the predicted to the measured position. Grey: used; red: down-weighted; orange: excluded.\n\n"
+        "from the predicted to the measured position. Grey: used; red: down-weighted; magenta: misidentified "
+        f"(the catalog star more than {MISIDENTIFIED_DEG:g}° off); orange: otherwise excluded.\n\n"
         "`world` is ENU (x East, y North, z Up); `world/vf` holds R_enu_vf (VF → ENU) per frame, "
         "`world/vf/<cam>` R_vf_cam (camera → VF).", media_type="text/markdown"), 1, static=True)
     log("world/sphere", rr.LineStrips3D(_sphere_strips(), radii=0.002, colors=(90, 90, 110)), 1, static=True)
@@ -220,7 +226,7 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
         for cid in camera_ids:
             img_path = session.image_path(cid, f) if session is not None else None
             if img_path is not None:  # read as detection reads it (colour averaged to mono)
-                from factorgraph_cal.images.detect import read_frame
+                from factorgraph_cal.images.detect import read_frame  # deferred: it imports cv2
 
                 sc = session.camera(cid)
                 log(_path(cid, "image"), _display_jpeg(read_frame(img_path, (sc.width_px, sc.height_px))[0]), 1)
@@ -241,13 +247,18 @@ def record(path, res: dict, table: ResidualTable, session=None, arrow_scale: flo
                 log(_path(cid, "image", "outliers"), rr.Points2D(
                     np.stack([t.x_px[out], t.y_px[out]], 1) + 0.5, radii=8.0, colors=COLORS["outlier"],
                     labels=t.star_id[out].tolist()), int(out.sum()))
+            mis = m & (t.status == "misidentified")
+            if mis.any():
+                log(_path(cid, "image", "misidentified"), rr.Points2D(
+                    np.stack([t.x_px[mis], t.y_px[mis]], 1) + 0.5, radii=8.0, colors=COLORS["misidentified"],
+                    labels=t.star_id[mis].tolist()), int(mis.sum()))
             if has.any():
                 pred = np.stack([t.x_pred_px[has], t.y_pred_px[has]], 1) + 0.5
                 log(_path(cid, "image", "predicted"), rr.Points2D(pred, radii=2.0, colors=COLORS["predicted"]),
                     int(has.sum()))
                 st = t.status[has]
-                colors = np.array([COLORS["used"] if s == "used" else COLORS["outlier"] if s == "outlier"
-                                   else COLORS["excluded"] for s in st], dtype=np.uint8)
+                colors = np.array([COLORS[s] if s in ("used", "outlier", "misidentified") else COLORS["excluded"]
+                                   for s in st], dtype=np.uint8)
                 vec = np.stack([t.ex_px[has], t.ey_px[has]], 1) * scale
                 log(_path(cid, "image", "residuals"), rr.Arrows2D(origins=pred, vectors=vec, colors=colors,
                                                                   radii=1.0), int(has.sum()))
