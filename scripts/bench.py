@@ -27,6 +27,16 @@ Methods, each repeat in its own subprocess (peak RSS is that process's own, impo
   least-squares problem; fit() also re-estimates the noise scale, one more short solve);
 * ``ours_end_to_end_robust`` (extra) — the same with the default options: Huber IRLS, image
   motion with σ_c and the noise scale by variance components.
+
+Extra factor families (issue 17; ``--methods ours_fit,ours_fit_family,ours_fit_family_reference``):
+
+* ``ours_fit`` — the estimator (estimator.fit, least squares, no image motion) on the problem;
+* ``ours_fit_family`` — the same with a factor family linking consecutive frames
+  (families.RelativeRotationFamily: a second sensor's attitude increments between consecutive
+  frames, 2″ noise, its mounting R_vf_mf unknown; the increments are made from the Wahba initial
+  attitudes, so they agree with the stars to their noise) on the fast path;
+* ``ours_fit_family_reference`` — the same on the reference path (one CustomFactor per (frame,
+  camera), GTSAM's LM and Marginals); its solution is compared with ``ours_fit_family``'s.
 """
 
 from __future__ import annotations
@@ -49,6 +59,7 @@ TOL_RAD = 1e-9
 REL_TOL = 1e-12
 SEED_LIMIT_S = 600.0
 METHODS = ["seed_dense_gn", "scipy_trf_sparse", "ours_solve", "ours_end_to_end", "ours_end_to_end_robust"]
+FAMILY_METHODS = ["ours_fit", "ours_fit_family", "ours_fit_family_reference"]
 
 
 # ============================================================================ the common problem
@@ -282,8 +293,44 @@ def run_end_to_end(session_dir: Path, robust: bool):
     return dict(seconds=seconds, iterations=c.iterations), solution_of(st)
 
 
+def run_fit_family(case, family: bool, fast: bool):
+    """estimator.fit (least squares, no image motion) with or without the relative-rotation family."""
+    import gtsam
+
+    from factorgraph_cal.estimation import families as fm
+    from factorgraph_cal.estimation import graph as gr
+    from factorgraph_cal.estimation.estimator import fit
+    from factorgraph_cal.geometry import rotations as ro
+    problem, init = case["problem"], case["init"]
+    fams = ()
+    if family:
+        Q = ro.matrix_from_ypr_deg([3.0, -1.5, 0.7])
+        R, frames = init["R_enu_vf"], problem.frame_numbers
+        inc = {(int(frames[n]), int(frames[n + 1])): (R[n] @ Q).T @ (R[n + 1] @ Q) for n in range(len(frames) - 1)}
+        fams = (fm.RelativeRotationFamily(inc, 2 * ARCSEC_RAD, prior_sigma_rad=np.radians(5)),)
+    values = gtsam.Values()
+    for n in range(problem.n_frames):
+        values.insert(gr.A(n), gtsam.Rot3(init["R_enu_vf"][n]))
+    for i in range(problem.n_cameras):
+        if i != problem.reference:
+            values.insert(gr.C(i), gtsam.Rot3(init["R_vf_cam"][i]))
+        values.insert(gr.K(i), np.array(init["p"][i]))
+    t0 = time.perf_counter()
+    f = fit(problem, gr.GraphOptions(True, None, None), robust=False, families=fams, init_values=values, fast=fast)
+    seconds = time.perf_counter() - t0
+    sol = dict(R_enu_vf=np.array([f.values.atRot3(gr.A(n)).matrix() for n in range(problem.n_frames)]),
+               R_vf_cam=np.array([np.eye(3) if i == problem.reference else f.values.atRot3(gr.C(i)).matrix()
+                                  for i in range(problem.n_cameras)]),
+               p=np.array([f.values.atVector(gr.K(i)) for i in range(problem.n_cameras)]))
+    return dict(seconds=seconds, iterations=f.iterations), sol
+
+
 def worker(method: str, case_file: Path, session_dir: Path, sol_file: Path):
-    if method in ("ours_end_to_end", "ours_end_to_end_robust"):
+    if method in FAMILY_METHODS:
+        with open(case_file, "rb") as fh:
+            case = pickle.load(fh)
+        row, sol = run_fit_family(case, method != "ours_fit", method != "ours_fit_family_reference")
+    elif method in ("ours_end_to_end", "ours_end_to_end_robust"):
         row, sol = run_end_to_end(session_dir, method == "ours_end_to_end_robust")
     else:
         with open(case_file, "rb") as fh:
@@ -400,9 +447,15 @@ def main(argv=None):
             if method == "seed_dense_gn":
                 seed_fit.append((n_obs, M, row["seconds"] / max(row["iterations"], 1), row["iterations"]))
             rows.append(row)
+        if "ours_fit_family" in sols and "ours_fit_family_reference" in sols:
+            d = max_difference_arcsec(sols["ours_fit_family"], sols["ours_fit_family_reference"], scale_p)
+            for row in rows:
+                if row["method"] == "ours_fit_family_reference" and row["n_frames"] == N:
+                    row["max_diff_vs_fast_arcsec"] = d
+            print(f"  ours_fit_family_reference vs ours_fit_family: max difference {d:.2e}″", flush=True)
         if "ours_solve" in sols:
             for method, sol in sols.items():
-                if method != "ours_solve":
+                if method not in ("ours_solve", *FAMILY_METHODS):
                     d = max_difference_arcsec(sols["ours_solve"], sol, scale_p)
                     for row in rows:
                         if row["method"] == method and row["n_frames"] == N:
@@ -456,7 +509,7 @@ def markdown(rows, sizes) -> str:
         reps = len(r.get("seconds_all", [])) or 1
         return (f"{r['seconds']:.3f} s / {r['iterations']} it / {r['peak_rss_mb']:.0f} MB"
                 + (" (1 run)" if reps == 1 else ""))
-    methods = [m for m in METHODS if any(k[0] == m for k in by)]
+    methods = [m for m in METHODS + FAMILY_METHODS if any(k[0] == m for k in by)]
     out = ["| N frames | observations | " + " | ".join(f"`{m}`" for m in methods)
            + " | ours covariance | speed-up vs seed (e2e) | vs scipy (solve) | max diff (″) seed, scipy |",
            "|---" * (len(methods) + 6) + "|"]

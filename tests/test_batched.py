@@ -107,7 +107,7 @@ def test_lm_step_matches_gtsams_elimination_of_the_whole_graph(problem, kind, la
     _, delta = reference_step(problem, opts, v, lam)
     fg = bt.FastStarGraph(problem, opts)
     st = fg.state_from_values(v)
-    da, dc, dt = fg.solve_step(st, lam)
+    da, dc, dt, _ = fg.solve_step(st, lam)
     ref_a = np.array([delta.at(gr.A(n)) for n in range(problem.n_frames)])
     ref_c = np.concatenate([delta.at(k) for _, _, k in fg.layout.keys]) if fg.layout.keys else np.zeros(0)
     # round-off of two elimination orders: ε × cond × |δ| with the condition number of the reduced system
@@ -203,11 +203,6 @@ def test_fit_fast_equals_fit_reference(problem, kind):
     for k in fr.residuals_after:
         # px; rtol for misidentified stars far off the sensor (|e| up to 6e4 px), where a direction error grows
         np.testing.assert_allclose(fa.residuals_after[k], fr.residuals_after[k], rtol=1e-9, atol=1.5e-5)
-
-
-def test_fast_path_refuses_extra_families(problem):
-    with pytest.raises(ValueError, match="fast path"):
-        cal.fit(problem, options("default", problem), families=(gr.ImageMotionFamily(),), fast=True)
 
 
 def test_exp_so3_batch_matches_gtsam():

@@ -198,10 +198,13 @@ class ImuStandIn(gr.FactorFamily):
     def __init__(self, Z, sigma_rad, start):
         self.Z, self.sigma, self.start = Z, sigma_rad, start
 
-    def add(self, graph, values, problem, options):
+    def variables(self, problem, options):
+        return [gr.FamilyVariable(gtsam.symbol_shorthand.M(0), "R_vf_mf", gtsam.Rot3(self.start), (1.0, 1.0, 1.0),
+                                  ("rot_x", "rot_y", "rot_z"))]
+
+    def factors(self, problem, options, sigma_scale=1.0):
         M = gtsam.symbol_shorthand.M(0)
-        if not values.exists(M):
-            values.insert(M, gtsam.Rot3(self.start))
+        graph = gtsam.NonlinearFactorGraph()
         for n in range(problem.n_frames):
             Z = self.Z[int(problem.frame_numbers[n])]
 
@@ -211,8 +214,9 @@ class ImuStandIn(gr.FactorFamily):
                     H[0], H[1] = M_.T.copy(), np.eye(3)
                 return ro.log_so3(Z.T @ A_ @ M_)
 
-            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, self.sigma),
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, self.sigma * sigma_scale),
                                          gtsam.KeyVector([gr.A(n), M]), error))
+        return graph
 
 
 def test_graph_takes_an_extra_factor_family(tmp_path):

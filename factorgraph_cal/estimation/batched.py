@@ -24,16 +24,36 @@ Python callbacks (performance-notes.md §5).
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import gtsam
 import numpy as np
 
+from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import stars as sm
 from factorgraph_cal.estimation.solve import IndeterminateError, lm_step_outcome
-from factorgraph_cal.estimation.stars import State, StarArrays, exp_so3_batch  # noqa: F401 (re-exported)
+from factorgraph_cal.estimation.stars import StarArrays, exp_so3_batch  # noqa: F401 (re-exported)
+from factorgraph_cal.geometry import camera as cm
+
+_NC = 3 + cm.CAMERA_MODEL.dim  # a camera's columns in the calibration vector: rotation, then intrinsics
+gr.register_key("z", "the whole calibration vector δc in the fast path's reduced system with families", None,
+                "the fast path")
+CALIBRATION = gtsam.symbol("z", 0)
 
 _CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
+
+
+@dataclass
+class State(sm.State):
+    """The star graph's arrays (stars.State) and the extra families' variables (``extra``, gtsam.Values)."""
+
+    extra: gtsam.Values | None = None
+
+    def copy(self) -> "State":
+        base = sm.State.copy(self)
+        return State(**{f.name: getattr(base, f.name) for f in fields(sm.State)},
+                     extra=None if self.extra is None else gtsam.Values(self.extra))
 
 
 def _check_determined(Haa: np.ndarray, rcond: float = 1e-12) -> None:
@@ -48,27 +68,28 @@ def _check_determined(Haa: np.ndarray, rcond: float = 1e-12) -> None:
 
 @dataclass
 class Layout:
-    """The calibration vector c: per camera [rot (3, non-reference), p (5, free intrinsics)], in
-    graph.camera_keys order; ``cols[i, :]`` maps camera i's 8 local columns into c (``Mc`` = unused)."""
+    """The calibration vector c: per camera [rot (3, non-reference), p (the camera model's, free
+    intrinsics)], in graph.camera_keys order; ``cols[i, :]`` maps camera i's 3 + dim local columns into c
+    (``Mc`` = unused)."""
 
     keys: list  # (camera, kind, key) as graph.camera_keys
     dims: list
     offsets: list
     Mc: int
-    cols: np.ndarray  # (I, 8)
+    cols: np.ndarray  # (I, 3 + camera model dim)
 
     @classmethod
     def of(cls, problem: gr.Problem, options: gr.GraphOptions) -> "Layout":
         keys = gr.camera_keys(problem, options)
-        dims = [3 if kind == "rot" else 5 for _, kind, _ in keys]
+        dims = [3 if kind == "rot" else cm.CAMERA_MODEL.dim for _, kind, _ in keys]
         offsets = list(np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)) if keys else []
         Mc = int(sum(dims))
-        cols = np.full((problem.n_cameras, 8), Mc, dtype=np.int64)
+        cols = np.full((problem.n_cameras, _NC), Mc, dtype=np.int64)
         for (i, kind, _), off, d in zip(keys, offsets, dims):
             if kind == "rot":
                 cols[i, :3] = np.arange(off, off + 3)
             else:
-                cols[i, 3:] = np.arange(off, off + 5)
+                cols[i, 3:] = np.arange(off, off + d)
         return cls(keys, dims, offsets, Mc, cols)
 
 
@@ -81,9 +102,12 @@ def _prior_graph(problem: gr.Problem, options: gr.GraphOptions) -> gtsam.Nonline
 
 
 class FastStarGraph:
-    """The default graph (stars, image-motion priors, intrinsics and orientation priors) on arrays."""
+    """The default graph (stars, image-motion priors, intrinsics and orientation priors) on arrays, and
+    the extra ``families`` (``family_scales``: name → noise scale) as GTSAM factors linearized into the
+    reduced system: the frames they touch keep their attitude in GTSAM's graph (families.py)."""
 
-    def __init__(self, problem: gr.Problem, options: gr.GraphOptions, stars: StarArrays | None = None):
+    def __init__(self, problem: gr.Problem, options: gr.GraphOptions, stars: StarArrays | None = None,
+                 families=(), family_scales: dict | None = None):
         self.problem, self.options = problem, options
         self.stars = stars if stars is not None else StarArrays(problem)  # a given one keeps its sigmas/weights
         self.layout = Layout.of(problem, options)
@@ -94,6 +118,31 @@ class FastStarGraph:
         for (i, kind, key), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
             self.scale_c[off:off + d] = gr.key_scale_rad(problem, key, d)
         self.I = I
+        self._init_families(tuple(families), family_scales or {})
+
+    def _init_families(self, families, scales):
+        pb = self.problem
+        self.families = families
+        self.fam_vars = [v for fam in families for v in fam.variables(pb, self.options)]
+        self.fam_graph = gtsam.NonlinearFactorGraph()
+        for fam in families:
+            self.fam_graph.push_back(fam.factors(pb, self.options, scales.get(fam.name, 1.0)))
+        self.touched = np.zeros(pb.n_frames, dtype=bool)
+        known = {k for _, _, k in self.layout.keys} | {v.key for v in self.fam_vars}
+        for j in range(self.fam_graph.size()):
+            for key in self.fam_graph.at(j).keys():
+                sym = gtsam.Symbol(key)
+                if chr(sym.chr()) == "a" and sym.index() < pb.n_frames:
+                    self.touched[sym.index()] = True
+                elif key not in known:
+                    raise ValueError(f"a factor of the extra families is on {gtsam.DefaultKeyFormatter(key)}, which "
+                                     "is neither a frame attitude, a camera key of this graph nor a family variable")
+        self.touched_frames = np.flatnonzero(self.touched)
+        self.has_families = bool(families)
+        self._fam_gaussian = all(not getattr(f, "robust", False) for f in families)
+        self._fam_zero = gtsam.VectorValues()
+        for key in {k for j in range(self.fam_graph.size()) for k in self.fam_graph.at(j).keys()}:
+            self._fam_zero.insert(key, np.zeros(self._dims_of(key)))
 
     # ------------------------------------------------------------------ state ⇄ gtsam.Values
     def state_from_values(self, values: gtsam.Values) -> State:
@@ -105,8 +154,13 @@ class FastStarGraph:
                       for i in range(pb.n_cameras)], dtype=float)
         t = None
         if self.sigma_c is not None:
-            t = np.array([values.atVector(gr.T(n * self.I + i)) for (n, i) in self.stars.keys]).reshape(-1, 2)
-        return State(Rf, Rc, p, t)
+            t = np.array([values.atVector(gr.tilt_key(pb, n, i)) for (n, i) in self.stars.keys]).reshape(-1, 2)
+        extra = None
+        if self.fam_vars:
+            extra = gtsam.Values()
+            for v in self.fam_vars:
+                gr.insert_value(extra, v.key, gr.value_of(values, v) if values.exists(v.key) else v.initial)
+        return State(Rf, Rc, p, t, extra)
 
     def values_from_state(self, st: State, base: gtsam.Values | None = None) -> gtsam.Values:
         """A ``gtsam.Values`` holding the state (other variables of ``base`` kept)."""
@@ -123,7 +177,10 @@ class FastStarGraph:
         self._put_calibration(st, put)
         if st.t_rad is not None:
             for g, (n, i) in enumerate(self.stars.keys):
-                put(gr.T(n * self.I + i), np.array(st.t_rad[g]))
+                put(gr.tilt_key(pb, n, i), np.array(st.t_rad[g]))
+        if st.extra is not None:
+            for v in self.fam_vars:
+                put(v.key, gr.value_of(st.extra, v))
         return out
 
     def _put_calibration(self, st: State, put):
@@ -133,6 +190,15 @@ class FastStarGraph:
     def _calibration_values(self, st: State) -> gtsam.Values:
         v = gtsam.Values()
         self._put_calibration(st, v.insert)
+        return v
+
+    def _family_values(self, st: State) -> gtsam.Values:
+        """What the families' factors read: the calibration keys, the touched frames, the families' variables."""
+        v = self._calibration_values(st)
+        for n in self.touched_frames:
+            v.insert(gr.A(int(n)), gtsam.Rot3(st.R_enu_vf[n]))
+        if st.extra is not None:
+            v.insert(st.extra)
         return v
 
     # ------------------------------------------------------------------ error
@@ -145,6 +211,8 @@ class FastStarGraph:
         err = 0.5 * float(np.sum(r * r))
         if st.t_rad is not None:
             err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
+        if self.has_families:
+            err += self.fam_graph.error(self._family_values(st))
         return err + self.priors.error(self._calibration_values(st))
 
     # ------------------------------------------------------------------ the reduced system
@@ -156,13 +224,19 @@ class FastStarGraph:
         sa, lay = self.stars, self.layout
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3  # local columns: a, t
-        X = np.empty((len(sa), 2, nl + 9))  # [J_a | J_t | J_b | J_p | −r], whitened
+        X = np.empty((len(sa), 2, nl + _NC + 1))  # [J_a | J_t | J_b | J_p | −r], whitened
         e_raw = sa._evaluate(st, X, sa.whitening())
         r = -X[:, :, -1]
         err = 0.5 * float(np.sum(r * r))
         if has_t:
             err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
         err += self.priors.error(self._calibration_values(st))
+        fam_lin = None
+        if self.has_families:
+            fv = self._family_values(st)
+            fam_lin = self.fam_graph.linearize(fv)
+            # Gaussian noise models: the linearized factors' ½|b|² is the error (one pass of the callbacks)
+            err += fam_lin.error(self._fam_zero) if self._fam_gaussian else self.fam_graph.error(fv)
         L = X[:, :, :nl]
         G = len(sa.keys)
         W = X.shape[2]
@@ -181,18 +255,18 @@ class FastStarGraph:
             s0, s1 = sa.cam_span[i]
             if s1 == s0:
                 continue
-            Xi = X[s0:s1, :, nl:].reshape(-1, 9)  # [J_c | −r] of camera i
-            HJ = Xi.T @ Xi[:, :8]
+            Xi = X[s0:s1, :, nl:].reshape(-1, _NC + 1)  # [J_c | −r] of camera i
+            HJ = Xi.T @ Xi[:, :_NC]
             ci = lay.cols[i]
-            Hcc[np.ix_(ci, ci)] += HJ[:8]
-            np.add.at(gc, ci, HJ[8])
-        return Linearization(st, e_raw, err, P, Hcc, gc, nl)
+            Hcc[np.ix_(ci, ci)] += HJ[:_NC]
+            np.add.at(gc, ci, HJ[_NC])
+        return Linearization(st, e_raw, err, P, Hcc, gc, nl, fam_lin)
 
     def reduced_system(self, lin, lam: float):
         """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated: first each
         block's image-motion tilt, then each frame's attitude.  Returns the pieces needed to solve and
         back-substitute, and ``(S, g_c)`` of the calibration vector (stars only)."""
-        if isinstance(lin, State):
+        if isinstance(lin, sm.State):
             lin = self.linearize(lin)
         sa, lay, st = self.stars, self.layout, lin.state
         P, nl, G = lin.P, lin.nl, len(sa.keys)
@@ -200,16 +274,16 @@ class FastStarGraph:
         has_t = st.t_rad is not None
         red = {}
         Haa_b = P[:, :3, :3]
-        Hac_b8 = P[:, :3, nl:nl + 8]
+        Hac_b8 = P[:, :3, nl:nl + _NC]
         ga_b = P[:, :3, -1]
         if has_t:  # 1. eliminate the image-motion tilt of each block (prior t/σ_c plus damping)
             Htt = P[:, 3:5, 3:5] + (1.0 / self.sigma_c ** 2 + lam) * np.eye(2)
             gt = P[:, 3:5, -1] - st.t_rad / self.sigma_c ** 2
             Htt_inv = np.linalg.inv(Htt)
-            HtY = np.concatenate([P[:, 3:5, :3], P[:, 3:5, nl:nl + 8]], axis=2)  # (G, 2, 11)
+            HtY = np.concatenate([P[:, 3:5, :3], P[:, 3:5, nl:nl + _NC]], axis=2)  # (G, 2, 3 + _NC)
             E = Htt_inv @ HtY
             u = np.einsum("gij,gj->gi", Htt_inv, gt)
-            corr = np.swapaxes(HtY, 1, 2) @ E  # (G, 11, 11) = H_Yt H_tt⁻¹ H_tY
+            corr = np.swapaxes(HtY, 1, 2) @ E  # (G, 3 + _NC, 3 + _NC) = H_Yt H_tt⁻¹ H_tY
             gcorr = np.einsum("gji,gj->gi", HtY, u)
             Haa_b = Haa_b - corr[:, :3, :3]
             Hac_b8 = Hac_b8 - corr[:, :3, 3:]
@@ -226,10 +300,10 @@ class FastStarGraph:
         Haa = np.add.reduceat(Haa_b[fp], fb, axis=0) + lam * np.eye(3)
         ga = np.add.reduceat(ga_b[fp], fb, axis=0)
         Mc1 = lay.Mc + 1
-        colsb = lay.cols[sa.block_cam]  # (G, 8)
+        colsb = lay.cols[sa.block_cam]  # (G, _NC)
         Hac_b = np.zeros((G, 3, Mc1))
         rows = np.arange(G)
-        for j in range(8):  # columns of one camera are distinct: no collisions within a block
+        for j in range(_NC):  # columns of one camera are distinct: no collisions within a block
             Hac_b[rows, :, colsb[:, j]] += Hac_b8[:, :, j]
         Hac = np.add.reduceat(Hac_b[fp], fb, axis=0)  # (N, 3, Mc+1)
         if lam == 0.0:  # undamped (the covariances): a frame the stars do not determine is named
@@ -239,12 +313,17 @@ class FastStarGraph:
         S = Hcc - np.einsum("nia,nib->ab", Hac, X)
         gcr = gc - np.einsum("nia,ni->a", Hac, np.einsum("nij,nj->ni", Haa_inv, ga))
         red.update(Haa_inv=Haa_inv, Hac=Hac, ga=ga, colsb=colsb, S=S[:lay.Mc, :lay.Mc], gc=gcr[:lay.Mc])
+        if self.has_families:
+            red.update(Haa=Haa)
         return red
 
-    def reduced_gaussian_graph(self, red: dict, st: State, lam: float) -> gtsam.GaussianFactorGraph:
+    def reduced_gaussian_graph(self, red: dict, st: State, lam: float, fam_lin=None) -> gtsam.GaussianFactorGraph:
         """The reduced system on the calibration keys as a GTSAM ``GaussianFactorGraph``: the stars'
         Schur complement as Hessian pieces (one per key and per key pair), the prior factors
-        linearized by GTSAM, and the damping ``√λ I`` on each calibration key."""
+        linearized by GTSAM, and the damping ``√λ I`` on each calibration key (with extra families:
+        _family_gaussian_graph)."""
+        if self.has_families:
+            return fm.reduced_graph_with_families(self, red, st, lam, fam_lin, CALIBRATION)
         lay = self.layout
         gfg = gtsam.GaussianFactorGraph()
         S, gc = red["S"], red["gc"]
@@ -265,16 +344,28 @@ class FastStarGraph:
                 gfg.add(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d))
         return gfg
 
+    def _dims_of(self, key) -> int:
+        """Tangent dimension of a key of the families' factors."""
+        lay = self.layout
+        for (_, _, k), d in zip(lay.keys, lay.dims):
+            if k == key:
+                return d
+        if chr(gtsam.Symbol(key).chr()) == "a":
+            return 3
+        return next(v.dim for v in self.fam_vars if v.key == key)
+
     def solve_step(self, lin, lam: float):
-        """The damped Gauss–Newton step of all variables: (δa (N,3), δc (Mc,), δt (G,2) or None)."""
-        if isinstance(lin, State):
+        """The damped Gauss–Newton step of all variables: (δa (N,3), δc (Mc,), δt (G,2) or None, the
+        families' variables' step as gtsam.VectorValues or None)."""
+        if isinstance(lin, sm.State):
             lin = self.linearize(lin)
         st = lin.state
         red = self.reduced_system(lin, lam)
         lay = self.layout
         dc = np.zeros(lay.Mc + 1)
-        if lay.Mc:
-            gfg = self.reduced_gaussian_graph(red, st, lam)
+        delta = None
+        if lay.Mc or self.has_families:
+            gfg = self.reduced_gaussian_graph(red, st, lam, lin.fam)
             try:
                 delta = gfg.optimize()
             except RuntimeError as exc:  # GTSAM's indeterminate system, with the key it names
@@ -282,44 +373,87 @@ class FastStarGraph:
                 if m is None:
                     raise
                 raise IndeterminateError(int(m.group(1)), "the reduced calibration system is singular") from None
-            for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims):
-                dc[off:off + d] = delta.at(key)
+            if self.has_families:
+                if lay.Mc:
+                    dc[:lay.Mc] = delta.at(CALIBRATION)
+            else:
+                for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims):
+                    dc[off:off + d] = delta.at(key)
         da = np.einsum("nij,nj->ni", red["Haa_inv"], red["ga"] - red["Hac"] @ dc)
+        dfam = None
+        if self.has_families:
+            for n in self.touched_frames:
+                da[n] = delta.at(gr.A(int(n)))
+            dfam = gtsam.VectorValues()
+            for v in self.fam_vars:
+                dfam.insert(v.key, delta.at(v.key))
         dt = None
         if st.t_rad is not None:
             sa = self.stars
             dY = np.concatenate([da[sa.block_frame], dc[red["colsb"]]], axis=1)  # (G, 11)
             dt = np.einsum("gij,gj->gi", red["Htt_inv"], red["gt"]) - np.einsum("gij,gj->gi", red["E"], dY)
-        return da, dc[:lay.Mc], dt
+        return da, dc[:lay.Mc], dt, dfam
 
-    def retract(self, st: State, da, dc, dt) -> State:
+    def retract(self, st: State, da, dc, dt, dfam=None) -> State:
         """``R ⊕ δ = R Exp(δ)`` for rotations, ``+`` for vectors (as gtsam.Values.retract)."""
-        out = st.copy()
+        out = st.copy() if isinstance(st, State) else State(st.R_enu_vf.copy(), st.R_vf_cam.copy(), st.p.copy(),
+                                                                None if st.t_rad is None else st.t_rad.copy())
+        if dfam is not None:
+            out.extra = st.extra.retract(dfam)
         out.R_enu_vf = st.R_enu_vf @ exp_so3_batch(da)
         for (i, kind, _), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
             if kind == "rot":
                 out.R_vf_cam[i] = st.R_vf_cam[i] @ exp_so3_batch(dc[None, off:off + 3])[0]
             else:
-                out.p[i] = st.p[i] + dc[off:off + 5]
+                out.p[i] = st.p[i] + dc[off:off + d]
         if dt is not None:
             out.t_rad = st.t_rad + dt
         return out
 
     # ------------------------------------------------------------------ covariances
+    def _reduced_dims(self):
+        """(key, dim) of the variables of the reduced graph."""
+        lay = self.layout
+        if not self.has_families:
+            return [(key, d) for (_, _, key), d in zip(lay.keys, lay.dims)]
+        out = [(CALIBRATION, lay.Mc)] if lay.Mc else []
+        out += [(gr.A(int(n)), 3) for n in self.touched_frames]
+        return out + [(v.key, v.dim) for v in self.fam_vars]
+
+    def joint_covariance(self, keys: list[int]) -> np.ndarray:
+        """The joint marginal covariance of ``keys`` (camera keys, families' variables, touched frames; in
+        their order) from the Marginals of the last ``covariances`` call."""
+        lay = self.layout
+        cols = {key: (off, d) for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims)}
+        if not self.has_families:
+            return self.marginals.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
+        asked = [k for k in dict.fromkeys(CALIBRATION if k in cols else k for k in keys)]
+        J = self.marginals.jointMarginalCovariance(gtsam.KeyVector(asked)).fullMatrix()
+        dims = dict(self._reduced_dims())
+        start = dict(zip(asked, np.concatenate([[0], np.cumsum([dims[k] for k in asked])[:-1]]).astype(int)))
+        idx = []
+        for k in keys:
+            if k in cols:
+                idx.extend(range(start[CALIBRATION] + cols[k][0], start[CALIBRATION] + cols[k][0] + cols[k][1]))
+            else:
+                idx.extend(range(start[k], start[k] + dims[k]))
+        return J[np.ix_(idx, idx)]
+
     def covariances(self, lin):
         """At a state or its linearization (no damping): the joint marginal covariance of the calibration
         keys (layout order), from GTSAM's ``Marginals`` of the reduced graph, and the trace of each
         block's image-motion marginal covariance (or None)."""
-        if isinstance(lin, State):
+        if isinstance(lin, sm.State):
             lin = self.linearize(lin)
         st = lin.state
         red = self.reduced_system(lin, 0.0)
         lay = self.layout
         Pc = np.zeros((lay.Mc + 1, lay.Mc + 1))
-        if lay.Mc:
-            gfg = self.reduced_gaussian_graph(red, st, 0.0)
+        self.marginals = None  # GTSAM's Marginals of the reduced graph, for the families' joint covariances
+        if lay.Mc or self.has_families:
+            gfg = self.reduced_gaussian_graph(red, st, 0.0, lin.fam)
             zero = gtsam.VectorValues()
-            for (_, _, key), d in zip(lay.keys, lay.dims):
+            for key, d in self._reduced_dims():
                 zero.insert(key, np.zeros(d))
             try:
                 marg = gtsam.Marginals(gfg, zero)
@@ -328,18 +462,23 @@ class FastStarGraph:
                 if m is None:
                     raise
                 raise IndeterminateError(int(m.group(1)), "the reduced calibration system is singular") from None
-            Pc[:lay.Mc, :lay.Mc] = marg.jointMarginalCovariance(gtsam.KeyVector([k for _, _, k in lay.keys])).fullMatrix()
+            self.marginals = marg
+            if lay.Mc:
+                Pc[:lay.Mc, :lay.Mc] = self.joint_covariance([k for _, _, k in lay.keys])
         tr_t = None
         if st.t_rad is not None:
             sa = self.stars
             X = red["Haa_inv"] @ red["Hac"]  # (N, 3, Mc+1)
             Pac = -X @ Pc  # (N, 3, Mc+1)
             Paa = red["Haa_inv"] + np.einsum("nia,ab,njb->nij", X, Pc, X)
+            for n in self.touched_frames:  # linked to each other by the families: their joint marginal with c
+                J = self.joint_covariance([gr.A(int(n))] + [k for _, _, k in lay.keys])
+                Paa[n], Pac[n, :, :lay.Mc], Pac[n, :, lay.Mc:] = J[:3, :3], J[:3, 3:], 0.0
             fbl, cb = sa.block_frame, red["colsb"]
             G = len(sa.keys)
-            PY = np.empty((G, 11, 11))
+            PY = np.empty((G, 3 + _NC, 3 + _NC))
             PY[:, :3, :3] = Paa[fbl]
-            PYac = np.take_along_axis(Pac[fbl], cb[:, None, :].repeat(3, axis=1), axis=2)  # (G, 3, 8)
+            PYac = np.take_along_axis(Pac[fbl], cb[:, None, :].repeat(3, axis=1), axis=2)  # (G, 3, _NC)
             PY[:, :3, 3:] = PYac
             PY[:, 3:, :3] = np.swapaxes(PYac, 1, 2)
             PY[:, 3:, 3:] = Pc[cb[:, :, None], cb[:, None, :]]
@@ -361,6 +500,7 @@ class Linearization:
     Hcc: np.ndarray
     gc: np.ndarray
     nl: int
+    fam: gtsam.GaussianFactorGraph | None = None  # the extra families' factors linearized by GTSAM
 
 
 @dataclass
@@ -385,14 +525,16 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
     lam = lambda_initial
     out = FastResult(st)
     for it in range(1, max_iterations + 1):
-        da, dc, dt = fg.solve_step(lin, lam)
+        da, dc, dt, dfam = fg.solve_step(lin, lam)
         corr = [np.max(np.abs(da))]
         if dc.size:
             corr.append(np.max(np.abs(dc * fg.scale_c)))
         if dt is not None:
             corr.append(np.max(np.abs(dt)))
+        for v in fg.fam_vars:
+            corr.append(np.max(np.abs(dfam.at(v.key) * np.asarray(v.scale_rad))))
         max_corr = float(max(corr))
-        candidate = fg.retract(st, da, dc, dt)
+        candidate = fg.retract(st, da, dc, dt, dfam)
         lin_c = fg.linearize(candidate)  # the error, and the next iteration's system if accepted
         new_err = lin_c.error
         accepted, lam, stop = lm_step_outcome(out, it, err, new_err, lam, max_corr, tol_rad, rel_tol, log)

@@ -37,6 +37,7 @@ import numpy as np
 from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation.detections import detection_table
 from factorgraph_cal.estimation.estimator import (
     GROSS_OUTLIER_FACTOR,
     Fit,
@@ -258,7 +259,7 @@ class CameraResult:
     id: str
     R_vf_cam: np.ndarray
     intrinsics: np.ndarray  # [F, x0, y0, k1, k2]
-    covariance: np.ndarray  # 8×8 [rot(3), p(5)], scaled
+    covariance: np.ndarray  # [rot (3), p (camera model dim)] square, scaled
     residual_rms_px: float
     residual_rms_before_px: float
     n_stars: int
@@ -270,6 +271,23 @@ class CameraResult:
     @property
     def camera_model(self) -> cm.Intrinsics:
         return cm.Intrinsics.from_vector(self.intrinsics, self.pixel_size_mm)
+
+
+@dataclass
+class FamilyResult:
+    """An extra factor family's part of the solution: its variables' values, their covariance (scaled
+    by the variance factor) and its cross-covariance with the cameras' joint parameters (the order of
+    ``Calibration.joint_parameters``), its residual count, χ² and noise scale."""
+
+    name: str
+    variables: list  # (name, value: 3×3 rotation or vector, component names)
+    parameters: list  # "<family>.<variable>.<component>"
+    covariance: np.ndarray
+    cross_covariance: np.ndarray  # (len(parameters), len(joint_parameters))
+    n_residuals: int
+    chi2: float
+    noise_scale: float
+    own_noise: bool
 
 
 @dataclass
@@ -296,17 +314,21 @@ class Calibration:
     seconds: float
     intrinsic_step_rms_px: dict | None = None  # sequential mode: per camera RMS after step 1
     values: gtsam.Values | None = None  # the solution, for factor families that add variables of their own
+    families: list = field(default_factory=list)  # FamilyResult per extra factor family
     converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
+    detections: object | None = None  # detections.DetectionTable: one record per identified detection
 
 
 def _covariances(fit_: Fit, intr_cov: dict | None = None):
-    """Per-camera 8×8 blocks and the joint matrix of all cameras' parameters (results order)."""
+    """Per-camera blocks [rot (3), p (the camera model's)] and the joint matrix of all cameras'
+    parameters (results order), and the layout columns in that order."""
     problem, opts = fit_.problem, fit_.options
     keys = gr.camera_keys(problem, opts)
     P = fit_.camera_covariance() * fit_.variance_factor
+    D = cm.CAMERA_MODEL.dim
     slices, pos = {}, 0
     for i, kind, _ in keys:
-        d = 3 if kind == "rot" else 5
+        d = 3 if kind == "rot" else D
         slices[(i, kind)] = slice(pos, pos + d)
         pos += d
     # the joint matrix in the order of the results: per camera [rot (non-ref)], then p
@@ -318,39 +340,65 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
             full_names += [f"{cid[i]}.rot_x", f"{cid[i]}.rot_y", f"{cid[i]}.rot_z"]
         if (i, "p") in slices:
             order.extend(range(slices[(i, "p")].start, slices[(i, "p")].stop))
-            full_names += [f"{cid[i]}.{n}" for n in cm.INTRINSICS_NAMES]
+            full_names += [f"{cid[i]}.{n}" for n in cm.CAMERA_MODEL.names]
     order = np.array(order, dtype=int)
     P_joint = P[np.ix_(order, order)] if order.size else np.zeros((0, 0))
     per_cam = []
     for i in range(problem.n_cameras):
-        B = np.zeros((8, 8))
+        B = np.zeros((3 + D, 3 + D))
         idx = []
         if (i, "rot") in slices:
             idx += [(list(range(3)), slices[(i, "rot")])]
         if (i, "p") in slices:
-            idx += [(list(range(3, 8)), slices[(i, "p")])]
+            idx += [(list(range(3, 3 + D)), slices[(i, "p")])]
         for a_dst, a_src in idx:
             for b_dst, b_src in idx:
                 B[np.ix_(a_dst, b_dst)] = P[a_src, b_src]
         if intr_cov is not None and i in intr_cov:
             B[3:, 3:] = intr_cov[i]
         per_cam.append(B)
-    return per_cam, full_names, P_joint
+    return per_cam, full_names, P_joint, order
 
 
-def _describe_key(problem: gr.Problem, key: int) -> str:
-    """What a graph key stands for, in the session's terms (frame numbers, camera ids)."""
+def _family_results(f: Fit, order: np.ndarray) -> list:
+    """FamilyResult of each extra family of the fit; ``order``: the cameras' layout columns in results order."""
+    cam_keys = [k for _, _, k in gr.camera_keys(f.problem, f.options)]
+    out = []
+    for fam, terms in zip(f.families, f.family_terms):
+        fvars = fam.variables(f.problem, f.options)
+        if not fvars:
+            continue
+        P = f.joint_covariance(cam_keys + [v.key for v in fvars]) * f.variance_factor
+        Mc = P.shape[0] - sum(v.dim for v in fvars)
+        values = []
+        for v in fvars:
+            x = gr.value_of(f.values, v)
+            values.append((v.name, x.matrix() if isinstance(x, gtsam.Rot3) else np.asarray(x, dtype=float),
+                           v.components))
+        out.append(FamilyResult(fam.name, values, [f"{fam.name}.{v.name}.{c}" for v in fvars for c in v.components],
+                                P[Mc:, Mc:], P[Mc:, :Mc][:, order], terms.n_residuals, terms.chi2,
+                                (f.family_scales or {}).get(fam.name, 1.0), bool(fam.own_noise)))
+    return out
+
+
+def _describe_key(problem: gr.Problem, key: int, families=()) -> str:
+    """What a graph key stands for, in the session's terms (frame numbers, camera ids, family variables)."""
     s = gtsam.Symbol(key)
     kind, j = chr(s.chr()), int(s.index())
     cid, I = problem.camera_ids, problem.n_cameras
+    for fam in families:
+        for v in fam.variables(problem, gr.GraphOptions()):
+            if v.key == key:
+                return f"the variable {v.name} of the {fam.name} family"
     if kind == "a" and j < problem.n_frames:
         return f"the attitude of frame {int(problem.frame_numbers[j])}"
     if kind == "c" and j < I:
         return f"the orientation of camera {cid[j]}"
     if kind == "k" and j < I:
         return f"the intrinsics of camera {cid[j]}"
-    if kind == "t" and j // I < problem.n_frames:
-        return f"the image motion of frame {int(problem.frame_numbers[j // I])}, camera {cid[j % I]}"
+    if kind == "t" and gr.tilt_block(problem, key)[0] < problem.n_frames:
+        n, i = gr.tilt_block(problem, key)
+        return f"the image motion of frame {int(problem.frame_numbers[n])}, camera {cid[i]}"
     return f"variable {gtsam.DefaultKeyFormatter(key)}"
 
 
@@ -362,7 +410,7 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
         return _calibrate(session, options, say, problem_box)
     except IndeterminateError as exc:
         if problem_box and exc.key is not None and options.mode == "joint":
-            what = _describe_key(problem_box[0], exc.key)
+            what = _describe_key(problem_box[0], exc.key, options.families)
         else:  # the sequential mode's first step numbers its variables per camera
             what = f"variable {gtsam.DefaultKeyFormatter(exc.key)}" if exc.key is not None else "a variable"
         raise CalibrationError(
@@ -418,7 +466,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             if bad:
                 raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
                                        "pixel_size_um and focal_length_mm in session.toml and its identifications")
-    per_cam_cov, names, P_joint = _covariances(f, intr_cov)
+    per_cam_cov, names, P_joint, order = _covariances(f, intr_cov)
     stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
     stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)
     for (n, i), b in problem.blocks.items():
@@ -442,6 +490,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             for r in problem.block_rows[key][b.weight < 1.0]:
                 outliers.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
     outliers.sort()
+    detections = detection_table(session, directions, problem, f)  # the record: residuals.csv and later stages
     return Calibration(
         session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
         frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
@@ -451,7 +500,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
                                                                                                    problem),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
-        converged=f.converged and step1_converged,
+        families=_family_results(f, order),
+        converged=f.converged and step1_converged, detections=detections,
     )
 
 
@@ -486,14 +536,4 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
     return fixed_p, covs, rms, converged
 
 
-def ypr_sigma_arcsec(R_vf_cam: np.ndarray, cov_rot: np.ndarray) -> np.ndarray:
-    """1σ of (ψ, ϑ, γ) in arcsec from the right-perturbation covariance of R_vf_cam."""
-    J = np.zeros((3, 3))
-    h = 1e-7
-    for k in range(3):
-        d = np.zeros(3)
-        d[k] = h
-        plus = rotations.ypr_rad_from_matrix(R_vf_cam @ rotations.exp_so3(d))
-        minus = rotations.ypr_rad_from_matrix(R_vf_cam @ rotations.exp_so3(-d))
-        J[:, k] = np.angle(np.exp(1j * (plus - minus))) / (2 * h)
-    return np.sqrt(np.maximum(np.diag(J @ cov_rot @ J.T), 0)) / ARCSEC_RAD
+ypr_sigma_arcsec = rotations.ypr_sigma_arcsec  # where it was; the formula lives with the rotations

@@ -15,6 +15,7 @@ import numpy as np
 from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import batched as bt
+from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation.factors import star_residuals
 from factorgraph_cal.estimation.solve import joint_covariance, levenberg_marquardt, marginals
@@ -26,12 +27,11 @@ from factorgraph_cal.estimation.stars import StarArrays
 def block_residuals(problem: gr.Problem, values: gtsam.Values, options: gr.GraphOptions) -> dict:
     """Unwhitened residuals (k, 2) px per block at ``values``."""
     out = {}
-    I = problem.n_cameras
     for (n, i), b in problem.blocks.items():
         R = values.atRot3(gr.A(n)).matrix()
         C = np.eye(3) if i == problem.reference else values.atRot3(gr.C(i)).matrix()
         p = values.atVector(gr.K(i)) if options.free_intrinsics else options.fixed_p[i]
-        t = values.atVector(gr.T(n * I + i)) if options.image_motion_sigma_rad is not None else None
+        t = values.atVector(gr.tilt_key(problem, n, i)) if options.image_motion_sigma_rad is not None else None
         out[(n, i)] = star_residuals(b, R, C, p, t)[0]
     return out
 
@@ -68,6 +68,9 @@ class Fit:
     camera_covariance_unscaled: np.ndarray | None = None
     _graph: gtsam.NonlinearFactorGraph | None = None
     converged: bool = True  # the outer loop settled before its limit
+    family_scales: dict | None = None  # family name → noise scale (1 unless it has its own variance component)
+    family_terms: tuple = ()  # families.FamilyTerms at the solution
+    _joint: object = None  # keys → unscaled joint marginal covariance, when the solver kept its marginals
 
     @property
     def graph(self) -> gtsam.NonlinearFactorGraph:
@@ -75,14 +78,22 @@ class Fit:
         the fast path never needs it."""
         if self._graph is None:
             self._graph = gr.build_graph(self.problem, self.options, gtsam.Values(self.values),
-                                         gr.DEFAULT_FAMILIES + tuple(self.families))
+                                         gr.DEFAULT_FAMILIES + tuple(self.families), self.family_scales)
         return self._graph
 
     def camera_covariance(self) -> np.ndarray:
         """Unscaled joint marginal covariance of the camera keys (graph.camera_keys order)."""
         if self.camera_covariance_unscaled is not None:
             return self.camera_covariance_unscaled
-        return joint_covariance(self.graph, self.values, [k for _, _, k in gr.camera_keys(self.problem, self.options)])
+        return self.joint_covariance([k for _, _, k in gr.camera_keys(self.problem, self.options)])
+
+    def joint_covariance(self, keys: list[int]) -> np.ndarray:
+        """Unscaled joint marginal covariance of any ``keys`` of the graph (e.g. cameras and a family's)."""
+        if not keys:
+            return np.zeros((0, 0))
+        if self._joint is not None:
+            return self._joint(keys)
+        return joint_covariance(self.graph, self.values, keys)
 
 
 def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
@@ -123,22 +134,32 @@ class _VarianceRound:
     sigma_c: float | None
     message: str
     converged: bool
+    family_scales: dict | None = None
 
 
 def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M, scale, threshold,
-                    w_change) -> _VarianceRound:
+                    w_change, family_terms=(), family_scales=None) -> _VarianceRound:
     """One round of variance-component estimation (both solve paths): Förstner's σ_c² = Σ|t̂|² / r_t with
     the priors' redundancy r_t = Σ(2 − tr P_t / σ_c²) — the same fixed point as the EM step
     σ_c² ← mean(|t̂|² + tr P_t)/2, but it does not crawl when σ_c is small against the star noise —
     then Aitken's Δ² on the σ_c iterates (``history``, updated), and scale² ← scale² χ²_stars / r_stars,
-    r_stars = 2R − M − r_t.  Converged when scale, σ_c and the weights change by < 1e-3."""
+    r_stars = 2R + Σ m_f − M − r_t − Σ r_f (families.py); a family with its own variance component
+    s_f² ← s_f² χ²_f / r_f.  Converged when the scales, σ_c and the weights change by < 1e-3."""
     absorbed, new_sigma_c = 0.0, sigma_c
     if sigma_c is not None:
         absorbed = float(np.sum(2 - tr_p / sigma_c**2))
         new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
                        else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
-    r_stars = max(2 * n_in - M - absorbed, 1.0)
+    if family_terms:
+        r_stars = max(2 * n_in + sum(t.n_residuals for t in family_terms) - M - absorbed
+                      - sum(t.redundancy for t in family_terms), 1.0)
+    else:
+        r_stars = max(2 * n_in - M - absorbed, 1.0)
     new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+    new_fam = dict(family_scales or {})
+    for t in family_terms:
+        if t.own_noise and t.redundancy > 1.0 and t.chi2 > 0:
+            new_fam[t.name] = family_scales[t.name] * float(np.sqrt(t.chi2 / t.redundancy))
     accelerated = ""
     if sigma_c is not None:
         history.append(new_sigma_c)
@@ -148,12 +169,14 @@ def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M,
             history.clear()
             history.append(new_sigma_c)
     message = (f"outer {outer}: {n_lm} LM iterations, noise scale {new_scale:.4f}"
+               + "".join(f", {name} noise scale {v:.4f}" for name, v in new_fam.items())
                + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
                + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}"
                   if threshold is not None else ""))
     converged = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
-                 and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3))
-    return _VarianceRound(new_scale, new_sigma_c, message, converged)
+                 and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3)
+                 and all(abs(new_fam[k] / family_scales[k] - 1) < 1e-3 for k in new_fam))
+    return _VarianceRound(new_scale, new_sigma_c, message, converged, new_fam)
 
 
 def _aitken_sigma(history):
@@ -180,13 +203,16 @@ class _ReferencePath:
 
     def __init__(self, problem, gopt, families, init_values, log):
         self.problem, self.gopt, self.log = problem, gopt, log
-        self.families = gr.DEFAULT_FAMILIES + tuple(families)
+        self.extra = tuple(families)
+        self.families = gr.DEFAULT_FAMILIES + self.extra
         self.stars = StarArrays(problem)
         self.base_sigma = self.stars.sigma_px.copy()
         self.stars.push_weights(np.ones(len(self.stars)))
         self.values = init_values if init_values is not None else gr.initial_values(problem, gopt)
         self.e = self.e_before = self._residuals(gopt)
         self.graph = None
+        self._marg = None
+        self.key_scales = {v.key: v.scale_rad for fam in self.extra for v in fam.variables(problem, gopt)}
 
     def _residuals(self, opts) -> np.ndarray:
         r = block_residuals(self.problem, self.values, opts)
@@ -198,48 +224,62 @@ class _ReferencePath:
     def frame_weight(self) -> np.ndarray:
         return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
 
-    def solve(self, scale: float, sigma_c) -> int:
+    def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
         self.stars.sigma_px = self.base_sigma * scale
         for key, part in self.stars.split(self.stars.sigma_px).items():
             self.problem.blocks[key].sigma_px = part
         self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
-        self.graph = gr.build_graph(self.problem, self.opts, self.values, self.families)
-        res = levenberg_marquardt(self.graph, self.values, scale=lambda k, d: gr.key_scale_rad(self.problem, k, d),
-                                  log=self.log.append)
-        self.values = res.values
+        self.family_scales = dict(family_scales)
+        self.graph = gr.build_graph(self.problem, self.opts, self.values, self.families, self.family_scales)
+        res = levenberg_marquardt(self.graph, self.values, log=self.log.append,
+                                  scale=lambda k, d: gr.key_scale_rad(self.problem, k, d, self.key_scales))
+        self.values, self._marg = res.values, None
         self.e = self._residuals(self.opts)
         return res.n_iterations
 
+    def _marginals(self):
+        if self._marg is None:
+            self._marg = marginals(self.graph, self.values)
+        return self._marg
+
+    def joint(self, keys) -> np.ndarray:
+        return self._marginals().jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
+
     def tilts(self, with_traces: bool):
         """|t̂_g|² per (frame, camera) and, when asked, tr P_t,g from the marginals."""
-        I = self.problem.n_cameras
-        keys = [gr.T(n * I + i) for (n, i) in self.problem.blocks]
+        keys = [gr.tilt_key(self.problem, n, i) for (n, i) in self.problem.blocks]
         t_sq = np.array([float(np.sum(self.values.atVector(k) ** 2)) for k in keys])
         if not with_traces:
             return t_sq, None
-        marg = marginals(self.graph, self.values)
+        marg = self._marginals()
         return t_sq, np.array([float(np.trace(marg.marginalCovariance(k))) for k in keys])
 
+    def family_terms(self, with_redundancy: bool = True) -> list:
+        return [fm.family_terms(f, f.factors(self.problem, self.opts, self.family_scales[f.name]), self.values,
+                                self.problem, self.opts, self.joint if with_redundancy else None)
+                for f in self.extra]
+
     def result(self):
-        """(values, camera covariance if computed here, graph)."""
-        return self.values, None, self.graph
+        """(values, camera covariance if computed here, graph, keys → joint covariance or None)."""
+        return self.values, None, self.graph, (self.joint if self.extra else None)
 
 
 class _FastPath:
     """The solver of the fast path: every star in one numpy pass and the Schur-reduced system solved
-    with GTSAM (batched.py); the same iterates and covariances as the reference path (tested)."""
+    with GTSAM (batched.py), the extra families linearized by GTSAM into it; the same iterates and
+    covariances as the reference path (tested)."""
 
     def __init__(self, problem, gopt, families, init_values, log):
-        if families:
-            raise ValueError("the fast path holds the default factor families only; use fast=False with families")
         self.problem, self.gopt, self.log = problem, gopt, log
+        self.extra = tuple(families)
         for b in problem.blocks.values():
             b.weight = np.ones(len(b))
         self.stars = StarArrays(problem)
         self.base_sigma = self.stars.sigma_px.copy()
         values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
-        self.st = bt.FastStarGraph(problem, gopt, self.stars).state_from_values(values0)
+        self.st = bt.FastStarGraph(problem, gopt, self.stars, self.extra).state_from_values(values0)
         self.e = self.e_before = self.stars.evaluate(self.st)[0]
+        self._cov = None
 
     def set_weights(self, w: np.ndarray) -> None:
         self.stars.weight = w  # the blocks get them at the end (result)
@@ -247,45 +287,63 @@ class _FastPath:
     def frame_weight(self) -> np.ndarray:
         return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
 
-    def solve(self, scale: float, sigma_c) -> int:
+    def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
         self.stars.sigma_px = self.base_sigma * scale
         self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
-        self.fg = bt.FastStarGraph(self.problem, self.opts, self.stars)
+        self.family_scales = dict(family_scales)
+        self.fg = bt.FastStarGraph(self.problem, self.opts, self.stars, self.extra, self.family_scales)
         st = self.st
         if sigma_c is not None and st.t_rad is None:
             st = st.copy()
             st.t_rad = np.zeros((len(self.stars.keys), 2))
         res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append)
-        self.st, self.lin = res.state, res.linearization
+        self.st, self.lin, self._cov = res.state, res.linearization, None
         self.e = res.linearization.e
         return res.n_iterations
 
+    def _covariances(self):
+        """(P_cam, tr P_t) at the current linearization, computed once (it also keeps GTSAM's marginals)."""
+        if self._cov is None:
+            self._cov = self.fg.covariances(self.lin)
+        return self._cov
+
+    def joint(self, keys) -> np.ndarray:
+        self._covariances()
+        return self.fg.joint_covariance(keys)
+
     def tilts(self, with_traces: bool):
         t_sq = np.sum(self.st.t_rad ** 2, axis=1)
-        return t_sq, (self.fg.covariances(self.lin)[1] if with_traces else None)
+        return t_sq, (self._covariances()[1] if with_traces else None)
+
+    def family_terms(self, with_redundancy: bool = True) -> list:
+        values = self.fg._family_values(self.st)
+        return [fm.family_terms(f, f.factors(self.problem, self.opts, self.family_scales[f.name]), values,
+                                self.problem, self.opts, self.joint if with_redundancy else None)
+                for f in self.extra]
 
     def result(self):
-        P_cam, _ = self.fg.covariances(self.lin)
+        P_cam, _ = self._covariances()
         values = self.fg.values_from_state(self.st)
         self.stars.push_weights(self.stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
         for key, part in self.stars.split(self.stars.sigma_px).items():
             self.problem.blocks[key].sigma_px = part
-        return values, P_cam, None
+        return values, P_cam, None, (self.joint if self.extra else None)
 
 
 def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
-        init_values=None, max_outer=15, say=None, fast: bool | None = None, label: str = "calibration") -> Fit:
+        init_values=None, max_outer=15, say=None, fast: bool = True, label: str = "calibration") -> Fit:
     """Robust IRLS + variance components around LM (module docstring): one outer loop driving either
-    solver — ``fast`` (default: when no extra factor families are given; _FastPath) or the reference
-    path (_ReferencePath, with any families). Stopping at ``max_outer`` unconverged is a
-    CalibrationWarning naming what did not settle, and ``Fit.converged`` is False."""
-    if fast is None:
-        fast = not families
+    solver — ``fast`` (default; _FastPath) or the reference path (_ReferencePath), both with any extra
+    factor ``families`` (families.py: their variables, χ², redundancy and variance components).
+    Stopping at ``max_outer`` unconverged is a CalibrationWarning naming what did not settle, and
+    ``Fit.converged`` is False."""
     say = say or (lambda m: None)
     log: list = []
-    path = (_FastPath if fast else _ReferencePath)(problem, gopt, families, init_values, log)
+    extra = tuple(families)
+    path = (_FastPath if fast else _ReferencePath)(problem, gopt, extra, init_values, log)
     scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
-    M = _n_parameters(problem, gopt)
+    family_scales = {f.name: 1.0 for f in extra}
+    M = _n_parameters(problem, gopt) + fm.variable_dims(extra, problem, gopt)
     total_iter, threshold = 0, None
 
     def reweight() -> float:
@@ -310,16 +368,17 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
     for outer in range(1, max_outer + 1):
         w_change = reweight()
         _check_every_frame_has_weight(problem, path.frame_weight())
-        n_lm = path.solve(scale, sigma_c)
+        n_lm = path.solve(scale, sigma_c, family_scales)
         total_iter += n_lm
         chi2_in, n_in = chi2_full_weight()
         t_sq, tr_p = path.tilts(True) if sigma_c is not None else (None, None)
+        terms = path.family_terms() if extra else ()
         vc = _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
-                             scale, threshold if robust else None, w_change)
+                             scale, threshold if robust else None, w_change, terms, family_scales)
         log.append(vc.message)
         say(vc.message)
         unsettled = _unsettled(vc, scale, sigma_c, w_change)
-        scale, sigma_c = vc.scale, vc.sigma_c
+        scale, sigma_c, family_scales = vc.scale, vc.sigma_c, vc.family_scales
         if vc.converged and outer > 1:
             converged = True
             break
@@ -329,15 +388,17 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
             "the last round, against 0.1 % to stop); the result is reported with \"converged\": false"), stacklevel=3)
     # the final solve at the final weights and noise levels gives the covariance and σ̂²
     reweight()
-    total_iter += path.solve(scale, sigma_c)
+    total_iter += path.solve(scale, sigma_c, family_scales)
     chi2, n_in = chi2_full_weight()
     if sigma_c is not None:
         chi2 += float(np.sum(path.tilts(False)[0])) / sigma_c**2
-    variance_factor = chi2 / max(2 * n_in - M, 1)
-    values, P_cam, graph = path.result()
+    terms = tuple(path.family_terms(with_redundancy=False)) if extra else ()
+    chi2 += sum(t.chi2 for t in terms)
+    variance_factor = chi2 / max(2 * n_in + sum(t.n_residuals for t in terms) - M, 1)
+    values, P_cam, graph, joint = path.result()
     return Fit(problem, path.opts, values, scale, sigma_c, variance_factor, M, path.stars.split(path.e_before),
-               path.stars.split(path.e), total_iter, outer, threshold if robust else None, log, tuple(families), P_cam,
-               graph, converged)
+               path.stars.split(path.e), total_iter, outer, threshold if robust else None, log, extra, P_cam,
+               graph, converged, family_scales, terms, joint)
 
 
 def _unsettled(vc: _VarianceRound, scale: float, sigma_c, w_change: float) -> str:

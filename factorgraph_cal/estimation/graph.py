@@ -12,8 +12,10 @@ Variables (method.md §5):
 
 The graph is composed of *factor families* (:class:`FactorFamily`): stars,
 intrinsics priors, orientation priors, image-motion priors.  A later step (the
-IMU alignment) adds its own family — its own variables and factors — to the
-same graph without touching these.
+IMU alignment) adds its own family — its own variables (:class:`FamilyVariable`,
+keys from the registry :data:`KEY_KINDS`) and factors — to the same graph
+without touching these; both solvers and the bookkeeping (parameter count, χ²,
+redundancy, covariance, results) take it in (estimation/families.py).
 """
 
 from __future__ import annotations
@@ -31,6 +33,50 @@ A = gtsam.symbol_shorthand.A  # frame attitude R_enu_vf
 C = gtsam.symbol_shorthand.C  # camera orientation R_vf_cam
 K = gtsam.symbol_shorthand.K  # camera intrinsics
 T = gtsam.symbol_shorthand.T  # image motion of a (frame, camera)
+
+
+@dataclass(frozen=True)
+class KeyKind:
+    """One letter of the key scheme: what its variables are, their dimension and who owns them."""
+
+    letter: str
+    meaning: str
+    dim: int | None  # None: per owner (e.g. a family's vectors)
+    owner: str
+
+
+KEY_KINDS: dict[str, KeyKind] = {}
+
+
+def register_key(letter: str, meaning: str, dim: int | None, owner: str) -> KeyKind:
+    """Claim a key letter; a letter claimed by another owner is an error (two families, one letter)."""
+    kind = KeyKind(letter, meaning, dim, owner)
+    held = KEY_KINDS.get(letter)
+    if held is not None and held != kind:
+        raise ValueError(f"key letter {letter!r} is taken by {held.owner} ({held.meaning}); {owner} must pick another")
+    KEY_KINDS[letter] = kind
+    return kind
+
+
+for _letter, _meaning, _dim in (("a", "frame attitude R_enu_vf", 3), ("c", "camera orientation R_vf_cam", 3),
+                                ("k", "camera intrinsics", cm.CAMERA_MODEL.dim),
+                                ("t", "image-motion tilt of a (frame, camera)", 2)):
+    register_key(_letter, _meaning, _dim, "stars")
+
+
+def key_letter(key: int) -> str:
+    return chr(gtsam.Symbol(key).chr())
+
+
+def tilt_key(problem: "Problem", n: int, i: int) -> int:
+    """The image-motion key of (used frame n, camera i): ``T(n·I + i)``."""
+    return T(n * problem.n_cameras + i)
+
+
+def tilt_block(problem: "Problem", key: int) -> tuple[int, int]:
+    """(n, i) of an image-motion key (the inverse of tilt_key)."""
+    j = int(gtsam.Symbol(key).index())
+    return j // problem.n_cameras, j % problem.n_cameras
 
 _MIN_PRIOR_SIGMA = 1e-9  # a zero sigma in session.toml holds the value; GTSAM needs a finite one
 
@@ -70,27 +116,75 @@ class GraphOptions:
     fixed_p: np.ndarray | None = None  # (I, 5) held intrinsics when not free
 
 
+@dataclass(frozen=True)
+class FamilyVariable:
+    """A variable of an extra factor family: its key (a letter claimed with register_key), its name in
+    the results, the initial value (``gtsam.Rot3`` or a vector), and the effect of a unit tangent
+    correction on a direction (rad per unit, per component) for the convergence test."""
+
+    key: int
+    name: str
+    initial: object
+    scale_rad: tuple
+    components: tuple  # component names in the results, e.g. ("rot_x", "rot_y", "rot_z")
+
+    @property
+    def dim(self) -> int:
+        return len(self.components)
+
+
 class FactorFamily:
-    """A set of variables and factors added to the graph by one concept."""
+    """A set of variables and factors added to the graph by one concept.
+
+    The default families (below) are the stars and the priors.  An extra family (estimation/families.py)
+    declares ``variables`` and ``factors`` — GTSAM factors on its variables, on frame attitudes ``A(n)``
+    and on the camera keys — which both solvers use: the reference path adds them to its graph, the fast
+    path linearizes them with GTSAM into its reduced system.  ``own_noise``: the family's noise has its
+    own variance component (its factors' sigmas × a scale the outer loop estimates)."""
 
     name = "family"
+    own_noise = False
+    robust = False  # True if a factor has a robust noise model (its error is then not ½|whitened residual|²)
+
+    def variables(self, problem: Problem, options: GraphOptions) -> list[FamilyVariable]:
+        return []
+
+    def factors(self, problem: Problem, options: GraphOptions, sigma_scale: float = 1.0) -> gtsam.NonlinearFactorGraph:
+        return gtsam.NonlinearFactorGraph()
 
     def add(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, problem: Problem,
-            options: GraphOptions) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+            options: GraphOptions, sigma_scale: float = 1.0) -> None:
+        """The family's factors into ``graph``; its variables' initial values into ``values`` where absent."""
+        if values is not None:
+            for v in self.variables(problem, options):
+                if not values.exists(v.key):
+                    insert_value(values, v.key, v.initial)
+        graph.push_back(self.factors(problem, options, sigma_scale))
+
+
+def insert_value(values: gtsam.Values, key: int, value) -> None:
+    """Insert a ``gtsam.Rot3`` or a vector (as float64) under ``key``."""
+    if isinstance(value, gtsam.Rot3):
+        values.insert(key, value)
+    else:
+        values.insert(key, np.asarray(value, dtype=float))
+
+
+def value_of(values: gtsam.Values, var: FamilyVariable):
+    """A family variable's value in ``values``, of its initial value's type."""
+    return values.atRot3(var.key) if isinstance(var.initial, gtsam.Rot3) else values.atVector(var.key)
 
 
 class StarFamily(FactorFamily):
     name = "stars"
 
-    def add(self, graph, values, problem, options):
-        I = problem.n_cameras
+    def add(self, graph, values, problem, options, sigma_scale=1.0):
         for (n, i), block in problem.blocks.items():
             keys = StarFactorKeys(
                 frame=A(n),
                 camera=None if i == problem.reference else C(i),
                 intrinsics=K(i) if options.free_intrinsics else None,
-                image_motion=T(n * I + i) if options.image_motion_sigma_rad is not None else None,
+                image_motion=tilt_key(problem, n, i) if options.image_motion_sigma_rad is not None else None,
                 fixed_p=None if options.free_intrinsics else options.fixed_p[i],
             )
             graph.add(star_factor(block, keys))
@@ -99,7 +193,7 @@ class StarFamily(FactorFamily):
 class IntrinsicsPriorFamily(FactorFamily):
     name = "intrinsics priors"
 
-    def add(self, graph, values, problem, options):
+    def add(self, graph, values, problem, options, sigma_scale=1.0):
         if not options.free_intrinsics:
             return
         for i in range(problem.n_cameras):
@@ -110,7 +204,7 @@ class IntrinsicsPriorFamily(FactorFamily):
 class OrientationPriorFamily(FactorFamily):
     name = "orientation priors"
 
-    def add(self, graph, values, problem, options):
+    def add(self, graph, values, problem, options, sigma_scale=1.0):
         for i in range(problem.n_cameras):
             if i == problem.reference:
                 continue
@@ -121,24 +215,24 @@ class OrientationPriorFamily(FactorFamily):
 class ImageMotionFamily(FactorFamily):
     name = "image motion"
 
-    def add(self, graph, values, problem, options):
+    def add(self, graph, values, problem, options, sigma_scale=1.0):
         if options.image_motion_sigma_rad is None:
             return
         noise = gtsam.noiseModel.Isotropic.Sigma(2, options.image_motion_sigma_rad)
-        I = problem.n_cameras
         for (n, i) in problem.blocks:
-            graph.add(gtsam.PriorFactorVector(T(n * I + i), np.zeros(2), noise))
+            graph.add(gtsam.PriorFactorVector(tilt_key(problem, n, i), np.zeros(2), noise))
 
 
 DEFAULT_FAMILIES = (StarFamily(), IntrinsicsPriorFamily(), OrientationPriorFamily(), ImageMotionFamily())
 
 
 def build_graph(problem: Problem, options: GraphOptions, values: gtsam.Values,
-                families=DEFAULT_FAMILIES) -> gtsam.NonlinearFactorGraph:
-    """Compose the graph from ``families``; a family may insert initial values of its own variables."""
+                families=DEFAULT_FAMILIES, scales: dict | None = None) -> gtsam.NonlinearFactorGraph:
+    """Compose the graph from ``families`` (``scales``: family name → noise scale of a family with its
+    own variance component); a family may insert initial values of its own variables."""
     graph = gtsam.NonlinearFactorGraph()
     for fam in families:
-        fam.add(graph, values, problem, options)
+        fam.add(graph, values, problem, options, (scales or {}).get(fam.name, 1.0))
     return graph
 
 
@@ -183,7 +277,7 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
             values.insert(K(i), np.asarray(p[i], dtype=float))
     if options.image_motion_sigma_rad is not None:
         for (n, i) in problem.blocks:
-            values.insert(T(n * I + i), np.zeros(2))
+            values.insert(tilt_key(problem, n, i), np.zeros(2))
     return values
 
 
@@ -213,13 +307,14 @@ def camera_keys(problem: Problem, options: GraphOptions) -> list[tuple[int, str,
     return out
 
 
-def key_scale_rad(problem: Problem, key: int, dim: int) -> np.ndarray:
-    """Converts a tangent correction of ``key`` into its effect on a direction (rad), for convergence tests."""
+def key_scale_rad(problem: Problem, key: int, dim: int, family_scales: dict | None = None) -> np.ndarray:
+    """Converts a tangent correction of ``key`` into its effect on a direction (rad), for convergence tests:
+    the camera model's for intrinsics, a family variable's declared scale (``family_scales``: key →
+    scale), 1 for rotations and tilts (already rad)."""
+    if family_scales and key in family_scales:
+        return np.asarray(family_scales[key], dtype=float)
     sym = gtsam.Symbol(key)
     if chr(sym.chr()) != "k":
         return np.ones(dim)
     i = sym.index()
-    F = problem.prior_p[i, 0]
-    a = problem.pixel_size_mm[i]
-    rho = 0.5 * np.hypot(*problem.sensor_px[i]) * a / F  # normalized radius of the corner
-    return np.array([rho / F, a / F, a / F, rho**3, rho**5])
+    return cm.CAMERA_MODEL.convergence_scale(problem.prior_p[i], problem.pixel_size_mm[i], problem.sensor_px[i])

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from factorgraph_cal.constants import ARCSEC_RAD as _ARCSEC_RAD
+
 _SMALL_ANGLE_RAD = 1e-4  # below this, Taylor series replace sin/cos ratios
 
 
@@ -273,3 +275,16 @@ def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, 
         if med_h[best] < median:
             R, keep = gated(R_h[best])
     return R, keep
+
+
+def ypr_sigma_arcsec(R_vf_cam: np.ndarray, cov_rot: np.ndarray) -> np.ndarray:
+    """1σ of (ψ, ϑ, γ) in arcsec from the right-perturbation covariance of R_vf_cam."""
+    J = np.zeros((3, 3))
+    h = 1e-7
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        plus = ypr_rad_from_matrix(R_vf_cam @ exp_so3(d))
+        minus = ypr_rad_from_matrix(R_vf_cam @ exp_so3(-d))
+        J[:, k] = np.angle(np.exp(1j * (plus - minus))) / (2 * h)
+    return np.sqrt(np.maximum(np.diag(J @ cov_rot @ J.T), 0)) / _ARCSEC_RAD

@@ -50,8 +50,6 @@ def _mapping_items(cal) -> list[dict]:
 
 
 def results_dict(cal) -> dict:
-    from factorgraph_cal.estimation.calibrate import ypr_sigma_arcsec
-
     mapping = (evaluate.predicted_mapping_sigma_arcsec(_mapping_items(cal), cal.joint_parameters, cal.joint_covariance)
                if cal.joint_parameters else {c.id: 0.0 for c in cal.cameras})
     cams = []
@@ -60,7 +58,7 @@ def results_dict(cal) -> dict:
             "id": c.id,
             "rotation": c.R_vf_cam.tolist(),
             "ypr_deg": [float(v) + 0.0 for v in rotations.ypr_deg_from_matrix(c.R_vf_cam)],
-            "ypr_sigma_arcsec": ypr_sigma_arcsec(c.R_vf_cam, c.covariance[:3, :3]).tolist(),
+            "ypr_sigma_arcsec": rotations.ypr_sigma_arcsec(c.R_vf_cam, c.covariance[:3, :3]).tolist(),
             "focal_length_mm": float(c.intrinsics[0]),
             "principal_point_px": [float(c.intrinsics[1]), float(c.intrinsics[2])],
             "radial_distortion": [float(c.intrinsics[3]), float(c.intrinsics[4])],
@@ -108,7 +106,25 @@ def results_dict(cal) -> dict:
         "cameras": cams,
         "covariance": {"parameters": cal.joint_parameters, "matrix": cal.joint_covariance.tolist()},
         "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n} for f, R, n in cal.frames],
+        "families": [_family_section(fr) for fr in getattr(cal, "families", [])],
         "seconds": cal.seconds,
+    }
+
+
+def _family_section(fr) -> dict:
+    """An extra factor family's section: its variables, their covariance (scaled), the cross-covariance
+    with ``covariance.parameters`` (rows: the family's parameters), residual count, χ², noise scale."""
+    return {
+        "name": fr.name,
+        "variables": [{"name": name, "value": np.asarray(value).tolist(), "components": list(comps)}
+                      for name, value, comps in fr.variables],
+        "parameters": list(fr.parameters),
+        "covariance": np.asarray(fr.covariance).tolist(),
+        "cross_covariance": np.asarray(fr.cross_covariance).tolist(),
+        "n_residuals": int(fr.n_residuals),
+        "chi2": float(fr.chi2),
+        "noise_scale": float(fr.noise_scale),
+        "own_variance_component": bool(fr.own_noise),
     }
 
 
@@ -157,9 +173,35 @@ def summary_text(res: dict) -> str:
     L.append(f"Earth orientation: {e['source']}; UT1−UTC {e['dut1_s'][0]:+.5f} … {e['dut1_s'][1]:+.5f} s, "
              f"xp {e['xp_arcsec'][0]:.4f} … {e['xp_arcsec'][1]:.4f}″, yp {e['yp_arcsec'][0]:.4f} … "
              f"{e['yp_arcsec'][1]:.4f}″")
+    L.extend(_family_lines(res.get("families", [])))
     L.append("mapping ±″: RMS over the sensor of the direction error that the joint covariance implies, "
              "with the rotation common to all cameras (VF) removed")
     return "\n".join(L) + "\n"
+
+
+def _family_lines(fams) -> list[str]:
+    """Per extra factor family: its variables ± 1σ (a rotation as ψ, ϑ, γ with ″), χ² per residual and
+    its noise scale."""
+    L = []
+    for f in fams:
+        L.append("")
+        own = "estimated (its own variance component)" if f["own_variance_component"] else "as stated"
+        L.append(f"family {f['name']}: {f['n_residuals']} residuals, χ² {f['chi2']:.1f}, noise scale "
+                 f"{f['noise_scale']:.4f} ({own})")
+        sd = np.sqrt(np.maximum(np.diag(np.array(f["covariance"], dtype=float)), 0))
+        k = 0
+        for v in f["variables"]:
+            val, n = np.array(v["value"], dtype=float), len(v["components"])
+            if val.shape == (3, 3):
+                y = rotations.ypr_deg_from_matrix(val)
+                s = rotations.ypr_sigma_arcsec(val, np.array(f["covariance"], dtype=float)[k:k + 3, k:k + 3])
+                L.append(f"  {v['name']}: ψ {y[0]:.6f}° ± {s[0]:.2f}″, ϑ {y[1]:.6f}° ± {s[1]:.2f}″, "
+                         f"γ {y[2]:.6f}° ± {s[2]:.2f}″")
+            else:
+                L.append(f"  {v['name']}: " + ", ".join(f"{c} {x:.6g} ± {e:.2g}" for c, x, e in
+                                                       zip(v["components"], val.ravel(), sd[k:k + n])))
+            k += n
+    return L
 
 
 def camchain_dict(res: dict) -> dict:
@@ -249,8 +291,9 @@ def _number(res, key, path, where, lo=None, hi=None, optional=False, integer=Fal
 
 def validate_results(res, path) -> dict:
     """Check a loaded results.json against what the readers (virtual camera, report) use: the format,
-    the cameras (id, rotation 3×3, F > 0, principal point, distortion, 8×8 covariance), the joint
-    covariance (names and a square matrix), the frames (number, rotation 3×3), sigma0 ≥ 0."""
+    the cameras (id, rotation 3×3, F > 0, principal point, distortion, covariance over rotation and the
+    camera model's parameters), the joint covariance (names and a square matrix), the frames (number,
+    rotation 3×3), sigma0 ≥ 0, the extra families' sections."""
     _check(isinstance(res, dict), path, "(top level)", f"a JSON object, got {type(res).__name__}")
     _check(res.get("format") == RESULTS_FORMAT, path, "'format'", f"{RESULTS_FORMAT!r}, got {res.get('format')!r}")
     for key in ("cameras", "covariance", "frames", "sigma0", "reference_camera", "outliers", "model"):
@@ -284,7 +327,8 @@ def validate_results(res, path) -> dict:
             bad = cm.sensor_problem(cm.Intrinsics(c["focal_length_mm"], *pp, *k, c["pixel_size_um"] * 1e-3),
                                     c["width_px"], c["height_px"])
             _check(bad is None, path, f"{w}.radial_distortion", f"intrinsics that map the sensor one to one: {bad}")
-        _finite_array(c.get("covariance"), (8, 8), path, f"{w}.covariance", "a covariance")
+        n_cam = 3 + cm.CAMERA_MODEL.dim
+        _finite_array(c.get("covariance"), (n_cam, n_cam), path, f"{w}.covariance", "a covariance")
     _check(res["reference_camera"] in ids, path, "'reference_camera'", f"one of the cameras {ids}")
     cov = res["covariance"]
     _check(isinstance(cov, dict) and isinstance(cov.get("parameters"), list)
@@ -320,7 +364,27 @@ def validate_results(res, path) -> dict:
            path, "'outliers'", "a list of [frame, camera, star_id]")
     for key in ("excluded", "earth_orientation"):
         _check(key not in res or isinstance(res[key], dict), path, f"'{key}'", "an object")
+    _validate_families(res.get("families", []), n, path)
     return res
+
+
+def _validate_families(fams, n_joint: int, path) -> None:
+    """Each family section: a name, its parameters, a square covariance over them and the
+    cross-covariance (parameters × the joint covariance's)."""
+    _check(isinstance(fams, list) and all(isinstance(f, dict) for f in fams), path, "'families'",
+           "a list of family objects")
+    for k, f in enumerate(fams):
+        w = f"'families'[{k}]"
+        _check(isinstance(f.get("name"), str), path, f"{w}.name", "a family name")
+        pars = f.get("parameters")
+        _check(isinstance(pars, list) and all(isinstance(p, str) for p in pars), path, f"{w}.parameters",
+               "a list of parameter names")
+        m = len(pars)
+        if m:
+            _finite_array(f.get("covariance"), (m, m), path, f"{w}.covariance", "a square matrix over its parameters")
+            if n_joint:
+                _finite_array(f.get("cross_covariance"), (m, n_joint), path, f"{w}.cross_covariance",
+                              "its parameters × the joint covariance's parameters")
 
 
 def read_results(path) -> dict:

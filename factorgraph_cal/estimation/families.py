@@ -1,0 +1,218 @@
+"""Extra factor families (graph.FactorFamily) and their bookkeeping in the estimator.
+
+A family brings variables (graph.FamilyVariable) and GTSAM factors on them, on frame attitudes
+``A(n)`` and on the camera keys.  Both solvers take them: the reference path adds the factors to
+its graph; the fast path (batched.py) linearizes them with GTSAM at each iterate and folds them into
+its reduced system (reduced_graph_with_families): every frame is still eliminated in numpy, a frame
+a family touches gets its attitude back as the elimination's conditional written as a factor, and
+GTSAM's sparse elimination takes the families' factors (a chain of consecutive frames is banded).
+
+The bookkeeping of the outer loop (method.md §6), for a family f with m_f residuals and u_f
+variables:
+
+* parameters: M = M_stars + Σ u_f;
+* redundancy of a family with its own variance component: Förstner's
+  ``r_f = m_f − Σ_k tr(A_kᵀ A_k P_k)`` over its linearized factors k (whitened Jacobian A_k,
+  joint marginal covariance P_k of the factor's keys), and its noise scale
+  ``s_f² ← s_f² χ²_f / r_f``; a family with fixed noise is taken to carry its own variables
+  (``r_f = m_f − u_f``);
+* the stars' redundancy ``r_stars = 2R + Σ m_f − M − r_t − Σ r_f`` (r_t: the image-motion priors');
+* the variance factor ``σ̂² = (χ²_stars + χ²_t + Σ χ²_f) / (2R + Σ m_f − M)``.
+
+:class:`RelativeRotationFamily` is the family of a second sensor on the same base that reports its
+own attitude increments between consecutive frames — the test family of the fast path's family
+interface, and the shape of the gyro factors of the IMU alignment (method.md §10): its variable is
+the sensor's mounting ``R_vf_mf``, its factors link consecutive frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.geometry.rotations import skew
+
+# ============================================================================ bookkeeping
+
+
+@dataclass(frozen=True)
+class FamilyTerms:
+    """What one family adds to the outer loop's sums at a solution."""
+
+    name: str
+    chi2: float  # Σ |whitened residual|² of its factors
+    n_residuals: int  # m_f
+    n_variables: int  # u_f
+    redundancy: float  # r_f
+    own_noise: bool  # its noise scale is a variance component of its own
+
+
+def residual_dim(graph: gtsam.NonlinearFactorGraph) -> int:
+    return int(sum(graph.at(k).dim() for k in range(graph.size())))
+
+
+def variable_dims(families, problem, options) -> int:
+    return int(sum(v.dim for fam in families for v in fam.variables(problem, options)))
+
+
+def redundancy(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, joint_marginal) -> float:
+    """Förstner's redundancy of the factors of ``graph`` at ``values``: ``m − Σ_k tr(A_kᵀ A_k P_k)``,
+    ``joint_marginal(keys)`` giving the joint marginal covariance of a factor's keys (in their order)."""
+    lin = graph.linearize(values)
+    m, absorbed = 0, 0.0
+    for k in range(lin.size()):
+        f = lin.at(k)
+        A, _ = f.jacobian()  # whitened, columns in the factor's key order
+        m += A.shape[0]
+        P = joint_marginal(list(f.keys()))
+        absorbed += float(np.sum((A @ P) * A))  # tr(A P Aᵀ)
+    return m - absorbed
+
+
+def family_terms(fam, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, problem, options,
+                 joint_marginal=None) -> FamilyTerms:
+    """χ², m_f, u_f and r_f of one family's ``graph`` (built at its current noise scale) at ``values``;
+    ``joint_marginal`` is needed only for the exact r_f of a family with its own variance component
+    (without it r_f = m_f − u_f, enough for the variance factor, which needs no r_f)."""
+    m = residual_dim(graph)
+    u = int(sum(v.dim for v in fam.variables(problem, options)))
+    r = redundancy(graph, values, joint_marginal) if fam.own_noise and joint_marginal is not None else float(m - u)
+    return FamilyTerms(fam.name, 2.0 * float(graph.error(values)), m, u, r, bool(fam.own_noise))
+
+
+# ============================================================================ on the fast path
+
+
+def reduced_graph_with_families(fg, red, st, lam, fam_lin, calibration_key) -> gtsam.GaussianFactorGraph:
+    """The fast path's reduced system (batched.FastStarGraph ``fg``) with extra families, on one variable
+    ``calibration_key`` (Z(0)) holding the whole calibration vector δc (Mc), the families' variables and
+    the frames they touch.  Every frame is eliminated as
+    without families (the same S, g_c); a touched frame n gets back its attitude as the conditional
+    of that elimination written as a factor, ``‖L_nᵀ (δa_n + H_aa⁻¹ H_ac δc) − L_n⁻¹ g_a‖²`` with
+    ``H_aa = L_n L_nᵀ`` (damped): its information ``[[H_aa, H_ac], [H_ca, H_ca H_aa⁻¹ H_ac]]`` adds back
+    exactly what the elimination took from S, so the sum is the frame's star information.  Then the
+    priors and the families' linearized factors, their camera keys mapped into Z's columns."""
+    Mc = fg.layout.Mc
+    gfg = gtsam.GaussianFactorGraph()
+    unit = gtsam.noiseModel.Unit.Create
+    if Mc:
+        gfg.push_back(gtsam.HessianFactor(calibration_key, red["S"], red["gc"], 0.0))
+        for lf in (fg.priors.linearize(fg._calibration_values(st)), fam_lin):
+            for k in range(lf.size()):
+                gfg.push_back(_into_calibration_key(fg, lf.at(k), calibration_key))
+        if lam > 0:
+            gfg.add(calibration_key, np.sqrt(lam) * np.eye(Mc), np.zeros(Mc), unit(Mc))
+    else:
+        gfg.push_back(fam_lin)
+    L = np.linalg.cholesky(red["Haa"][fg.touched_frames])  # H_aa = L Lᵀ
+    Lt = np.swapaxes(L, 1, 2)
+    b = np.linalg.solve(L, red["ga"][fg.touched_frames][..., None])[..., 0]  # L⁻¹ g_a
+    W = Lt @ (red["Haa_inv"][fg.touched_frames] @ red["Hac"][fg.touched_frames][:, :, :Mc])  # Lᵀ H_aa⁻¹ H_ac
+    for j, n in enumerate(fg.touched_frames):
+        if Mc:
+            gfg.add(gr.A(int(n)), Lt[j], calibration_key, W[j], b[j], unit(3))
+        else:
+            gfg.add(gr.A(int(n)), Lt[j], b[j], unit(3))
+    if lam > 0:
+        root = np.sqrt(lam)
+        for v in fg.fam_vars:
+            gfg.add(v.key, root * np.eye(v.dim), np.zeros(v.dim), unit(v.dim))
+    return gfg
+
+def _into_calibration_key(fg, f, calibration_key):
+    """A linear factor with its camera keys replaced by the one calibration variable Z(0)."""
+    lay = fg.layout
+    cols = {key: (off, d) for (_, _, key), off, d in zip(lay.keys, lay.offsets, lay.dims)}
+    keys = list(f.keys())
+    if not any(k in cols for k in keys):
+        return f
+    A, b = f.jacobian()  # whitened
+    terms, Az, pos = [], np.zeros((A.shape[0], lay.Mc)), 0
+    for k in keys:
+        d = cols[k][1] if k in cols else fg._dims_of(k)
+        if k in cols:
+            Az[:, cols[k][0]:cols[k][0] + d] = A[:, pos:pos + d]
+        else:
+            terms += [k, A[:, pos:pos + d]]
+        pos += d
+    terms += [calibration_key, Az]
+    if len(terms) > 6:
+        raise ValueError("a factor of an extra family on camera keys and more than two other variables: "
+                         "the fast path takes at most two besides the cameras; use fast=False")
+    return gtsam.JacobianFactor(*terms, b, gtsam.noiseModel.Unit.Create(A.shape[0]))
+
+
+# ============================================================================ a family linking consecutive frames
+
+
+def _right_jacobian_inverse(theta: np.ndarray) -> np.ndarray:
+    """``J_r⁻¹(θ) = I + ½[θ×] + (1/θ² − (1 + cos θ)/(2θ sin θ)) [θ×]²`` (SO(3))."""
+    th = float(np.linalg.norm(theta))
+    W = skew(theta)
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * W + W @ W / 12.0
+    return np.eye(3) + 0.5 * W + (1.0 / th**2 - (1 + np.cos(th)) / (2 * th * np.sin(th))) * (W @ W)
+
+
+def relative_rotation_error(dR_meas, R_a, R_b, R_vf_mf, jacobians: bool = False):
+    """``e = Log(ΔR_measᵀ Qᵀ R_aᵀ R_b Q)`` (rad), Q = R_vf_mf, R_a, R_b = R_enu_vf of two frames: the
+    sensor's measured increment against the one the attitudes predict.  With right perturbations
+    (R ⊕ δ = R Exp(δ)), M = Qᵀ R_aᵀ R_b Q:
+    ``∂e/∂a = −J_r⁻¹ Mᵀ Qᵀ``, ``∂e/∂b = J_r⁻¹ Qᵀ``, ``∂e/∂q = J_r⁻¹ (I − Mᵀ)``."""
+    Q = R_vf_mf
+    M = Q.T @ R_a.T @ R_b @ Q
+    e = gtsam.Rot3.Logmap(gtsam.Rot3(dR_meas.T @ M))
+    if not jacobians:
+        return e, None
+    Jri = _right_jacobian_inverse(e)
+    return e, (-Jri @ M.T @ Q.T, Jri @ Q.T, Jri @ (np.eye(3) - M.T))
+
+
+gr.register_key("r", "mounting R_vf_mf of a relative-rotation sensor", 3, "relative rotations")
+MF = gtsam.symbol_shorthand.R  # MF(0): the mounting R_vf_mf
+
+
+class RelativeRotationFamily(gr.FactorFamily):
+    """A second sensor (frame MF) on the base reports its attitude increment between session frames,
+    ``ΔR_mf = R_enu_mf,aᵀ R_enu_mf,b`` with ``R_enu_mf = R_enu_vf R_vf_mf``, with isotropic noise
+    ``sigma_rad`` per axis; the unknown mounting ``R_vf_mf`` has a prior at ``nominal`` of
+    ``prior_sigma_rad``.  ``increments``: {(frame a, frame b): ΔR (3×3)} in session frame numbers;
+    pairs whose frames are not both calibrated are left out."""
+
+    name = "relative rotations"
+
+    def __init__(self, increments: dict, sigma_rad: float, nominal: np.ndarray = np.eye(3),
+                 prior_sigma_rad: float = 0.05, own_noise: bool = False):
+        self.increments = {(int(a), int(b)): np.asarray(dR, dtype=float) for (a, b), dR in increments.items()}
+        self.sigma_rad, self.prior_sigma_rad = float(sigma_rad), float(prior_sigma_rad)
+        self.nominal = np.asarray(nominal, dtype=float)
+        self.own_noise = own_noise
+
+    def variables(self, problem, options):
+        return [gr.FamilyVariable(MF(0), "R_vf_mf", gtsam.Rot3(self.nominal), (1.0, 1.0, 1.0),
+                                  ("rot_x", "rot_y", "rot_z"))]
+
+    def factors(self, problem, options, sigma_scale=1.0):
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorRot3(MF(0), gtsam.Rot3(self.nominal),
+                                    gtsam.noiseModel.Isotropic.Sigma(3, self.prior_sigma_rad)))
+        index = {int(f): n for n, f in enumerate(problem.frame_numbers)}
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, self.sigma_rad * sigma_scale)
+        for (fa, fb), dR in sorted(self.increments.items()):
+            if fa in index and fb in index:
+                g.add(_relative_rotation_factor(gr.A(index[fa]), gr.A(index[fb]), MF(0), dR, noise))
+        return g
+
+
+def _relative_rotation_factor(ka: int, kb: int, kq: int, dR: np.ndarray, noise) -> gtsam.CustomFactor:
+    def error(this, values, H):
+        e, J = relative_rotation_error(dR, values.atRot3(ka).matrix(), values.atRot3(kb).matrix(),
+                                       values.atRot3(kq).matrix(), jacobians=H is not None)
+        if H is not None:
+            H[0], H[1], H[2] = J
+        return e
+
+    return gtsam.CustomFactor(noise, gtsam.KeyVector([ka, kb, kq]), error)
