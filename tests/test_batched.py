@@ -165,11 +165,8 @@ def test_fit_fast_equals_fit_reference(problem, kind):
     opts = options(kind, problem)
     out = {}
     for fast in (True, False):
-        for b in problem.blocks.values():  # fit() rescales the sigmas: start each from the session's
-            b.sigma_px = np.full(len(b), 0.1)
         out[fast] = cal.fit(problem, opts, fast=fast)
-        out[fast] = (out[fast], {k: b.weight.copy() for k, b in problem.blocks.items()},
-                     out[fast].camera_covariance())
+        out[fast] = (out[fast], out[fast].weights, out[fast].camera_covariance())
     (fa, wa, Pa), (fr, wr, Pr) = out[True], out[False]
     assert fa.outer_iterations == fr.outer_iterations
     # the last step of a solve lies at the round-off floor (error change ~1e-13 relative) and may be accepted

@@ -21,9 +21,21 @@ def problem():
 
 
 def _fresh(problem):
-    for b in problem.blocks.values():  # fit() rescales the sigmas: each run starts from the session's
-        b.sigma_px = np.full(len(b), 0.1)
-    return problem
+    return problem  # fit() leaves its problem as it was (test_fit_leaves_its_problem_unchanged)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_fit_leaves_its_problem_unchanged(problem, fast):
+    """The problem is input only: the IRLS weights and rescaled sigmas live in the Fit (Fit.weights,
+    Fit.sigma_px), the blocks keep the session's values (the same arrays, the same numbers)."""
+    before = {k: (b.weight, b.weight.copy(), b.sigma_px, b.sigma_px.copy()) for k, b in problem.blocks.items()}
+    f = cal.fit(problem, gr.GraphOptions(True, ARCSEC, None), fast=fast)
+    for k, b in problem.blocks.items():
+        w, w0, s, s0 = before[k]
+        assert b.weight is w and b.sigma_px is s and np.array_equal(w, w0) and np.array_equal(s, s0)
+    assert any(np.any(w < 1) for w in f.weights.values())  # the paper problem's wrong ids are down-weighted
+    scale = {float(np.median(f.sigma_px[k] / b.sigma_px)) for k, b in problem.blocks.items()}
+    assert len(scale) == 1 and scale.pop() == pytest.approx(f.scale, rel=1e-12)  # one noise scale for all stars
 
 
 @pytest.mark.parametrize("fast", [True, False])

@@ -80,8 +80,7 @@ def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squ
     threshold = 4.0 * MAD_SIGMA * float(np.median(np.abs(e[ok])))
     if threshold <= 1e-9:  # noise-free data: no scale to judge by
         return
-    weight = np.concatenate([np.broadcast_to(np.asarray(problem.blocks[k].weight, float), (len(f.residuals_after[k]),))
-                             for k in keys])
+    weight = np.concatenate([f.weights[k] for k in keys])
     gross = ok & (r > GROSS_OUTLIER_FACTOR * threshold) & (weight > 0.5)
     if not gross.any():
         return
@@ -478,8 +477,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         p = f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i]
         n_i = int(stars_per_cam[i])
         cam = session.camera(cid)
-        cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, problem, i),
-                                 _rms_px(f.residuals_before, problem, i), n_i, i == problem.reference,
+        cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, f.weights, i),
+                                 _rms_px(f.residuals_before, f.weights, i), n_i, i == problem.reference,
                                  problem.pixel_size_mm[i], cam.width_px, cam.height_px))
     frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
                int(stars_per_frame[n])) for n in range(problem.n_frames)]
@@ -487,7 +486,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     det = session.detections
     if f.robust_threshold_px is not None:
         for key, b in problem.blocks.items():
-            for r in problem.block_rows[key][b.weight < 1.0]:
+            for r in problem.block_rows[key][f.weights[key] < 1.0]:
                 outliers.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
     outliers.sort()
     detections = detection_table(session, directions, problem, f)  # the record: residuals.csv and later stages
@@ -497,8 +496,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         image_motion_sigma_arcsec=None if f.sigma_c_rad is None else f.sigma_c_rad / ARCSEC_RAD,
         n_observations=problem.n_stars(), outliers=outliers, exclusions=ex,
         eop={**directions.eop.summary()}, zenith_limit_deg=directions.zenith_limit_deg, iterations=f.iterations, robust_threshold_px=f.robust_threshold_px,
-        residual_rms_before_px=_rms_px(f.residuals_before, problem), residual_rms_after_px=_rms_px(f.residuals_after,
-                                                                                                   problem),
+        residual_rms_before_px=_rms_px(f.residuals_before, f.weights),
+        residual_rms_after_px=_rms_px(f.residuals_after, f.weights),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
         families=_family_results(f, order),
         converged=f.converged and step1_converged, detections=detections,
@@ -509,7 +508,6 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
     """Sequential mode, step 1: each camera alone (I = 1): its intrinsics and its own per-frame attitudes."""
     fixed_p = problem.prior_p.copy()
     covs, rms, converged = {}, {}, True
-    sigma_in = {key: b.sigma_px.copy() for key, b in problem.blocks.items()}  # fit() rescales them
     for i, cid in enumerate(problem.camera_ids):
         frames_i = sorted(n for (n, j), b in problem.blocks.items() if j == i and len(b) >= MIN_STARS_PER_FRAME)
         if not frames_i:
@@ -528,11 +526,8 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
         converged = converged and f.converged
         fixed_p[i] = f.values.atVector(gr.K(0))
         covs[i] = f.camera_covariance() * f.variance_factor  # sub-problem: the only camera key is K(0)
-        rms[cid] = _rms_px(f.residuals_after, sub)
+        rms[cid] = _rms_px(f.residuals_after, f.weights)
         say(f"sequential: {cid} intrinsics from {len(frames_i)} frames, residual RMS {rms[cid]:.4f} px")
-        for key, b in problem.blocks.items():  # step 2 starts from full weights and the session's sigmas
-            b.weight = np.ones(len(b))
-            b.sigma_px = sigma_in[key].copy()
     return fixed_p, covs, rms, converged
 
 

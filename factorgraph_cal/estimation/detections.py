@@ -216,12 +216,11 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
 
     nan = lambda: np.full(n, np.nan)  # noqa: E731
     x_pred, y_pred, ex, ey, radius, weight, sigma, miss_deg = (nan() for _ in range(8))
-    for key, b in problem.blocks.items():  # the fit's own residuals, weights and sigmas
+    for key in problem.blocks:  # the fit's own residuals, weights and sigmas
         k = pos[problem.block_rows[key]]
         e = fit.residuals_after[key]
         ex[k], ey[k] = e[:, 0], e[:, 1]
-        weight[k] = np.broadcast_to(np.asarray(b.weight, float), (len(k),))
-        sigma[k] = np.broadcast_to(np.asarray(b.sigma_px, float), (len(k),))
+        weight[k], sigma[k] = fit.weights[key], fit.sigma_px[key]
     in_fit = np.isfinite(weight)
 
     cam_pos = {c: i for i, c in enumerate(problem.camera_ids)}

@@ -6,8 +6,9 @@ GTSAM's LM and Marginals)."""
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -36,9 +37,10 @@ def block_residuals(problem: gr.Problem, values: gtsam.Values, options: gr.Graph
     return out
 
 
-def _rms_px(res: dict, problem: gr.Problem, camera: int | None = None) -> float:
-    """RMS per axis (px) over the full-weight stars (the outliers' residuals would swamp it)."""
-    parts = [r[problem.blocks[key].weight >= 1.0] for key, r in res.items() if camera is None or key[1] == camera]
+def _rms_px(res: dict, weights: dict, camera: int | None = None) -> float:
+    """RMS per axis (px) over the full-weight stars (``weights``: per block, Fit.weights; the outliers'
+    residuals would swamp it)."""
+    parts = [r[weights[key] >= 1.0] for key, r in res.items() if camera is None or key[1] == camera]
     if not parts:
         return float("nan")
     r = np.concatenate(parts)
@@ -71,6 +73,9 @@ class Fit:
     family_scales: dict | None = None  # family name → noise scale (1 unless it has its own variance component)
     family_terms: tuple = ()  # families.FamilyTerms at the solution
     _joint: object = None  # keys → unscaled joint marginal covariance, when the solver kept its marginals
+    # per (frame, camera) block: the final IRLS weights and star sigmas (px) — the problem itself is not changed
+    weights: dict = field(default_factory=dict)
+    sigma_px: dict = field(default_factory=dict)
 
     @property
     def graph(self) -> gtsam.NonlinearFactorGraph:
@@ -207,7 +212,7 @@ class _ReferencePath:
         self.families = gr.DEFAULT_FAMILIES + self.extra
         self.stars = StarArrays(problem)
         self.base_sigma = self.stars.sigma_px.copy()
-        self.stars.push_weights(np.ones(len(self.stars)))
+        self.stars.weight = np.ones(len(self.stars))
         self.values = init_values if init_values is not None else gr.initial_values(problem, gopt)
         self.e = self.e_before = self._residuals(gopt)
         self.graph = None
@@ -219,18 +224,21 @@ class _ReferencePath:
         return np.concatenate([r[k] for k in self.stars.keys]) if r else np.zeros((0, 2))
 
     def set_weights(self, w: np.ndarray) -> None:
-        self.stars.push_weights(w)  # the star factors read their block's weights
+        self.stars.weight = w
 
     def frame_weight(self) -> np.ndarray:
         return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
 
     def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
         self.stars.sigma_px = self.base_sigma * scale
-        for key, part in self.stars.split(self.stars.sigma_px).items():
-            self.problem.blocks[key].sigma_px = part
         self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
         self.family_scales = dict(family_scales)
-        self.graph = gr.build_graph(self.problem, self.opts, self.values, self.families, self.family_scales)
+        # the star factors read their block's weights and sigmas: this solve's copies, not the problem's
+        w, sig = self.stars.split(self.stars.weight), self.stars.split(self.stars.sigma_px)
+        current = dataclasses.replace(self.problem, blocks={
+            key: dataclasses.replace(b, weight=w[key].copy(), sigma_px=sig[key].copy())
+            for key, b in self.problem.blocks.items()})
+        self.graph = gr.build_graph(current, self.opts, self.values, self.families, self.family_scales)
         res = levenberg_marquardt(self.graph, self.values, log=self.log.append,
                                   scale=lambda k, d: gr.key_scale_rad(self.problem, k, d, self.key_scales))
         self.values, self._marg = res.values, None
@@ -272,9 +280,8 @@ class _FastPath:
     def __init__(self, problem, gopt, families, init_values, log):
         self.problem, self.gopt, self.log = problem, gopt, log
         self.extra = tuple(families)
-        for b in problem.blocks.values():
-            b.weight = np.ones(len(b))
         self.stars = StarArrays(problem)
+        self.stars.weight = np.ones(len(self.stars))
         self.base_sigma = self.stars.sigma_px.copy()
         values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
         self.st = bt.FastStarGraph(problem, gopt, self.stars, self.extra).state_from_values(values0)
@@ -324,9 +331,6 @@ class _FastPath:
     def result(self):
         P_cam, _ = self._covariances()
         values = self.fg.values_from_state(self.st)
-        self.stars.push_weights(self.stars.weight)  # the blocks carry the final weights and sigmas, as on the reference path
-        for key, part in self.stars.split(self.stars.sigma_px).items():
-            self.problem.blocks[key].sigma_px = part
         return values, P_cam, None, (self.joint if self.extra else None)
 
 
@@ -398,7 +402,9 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
     values, P_cam, graph, joint = path.result()
     return Fit(problem, path.opts, values, scale, sigma_c, variance_factor, M, path.stars.split(path.e_before),
                path.stars.split(path.e), total_iter, outer, threshold if robust else None, log, extra, P_cam,
-               graph, converged, family_scales, terms, joint)
+               graph, converged, family_scales, terms, joint,
+               {k: v.copy() for k, v in path.stars.split(path.stars.weight).items()},
+               {k: v.copy() for k, v in path.stars.split(path.stars.sigma_px).items()})
 
 
 def _unsettled(vc: _VarianceRound, scale: float, sigma_c, w_change: float) -> str:

@@ -102,11 +102,6 @@ class StarArrays:
         ends = np.append(self.start[1:], len(a)).tolist()
         return {key: a[s0:s1] for key, s0, s1 in zip(self.keys, self.start.tolist(), ends)}
 
-    def push_weights(self, w: np.ndarray):
-        for key, part in self.split(w).items():
-            self.problem.blocks[key].weight = part.copy()
-        self.weight = w.copy()
-
     def evaluate(self, st: State, jacobians: bool = False):
         """Unwhitened residuals ``e`` (R, 2) px and, if asked, (J_a, J_b, J_p, J_t) per star as in
         factors.star_residuals: ``(R,2,3)``, ``(R,2,3)``, ``(R,2,dim)``, ``(R,2,2)``."""
