@@ -139,10 +139,13 @@ def png_pixels(src: str) -> np.ndarray:
 
 def expected_plots(res):
     """Every camera's quiver and coverage; a correlation matrix for every camera with an estimated
-    parameter (not the reference camera with held intrinsics); the residual and per-frame plots."""
+    parameter (not the reference camera with held intrinsics); the residual and per-frame plots; the
+    star noise by brightness where results.json has the noise model."""
     per_cam = [f"plot-{k}-{c['id']}" for c in res["cameras"] for k in ("quiver", "coverage")]
     per_cam += [f"plot-correlation-{c['id']}" for c in res["cameras"] if np.any(np.diag(np.array(c["covariance"])) > 0)]
-    return set(per_cam) | {"plot-histograms", "plot-vs-radius", "plot-vs-magnitude", "plot-vs-time", "plot-frame-rms"}
+    noise = {"plot-vs-noise"} if any(c.get("noise_model") for c in res["cameras"]) else set()
+    return set(per_cam) | noise | {"plot-histograms", "plot-vs-radius", "plot-vs-magnitude", "plot-vs-time",
+                                   "plot-frame-rms"}
 
 
 def results_of(out):

@@ -18,6 +18,7 @@ from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import batched as bt
 from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import noise
 from factorgraph_cal.estimation.factors import star_residuals
 from factorgraph_cal.estimation.solve import joint_covariance, levenberg_marquardt, marginals
 from factorgraph_cal.estimation.stars import StarArrays
@@ -76,6 +77,7 @@ class Fit:
     # per (frame, camera) block: the final IRLS weights and star sigmas (px) — the problem itself is not changed
     weights: dict = field(default_factory=dict)
     sigma_px: dict = field(default_factory=dict)
+    brightness_noise: noise.BrightnessNoise | None = None  # the star noise model by brightness (noise.py)
 
     @property
     def graph(self) -> gtsam.NonlinearFactorGraph:
@@ -120,22 +122,25 @@ def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
 
 def _check_every_frame_has_weight(problem: gr.Problem, weight: np.ndarray | None = None) -> None:
     """A frame whose stars were all rejected (weight 0) leaves its attitude undetermined: say which.
-    ``weight``: the per-frame sums of the IRLS weights (default: from the blocks)."""
+    ``weight``: the per-frame sums of the IRLS weights (default: from the blocks). The error carries
+    the session frame numbers as ``frames_rejected`` (calibrate.py leaves them out and fits again)."""
     if weight is None:
         weight = np.zeros(problem.n_frames)
         for (n, _), b in problem.blocks.items():
             weight[n] += float(np.sum(b.weight))
     dead = problem.frame_numbers[weight == 0]
     if len(dead):
-        raise CalibrationError(
+        error = CalibrationError(
             f"frame(s) {', '.join(str(int(f)) for f in dead[:10])}{' …' if len(dead) > 10 else ''}: every "
             "star was rejected as a gross outlier (residual beyond 10 × the robust threshold), so the frame's "
             "attitude is undetermined; check those frames' time stamps and identifications")
+        error.frames_rejected = [int(f) for f in dead]
+        raise error
 
 
 @dataclass
 class _VarianceRound:
-    scale: float
+    scale: float | None
     sigma_c: float | None
     message: str
     converged: bool
@@ -143,24 +148,22 @@ class _VarianceRound:
 
 
 def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M, scale, threshold,
-                    w_change, family_terms=(), family_scales=None) -> _VarianceRound:
+                    w_change, family_terms=(), family_scales=None, noise=None) -> _VarianceRound:
     """One round of variance-component estimation (both solve paths): Förstner's σ_c² = Σ|t̂|² / r_t with
     the priors' redundancy r_t = Σ(2 − tr P_t / σ_c²) — the same fixed point as the EM step
     σ_c² ← mean(|t̂|² + tr P_t)/2, but it does not crawl when σ_c is small against the star noise —
     then Aitken's Δ² on the σ_c iterates (``history``, updated), and scale² ← scale² χ²_stars / r_stars,
     r_stars = 2R + Σ m_f − M − r_t − Σ r_f (families.py); a family with its own variance component
-    s_f² ← s_f² χ²_f / r_f.  Converged when the scales, σ_c and the weights change by < 1e-3."""
+    s_f² ← s_f² χ²_f / r_f.  ``scale`` None: the stars' noise is the brightness model instead (``noise``:
+    (its largest relative change this round, its message); noise.py).  Converged when the scales,
+    σ_c, the noise model and the weights change by < 1e-3."""
     absorbed, new_sigma_c = 0.0, sigma_c
     if sigma_c is not None:
-        absorbed = float(np.sum(2 - tr_p / sigma_c**2))
+        absorbed = _tilt_redundancy(tr_p, sigma_c)
         new_sigma_c = (float(np.sqrt(np.sum(t_sq) / absorbed)) if absorbed > 1.0
                        else float(np.sqrt(np.mean(t_sq + tr_p) / 2)))
-    if family_terms:
-        r_stars = max(2 * n_in + sum(t.n_residuals for t in family_terms) - M - absorbed
-                      - sum(t.redundancy for t in family_terms), 1.0)
-    else:
-        r_stars = max(2 * n_in - M - absorbed, 1.0)
-    new_scale = scale * float(np.sqrt(chi2_in / r_stars))
+    r_stars = _star_redundancy(n_in, M, absorbed, family_terms)
+    new_scale = None if scale is None else scale * float(np.sqrt(chi2_in / r_stars))
     new_fam = dict(family_scales or {})
     for t in family_terms:
         if t.own_noise and t.redundancy > 1.0 and t.chi2 > 0:
@@ -173,15 +176,29 @@ def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M,
             new_sigma_c, accelerated = jump, " (Aitken Δ²)"
             history.clear()
             history.append(new_sigma_c)
-    message = (f"outer {outer}: {n_lm} LM iterations, noise scale {new_scale:.4f}"
+    noise_text = f"noise scale {new_scale:.4f}" if scale is not None else noise[1]
+    message = (f"outer {outer}: {n_lm} LM iterations, {noise_text}"
                + "".join(f", {name} noise scale {v:.4f}" for name, v in new_fam.items())
                + (f", σ_c {new_sigma_c / ARCSEC_RAD:.3f}″{accelerated}" if new_sigma_c is not None else "")
                + (f", robust threshold {threshold:.4f} px, weights changed by ≤ {w_change:.3g}"
                   if threshold is not None else ""))
-    converged = (abs(new_scale / scale - 1) < 1e-3 and w_change < 1e-3
+    converged = ((abs(new_scale / scale - 1) < 1e-3 if scale is not None else noise[0] < 1e-3) and w_change < 1e-3
                  and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3)
                  and all(abs(new_fam[k] / family_scales[k] - 1) < 1e-3 for k in new_fam))
     return _VarianceRound(new_scale, new_sigma_c, message, converged, new_fam)
+
+
+def _tilt_redundancy(tr_p, sigma_c) -> float:
+    """The image-motion priors' redundancy r_t = Σ(2 − tr P_t / σ_c²)."""
+    return float(np.sum(2 - tr_p / sigma_c**2))
+
+
+def _star_redundancy(n_in, M, absorbed, family_terms=()) -> float:
+    """r_stars = 2R + Σ m_f − M − r_t − Σ r_f (at least 1)."""
+    if family_terms:
+        return max(2 * n_in + sum(t.n_residuals for t in family_terms) - M - absorbed
+                   - sum(t.redundancy for t in family_terms), 1.0)
+    return max(2 * n_in - M - absorbed, 1.0)
 
 
 def _aitken_sigma(history):
@@ -201,7 +218,23 @@ def _aitken_sigma(history):
     return float(np.exp(x_star))
 
 
-class _ReferencePath:
+class _Path:
+    """What both solvers share: the stars' weights (set by the outer loop) and the start of a solve."""
+
+    def set_weights(self, w: np.ndarray) -> None:
+        self.stars.weight = w
+
+    def frame_weight(self) -> np.ndarray:
+        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
+
+    def _begin_solve(self, scale, sigma_c, family_scales: dict) -> None:
+        """This solve's star sigmas (the session's × ``scale``), options and families' noise scales."""
+        self.stars.sigma_px = self.base_sigma * scale
+        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
+        self.family_scales = dict(family_scales)
+
+
+class _ReferencePath(_Path):
     """The solver of the reference path: the CustomFactor graph of every family, GTSAM's LM
     (solve.levenberg_marquardt) and gtsam.Marginals. Its stars are read and written through the same
     flat arrays as the fast path's (StarArrays order), so the outer loop is one."""
@@ -223,16 +256,8 @@ class _ReferencePath:
         r = block_residuals(self.problem, self.values, opts)
         return np.concatenate([r[k] for k in self.stars.keys]) if r else np.zeros((0, 2))
 
-    def set_weights(self, w: np.ndarray) -> None:
-        self.stars.weight = w
-
-    def frame_weight(self) -> np.ndarray:
-        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
-
     def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
-        self.stars.sigma_px = self.base_sigma * scale
-        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
-        self.family_scales = dict(family_scales)
+        self._begin_solve(scale, sigma_c, family_scales)
         # the star factors read their block's weights and sigmas: this solve's copies, not the problem's
         w, sig = self.stars.split(self.stars.weight), self.stars.split(self.stars.sigma_px)
         current = dataclasses.replace(self.problem, blocks={
@@ -272,7 +297,7 @@ class _ReferencePath:
         return self.values, None, self.graph, (self.joint if self.extra else None)
 
 
-class _FastPath:
+class _FastPath(_Path):
     """The solver of the fast path: every star in one numpy pass and the Schur-reduced system solved
     with GTSAM (batched.py), the extra families linearized by GTSAM into it; the same iterates and
     covariances as the reference path (tested)."""
@@ -288,16 +313,8 @@ class _FastPath:
         self.e = self.e_before = self.stars.evaluate(self.st)[0]
         self._cov = None
 
-    def set_weights(self, w: np.ndarray) -> None:
-        self.stars.weight = w  # the blocks get them at the end (result)
-
-    def frame_weight(self) -> np.ndarray:
-        return np.bincount(self.stars.frame, weights=self.stars.weight, minlength=self.problem.n_frames)
-
     def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
-        self.stars.sigma_px = self.base_sigma * scale
-        self.opts = gr.GraphOptions(self.gopt.free_intrinsics, sigma_c, self.gopt.fixed_p)
-        self.family_scales = dict(family_scales)
+        self._begin_solve(scale, sigma_c, family_scales)
         self.fg = bt.FastStarGraph(self.problem, self.opts, self.stars, self.extra, self.family_scales)
         st = self.st
         if sigma_c is not None and st.t_rad is None:
@@ -335,17 +352,32 @@ class _FastPath:
 
 
 def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=None, families=(),
-        init_values=None, max_outer=15, say=None, fast: bool = True, label: str = "calibration") -> Fit:
+        init_values=None, max_outer=15, say=None, fast: bool = True, label: str = "calibration",
+        noise_model: str = "single") -> Fit:
     """Robust IRLS + variance components around LM (module docstring): one outer loop driving either
     solver — ``fast`` (default; _FastPath) or the reference path (_ReferencePath), both with any extra
     factor ``families`` (families.py: their variables, χ², redundancy and variance components).
+    ``noise_model``: "single" (one noise scale for all stars) or "brightness" (each camera's star
+    variance a function of brightness, noise.py); with the latter the robust loss judges each residual
+    against its star's sigma (scaled to the median star's, so the threshold stays in px).
     Stopping at ``max_outer`` unconverged is a CalibrationWarning naming what did not settle, and
     ``Fit.converged`` is False."""
     say = say or (lambda m: None)
     log: list = []
     extra = tuple(families)
     path = (_FastPath if fast else _ReferencePath)(problem, gopt, extra, init_values, log)
+    if noise_model not in noise.MODELS:
+        raise ValueError(f"noise_model: expected one of {noise.MODELS}, got {noise_model!r}")
+    # the brightness model takes over once the loop with one noise level has settled: before, the residuals
+    # of a start far off (or of a broken camera) would be measured as noise and hide what is wrong
+    bn_wanted = noise_model == "brightness"
+    bn = None
     scale, sigma_c = 1.0, gopt.image_motion_sigma_rad
+
+    def star_scale():
+        """Each star's sigma over its session centroid sigma (what the solvers multiply)."""
+        return scale if bn is None else bn.sigma_px() / path.base_sigma
+
     family_scales = {f.name: 1.0 for f in extra}
     M = _n_parameters(problem, gopt) + fm.variable_dims(extra, problem, gopt)
     total_iter, threshold = 0, None
@@ -353,6 +385,9 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
     def reweight() -> float:
         nonlocal threshold
         e = path.e
+        if bn is not None:  # each residual against its star's sigma, in px of the median star
+            sig = path.stars.sigma_px
+            e = e * (np.median(sig) / sig)[:, None]
         if not robust:  # least squares; only a star behind the camera (no residual at all) drops out
             w = np.isfinite(e).all(axis=1).astype(float)
         else:  # Huber at 4 × the robust (MAD) sigma of the residuals per axis, or the user's threshold
@@ -368,22 +403,36 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         return float(np.sum(np.sum(path.e[inl] ** 2, axis=1) / path.stars.sigma_px[inl] ** 2)), int(inl.sum())
 
     sigma_c_history = [sigma_c] if sigma_c is not None else []
-    converged, unsettled = False, ""
-    for outer in range(1, max_outer + 1):
+    converged, unsettled, phase_start, rounds = False, "", 0, 0
+    for outer in range(1, 2 * max_outer + 1):
+        if outer - phase_start > max_outer:  # each phase (one noise level; by brightness) has max_outer rounds
+            break
+        rounds = outer
         w_change = reweight()
         _check_every_frame_has_weight(problem, path.frame_weight())
-        n_lm = path.solve(scale, sigma_c, family_scales)
+        n_lm = path.solve(star_scale(), sigma_c, family_scales)
         total_iter += n_lm
         chi2_in, n_in = chi2_full_weight()
         t_sq, tr_p = path.tilts(True) if sigma_c is not None else (None, None)
         terms = path.family_terms() if extra else ()
+        noise_round = None
+        if bn is not None:  # the brightness model's round, with the stars' redundancy of this round
+            r_stars = _star_redundancy(n_in, M, 0.0 if sigma_c is None else _tilt_redundancy(tr_p, sigma_c), terms)
+            change = bn.update(path.e, path.stars.weight >= 1.0, r_stars / max(2 * n_in, 1))
+            noise_round = (change, f"star noise by brightness {np.nanmin(bn.sigma_class):.3f}–"
+                                   f"{np.nanmax(bn.sigma_class):.3f} px (changed ≤ {100 * change:.2g} %)")
         vc = _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, sigma_c_history, chi2_in, n_in, M,
-                             scale, threshold if robust else None, w_change, terms, family_scales)
+                             scale, threshold if robust else None, w_change, terms, family_scales, noise_round)
         log.append(vc.message)
         say(vc.message)
         unsettled = _unsettled(vc, scale, sigma_c, w_change)
         scale, sigma_c, family_scales = vc.scale, vc.sigma_c, vc.family_scales
-        if vc.converged and outer > 1:
+        if vc.converged and outer > phase_start + 1:
+            if bn_wanted and bn is None:  # one noise level settled: now by brightness, from that level
+                bn = noise.BrightnessNoise(path.stars.cam, path.stars.brightness, path.base_sigma * scale,
+                                           problem.n_cameras)
+                scale, phase_start = None, outer
+                continue
             converged = True
             break
     if not converged:
@@ -392,7 +441,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
             "the last round, against 0.1 % to stop); the result is reported with \"converged\": false"), stacklevel=3)
     # the final solve at the final weights and noise levels gives the covariance and σ̂²
     reweight()
-    total_iter += path.solve(scale, sigma_c, family_scales)
+    total_iter += path.solve(star_scale(), sigma_c, family_scales)
     chi2, n_in = chi2_full_weight()
     if sigma_c is not None:
         chi2 += float(np.sum(path.tilts(False)[0])) / sigma_c**2
@@ -400,16 +449,18 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
     chi2 += sum(t.chi2 for t in terms)
     variance_factor = chi2 / max(2 * n_in + sum(t.n_residuals for t in terms) - M, 1)
     values, P_cam, graph, joint = path.result()
-    return Fit(problem, path.opts, values, scale, sigma_c, variance_factor, M, path.stars.split(path.e_before),
-               path.stars.split(path.e), total_iter, outer, threshold if robust else None, log, extra, P_cam,
+    overall = scale if bn is None else float(np.sqrt(np.mean(star_scale()[path.stars.weight >= 1.0] ** 2)))
+    return Fit(problem, path.opts, values, overall, sigma_c, variance_factor, M,
+               path.stars.split(path.e_before),
+               path.stars.split(path.e), total_iter, rounds, threshold if robust else None, log, extra, P_cam,
                graph, converged, family_scales, terms, joint,
                {k: v.copy() for k, v in path.stars.split(path.stars.weight).items()},
-               {k: v.copy() for k, v in path.stars.split(path.stars.sigma_px).items()})
+               {k: v.copy() for k, v in path.stars.split(path.stars.sigma_px).items()}, bn)
 
 
 def _unsettled(vc: _VarianceRound, scale: float, sigma_c, w_change: float) -> str:
     """What still moved in a round of the outer loop, for the warning of one that did not converge."""
-    parts = [f"noise scale {100 * abs(vc.scale / scale - 1):.2g} %"]
+    parts = [f"noise scale {100 * abs(vc.scale / scale - 1):.2g} %" if scale is not None else "the noise model"]
     if sigma_c is not None:
         parts.insert(0, f"image motion σ_c {100 * abs(vc.sigma_c / sigma_c - 1):.2g} %")
     parts.append(f"robust weights {w_change:.2g}")

@@ -40,10 +40,13 @@ class StarBlock:
     sigma_px: np.ndarray  # (k,) centroid sigma per star
     pixel_size_mm: float
     weight: np.ndarray = field(default=None)  # (k,) IRLS weights, 1 = full weight
+    brightness: np.ndarray = field(default=None)  # (k,) flux, or 10^(−0.4 Hp) (estimation/noise.py); larger brighter
 
     def __post_init__(self):
         if self.weight is None:
             self.weight = np.ones(len(self.x_px))
+        if self.brightness is None:
+            self.brightness = np.ones(len(self.x_px))
 
     def __len__(self):
         return len(self.x_px)

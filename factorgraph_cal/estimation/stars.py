@@ -74,6 +74,7 @@ class StarArrays:
         self.x_px = np.concatenate([b.x_px for b in blocks])
         self.y_px = np.concatenate([b.y_px for b in blocks])
         self.s_enu = np.concatenate([b.s_enu for b in blocks])
+        self.brightness = np.concatenate([b.brightness for b in blocks])  # flux or 10^(−0.4 Hp) (noise.py)
         self.block = np.repeat(np.arange(len(blocks)), self.sizes)
         self.frame = self.block_frame[self.block]
         self.cam = self.block_cam[self.block]

@@ -35,8 +35,9 @@ from factorgraph_cal.estimation.detections import (
     per_frame_rms_px,
     read_residuals,
 )
+from factorgraph_cal.estimation import noise
 from factorgraph_cal.io.atomic import staged_file
-from factorgraph_cal.io.results import ResultsError, read_results, software_versions
+from factorgraph_cal.io.results import ResultsError, family_lines, read_results, software_versions
 
 REPORT_FILE = "report.html"
 STUDY_FIGURES = (("figure2", "study/figure2.png", "Figure 2 of the configuration study: per-star residual angles "
@@ -198,6 +199,33 @@ def _binned_rms(x, ex, ey, nbins=12):
     return np.array(cx), np.array(r)
 
 
+def noise_png(cams: list[dict]) -> bytes:
+    """The star noise by brightness per camera (results.json's noise_model): each 1-mag class's measured
+    σ at its centre (points) and the interpolation the calibration used between them (lines)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    kind = "flux"
+    for k, cam in enumerate(cams):
+        nm = cam.get("noise_model")
+        if not nm:
+            continue
+        m = noise.NoiseModel.from_dict(nm)
+        kind = m.kind
+        c = np.array(m.centres, dtype=float)
+        c = c[np.isfinite(c)]
+        if not len(c):
+            continue
+        b = np.geomspace(c.min() / 2, c.max() * 2, 200)
+        ax.plot(b, m.sigma_of(b), "-", color=f"C{k}", label=f"{cam['id']} model")
+        ax.plot(m.centres, m.sigma_px, "o", ms=4, color=f"C{k}", label=f"{cam['id']} measured per class")
+    ax.set_xscale("log")
+    ax.set_xlabel("flux (ADU)" if kind == "flux" else "10^(−0.4 Hp)")
+    ax.set_ylabel("star noise σ per axis (px)")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return _png(fig)
+
+
 def against_png(cams: list[dict], t: DetectionTable, column: str, xlabel: str) -> bytes:
     """|residual| per star (dots) and the RMS per axis in bins of equal counts (lines), per camera."""
     plt = _plt()
@@ -352,6 +380,11 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None) -> str:
     add("vs-radius", "|residual| against the distance from the principal point; lines: RMS per axis in bins of "
         "equal counts. A trend means distortion left in the residuals.",
         lambda: against_png(cams, table, "radius_px", "radius from the principal point (px)"))
+    if any(c.get("noise_model") for c in cams):
+        add("vs-noise", "The star noise by brightness per camera: the residuals' σ in each 1-mag class of "
+            "brightness, corrected for the parameters' share (points), and the variance interpolated between "
+            "them in log brightness (lines) that the weights, the covariance and the virtual camera's P_θ use.",
+            lambda: noise_png(cams))
     add("vs-magnitude", "|residual| against catalog magnitude (Hipparcos Hp): faint stars have noisier centroids.",
         lambda: against_png(cams, table, "mag", "magnitude (Hp)"))
     add("vs-time", "|residual| against time since the first frame: a trend means the mount or the optics moved.",
@@ -408,6 +441,10 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None) -> str:
              "mapping ±″: RMS over the sensor of the direction error the joint covariance implies, with the "
              "rotation common to all cameras removed (with estimated intrinsics the tilts trade against the "
              "principal points, so judge the mapping).</p>")
+
+    if res.get("families"):
+        H.append("<h2>Extra factor families</h2><pre id=\"families\">"
+                 + e("\n".join(family_lines(res["families"])).strip("\n")) + "</pre>")
 
     sections = (("Per camera: residuals and coverage over the sensor", ("quiver-", "coverage-")),
                 ("Residual distributions", ("histograms", "vs-")),
