@@ -1,6 +1,6 @@
 """Two commits side by side in one run (issue 17: a restructuring must not cost time).
 
-    python scripts/bench_commits.py --old REV [--sizes 600,5000] [--repeats 3] [--methods ours_end_to_end,ours_solve]
+    python scripts/bench_commits.py --old REV [--new REV] [--sizes 600,5000] [--repeats 3] [--methods ours_end_to_end,ours_solve]
 
 ``REV`` is checked out into a temporary git worktree; each repeat runs ``scripts/bench.py`` of the
 old tree and of this working tree (each importing its own package, trees.py; alternating
@@ -36,26 +36,32 @@ def run_bench(root: Path, sizes: str, methods: str, workdir: Path) -> list[dict]
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--old", required=True, help="the commit to compare with (e.g. a512f67)")
+    ap.add_argument("--new", help="the commit to measure (default: this working tree; give one when the tree "
+                                  "may change during the run)")
     ap.add_argument("--sizes", default="600,5000")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--methods", default="ours_end_to_end,ours_solve")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="fgcal-bench-commits-") as tmp:
         tmp = Path(tmp)
-        old = tmp / "old"
-        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(old), a.old], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        old, new = tmp / "old", (tmp / "new" if a.new else REPO)
+        for path, rev in ((old, a.old), (new, a.new)):
+            if rev:
+                subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev], check=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             times: dict = {}
             for r in range(a.repeats):
-                for label, root in (("old", old), ("new", REPO)):
+                for label, root in (("old", old), ("new", new)):
                     for row in run_bench(root, a.sizes, a.methods, tmp / f"work-{label}"):
                         if row.get("seconds") is not None:
                             times.setdefault((row["method"], row["n_frames"], label), []).append(row["seconds"])
                 print(f"repeat {r + 1}/{a.repeats} done", file=sys.stderr, flush=True)
         finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(old)], check=False)
-    print(f"{'method':<18}{'frames':>7}{'old s':>10}{'new s':>10}{'new/old':>9}   (medians of {a.repeats}; old = {a.old})")
+            for path, rev in ((old, a.old), (new, a.new)):
+                if rev:
+                    subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(path)], check=False)
+    print(f"{'method':<18}{'frames':>7}{'old s':>10}{'new s':>10}{'new/old':>9}   (medians of {a.repeats}; old = {a.old}, new = {a.new or 'working tree'})")
     for method in a.methods.split(","):
         for n in [int(s) for s in a.sizes.split(",")]:
             o, w = times.get((method, n, "old")), times.get((method, n, "new"))

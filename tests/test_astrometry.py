@@ -50,7 +50,7 @@ def test_refraction_constants_reproduce_erfa_t_refco():
     as used by our per-frame context (apco13 → refa, refb)."""
     atm = am.Atmosphere.at_site(0.0, 800.0, 10.0, 0.9, 0.4)
     eop = am.earth_orientation(Time(["2013-04-02T23:15:43"], scale="utc"), ERFA_EOP)
-    utc1, utc2 = am._utc_parts(Time(["2013-04-02T23:15:43"], scale="utc"))
+    utc1, utc2 = am.utc_parts(Time(["2013-04-02T23:15:43"], scale="utc"))
     astrom = am.full_frame_astrom(utc1, utc2, am.Site(**ERFA_SITE), atm, eop)
     assert astrom["refa"][0] == pytest.approx(0.2264949956241415009e-3, abs=1e-15)
     assert astrom["refb"][0] == pytest.approx(-0.2598658261729343970e-6, abs=1e-18)
@@ -133,11 +133,11 @@ def test_annual_aberration_is_20_5_arcsec_over_a_year():
 @pytest.mark.parametrize("lat", [0.0, 55.75, -70.0])
 def test_diurnal_aberration_is_0_32_arcsec_cos_latitude(lat):
     """The observer's rotation speed ω N cos B (N: prime-vertical radius) over c: 0.32″ cos B."""
-    utc1, utc2 = am._utc_parts(Time(["2023-10-03T20:00:00"], scale="utc"))
+    utc1, utc2 = am.utc_parts(Time(["2023-10-03T20:00:00"], scale="utc"))
     eop = am.EarthOrientationUsed(np.zeros(1), np.zeros(1), np.zeros(1), "test")
     atm = am.Atmosphere.at_site(0.0)
     topo = am.full_frame_astrom(utc1, utc2, am.Site(lat, 37.0, 0.0), atm, eop)
-    pvh, pvb = erfa.epv00(*am._tt_parts(utc1, utc2))
+    pvh, pvb = erfa.epv00(*am.tt_parts(utc1, utc2))
     geo_v = pvb["v"][0] / erfa.DC
     diurnal_arcsec = np.linalg.norm(topo["v"][0] - geo_v) / ARCSEC
     assert diurnal_arcsec == pytest.approx(0.32 * np.cos(np.radians(lat)), rel=0.01, abs=1e-4)
@@ -192,7 +192,7 @@ def test_one_second_of_ut1_moves_a_star_by_15_04_arcsec_cos_dec(dec):
     b = am.observed_enu(ra, dec, 0, 0, 0, 2000.0, t, 55.75, 37.62, 180.0, earth_orientation_override=shifted, **kw)
     moved_arcsec = angle_rad(a, b)[0] / ARCSEC
     # the rotation is about the pole of date: use the declination of date (CIRS), not the J2000 one
-    tt1, tt2 = am._tt_parts(*am._utc_parts(Time([t[:-1]], scale="utc")))
+    tt1, tt2 = am.tt_parts(*am.utc_parts(Time([t[:-1]], scale="utc")))
     _, dec_of_date, _ = erfa.atci13(np.radians(ra), np.radians(dec), 0, 0, 0, 0, tt1[0], tt2[0])
     era_arcsec_per_s = 15.0 * 1.00273781191135448  # ERA rate: 2π × 1.00273781191135448 per UT1 day
     assert moved_arcsec == pytest.approx(era_arcsec_per_s * np.cos(dec_of_date), rel=1e-4)

@@ -123,7 +123,7 @@ def test_lm_step_matches_gtsams_elimination_of_the_whole_graph(problem, kind, la
     assert np.max(np.abs(da - ref_a)) <= tol_rad
     assert np.max(np.abs((dc - ref_c) * fg.scale_c), initial=0) <= tol_rad
     if dt is not None:
-        ref_t = np.array([delta.at(gr.T(n * problem.n_cameras + i)) for (n, i) in fg.stars.keys])
+        ref_t = np.array([delta.at(gr.tilt_key(problem, n, i)) for (n, i) in fg.stars.keys])
         assert np.max(np.abs(dt - ref_t)) <= tol_rad
     # the retraction is GTSAM's (R Exp(δ), p + δ) and the error is graph.error: applied to GTSAM's own step
     new = fg.retract(st, ref_a, ref_c, ref_t if dt is not None else None)
@@ -153,7 +153,7 @@ def test_covariances_match_gtsam_marginals(problem, kind):
         d = np.sqrt(np.outer(np.diag(P_ref), np.diag(P_ref)))
         assert np.max(np.abs(P_c - P_ref) / d) < 1e-9
     if tr_t is not None:
-        ref = np.array([np.trace(marg.marginalCovariance(gr.T(n * problem.n_cameras + i)))
+        ref = np.array([np.trace(marg.marginalCovariance(gr.tilt_key(problem, n, i)))
                         for (n, i) in fg.stars.keys])
         np.testing.assert_allclose(tr_t, ref, rtol=1e-9)
 

@@ -143,8 +143,8 @@ def test_record_residuals_are_the_measurement_equation(sample, mode):
 def test_statuses_on_the_sample_against_the_truth(sample):
     """The sample's 40 wrong ids (truth.toml) are exactly the rows called misidentified: the 25 the
     calibration excluded as beyond the zenith limit (their catalog stars lie anywhere on the sky) and
-    the 15 the robust loss gave weight 0. Nothing is left 'beyond_zenith'; the 4 outliers are true stars,
-    slightly down-weighted; every misidentified star lies ≥ 5° from its detection, every other within 10″."""
+    the 15 the robust loss gave weight 0. Nothing is left 'beyond_zenith'; the few outliers (2 with the
+    noise by brightness, 4 with one noise level) are true stars, slightly down-weighted; every misidentified star lies ≥ 5° from its detection, every other within 10″."""
     session, cal = sample
     t = cal.detections
     wrong = wrong_ids(helpers.SAMPLE_SESSION)
@@ -155,8 +155,8 @@ def test_statuses_on_the_sample_against_the_truth(sample):
     assert np.all(np.isnan(t.weight[mis & (t.zenith_deg > cal.zenith_limit_deg)]))
     assert np.sum(mis & np.isfinite(t.weight)) == 15 and np.all(t.weight[mis & np.isfinite(t.weight)] == 0.0)
     out = t.status == "outlier"
-    assert out.sum() == 4 and not keys(t, out) & wrong and np.all((t.weight[out] > 0) & (t.weight[out] < 1))
-    assert t.counts() == {"used": 7868, "outlier": 4, "misidentified": 40}
+    assert 1 <= out.sum() <= 4 and not keys(t, out) & wrong and np.all((t.weight[out] > 0) & (t.weight[out] < 1))
+    assert t.counts() == {"used": len(t) - 40 - int(out.sum()), "outlier": int(out.sum()), "misidentified": 40}
     assert np.all(t.norm_px[out] < 1.0)  # px: the true stars the robust loss down-weighted lie just beyond it
 
 
@@ -202,6 +202,7 @@ def test_old_residuals_csv_is_still_read(pipeline, tmp_path):
     out, _, _ = pipeline
     old = shutil.copytree(out, tmp_path / "old")
     rows = list(csv.DictReader((out / "residuals.csv").open(encoding="utf-8")))
+    n_out = sum(r["status"] == "outlier" for r in rows)  # the true stars the robust loss down-weighted
     with (old / "residuals.csv").open("w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, rs.OLD_COLUMNS, extrasaction="ignore", lineterminator="\n")
         w.writeheader()
@@ -211,10 +212,11 @@ def test_old_residuals_csv_is_still_read(pipeline, tmp_path):
             w.writerow(r)
     t = rs.read_residuals(old / "residuals.csv")
     assert len(t) == len(rows) and np.all(np.isnan(t.weight)) and np.all(np.isnan(t.sigma_px))
-    assert t.counts() == {"used": 7868, "outlier": 19, "beyond_zenith": 25}
+    n_used = len(rows) - 40 - n_out
+    assert t.counts() == {"used": n_used, "outlier": n_out + 15, "beyond_zenith": 25}
     res, table = report.load_output(old)  # (fgcal report itself refuses a residuals.csv changed since written)
     html = report.build_html(res, table, old)
-    assert "Misidentified stars" not in html and "7868 used, 19 outlier, 25 beyond zenith" in html
+    assert "Misidentified stars" not in html and f"{n_used} used, {n_out + 15} outlier, 25 beyond zenith" in html
     assert "Misidentified stars (40)" in (out / "report.html").read_text(encoding="utf-8")
 
 
@@ -240,7 +242,9 @@ def test_the_virtual_camera_reads_the_record_on_the_calibrated_session(pipeline,
     assert count.calls == 0
     recomputed = vcm.frame_stars(session, dataclasses.replace(vc, detections=None))
     assert count.calls == 1
-    assert sorted(from_record) == sorted(recomputed) and sum(len(s.x_px) for s in from_record.values()) == 7868
+    n_used = int(np.sum(vc.detections.status == "used"))
+    assert sorted(from_record) == sorted(recomputed) and sum(len(s.x_px) for s in from_record.values()) == n_used
+    assert n_used >= 7912 - 40 - 4  # the sample's identified stars less its 40 wrong ids and a few outliers
     _same_stars(from_record, recomputed)
     t = vc.detections
     for f, s in from_record.items():  # each frame's stars are its used rows, no other

@@ -8,7 +8,6 @@ Tolerances: as tests/test_batched.py (the two paths evaluate the same equations 
 order): the solutions within the 1e-9 rad convergence threshold, covariances 1e-7 relative to the
 diagonal, scales 1e-7 relative."""
 
-import gtsam
 import numpy as np
 import pytest
 
@@ -161,3 +160,10 @@ def test_family_section_in_results(night):
     assert sec["n_residuals"] == 3 * sum(1 for a, b in inc if a in calibrated and b in calibrated) + 3
     assert res["variance_factor"] == pytest.approx(c.variance_factor)
     rs.validate_results(res, "results.json")  # the reader accepts the section
+    # the summary and the report show it
+    text = rs.summary_text(res)
+    assert "family relative rotations:" in text and "R_vf_mf: ψ" in text
+    from factorgraph_cal.inspection import report
+    page = report.build_html(res, c.detections)
+    assert 'id="families"' in page and "R_vf_mf: ψ" in page
+

@@ -314,6 +314,66 @@ def test_near_miss_wrong_ids_name_a_neighbour_in_the_same_field():
         assert d.star_id[nearest] == d.star_id[r] or nearest in s.wrong_rows
 
 
+def test_undetected_near_miss_wrong_ids_name_the_nearest_catalog_star_not_in_the_field():
+    """noise.wrong_id_undetected_fraction = 1 (with wrong_id_near_fraction = 1): every wrong id is that of
+    the catalog star nearest to the true one (whole bundled catalog, fainter stars included) that is not
+    detected in the same (frame, camera): no duplicate betrays it, and it lies within 1° of the true star
+    (Hipparcos holds ≈ 2.9 stars per square degree: a nearest neighbour beyond 1° is a 1e-4 event)."""
+    cfg = sim_mod.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 36.0
+    cfg["noise"]["wrong_id_fraction"] = 0.02
+    cfg["noise"]["wrong_id_near_fraction"] = 1.0
+    cfg["noise"]["wrong_id_undetected_fraction"] = 1.0
+    s = sim_mod.simulate(cfg, seed=4)
+    d = s.session.detections
+    assert len(s.wrong_rows) >= 10
+    for r in s.wrong_rows:
+        same = (d.frame == d.frame[r]) & (d.camera == d.camera[r])
+        assert np.sum(same & (d.star_id == d.star_id[r])) == 1  # no duplicate in the field betrays it
+    _, _, offsets_arcsec = chi2_of_session(s.session, s.session.truth.extra["simulation"]["noise"])
+    assert len(offsets_arcsec) == len(s.wrong_rows)
+    assert 0 < min(offsets_arcsec) and max(offsets_arcsec) < 3600.0  # a neighbour, not a random star
+    # the presets without the key draw as before: a session with the key at 0 is the same session
+    cfg["noise"]["wrong_id_undetected_fraction"] = 0.0
+    s0 = sim_mod.simulate(cfg, seed=4)
+    del cfg["noise"]["wrong_id_undetected_fraction"]
+    s1 = sim_mod.simulate(cfg, seed=4)
+    assert s0.session.detections.star_id.tolist() == s1.session.detections.star_id.tolist()
+
+
+def test_another_night_of_the_same_unit(tmp_path):
+    """unit_config: the true cameras of an earlier simulation (orientations, intrinsics, sensors, sigmas)
+    on a new night; the factory values and nominal orientations are drawn anew (≠ the first night's), and
+    fgcal simulate takes --unit through cmd_simulate."""
+    import argparse
+
+    from factorgraph_cal.cli.sessions import cmd_simulate
+    from factorgraph_cal.simulation.unit import unit_config
+
+    cfg = small_paper_config()
+    cfg["camera"][1]["width_px"] = 1536  # a unit unlike the preset's: its cameras must come from the truth
+    first = read_session(sim_mod.write_simulation(sim_mod.simulate(cfg, seed=1), tmp_path / "n1"))
+    cfg2 = unit_config(small_paper_config(), tmp_path / "n1" / "truth.toml")
+    cfg2["scene"]["start_utc"] = "2023-10-04T23:00:00Z"
+    second = sim_mod.simulate(cfg2, seed=2).session
+    for a, b, ta, tb in zip(first.cameras, second.cameras, first.truth.cameras, second.truth.cameras):
+        assert (a.id, a.width_px, a.height_px, a.pixel_size_um) == (b.id, b.width_px, b.height_px, b.pixel_size_um)
+        np.testing.assert_allclose(tb.R_vf_cam, ta.R_vf_cam, atol=1e-14)  # ypr round trip: 1e-14 rad
+        assert (tb.focal_length_mm, tb.principal_point_px, tb.radial_distortion) == (
+            ta.focal_length_mm, ta.principal_point_px, ta.radial_distortion)
+        assert a.focal_length_mm != b.focal_length_mm  # factory values drawn anew around the same truth
+    assert second.cameras[1].width_px == 1536
+    assert second.truth.extra["unit"] == {"session": first.name}
+    args = argparse.Namespace(preset="paper", config=None, seed=3, images=False, quiet=True, output=tmp_path / "n3",
+                              unit=tmp_path / "n1" / "truth.toml")
+    assert cmd_simulate(args) == 0
+    third = read_session(tmp_path / "n3")
+    assert third.cameras[1].width_px == 1536 and third.truth.extra["unit"] == {"session": first.name}
+    with pytest.raises(sim_mod.ConfigError, match="truth.toml"):
+        unit_config(cfg, tmp_path / "n1" / "session.toml")
+
+
 def test_the_simulators_rasters_satisfy_the_models_measurement_equation(monkeypatch):
     """The simulator makes rasters by inverting the camera model (direction → raster, Newton on the radial
     correction); the model's measurement equation, run forward on them (raster → direction, and the

@@ -10,6 +10,7 @@ import helpers
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations as ro
 from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.analysis import consensus, study
 from factorgraph_cal.analysis import virtual_camera as vcm
 from factorgraph_cal.estimation.calibrate import Options, calibrate
 from factorgraph_cal.cli import main
@@ -386,3 +387,115 @@ def test_study_with_near_miss_duplicate_ids_matches_its_prediction(tmp_path, cap
             assert 0.75 <= ratio <= 1.25, (r["configuration"], r["R"], ratio)
             checked += 1
     assert checked == 7 * 3
+
+
+# ----------------------------------------------------------------------------- issue 18: screening, noise model
+
+
+def _frame_with(vc, counts, seed=0, sigma_rad=None):
+    """A synthetic frame: stars of ``counts`` per camera, their catalog directions the true attitude of their
+    measured ones plus noise of each camera's sigma (rad); returns FrameStars and the true R_enu_vf."""
+    rng = np.random.default_rng(seed)
+    cam, x, y = stars(rng, vc, counts)
+    e = np.empty((len(x), 3))
+    for cid in np.unique(cam):
+        m = cam == cid
+        e[m] = vc.directions_vf(cid, x[m], y[m])
+    R_true = ro.exp_so3([0.3, -0.2, 1.0])
+    sig = np.array([vc.sigma_rad(c) for c in cam]) if sigma_rad is None else sigma_rad
+    d = np.zeros((len(x), 3))
+    d[:, :2] = sig[:, None] * rng.standard_normal((len(x), 2))
+    s_enu = np.einsum("kij,kj->ki", ro.exp_so3(d), e) @ R_true.T
+    fs = vcm.FrameStars(0, cam, x, y, s_enu, np.linspace(2.0, 1.0, len(x)))
+    return fs, R_true
+
+
+def _plant(fs, rows, offsets_arcsec, seed=1):
+    """``fs`` with the catalog directions of ``rows`` moved by ``offsets_arcsec`` (a wrong id's neighbour)."""
+    import dataclasses
+
+    rng = np.random.default_rng(seed)
+    s = fs.s_enu.copy()
+    for r, off in zip(rows, offsets_arcsec):
+        axis = np.cross(s[r], rng.normal(size=3))
+        s[r] = ro.exp_so3(axis / np.linalg.norm(axis) * off * ARCSEC) @ s[r]
+    return dataclasses.replace(fs, s_enu=s)
+
+
+def test_consensus_rejects_a_planted_wrong_id():
+    """Two cameras 25° apart, 15 + 15 stars with σ = 0.1 px (1.34″): a wrong id 0.3° (1080″) off is outside
+    every pair rotation's tolerance (10 σ_r,p, 50–75″ here for pairs 15°–25° apart) and is the only star
+    consensus drops, whichever pairs it spoils; one 12σ off (16″: inside the coarse consensus tolerance) is
+    dropped by the iterative rejection (χ² ≈ 144 ≫ 18.42); none of the 30 good stars is (each has p = 1e-4).
+    With 13 of 30 wrong (a minority, 300–3000″ off) all 13 go; with 16 of 30 there is no majority and the
+    frame has no stars left."""
+    vc = synthetic_vc()
+    fs, R_true = _frame_with(vc, {"cam1": 15, "cam2": 15})
+    assert consensus.screen_frame(vc, fs).all()
+    gross = _plant(fs, [3], [1080.0])
+    e = np.concatenate([vc.directions_vf(c, gross.x_px[gross.camera == c], gross.y_px[gross.camera == c])
+                        for c in ("cam1", "cam2")])
+    sig = gross.sigma_rad(vc)
+    mask = consensus.consensus(e, gross.s_enu, sig)
+    assert np.flatnonzero(~mask).tolist() == [3]
+    both = _plant(fs, [3, 20], [1080.0, 12 * vc.sigma_rad("cam2") / ARCSEC])
+    keep = consensus.screen_frame(vc, both)
+    assert np.flatnonzero(~keep).tolist() == [3, 20]
+    screened = consensus.screen(vc, {0: both})[0]
+    assert screened.n_rejected() == 2 and screened.n_rejected(["cam1"]) == 1 and len(screened.camera) == 28
+    R = vcm.attitude_of(vc, screened)[0]
+    sigma = vcm.sigma_arcsec(vcm.attitude_of(vc, screened)[1]["total"])  # 1.16″: the 28 good stars' P_θ
+    assert ro.angle_rad(R_true.T @ R) / ARCSEC < 3 * sigma  # measured 0.18″
+    rng = np.random.default_rng(2)
+    wrong = np.sort(rng.choice(30, 13, replace=False))
+    keep = consensus.screen_frame(vc, _plant(fs, wrong, rng.uniform(300, 3000, 13)))
+    assert np.flatnonzero(~keep).tolist() == wrong.tolist()
+    wrong = np.sort(rng.choice(30, 16, replace=False))
+    assert not consensus.screen_frame(vc, _plant(fs, wrong, rng.uniform(300, 3000, 16))).any()
+
+
+def test_star_sigmas_come_from_the_noise_model_of_the_right_brightness():
+    """With a noise model, each star's σ is σ_px(b)/f_px with b the flux for a "flux" model and 10^(−0.4 Hp)
+    for a "catalog" one; without, the camera's one σ; attitude_of weights the stars so (the fluctuation
+    part equals K = (Σ w (I − eeᵀ))⁻¹ with w = 1/σ_r²)."""
+    import dataclasses
+
+    class Model:  # NoiseModel's interface as the virtual camera uses it: kind and sigma_of (its format is estimation's)
+        def __init__(self, kind, scale):
+            self.kind, self.scale = kind, scale
+
+        def sigma_of(self, b):
+            return self.scale / np.sqrt(np.asarray(b, float))
+
+    vc = synthetic_vc()
+    flux_model, cat_model = Model("flux", 0.1 * np.sqrt(500.0)), Model("catalog", 0.2 * np.sqrt(0.01))
+    cams = {"cam1": dataclasses.replace(vc.cameras["cam1"], noise_model=flux_model),
+            "cam2": dataclasses.replace(vc.cameras["cam2"], noise_model=cat_model)}
+    vc_nm = dataclasses.replace(vc, cameras=cams)
+    cam = np.array(["cam1", "cam2", "cam2"])
+    flux, catalog = np.array([500.0, 4000.0, 4000.0]), np.array([0.01, 0.02, 0.005])
+    f_px = vc.cameras["cam1"].intrinsics.focal_length_px
+    expect = np.array([0.1, 0.2 * np.sqrt(0.01 / 0.02), 0.2 * np.sqrt(0.01 / 0.005)]) / f_px
+    np.testing.assert_allclose(vc_nm.star_sigma_rad(cam, flux, catalog), expect, rtol=1e-12)
+    np.testing.assert_allclose(vc.star_sigma_rad(cam, flux, catalog), [vc.sigma_rad(c) for c in cam], rtol=1e-12)
+    fs, _ = _frame_with(vc, {"cam1": 8, "cam2": 8})
+    fs = dataclasses.replace(fs, catalog_brightness=np.linspace(0.02, 0.002, 16))
+    R, parts, n = vcm.attitude_of(vc_nm, fs)
+    e = np.concatenate([vc.directions_vf(c, fs.x_px[fs.camera == c], fs.y_px[fs.camera == c]) for c in ("cam1", "cam2")])
+    w = 1.0 / fs.sigma_rad(vc_nm) ** 2
+    K = np.linalg.inv(np.einsum("r,rij->ij", w, np.eye(3)[None] - e[:, :, None] * e[:, None, :]))
+    np.testing.assert_allclose(parts["fluctuation"], K, rtol=1e-9)
+
+
+def test_study_table_columns_never_run_together():
+    """Issue 18: σ_X of 368780″ ran into its neighbour. Every cell is right-aligned in a column two spaces
+    wider than its widest cell, so splitting a line on whitespace gives the configuration and its cells."""
+    rows = [{"configuration": c, "R": R, "sigma_arcsec": s, "predicted_sigma_arcsec": p}
+            for c, s, p in (("cam1", 368780.123, 435.0), ("cam1+cam2", 2.5, 2.4), ("cam1+cam2+cam3", 1e12, 3e11))
+            for R in (5, 10, 17)]
+    lines = study.table_lines(rows)
+    assert lines[0].split()[:4] == ["configuration", "R=5", "R=10", "R=17"]
+    assert lines[1].split() == ["cam1"] + ["368780/435.0"] * 3
+    assert lines[2].split() == ["cam1+cam2"] + ["2.50/2.4"] * 3
+    assert lines[3].split() == ["cam1+cam2+cam3"] + ["1e+12/3e+11"] * 3
+    assert len({len(x) for x in lines[1:]}) == 1  # aligned

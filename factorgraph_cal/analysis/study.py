@@ -24,7 +24,10 @@ than the subset — the case for the multi-camera configurations at ≈ 1″.
 The stars are ``virtual_camera.frame_stars``: on the calibrated session the calibration's detection
 record (residuals.csv, status ``used``: the misidentified, duplicate-id, beyond-zenith and outlier
 stars the calibration excluded stay excluded, no astrometry is run again); on another session one run
-of the astrometry under the same rules.
+of the astrometry under the same rules; the commands screen them first (analysis/consensus.py). On another
+night than the calibrated one the calibration's ψ_n are not this night's attitudes: ψ_n is then the
+virtual camera's own attitude from all the frame's stars (``reference_attitudes``), which the prediction
+above already describes (the all-star attitude is what it calls ψ_n).
 """
 
 from __future__ import annotations
@@ -64,38 +67,54 @@ def _truth_variance(vc, sub_parts, J_mean_all) -> float:
 REFERENCES = ("calibrated", "truth")
 
 
-def truth_reference(session, vc: vcm.VirtualCamera) -> tuple[dict, float]:
+def reference_attitudes(vc: vcm.VirtualCamera, session, stars: dict) -> dict:
+    """ψ_n per frame: the calibration's per-frame attitudes on the calibrated night (``vc.frames`` itself),
+    else the virtual camera's attitude from all the frame's stars."""
+    if vc.is_calibrated_session(session):
+        return vc.frames
+    out = {}
+    for f, fs in stars.items():
+        a = vcm.attitude_of(vc, fs)
+        if a is not None:
+            out[f] = a[0]
+    return out
+
+
+def truth_reference(session, vc: vcm.VirtualCamera, psi: dict | None = None) -> tuple[dict, float]:
     """The simulator's true attitudes carried into the estimated VF, ``{frame: R_true,n D}``, and D's angle (″).
 
     ``D`` is the rotation nearest to ``Σ_n R_true,nᵀ R_ψ,n`` (SVD): the one constant rotation between the
     true VF and the VF the calibration defines (through the reference camera's estimated orientation and
-    principal point), which every configuration shares and which no attitude can see."""
+    principal point), which every configuration shares and which no attitude can see. ``psi``: the ψ_n
+    (reference_attitudes; default the calibration's ``vc.frames``)."""
+    psi = vc.frames if psi is None else psi
     truth_file = Path(session.path or ".") / "truth.toml"
     if session.truth is None:
         raise SessionError(truth_file, "", "the study against the truth needs a simulated session (truth.toml, "
                                            "as fgcal simulate writes it); this session has none")
     R_true = {tf.frame: np.asarray(tf.R_enu_vf) for tf in session.truth.frames}
-    common = [f for f in vc.frames if f in R_true]
+    common = [f for f in psi if f in R_true]
     if not common:
         raise SessionError(truth_file, "frames", "no frame of the calibration has a true attitude")
-    U, _, Vt = np.linalg.svd(sum(R_true[f].T @ vc.frames[f] for f in common))
+    U, _, Vt = np.linalg.svd(sum(R_true[f].T @ psi[f] for f in common))
     D = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return {f: R_true[f] @ D for f in common}, rotations.angle_rad(D) / vcm.ARCSEC_RAD
 
 
 def run_study(vc: vcm.VirtualCamera, stars: dict, r_range=R_RANGE, keep_theta_for=5, selection="brightest",
-              truth: dict | None = None):
+              truth: dict | None = None, psi: dict | None = None):
     """Rows ``{configuration, R, n_frames, sigma_arcsec, predicted_sigma_arcsec}`` and, for
     ``R = keep_theta_for``, θ_X per frame and configuration (figure 3b). ``selection``: which R stars
     (virtual_camera.select_stars; the published rule is ``brightest``). ``truth``: None for the published
-    reference ψ_n, or ``truth_reference(...)[0]`` for the error against the true attitudes."""
+    reference ψ_n, or ``truth_reference(...)[0]`` for the error against the true attitudes. ``psi``: the ψ_n
+    (reference_attitudes; default the calibration's ``vc.frames``)."""
     rows, theta_series = [], {}
     all_parts = {}
     for f, fs in stars.items():
         a = vcm.attitude_of(vc, fs)
         if a is not None:
             all_parts[f] = a[1]
-    reference = vc.frames if truth is None else truth
+    reference = (vc.frames if psi is None else psi) if truth is None else truth
     if truth is not None:
         J_mean_all = np.mean([all_parts[f]["calibration_jacobian"] for f in all_parts if f in truth], axis=0)
     for conf in configurations(vc.cameras):
@@ -165,12 +184,33 @@ def study_csv(rows) -> str:
     return buf.getvalue()
 
 
-def star_residuals_arcsec(vc: vcm.VirtualCamera, stars: dict):
+def table_lines(rows, r_show=(5, 10, 17)) -> list[str]:
+    """The printed table: per configuration ``σ_X/predicted`` (″) at R = ``r_show``; the columns are as wide
+    as their widest cell plus two spaces, so that no two run together whatever the numbers."""
+    table = {(r["configuration"], r["R"]): r for r in rows}
+    confs = list(dict.fromkeys(r["configuration"] for r in rows))
+
+    def num(v, digits):
+        return f"{v:.{digits}f}" if abs(v) < 1e4 else f"{v:.4g}" if abs(v) >= 1e9 else f"{v:.0f}"
+
+    cells = {(c, R): (f"{num(table[c, R]['sigma_arcsec'], 2)}/{num(table[c, R]['predicted_sigma_arcsec'], 1)}"
+                      if (c, R) in table else "—") for c in confs for R in r_show}
+    w0 = max([len("configuration")] + [len(c) for c in confs]) + 2
+    width = {R: max([len(f"R={R}")] + [len(cells[c, R]) for c in confs]) + 2 for R in r_show}
+    lines = [f"{'configuration':<{w0}}" + "".join(f"{'R=' + str(R):>{width[R]}}" for R in r_show)
+             + "   (σ_X ″ / predicted)"]
+    lines += [f"{c:<{w0}}" + "".join(f"{cells[c, R]:>{width[R]}}" for R in r_show) for c in confs]
+    return lines
+
+
+def star_residuals_arcsec(vc: vcm.VirtualCamera, stars: dict, psi: dict | None = None):
     """Figure 2: per-star residual angles (″) after the intrinsic calibration (each camera with its
-    own per-frame Wahba attitude) and after the relative orientation (the common calibrated ψ_n)."""
+    own per-frame Wahba attitude) and after the relative orientation (the common ψ_n: ``psi``, default the
+    calibration's ``vc.frames``)."""
+    psi = vc.frames if psi is None else psi
     own, common = [], []
     for f, fs in stars.items():
-        if f not in vc.frames:
+        if f not in psi:
             continue
         for cid in np.unique(fs.camera):
             m = fs.camera == cid
@@ -179,7 +219,7 @@ def star_residuals_arcsec(vc: vcm.VirtualCamera, stars: dict):
             e_cam = vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ vc.cameras[cid].R_vf_cam  # camera frame
             R_own = rotations.solve_wahba(e_cam, fs.s_enu[m])  # R_enu_cam of this camera alone
             own.append(_angles(e_cam @ R_own.T, fs.s_enu[m]))
-            common.append(_angles(vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ vc.frames[f].T, fs.s_enu[m]))
+            common.append(_angles(vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ psi[f].T, fs.s_enu[m]))
     return np.concatenate(own) / vcm.ARCSEC_RAD, np.concatenate(common) / vcm.ARCSEC_RAD
 
 

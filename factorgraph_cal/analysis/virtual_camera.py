@@ -32,11 +32,22 @@ and the astrometry is not run again. The record is the session's when every iden
 in it with the same frame time and centroid (residuals.session_rows). On any other session the
 astrometry runs once, with the calibration's model, zenith limit and refraction, and the same rules
 are applied: the zenith limit, the duplicate-id rule (io.session.duplicate_id_mask) and the
-calibration's outliers.
+calibration's outliers. The misidentified stars that none of these rules catches (another night's, the
+calibration's own that it did not list) are rejected by analysis/consensus.py.
+
+Per-star noise: a camera with a noise model (results.json ``noise_model``, estimation/noise.py) gives each
+star the sigma of its brightness class, ``σ_r = σ_px(b_r) / f_px`` (f_px = F/a), with ``b_r`` the
+detection's flux or ``10^(−0.4 Hp)`` as the model says; without one, every star of the camera has
+``σ = sigma0 · centroid_sigma_px / f_px``.
+
+A calibration belongs to its cameras (check_calibration_matches): every calibrated camera must be in the
+session with the same sensor (width, height, pixel size); another night of the same unit passes, a
+calibration of other cameras is a CalibrationMismatch.
 """
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,7 +57,8 @@ from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.estimation import detections as rs
-from factorgraph_cal.io.results import read_results
+from factorgraph_cal.estimation.noise import NoiseModel, brightness_from_magnitude
+from factorgraph_cal.io.results import ResultsError, read_results
 from factorgraph_cal.io.session import duplicate_id_mask
 from factorgraph_cal.io.tables import SessionError
 from factorgraph_cal.sky import astrometry as am
@@ -60,6 +72,49 @@ class CalibratedCamera:
     R_vf_cam: np.ndarray
     intrinsics: cm.Intrinsics
     sigma_px: float  # per-star noise (fluctuation) in px
+    noise_model: NoiseModel | None = None  # the star noise by brightness class, None in older results.json
+
+
+class CalibrationMismatch(ResultsError):
+    """A calibration of other cameras than the session's (names the camera and what differs)."""
+
+
+PIXEL_SIZE_RTOL = 1e-6  # results.json writes the session's pixel size back: equal up to float printing
+
+
+def check_calibration_matches(res: dict, session, path) -> None:
+    """Every calibrated camera is in ``session`` with the same sensor: width and height (px) and pixel size
+    (µm); else CalibrationMismatch naming the camera and the two values. Another night of the same unit
+    has the same ids and sensors and passes."""
+    head = (f"{path}: the calibration of session {res.get('session')!r} does not belong to session "
+            f"{session.name!r}")
+    ids = session.camera_ids
+    for c in res["cameras"]:
+        if c["id"] not in ids:
+            raise CalibrationMismatch(f"{head}: its camera {c['id']!r} is not in the session (cameras: "
+                                      f"{', '.join(ids)}); a calibration applies to the cameras it calibrated")
+        sc = session.camera(c["id"])
+        there = (int(c["width_px"]), int(c["height_px"]))
+        here = (int(sc.width_px), int(sc.height_px))
+        if there != here:
+            raise CalibrationMismatch(f"{head}: camera {c['id']!r} is {there[0]} × {there[1]} px in the calibration, "
+                                      f"{here[0]} × {here[1]} px in the session (another camera)")
+        a = c.get("pixel_size_um")
+        if a is not None and abs(float(a) - sc.pixel_size_um) > PIXEL_SIZE_RTOL * max(abs(float(a)), sc.pixel_size_um):
+            raise CalibrationMismatch(f"{head}: camera {c['id']!r} has {float(a):g} µm pixels in the calibration, "
+                                      f"{sc.pixel_size_um:g} µm in the session (another camera)")
+
+
+def _record_date(results_path) -> str | None:
+    """The UTC date of the first row of the detection record beside ``results_path`` (None without one)."""
+    path = Path(results_path).parent / rs.RESIDUALS_FILE
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            row = next(csv.DictReader(f), None)
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return None
+    t = (row or {}).get("time_utc") or ""
+    return t[:10] or None
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +130,8 @@ class VirtualCamera:
     frames: dict  # frame number → calibrated R_enu_vf
     outliers: frozenset  # (frame, camera, star_id) down-weighted in the calibration
     detections: rs.DetectionTable | None = None  # the calibration's record (residuals.csv), None if not there
+    session_name: str = ""  # the calibrated session
+    session_date: str | None = None  # its UTC date (from the record), None when unknown
 
     @classmethod
     def from_results(cls, path, session) -> "VirtualCamera":
@@ -82,13 +139,24 @@ class VirtualCamera:
         detection record ``residuals.csv`` beside it when there is one and ``session`` has the calibrated
         session's name (frame_stars checks the rest)."""
         res = read_results(path)
+        return cls.from_dict(res, session, _record_beside(path, res, session), path, _record_date(path))
+
+    @classmethod
+    def from_dict(cls, res: dict, session, detections=None, path="results.json", date=None) -> "VirtualCamera":
+        """From a results dict (results.json's content) and its session; ``detections``: the record."""
+        check_calibration_matches(res, session, path)
         cams = {}
         for c in res["cameras"]:
             sc = session.camera(c["id"])
             a = c.get("pixel_size_um", sc.pixel_size_um) * 1e-3
             intr = cm.Intrinsics(c["focal_length_mm"], *c["principal_point_px"], *c["radial_distortion"], a)
             base = sc.centroid_sigma_px or 0.1
-            cams[c["id"]] = CalibratedCamera(c["id"], np.array(c["rotation"]), intr, float(res["sigma0"]) * base)
+            try:
+                nm = NoiseModel.from_dict(c["noise_model"]) if c.get("noise_model") else None
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ResultsError(f"{path}: key 'cameras'[{c['id']}].noise_model: expected the noise model "
+                                   f"fgcal calibrate writes ({type(exc).__name__}: {exc})") from None
+            cams[c["id"]] = CalibratedCamera(c["id"], np.array(c["rotation"]), intr, float(res["sigma0"]) * base, nm)
         sc_arcsec = res.get("image_motion_sigma_arcsec") or 0.0
         n_par = len(res["covariance"]["parameters"])
         return cls(cams, list(res["covariance"]["parameters"]),
@@ -96,7 +164,24 @@ class VirtualCamera:
                    sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res.get("refraction", True),
                    res["reference_camera"],
                    {f["frame"]: np.array(f["rotation"]) for f in res["frames"]},
-                   frozenset(tuple(o) for o in res["outliers"]), _record_beside(path, res, session))
+                   frozenset(tuple(o) for o in res["outliers"]), detections, str(res.get("session", "")), date)
+
+    def describe(self, session) -> str:
+        """"calibration of session 'X' (date), applied to session 'Y' (date)"."""
+        date = f" ({self.session_date})" if self.session_date else ""
+        own = f" ({session.frames.time_utc[0][:10]})" if len(session.frames) else ""
+        return f"calibration of session {self.session_name!r}{date}, applied to session {session.name!r}{own}"
+
+    def is_calibrated_session(self, session) -> bool:
+        """Whether ``session`` is the night that was calibrated, so that the calibration's per-frame
+        attitudes ψ_n are its attitudes: the record's frame times equal the session's on every common
+        frame (at least one); without a record, the session has the calibrated name."""
+        if self.detections is None:
+            return session.name == self.session_name
+        rec = dict(zip(self.detections.frame.tolist(), self.detections.time_utc.tolist()))
+        own = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
+        common = [f for f in own if f in rec]
+        return bool(common) and all(rec[f] == own[f] for f in common)
 
     def directions_vf(self, camera_id: str, x_px, y_px) -> np.ndarray:
         """Unit directions in VF of raster centroids of camera ``camera_id`` (calibrated intrinsics), (k, 3)."""
@@ -107,6 +192,24 @@ class VirtualCamera:
         """The per-star noise of camera ``camera_id`` as an angle, rad."""
         c = self.cameras[camera_id]
         return c.sigma_px / c.intrinsics.focal_length_px
+
+    def star_sigma_rad(self, camera_ids, brightness, catalog_brightness=None) -> np.ndarray:
+        """Each star's noise as an angle, rad: ``σ_px(b_r) / f_px`` from its camera's noise model, with
+        ``b_r`` the flux-or-catalog ``brightness`` for a model of kind ``flux`` and ``catalog_brightness``
+        (10^(−0.4 Hp)) for one of kind ``catalog``; the camera's one sigma (sigma_rad) without a model."""
+        camera_ids = np.asarray(camera_ids)
+        b = np.asarray(brightness, float)
+        bc = b if catalog_brightness is None else np.asarray(catalog_brightness, float)
+        out = np.empty(len(camera_ids))
+        for cid in np.unique(camera_ids):
+            m = camera_ids == cid
+            c = self.cameras[cid]
+            nm = c.noise_model
+            if nm is None:
+                out[m] = self.sigma_rad(cid)
+            else:
+                out[m] = nm.sigma_of(bc[m] if nm.kind == "catalog" else b[m]) / c.intrinsics.focal_length_px
+        return out
 
 
 def _record_beside(results_path, res: dict, session) -> rs.DetectionTable | None:
@@ -137,8 +240,9 @@ def _direction_jacobian_p(x_px, y_px, cam: cm.Intrinsics) -> np.ndarray:
     return P[:, :, :2] @ du
 
 
-def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None) -> dict:
-    """P_θ (3×3, rad², VF axes) and its parts for stars ``(camera_ids[r], x_px[r], y_px[r])``."""
+def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None, sigma_rad=None) -> dict:
+    """P_θ (3×3, rad², VF axes) and its parts for stars ``(camera_ids[r], x_px[r], y_px[r])`` of noise
+    ``sigma_rad[r]`` (default: each camera's one sigma, VirtualCamera.sigma_rad)."""
     camera_ids = np.asarray(camera_ids)
     x_px, y_px = np.asarray(x_px, float), np.asarray(y_px, float)
     if e_vf is None:
@@ -146,7 +250,8 @@ def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None) -> dict:
         for cid in np.unique(camera_ids):
             m = camera_ids == cid
             e_vf[m] = vc.directions_vf(cid, x_px[m], y_px[m])
-    sig = np.array([vc.sigma_rad(c) for c in camera_ids])
+    sig = (np.array([vc.sigma_rad(c) for c in camera_ids]) if sigma_rad is None
+           else np.asarray(sigma_rad, float))
     w = 1.0 / sig**2
     proj = np.eye(3)[None] - e_vf[:, :, None] * e_vf[:, None, :]  # I − e eᵀ
     K = np.linalg.inv(np.einsum("r,rij->ij", w, proj))
@@ -207,6 +312,21 @@ class FrameStars:
     y_px: np.ndarray
     s_enu: np.ndarray
     brightness: np.ndarray  # flux, or 10^(−0.4 mag) where the session has no flux
+    catalog_brightness: np.ndarray | None = None  # 10^(−0.4 mag) (a noise model of kind "catalog"); None: brightness
+    rejected_camera: np.ndarray | None = None  # cameras of the stars consensus.py rejected; None: not screened
+
+    def sigma_rad(self, vc: "VirtualCamera", idx=None) -> np.ndarray:
+        """The noise of stars ``idx`` (all by default), rad (VirtualCamera.star_sigma_rad)."""
+        idx = np.arange(len(self.camera)) if idx is None else idx
+        cb = None if self.catalog_brightness is None else self.catalog_brightness[idx]
+        return vc.star_sigma_rad(self.camera[idx], self.brightness[idx], cb)
+
+    def n_rejected(self, cameras=None) -> int:
+        """How many stars of ``cameras`` (all by default) the screening rejected."""
+        if self.rejected_camera is None:
+            return 0
+        return int(np.sum(np.isin(self.rejected_camera, list(cameras)))) if cameras is not None else len(
+            self.rejected_camera)
 
 
 def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
@@ -237,7 +357,8 @@ def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
         ok &= ~duplicate_id_mask(det.frame[rows], det.camera[rows], det.star_id[rows], ~d.beyond_limit)  # as calibrated
         ok &= np.array([(int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])) not in vc.outliers for r in rows])
     bright = det.flux[rows] if det.flux is not None else np.full(len(rows), np.nan)
-    bright = np.where(np.isfinite(bright), bright, 10 ** (-0.4 * np.asarray(mag, float)))
+    bright_cat = brightness_from_magnitude(mag)
+    bright = np.where(np.isfinite(bright), bright, bright_cat)
     out = {}
     frames = det.frame[rows]
     for f in np.unique(frames[ok]):
@@ -245,7 +366,7 @@ def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
         k = k[np.argsort(rows[k], kind="stable")]  # detection order, then brightest first
         k = k[np.argsort(-bright[k], kind="stable")]
         r = rows[k]
-        out[int(f)] = FrameStars(int(f), det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k])
+        out[int(f)] = FrameStars(int(f), det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k], bright_cat[k])
     return out
 
 
@@ -287,6 +408,34 @@ def attitude_of(vc: VirtualCamera, fs: FrameStars, cameras=None, brightest: int 
     for cid in np.unique(cams):
         mm = cams == cid
         e[mm] = vc.directions_vf(cid, x[mm], y[mm])
-    sig = np.array([vc.sigma_rad(c) for c in cams])
+    sig = fs.sigma_rad(vc, idx)
     R = pooled_attitude(e, fs.s_enu[idx], sig)
-    return R, error_model(vc, cams, x, y, e), len(idx)
+    return R, error_model(vc, cams, x, y, e, sig), len(idx)
+
+
+SUMMARY_R = 10  # the brightest stars of all cameras for the calibration summary's attitude accuracy
+SUMMARY_MAX_FRAMES = 200  # frames sampled (evenly) for it: a median needs no more
+
+
+def attitude_accuracy(res: dict, session, detections=None, R: int = SUMMARY_R) -> dict | None:
+    """The virtual camera's predicted attitude accuracy from a calibration (results dict) on its own
+    session, with the R brightest stars of all cameras: medians over (up to SUMMARY_MAX_FRAMES evenly
+    spaced) frames of the σ (″) of P_θ's per-frame part (star noise and image motion: what varies
+    from frame to frame) and of its total (with the calibration's part, mostly common to all frames:
+    VF's own orientation error); None when no frame has R stars."""
+    vc = VirtualCamera.from_dict(res, session, detections)
+    stars = frame_stars(session, vc)
+    frames = sorted(stars)
+    if len(frames) > SUMMARY_MAX_FRAMES:
+        frames = [frames[int(k)] for k in np.linspace(0, len(frames) - 1, SUMMARY_MAX_FRAMES)]
+    per_frame, total = [], []
+    for f in frames:
+        out = attitude_of(vc, stars[f], brightest=R)
+        if out is not None:
+            per_frame.append(sigma_arcsec(out[1]["fluctuation"] + out[1]["image_motion"]))
+            total.append(sigma_arcsec(out[1]["total"]))
+    if not total:
+        return None
+    return {"R": int(R), "per_frame_sigma_arcsec_median": float(np.median(per_frame)),
+            "total_sigma_arcsec_median": float(np.median(total)), "n_frames": len(total)}
+

@@ -6,9 +6,11 @@ written as residuals.csv; ``fgcal report`` and the recording read it, nothing re
 
 from __future__ import annotations
 
+import time
 from contextlib import ExitStack
 from pathlib import Path
 
+from factorgraph_cal.analysis.virtual_camera import attitude_accuracy
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say, printable
 from factorgraph_cal.estimation.calibrate import Options, calibrate
 from factorgraph_cal.inspection import files as inspection  # residuals.csv, report.html, the --rrd recording
@@ -19,7 +21,7 @@ from factorgraph_cal.io.atomic import (
     staged_file,
 )
 from factorgraph_cal.io.outputs import OutputDir
-from factorgraph_cal.io.results import calibration_files
+from factorgraph_cal.io.results import calibration_files, results_dict
 from factorgraph_cal.runs.batch import load_for_calibration
 
 
@@ -32,7 +34,9 @@ def calibration_options(args):
     """The calibrate.Options of the shared calibration arguments (calibrate, batch, montecarlo)."""
     return Options(mode=args.mode, model=args.model, fix_intrinsics=args.fix_intrinsics,
                    robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
-                   zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction)
+                   zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction,
+                   allow_unestimated=getattr(args, "allow_unestimated", False),
+                   noise_model=getattr(args, "noise_model", "brightness"))
 
 
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")
@@ -51,6 +55,7 @@ def _record_line(table) -> str:
 def cmd_calibrate(args) -> int:
     """Calibrate a session: orientations of the cameras in VF and their intrinsics."""
     say = _say(args)
+    t0 = time.perf_counter()
     out = args.output or default_output(args.session)
     refuse_input_overlap(out, [args.session], "output directory")
     names = [n for n in OUTPUT_FILES if not (args.no_report and n == "report.html")]
@@ -70,15 +75,22 @@ def cmd_calibrate(args) -> int:
             f"{_count(len(session.frames), 'frame')} ({opts.mode}, {opts.model} model)")
         cal = calibrate(session, opts, say=say)
         say(_record_line(cal.detections))
+        if all(c.estimated for c in cal.cameras):  # the summary opens with the virtual camera's accuracy
+            cal.virtual_camera = attitude_accuracy(results_dict(cal), session, cal.detections)
         files = calibration_files(cal)
         for name, text in files.items():
             od.write(name, text)
-        written = list(files) + inspection.write(od, session, cal, files["results.json"], report=not args.no_report,
+        unestimated = [c.id for c in cal.cameras if not c.estimated]
+        if unestimated and not args.no_report:  # the report's tables need every camera's sigmas
+            say(f"report.html not written: {', '.join(unestimated)} not estimated (no sigmas to show)")
+        written = list(files) + inspection.write(od, session, cal, files["results.json"],
+                                                 report=not args.no_report and not unestimated,
                                                  rrd_file=rrd_file, say=say)
         od.commit()
         _kept_note(od, say)
     print(printable(files["summary.txt"]), end="")
-    print(f"wrote {out}/{', '.join(written + [rrd_inside] * bool(rrd_inside))} (calibration {cal.seconds:.1f} s)")
+    print(f"wrote {out}/{', '.join(written + [rrd_inside] * bool(rrd_inside))} "
+          f"(calibration {cal.seconds:.1f} s, total {time.perf_counter() - t0:.1f} s after start-up)")
     if args.rrd is not None and not rrd_inside:
         print(f"wrote {args.rrd}")
     return EXIT_OK

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factorgraph_cal.cli.common import EXIT_OK, printable
+from factorgraph_cal.cli.common import EXIT_OK, printable, _count
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.session import read_session
 from factorgraph_cal.io.tables import parse_utc
@@ -58,7 +58,7 @@ def cmd_info(args) -> int:
     order = np.argsort(secs)
     span = secs[order[-1]] - secs[order[0]]
     p(f"frames      {len(fr)}, {fr.time_utc[order[0]]} … {fr.time_utc[order[-1]]} ({span / 60:.1f} min)"
-      + (f", {len(set(fr.position.tolist()))} positions" if fr.position is not None else ""))
+      + (f", {_count(len(set(fr.position.tolist())), 'position')}" if fr.position is not None else ""))
 
     d = s.detections
     if d is not None and len(d):
@@ -86,7 +86,8 @@ def cmd_info(args) -> int:
     if s.imu is not None:
         p(f"imu         {len(s.imu)} samples")
     if s.truth is not None:
-        p(f"truth       {len(s.truth.cameras)} cameras, {len(s.truth.frames)} frames (simulated session)")
+        p(f"truth       {_count(len(s.truth.cameras), 'camera')}, {_count(len(s.truth.frames), 'frame')} "
+          "(simulated session)")
         if s.truth.frames and s.truth.cameras:
             p("  optical axis zenith angle over the frames (true attitudes):")
             R_enu_vf = np.array([f.R_enu_vf for f in s.truth.frames])

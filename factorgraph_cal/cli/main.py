@@ -23,7 +23,7 @@ from factorgraph_cal.cli.calibrate import cmd_calibrate, cmd_report, cmd_view
 from factorgraph_cal.cli.common import EXIT_BAD_INPUT, _print_warning, printable
 from factorgraph_cal.cli.info import cmd_info
 from factorgraph_cal.cli.runs import cmd_batch, cmd_montecarlo
-from factorgraph_cal.cli.sessions import cmd_detect, cmd_simulate
+from factorgraph_cal.cli.sessions import add_unit_argument, cmd_detect, cmd_simulate
 from factorgraph_cal.cli.virtual import cmd_attitude, cmd_study
 from factorgraph_cal.errors import CalibrationError
 from factorgraph_cal.estimation.detections import OutputError
@@ -94,6 +94,9 @@ def add_calibration_arguments(c) -> None:
     c.add_argument("--mode", choices=("joint", "sequential"), default="joint",
                    help="joint: one graph (default); sequential: intrinsics per camera first, then orientations")
     c.add_argument("--model", choices=("full", "paper"), default="full", help="astrometry model (default full)")
+    c.add_argument("--noise-model", choices=("brightness", "single"), default="brightness",
+                   help="star noise: by brightness per camera (default; a variance per 1-mag class), or one "
+                        "level for all stars")
     rob = c.add_mutually_exclusive_group()
     rob.add_argument("--robust", type=_number_in(0, 1e6, what="a threshold in px"), metavar="THRESH_PX",
                      help="Huber threshold on a star's 2-D residual in px (default: 4 × the robust residual sigma)")
@@ -105,6 +108,8 @@ def add_calibration_arguments(c) -> None:
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--no-refraction", action="store_true",
                    help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
+    c.add_argument("--allow-unestimated", action="store_true",
+                   help="a camera its stars do not determine is marked \"estimated\": false (its prior) instead of exit 2")
 
 
 def add_engine_arguments(p) -> None:
@@ -166,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_preset_arguments(sim, "named configuration (default: paper, the published experiment)")
     sim.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0); same seed, same bytes")
     sim.add_argument("--images", action="store_true", help="also render 16-bit FITS frames")
+    add_unit_argument(sim)
     add_quiet_argument(sim)
 
     c = _command(sub, "calibrate", cmd_calibrate, "calibrate the cameras' orientations and intrinsics",

@@ -13,22 +13,36 @@ from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.session import read_session, write_session_files
 from factorgraph_cal.io.tables import SessionError
 from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.simulation.unit import unit_config
+
+
+def add_unit_argument(p) -> None:
+    """``fgcal simulate --unit OTHER/truth.toml`` (the parser of cli/main.py adds it with this)."""
+    p.add_argument("--unit", type=Path, metavar="OTHER/truth.toml",
+                   help="simulate another night of the unit of an earlier simulated session: its true cameras "
+                        "(orientations, intrinsics, sensors), new sky, noise, seed and nominal values")
 
 
 def cmd_simulate(args) -> int:
     """Simulate a session with known truth and write it."""
     say = _say(args)
     cfg = sim.load_config(args.preset, args.config)
+    unit = getattr(args, "unit", None)
+    if unit is not None:
+        cfg = unit_config(cfg, unit)
     if args.config is not None:
         refuse_input_overlap(args.output, [args.config], "new session")
+    if unit is not None:
+        refuse_input_overlap(args.output, [Path(unit) if Path(unit).is_dir() else Path(unit).parent], "new session")
     with OutputDir(args.output, "session", say=say) as od:  # claimed before the simulation runs
         say(f"simulating preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
-            + f", seed {args.seed}")
+            + (f", the unit of {unit}" if unit is not None else "") + f", seed {args.seed}")
         result = sim.simulate(cfg, seed=args.seed, images=args.images, progress=say)
         out = sim.write_simulation(result, od)
         _kept_note(od, say)
     s = result.session
-    print(f"wrote {out}: {len(s.cameras)} cameras, {len(s.frames)} frames, {len(s.detections)} detections"
+    print(f"wrote {out}: {_count(len(s.cameras), 'camera')}, {_count(len(s.frames), 'frame')}, "
+          f"{_count(len(s.detections), 'detection')}"
           f" ({len(result.wrong_rows)} wrong identifications)" + (f", {len(result.image_arrays)} images" if args.images else ""))
     return EXIT_OK
 

@@ -2,7 +2,9 @@
 
 Both read the calibration's results.json and, on the session that was calibrated, its detection record
 ``residuals.csv`` beside it: the stars are the record's ``used`` ones, and the astrometry is not run
-again (analysis/virtual_camera.py, frame_stars). On another session the astrometry runs once.
+again (analysis/virtual_camera.py, frame_stars). On another session the astrometry runs once. A calibration
+of other cameras (ids, sensor sizes, pixel sizes) is refused (virtual_camera.CalibrationMismatch, exit 2);
+the misidentified stars left are rejected per frame (analysis/consensus.py) before any attitude.
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ import io
 import sys
 from pathlib import Path
 
-from factorgraph_cal.analysis import study
+import numpy as np
+
+from factorgraph_cal.analysis import consensus, study
 from factorgraph_cal.analysis.virtual_camera import VirtualCamera, attitude_of, frame_stars, sigma_arcsec
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say
 from factorgraph_cal.estimation.calibrate import ypr_sigma_arcsec
@@ -43,8 +47,33 @@ def _virtual_camera(args):
     return session, vc
 
 
-ATTITUDE_HEADER = ("frame,time_utc,psi_deg,theta_deg,gamma_deg,psi_sigma_arcsec,theta_sigma_arcsec,"
-                   "gamma_sigma_arcsec,sigma_arcsec,n_stars")
+REJECTED_WARN_FRACTION = 0.2  # a camera losing more of its stars than this is not misidentified, it is moved
+
+
+def _screened_stars(session, vc, say) -> dict:
+    """frame_stars without the misidentified stars (consensus.screen); says how many were rejected."""
+    stars = consensus.screen(vc, frame_stars(session, vc, say))
+    n_rej = sum(fs.n_rejected() for fs in stars.values())
+    say(f"rejected {_count(n_rej, 'star')} inconsistent with their frame's attitude (misidentified), in "
+        f"{_count(sum(fs.n_rejected() > 0 for fs in stars.values()), 'frame')}")
+    for cid in vc.cameras:
+        n_cam = sum(fs.n_rejected([cid]) + int(np.sum(fs.camera == cid)) for fs in stars.values())
+        lost = sum(fs.n_rejected([cid]) for fs in stars.values())
+        if n_cam and lost > REJECTED_WARN_FRACTION * n_cam:
+            print(f"fgcal: warning: {lost} of {n_cam} stars of camera {cid} ({100 * lost / n_cam:.0f} %) disagree "
+                  f"with their frame's attitude under the {vc.describe(session)}: far more than misidentifications "
+                  "make (a few %); is the calibration this unit's, with this camera as it was mounted?",
+                  file=sys.stderr)
+    if stars and not any(len(fs.camera) >= 2 for fs in stars.values()):
+        raise SessionError(session.path or session.name, "", f"in no frame do the stars agree on one attitude under "
+                           f"the {vc.describe(session)} ({n_rej} stars rejected): the calibration's camera "
+                           "orientations are not this unit's (a calibration of other cameras?)")
+    return stars
+
+
+ATTITUDE_HEADER_V1 = ("frame,time_utc,psi_deg,theta_deg,gamma_deg,psi_sigma_arcsec,theta_sigma_arcsec,"
+                      "gamma_sigma_arcsec,sigma_arcsec,n_stars")  # before issue 18: an earlier run's file is replaced
+ATTITUDE_HEADER = ATTITUDE_HEADER_V1 + ",n_rejected"
 
 
 def cmd_attitude(args) -> int:
@@ -52,7 +81,7 @@ def cmd_attitude(args) -> int:
     say = _say(args)
     out = args.output or Path(args.calibration).parent / "attitude.csv"
     refuse_input_overlap(out, [args.session, args.calibration], "attitude CSV", replaced_whole=False)
-    check_single_file_target(out, lambda head: head.startswith(ATTITUDE_HEADER.encode()), "attitude CSV")
+    check_single_file_target(out, lambda head: head.startswith(ATTITUDE_HEADER_V1.encode()), "attitude CSV")
     session, vc = _virtual_camera(args)
     if args.cameras is not None and not all(c.strip() for c in args.cameras.split(",")):
         raise OutputPathError(f"--cameras {args.cameras!r}: expected camera ids separated by commas, e.g. cam1,cam3")
@@ -64,7 +93,8 @@ def cmd_attitude(args) -> int:
     if args.selection != "brightest" and not args.brightest:
         print(f"fgcal: warning: --selection {args.selection} has no effect without --brightest R "
               "(all stars are used)", file=sys.stderr)
-    stars = frame_stars(session, vc, say)
+    print(vc.describe(session))
+    stars = _screened_stars(session, vc, say)
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
@@ -78,7 +108,7 @@ def cmd_attitude(args) -> int:
         ypr = rotations.ypr_deg_from_matrix(R)
         sig = ypr_sigma_arcsec(R, parts["total"])
         w.writerow([f, times[f], *(f"{v:.8f}" for v in ypr), *(f"{v:.3f}" for v in sig),
-                    f"{sigma_arcsec(parts['total']):.3f}", n])
+                    f"{sigma_arcsec(parts['total']):.3f}", n, stars[f].n_rejected(cams)])
         n_ok += 1
     if n_ok == 0:
         need = f"{args.brightest} " if args.brightest else "2 "
@@ -101,28 +131,28 @@ def cmd_study(args) -> int:
     refuse_input_overlap(out, [args.session, args.calibration], "study directory")
     with OutputDir(out, "study", names=STUDY_FILES, say=say) as od:
         session, vc = _virtual_camera(args)
-        truth = None
-        if args.reference == "truth":
-            truth, d_arcsec = study.truth_reference(session, vc)
-            say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
+        print(vc.describe(session))
+        if args.reference == "truth" and session.truth is None:
+            study.truth_reference(session, vc)  # refused by name before any astrometry
         say(f"study: {len(study.configurations(vc.cameras))} configurations × R = 4 … 17 over "
             f"{_count(len(session.frames), 'frame')}, selection {args.selection}, reference {args.reference}")
-        stars = frame_stars(session, vc, say)
-        rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth)
-        residuals = study.star_residuals_arcsec(vc, stars)
+        stars = _screened_stars(session, vc, say)
+        psi = study.reference_attitudes(vc, session, stars)
+        if psi is not vc.frames:
+            say("another night than the calibrated one: ψ_n is the virtual camera's attitude from all its stars")
+        truth = None
+        if args.reference == "truth":
+            truth, d_arcsec = study.truth_reference(session, vc, psi)
+            say(f"against the true attitudes; the estimated VF is {d_arcsec:.1f}″ from the true VF (removed)")
+        rows, theta = study.run_study(vc, stars, selection=args.selection, truth=truth, psi=psi)
+        residuals = study.star_residuals_arcsec(vc, stars, psi)
         od.write("study.csv", study.study_csv(rows))
         study.figures(rows, theta, residuals, od.stage, selection=args.selection, reference=args.reference)
         od.commit()
         _kept_note(od, say)
     table = {(r["configuration"], r["R"]): r for r in rows}
-    confs = list(dict.fromkeys(r["configuration"] for r in rows))
-    print(f"{'configuration':<18}" + "".join(f"{'R=' + str(R):>12}" for R in (5, 10, 17)) + "   (σ_X ″ / predicted)")
-    for c in confs:
-        cells = []
-        for R in (5, 10, 17):
-            r = table.get((c, R))
-            cells.append(f"{r['sigma_arcsec']:.2f}/{r['predicted_sigma_arcsec']:.1f}" if r else "—")
-        print(f"{c:<18}" + "".join(f"{x:>12}" for x in cells))
+    for line in study.table_lines(rows):
+        print(line)
     summary = study.configuration_summary({k: r["sigma_arcsec"] for k, r in table.items()}, vc.cameras)
     lo, hi = study.SUMMARY_R[0], study.SUMMARY_R[-1]
     if summary["gain"]:

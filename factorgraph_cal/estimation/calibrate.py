@@ -36,7 +36,10 @@ import numpy as np
 
 from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
+from factorgraph_cal.estimation import checks
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import noise
+from factorgraph_cal.estimation.noise import noise_model
 from factorgraph_cal.estimation.detections import detection_table
 from factorgraph_cal.estimation.estimator import (
     GROSS_OUTLIER_FACTOR,
@@ -106,6 +109,8 @@ class Options:
     refraction: bool = True  # False: the site is not known precisely; refraction is skipped
     max_outer: int = 15
     families: tuple = ()  # extra factor families (e.g. IMU alignment)
+    allow_unestimated: bool = False  # True: a camera its stars do not determine (checks.py) is marked, not an error
+    noise_model: str = "brightness"  # the star noise: by brightness per camera, or "single" (one level for all)
 
 
 @dataclass
@@ -115,19 +120,25 @@ class Exclusions:
     frames_too_few_stars: list = field(default_factory=list)  # frame numbers
     cameras_without_stars: list = field(default_factory=list)
     unidentified: int = 0
+    unidentified_note: str = "not used; run fgcal detect to identify"  # checks.unidentified_note
+    frames_all_rejected: list = field(default_factory=list)  # frames whose every star the robust loss rejected
 
     def lines(self) -> list[str]:
+        def listed(frames):
+            return ", ".join(map(str, frames[:10])) + (" …" if len(frames) > 10 else "")
+
         out = []
         if self.unidentified:
-            out.append(f"{self.unidentified} detections without star_id (not used; run fgcal detect to identify)")
-        if self.beyond_zenith:
-            out.append(f"{len(self.beyond_zenith)} stars beyond the zenith limit excluded")
-        if self.duplicate_ids:
-            out.append(f"{len(self.duplicate_ids)} stars excluded: the same id twice in one (frame, camera)")
-        if self.frames_too_few_stars:
-            out.append(f"{len(self.frames_too_few_stars)} frames with fewer than {MIN_STARS_PER_FRAME} stars "
-                       f"excluded: {', '.join(map(str, self.frames_too_few_stars[:10]))}"
-                       f"{' …' if len(self.frames_too_few_stars) > 10 else ''}")
+            out.append(f"{checks.count(self.unidentified, 'detection')} without star_id ({self.unidentified_note})")
+        for items, noun, what in (
+                (self.beyond_zenith, "star", "beyond the zenith limit excluded"),
+                (self.duplicate_ids, "star", "excluded: the same id twice in one (frame, camera)"),
+                (self.frames_too_few_stars, "frame", f"with fewer than {MIN_STARS_PER_FRAME} stars excluded: "
+                                                     f"{listed(self.frames_too_few_stars)}"),
+                (self.frames_all_rejected, "frame", "left out, every star rejected as a gross outlier: "
+                                                    f"{listed(self.frames_all_rejected)}")):
+            if items:
+                out.append(f"{checks.count(len(items), noun)} {what}")
         if self.cameras_without_stars:
             out.append(f"cameras without identified stars excluded: {', '.join(self.cameras_without_stars)}")
         return out
@@ -185,6 +196,7 @@ def build_problem(session, directions: am.StarDirections):
                                f"({int(keep.sum())} usable stars in {len(counts)} frames): nothing to calibrate")
     cams = [session.camera(c) for c in used_cams]
     sig = np.array([c.centroid_sigma_px or DEFAULT_CENTROID_SIGMA_PX for c in cams])
+    brightness, kinds = _star_brightness(session, det, rows, cam_of, keep, used_cams)
     # blocks per (frame, camera) in sorted order, the stars of each in detection-index order
     fpos_of = np.full(len(frame_of), -1, dtype=np.int64)
     used_f = np.array(used_frames, dtype=np.int64)
@@ -207,7 +219,8 @@ def build_problem(session, directions: am.StarDirections):
         n, i = int(fpos_of[ks[0]]), int(cpos_of[ks[0]])
         r = rows[ks]
         blocks[(n, i)] = StarBlock(x_all[r].copy(), y_all[r].copy(), directions.s_enu[ks].copy(),
-                                   np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3)
+                                   np.full(len(ks), sig[i]), cams[i].pixel_size_um * 1e-3,
+                                   brightness=brightness[ks].copy())
         block_rows[(n, i)] = r
     cpos = {c: i for i, c in enumerate(used_cams)}
     problem = gr.Problem(
@@ -219,8 +232,27 @@ def build_problem(session, directions: am.StarDirections):
         nominal_R_vf_cam=np.array([c.R_vf_cam_nominal for c in cams]),
         nominal_sigma_rad=np.radians([c.nominal_sigma_deg for c in cams]),
         sensor_px=np.array([[c.width_px, c.height_px] for c in cams], dtype=float),
+        brightness_kind=tuple(kinds[c] for c in used_cams),
     )
     return problem, ex
+
+
+def _star_brightness(session, det, rows, cam_of, keep, cam_ids):
+    """Per identified detection (directions' order) its brightness (noise.py): the flux where every
+    usable detection of its camera has one, else the catalog's 10^(−0.4 Hp); and the kind per camera."""
+    cat = session.catalog()
+    mag = cat.mag[cat.index_of(np.asarray(det.star_id)[rows].astype(str))] if len(rows) else np.zeros(0)
+    out = noise.brightness_from_magnitude(mag)
+    kinds = {}
+    flux = np.asarray(det.flux, dtype=float)[rows] if det.flux is not None else np.full(len(rows), np.nan)
+    for c in cam_ids:
+        m = keep & (cam_of == c)
+        if m.any() and np.all(np.isfinite(flux[m]) & (flux[m] > 0)):
+            out[cam_of == c] = flux[cam_of == c]
+            kinds[c] = "flux"
+        else:
+            kinds[c] = "catalog"
+    return out, kinds
 
 
 def preflight(problem: gr.Problem) -> None:
@@ -266,6 +298,8 @@ class CameraResult:
     pixel_size_mm: float
     width_px: int
     height_px: int
+    noise_model: object = None  # noise.NoiseModel: the star noise sigma by brightness class
+    estimated: bool = True  # False: its stars do not determine it (checks.py); its values are its prior
 
     @property
     def camera_model(self) -> cm.Intrinsics:
@@ -314,6 +348,7 @@ class Calibration:
     intrinsic_step_rms_px: dict | None = None  # sequential mode: per camera RMS after step 1
     values: gtsam.Values | None = None  # the solution, for factor families that add variables of their own
     families: list = field(default_factory=list)  # FamilyResult per extra factor family
+    virtual_camera: dict | None = None  # the virtual camera's predicted accuracy (analysis.attitude_accuracy)
     converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
     detections: object | None = None  # detections.DetectionTable: one record per identified detection
 
@@ -430,12 +465,16 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
                                             refraction=options.refraction)
     problem, ex = build_problem(session, directions)
     problem_box.append(problem)
+    ex.unidentified_note = checks.unidentified_note(session)
     for line in ex.lines():
         say(line)
     preflight(problem)
-    say(f"graph: {problem.n_frames} frames, {problem.n_cameras} cameras, {problem.n_stars()} stars, "
-        f"{len(problem.blocks)} (frame, camera) factors")
+    say(f"graph: {checks.count(problem.n_frames, 'frame')}, {checks.count(problem.n_cameras, 'camera')}, "
+        f"{checks.count(problem.n_stars(), 'star')}, {len(problem.blocks)} (frame, camera) factors")
     sigma_c = DEFAULT_IMAGE_MOTION_ARCSEC * ARCSEC_RAD if options.image_motion else None
+    if sigma_c is not None and problem.n_cameras == 1:  # a lone camera's image motion is its frame's attitude
+        sigma_c = None
+        say("image motion: not estimable with one camera (it moves with the frame's attitude); not modelled")
     intr_cov, step1_rms, step1_converged = None, None, True
     if options.mode == "sequential" and not options.fix_intrinsics:
         fixed_p, intr_cov, step1_rms, step1_converged = _intrinsics_first(problem, options, say)
@@ -448,8 +487,10 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         gopt = gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
     else:
         gopt = gr.GraphOptions(True, sigma_c, None)
-    f = fit(problem, gopt, robust=options.robust, robust_px=options.robust_px, families=options.families,
-            max_outer=options.max_outer, say=say)
+    problem, f, ex.frames_all_rejected = checks.fit_leaving_out_frames(
+        problem, gopt, say, robust=options.robust, robust_px=options.robust_px, families=options.families,
+        max_outer=options.max_outer, noise_model=options.noise_model)
+    problem_box[:] = [problem]
     if not options.robust:
         _warn_gross_outliers_in_least_squares(f, problem, session.detections)
     elif options.robust_px is not None:
@@ -466,6 +507,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
                 raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
                                        "pixel_size_um and focal_length_mm in session.toml and its identifications")
     per_cam_cov, names, P_joint, order = _covariances(f, intr_cov)
+    estimated = checks.estimated_cameras(problem, f.weights, f.options.free_intrinsics,
+                                         options.allow_unestimated)
     stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
     stars_per_frame = np.zeros(problem.n_frames, dtype=np.int64)
     for (n, i), b in problem.blocks.items():
@@ -479,7 +522,11 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         cam = session.camera(cid)
         cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, f.weights, i),
                                  _rms_px(f.residuals_before, f.weights, i), n_i, i == problem.reference,
-                                 problem.pixel_size_mm[i], cam.width_px, cam.height_px))
+                                 problem.pixel_size_mm[i], cam.width_px, cam.height_px,
+                                 noise_model=noise_model(f, i) if estimated[i] else None, estimated=estimated[i]))
+    for message in checks.prior_conflicts(problem, [c.R_vf_cam for c in cams], [c.intrinsics for c in cams],
+                                          estimated, free_intrinsics=not options.fix_intrinsics):
+        warnings.warn(CalibrationWarning(message), stacklevel=3)
     frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
                int(stars_per_frame[n])) for n in range(problem.n_frames)]
     outliers = []
@@ -522,7 +569,8 @@ def _intrinsics_first(problem: gr.Problem, options: Options, say):
             nominal_sigma_rad=problem.nominal_sigma_rad[i:i + 1], sensor_px=problem.sensor_px[i:i + 1])
         # image motion of a lone camera is its frame attitude: no separate variable in this step
         f = fit(sub, gr.GraphOptions(True, None, None), robust=options.robust, robust_px=options.robust_px,
-                max_outer=options.max_outer, label=f"sequential step 1, camera {cid}")
+                max_outer=options.max_outer, label=f"sequential step 1, camera {cid}",
+                noise_model=options.noise_model)
         converged = converged and f.converged
         fixed_p[i] = f.values.atVector(gr.K(0))
         covs[i] = f.camera_covariance() * f.variance_factor  # sub-problem: the only camera key is K(0)

@@ -225,7 +225,6 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
 
     cam_pos = {c: i for i, c in enumerate(problem.camera_ids)}
     frame_pos = {int(f): j for j, f in enumerate(problem.frame_numbers.tolist())}
-    I = problem.n_cameras
     values, opts = fit.values, fit.options
     nf_of = np.array([frame_pos.get(int(f), -1) for f in frame.tolist()], dtype=np.int64)  # graph frame, −1: none
     i_of = np.array([cam_pos.get(str(c), -1) for c in camera.tolist()], dtype=np.int64)  # graph camera, −1: none
@@ -234,7 +233,7 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
 
     def tilt(nf: int, i: int):
         """The image motion t (rad) of (graph frame nf, camera i), None where it has none."""
-        key = gr.T(nf * I + i)
+        key = gr.tilt_key(problem, nf, i)
         return values.atVector(key) if opts.image_motion_sigma_rad is not None and values.exists(key) else None
 
     for i, cid in enumerate(problem.camera_ids):  # one pass per camera, its frames' rotations gathered per star

@@ -96,6 +96,7 @@ class Problem:
     nominal_R_vf_cam: np.ndarray  # (I, 3, 3)
     nominal_sigma_rad: np.ndarray  # (I,)
     sensor_px: np.ndarray  # (I, 2) width, height
+    brightness_kind: tuple = ()  # per camera: "flux" or "catalog" (what StarBlock.brightness is; noise.py)
 
     @property
     def n_frames(self) -> int:
@@ -240,36 +241,38 @@ def build_graph(problem: Problem, options: GraphOptions, values: gtsam.Values,
 
 
 def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_vf_cam=None) -> gtsam.Values:
-    """Per-frame Wahba (method.md §5) with the reference camera when it sees ≥ 3 stars, else all cameras
-    through the nominal orientations; then each camera's orientation by Wahba over all its stars.
-    Both with gross outliers (misidentifications) gated out (rotations.solve_wahba_robust)."""
+    """Per-frame Wahba (method.md §5) with the reference camera when it sees ≥ 3 stars (an *anchored*
+    frame); each camera's orientation by Wahba over its stars in the anchored frames (all its frames
+    when it has fewer than 3 there: frames set through its nominal orientation would only return it);
+    then every frame not anchored, or whose few (< 6) reference stars fit fewer of the frame's stars than
+    the pooled stars of all cameras do (e.g. 3 reference stars, one misidentified), from all cameras
+    through those orientations. All with gross outliers gated out (rotations.solve_wahba_robust)."""
     I = problem.n_cameras
     p = problem.prior_p if init_p is None else init_p
     R_cam = problem.nominal_R_vf_cam.copy() if init_R_vf_cam is None else init_R_vf_cam.copy()
     R_cam[problem.reference] = np.eye(3)
     dirs = _block_directions(problem, p)
-    # per frame: the reference camera when it sees ≥ 3 stars, else all cameras through R_cam
     R_frame = {}
     for n in range(problem.n_frames):
         ref = problem.blocks.get((n, problem.reference))
         if ref is not None and len(ref) >= 3:
-            e_vf, s_enu = dirs[(n, problem.reference)], ref.s_enu
-        else:
-            parts = [(dirs[(n, i)] @ R_cam[i].T, problem.blocks[(n, i)].s_enu) for i in range(I) if (n, i) in dirs]
-            e_vf = np.concatenate([a for a, _ in parts])
-            s_enu = np.concatenate([b for _, b in parts])
-        R_frame[n] = rotations.solve_wahba_robust(e_vf, s_enu)[0]  # R_enu_vf
+            R_frame[n] = rotations.solve_wahba_robust(dirs[(n, problem.reference)], ref.s_enu)[0]  # R_enu_vf
+    anchored, oriented = set(R_frame), {problem.reference}
     for i in range(I):
-        if i == problem.reference:
-            continue
-        e_cam = np.concatenate([dirs[(n, i)] for n in range(problem.n_frames) if (n, i) in dirs])
-        v_vf = np.concatenate([problem.blocks[(n, i)].s_enu @ R_frame[n]
-                               for n in range(problem.n_frames) if (n, i) in dirs])
-        if len(e_cam) >= 2:
-            R_cam[i] = rotations.solve_wahba_robust(e_cam, v_vf)[0]
+        frames_i = [n for n in range(problem.n_frames) if (n, i) in dirs and n in anchored]
+        if i != problem.reference and sum(len(dirs[(n, i)]) for n in frames_i) >= 3:
+            R_cam[i] = _camera_orientation(problem, dirs, R_frame, i, frames_i)
+            oriented.add(i)
+    for n in range(problem.n_frames):
+        if n not in anchored or _fits_fewer_than_pooled(problem, dirs, R_frame[n], R_cam, n):
+            R_frame[n] = _pooled_attitude(problem, dirs, R_cam, n)
+    for i in set(range(I)) - oriented:  # too few stars in anchored frames: over all its frames' attitudes
+        frames_i = [n for n in range(problem.n_frames) if (n, i) in dirs]
+        if sum(len(dirs[(n, i)]) for n in frames_i) >= 2:
+            R_cam[i] = _camera_orientation(problem, dirs, R_frame, i, frames_i)
     values = gtsam.Values()
-    for n, R in R_frame.items():
-        values.insert(A(n), gtsam.Rot3(R))
+    for n in range(problem.n_frames):
+        values.insert(A(n), gtsam.Rot3(R_frame[n]))
     for i in range(I):
         if i != problem.reference:
             values.insert(C(i), gtsam.Rot3(R_cam[i]))
@@ -279,6 +282,48 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
         for (n, i) in problem.blocks:
             values.insert(tilt_key(problem, n, i), np.zeros(2))
     return values
+
+
+INIT_INLIER_GATE_RAD = 2e-3  # 7′: far above a start's error (arc-seconds to a few arc-minutes), far below a wrong id's
+INIT_FEW_REFERENCE_STARS = 6  # below this the reference camera's own attitude is checked against all cameras'
+
+
+def _camera_orientation(problem: Problem, dirs: dict, R_frame: dict, i: int, frames: list) -> np.ndarray:
+    """R_vf_cam of camera i by robust Wahba over its stars in ``frames`` (their attitudes R_frame)."""
+    e_cam = np.concatenate([dirs[(n, i)] for n in frames])
+    v_vf = np.concatenate([problem.blocks[(n, i)].s_enu @ R_frame[n] for n in frames])
+    return rotations.solve_wahba_robust(e_cam, v_vf)[0]
+
+
+def _pooled_attitude(problem: Problem, dirs: dict, R_cam: np.ndarray, n: int) -> np.ndarray:
+    """R_enu_vf of frame n by robust Wahba over the stars of all its cameras, through R_cam."""
+    parts = [(dirs[(n, i)] @ R_cam[i].T, problem.blocks[(n, i)].s_enu)
+             for i in range(problem.n_cameras) if (n, i) in dirs]
+    return rotations.solve_wahba_robust(np.concatenate([a for a, _ in parts]),
+                                        np.concatenate([b for _, b in parts]))[0]
+
+
+def _inliers(problem: Problem, dirs: dict, R_enu_vf: np.ndarray, R_cam: np.ndarray, n: int) -> int:
+    """How many of frame n's stars (all cameras, through R_cam) lie within INIT_INLIER_GATE_RAD at R_enu_vf."""
+    count = 0
+    for i in range(problem.n_cameras):
+        if (n, i) in dirs:
+            cos = np.sum((dirs[(n, i)] @ R_cam[i].T) * (problem.blocks[(n, i)].s_enu @ R_enu_vf), axis=1)
+            count += int(np.sum(cos >= np.cos(INIT_INLIER_GATE_RAD)))
+    return count
+
+
+def _fits_fewer_than_pooled(problem: Problem, dirs: dict, R_ref: np.ndarray, R_cam: np.ndarray, n: int) -> bool:
+    """True when the reference camera sees fewer than INIT_FEW_REFERENCE_STARS stars in frame n (too few
+    for the robust Wahba to outvote a wrong id), its other cameras ≥ 3, fewer than half of the frame's
+    stars fit the reference camera's attitude R_ref, and the pooled attitude of all cameras fits more."""
+    n_ref = len(dirs[(n, problem.reference)])
+    n_other = sum(len(dirs[(n, i)]) for i in range(problem.n_cameras) if i != problem.reference and (n, i) in dirs)
+    if (n_ref >= INIT_FEW_REFERENCE_STARS or n_other < 3
+            or 2 * _inliers(problem, dirs, R_ref, R_cam, n) >= n_ref + n_other):
+        return False
+    return _inliers(problem, dirs, _pooled_attitude(problem, dirs, R_cam, n), R_cam, n) > _inliers(
+        problem, dirs, R_ref, R_cam, n)
 
 
 def _block_directions(problem: Problem, p) -> dict:

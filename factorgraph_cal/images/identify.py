@@ -29,7 +29,7 @@ from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.geometry.rotations import solve_wahba
 from factorgraph_cal.images.detect import detect_stars, median_frame, read_frame
 from factorgraph_cal.io.session import Detections, check_image_size
-from factorgraph_cal.sky.astrometry import _tt_parts, _utc_parts, as_utc_time
+from factorgraph_cal.sky.astrometry import tt_parts, utc_parts, as_utc_time
 from factorgraph_cal.sky.catalog import default_cache_dir, load_hipparcos
 
 _MAS_RAD = ARCSEC_RAD / 1e3
@@ -334,8 +334,8 @@ class DetectReport:
 
 def _R_itrs_icrs(time_utc) -> np.ndarray:
     """ICRS → ITRS (UT1 ≈ UTC, no polar motion: good to ~15″, enough for a tracking hint)."""
-    utc1, utc2 = _utc_parts(as_utc_time(time_utc))
-    tt1, tt2 = _tt_parts(utc1, utc2)
+    utc1, utc2 = utc_parts(as_utc_time(time_utc))
+    tt1, tt2 = tt_parts(utc1, utc2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", erfa.ErfaWarning)
         return erfa.c2t06a(tt1[0], tt2[0], utc1[0], utc2[0], 0.0, 0.0)

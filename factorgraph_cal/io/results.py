@@ -16,11 +16,13 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from factorgraph_cal import __version__
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.analysis import evaluate
 from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.session import MAX_DISTORTION
 from factorgraph_cal.io.tables import load_json
 
@@ -49,27 +51,41 @@ def _mapping_items(cal) -> list[dict]:
              "width_px": c.width_px, "height_px": c.height_px} for c in cal.cameras]
 
 
+def _predicted_mapping(cal) -> dict:
+    """Per estimated camera its predicted mapping sigma (″), over the estimated cameras only: a camera
+    not estimated (its prior) would otherwise blur the common rotation removed from all of them."""
+    items = [m for m, c in zip(_mapping_items(cal), cal.cameras) if getattr(c, "estimated", True)]
+    ids = {m["id"] for m in items}
+    keep = [j for j, name in enumerate(cal.joint_parameters) if name.split(".", 1)[0] in ids]
+    if not keep:
+        return {c.id: 0.0 for c in cal.cameras}
+    return evaluate.predicted_mapping_sigma_arcsec(items, [cal.joint_parameters[j] for j in keep],
+                                                   cal.joint_covariance[np.ix_(keep, keep)])
+
+
 def results_dict(cal) -> dict:
-    mapping = (evaluate.predicted_mapping_sigma_arcsec(_mapping_items(cal), cal.joint_parameters, cal.joint_covariance)
-               if cal.joint_parameters else {c.id: 0.0 for c in cal.cameras})
+    mapping = _predicted_mapping(cal)
     cams = []
     for c in cal.cameras:
         cams.append({
             "id": c.id,
             "rotation": c.R_vf_cam.tolist(),
             "ypr_deg": [float(v) + 0.0 for v in rotations.ypr_deg_from_matrix(c.R_vf_cam)],
-            "ypr_sigma_arcsec": rotations.ypr_sigma_arcsec(c.R_vf_cam, c.covariance[:3, :3]).tolist(),
+            "estimated": bool(getattr(c, "estimated", True)),  # False: its values are its prior (calibrate's checks)
+            "ypr_sigma_arcsec": (rotations.ypr_sigma_arcsec(c.R_vf_cam, c.covariance[:3, :3]).tolist()
+                                 if getattr(c, "estimated", True) else None),
             "focal_length_mm": float(c.intrinsics[0]),
             "principal_point_px": [float(c.intrinsics[1]), float(c.intrinsics[2])],
             "radial_distortion": [float(c.intrinsics[3]), float(c.intrinsics[4])],
             "covariance": c.covariance.tolist(),
-            "residual_rms_px": c.residual_rms_px,
-            "residual_rms_before_px": c.residual_rms_before_px,
+            "residual_rms_px": _finite_or_none(c.residual_rms_px),  # none without full-weight stars
+            "residual_rms_before_px": _finite_or_none(c.residual_rms_before_px),
             "n_stars": c.n_stars,
-            "mapping_sigma_arcsec": mapping[c.id],
+            "mapping_sigma_arcsec": mapping.get(c.id) if getattr(c, "estimated", True) else None,
             "width_px": c.width_px,
             "height_px": c.height_px,
             "pixel_size_um": c.pixel_size_mm * 1e3,
+            "noise_model": None if getattr(c, "noise_model", None) is None else c.noise_model.to_dict(),
         })
     o = cal.options
     return {
@@ -96,6 +112,7 @@ def results_dict(cal) -> dict:
             "frames_with_too_few_stars": cal.exclusions.frames_too_few_stars,
             "cameras_without_stars": cal.exclusions.cameras_without_stars,
             "unidentified_detections": cal.exclusions.unidentified,
+            "frames_all_stars_rejected": list(getattr(cal.exclusions, "frames_all_rejected", [])),
         },
         "earth_orientation": cal.eop,
         "iterations": cal.iterations,
@@ -107,8 +124,36 @@ def results_dict(cal) -> dict:
         "covariance": {"parameters": cal.joint_parameters, "matrix": cal.joint_covariance.tolist()},
         "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n} for f, R, n in cal.frames],
         "families": [_family_section(fr) for fr in getattr(cal, "families", [])],
+        "virtual_camera": getattr(cal, "virtual_camera", None),
         "seconds": cal.seconds,
     }
+
+
+def _finite_or_none(x):
+    """A float, or None (JSON null) where it is undefined (NaN)."""
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _non_finite_key(obj, where="") -> str | None:
+    """The first key path of ``obj`` holding a NaN or an infinity, or None."""
+    if isinstance(obj, float):
+        return None if math.isfinite(obj) else where or "(top level)"
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for k, v in items:
+        found = _non_finite_key(v, f"{where}[{k!r}]" if isinstance(k, int) else f"{where}.{k}" if where else str(k))
+        if found:
+            return found
+    return None
+
+
+def results_json(res: dict) -> str:
+    """results.json's text, strict JSON (``allow_nan=False``): a NaN or an infinity is an error
+    naming its key (ResultsError: fgcal's exit 2), never a silent ``NaN`` in the file."""
+    try:
+        return json.dumps(res, indent=1, allow_nan=False) + "\n"
+    except ValueError:
+        raise ResultsError(f"results.json: the value of {_non_finite_key(res)} is not a finite number; "
+                         "refusing to write invalid JSON") from None
 
 
 def _family_section(fr) -> dict:
@@ -128,44 +173,92 @@ def _family_section(fr) -> dict:
     }
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def _sigma(value, fmt: str, width: int, held: bool) -> str:
+    """A 1σ for the tables: "held" for a held (or defining) value, "—" for none."""
+    if held:
+        return f"{'held':>{width}}"
+    return f"{'—':>{width}}" if value is None else f"{value:>{width}{fmt}}"
+
+
+def _accuracy_lines(res: dict) -> list[str]:
+    """What counts first: each camera's mapping accuracy, and why the per-angle sigmas are larger."""
+    cams = res["cameras"]
+    est = [c for c in cams if c.get("estimated", True) and c.get("mapping_sigma_arcsec") is not None]
+    L = ["mapping accuracy (1σ, raster → VF over the sensor): " + (", ".join(
+        f"{c['id']} {c['mapping_sigma_arcsec']:.3f}″" for c in est) or "none estimated")]
+    missing = [c["id"] for c in cams if not c.get("estimated", True)]
+    if missing:
+        L.append(f"NOT ESTIMATED (its stars do not determine it; the values shown are its prior): {', '.join(missing)}")
+    vc = res.get("virtual_camera")
+    if vc:
+        L.append(f"virtual camera attitude (all cameras, the {vc['R']} brightest stars; 1σ, medians over "
+                 f"{vc['n_frames']} frames): {vc['per_frame_sigma_arcsec_median']:.2f}″ per frame (star noise and "
+                 f"image motion), {vc['total_sigma_arcsec_median']:.2f}″ with the calibration's part (mostly VF's "
+                 "own orientation, common to all frames)")
+    if res["intrinsics"] == "estimated" and len(cams) > 1:
+        L.append("the per-angle sigmas below are larger: with estimated intrinsics a camera's tilts trade against its "
+                 "principal point (1 px ≈ a/F rad), which the mapping includes — the mapping is what counts")
+    return L
+
+
 def summary_text(res: dict) -> str:
-    """The published table's form: per camera ψ, ϑ, γ ± 1σ, intrinsics ± 1σ, residuals, outliers, EOP."""
+    """The accuracy that counts first (each camera's mapping sigma, and why the angles' sigmas are
+    larger); then the published table's form: per camera ψ, ϑ, γ ± 1σ, intrinsics ± 1σ ("held" for held
+    values), residuals, outliers, exclusions, EOP; a camera not estimated is marked so."""
     L = []
     L.append(f"factorgraph_cal calibration of session {res['session']!r}")
+    L.extend(_accuracy_lines(res))
     L.append(f"mode {res['mode']}, astrometry model {res['model']}, intrinsics {res['intrinsics']}, "
              f"reference camera {res['reference_camera']}")
     thr = "off" if res["robust_threshold_px"] is None else f"{res['robust_threshold_px']:.4f} px"
     sc = res["image_motion_sigma_arcsec"]
-    motion = "not modelled" if sc is None else f"{sc:.3f}″"
-    L.append(f"{res['n_observations']} stars, {res['n_outliers']} down-weighted (robust threshold {thr}), "
-             f"sigma0 {res['sigma0']:.4f}, image motion σ_c {motion}, {res['iterations']} LM iterations"
+    motion = ("not estimable with one camera (it moves with the frame's attitude)" if sc is None and
+              len(res["cameras"]) == 1 else "not modelled" if sc is None else f"{sc:.3f}″")
+    L.append(f"{_count(res['n_observations'], 'star')}, {res['n_outliers']} down-weighted (robust threshold {thr}), "
+             f"sigma0 {res['sigma0']:.4f}, image motion σ_c {motion}, {_count(res['iterations'], 'LM iteration')}"
              + ("" if res.get("converged", True) else " — NOT CONVERGED: the outer loop stopped at its limit"))
     L.append(f"residual RMS per axis: {res['residual_rms_before_px']:.4f} px before, "
              f"{res['residual_rms_after_px']:.4f} px after")
+    L.extend(_noise_lines(res))
     L.append("")
     L.append(f"{'camera':<8} {'ψ (deg)':>13} {'±″':>7} {'ϑ (deg)':>13} {'±″':>7} {'γ (deg)':>13} {'±″':>7} "
              f"{'mapping ±″':>11} {'stars':>6} {'RMS px':>8}")
     for c in res["cameras"]:
-        y, s = c["ypr_deg"], c["ypr_sigma_arcsec"]
-        L.append(f"{c['id']:<8} {y[0]:>13.6f} {s[0]:>7.2f} {y[1]:>13.6f} {s[1]:>7.2f} {y[2]:>13.6f} {s[2]:>7.2f} "
-                 f"{c['mapping_sigma_arcsec']:>11.3f} {c['n_stars']:>6} {c['residual_rms_px']:>8.4f}")
+        y, s = c["ypr_deg"], c["ypr_sigma_arcsec"] or [None] * 3
+        ref = c["id"] == res["reference_camera"]  # its orientation is VF's definition (identity): not a sigma
+        rms = "—" if c["residual_rms_px"] is None else f"{c['residual_rms_px']:.4f}"
+        L.append(f"{c['id']:<8} " + " ".join(f"{y[k]:>13.6f} {_sigma(s[k], '.2f', 7, ref)}" for k in range(3))
+                 + f" {_sigma(c['mapping_sigma_arcsec'], '.3f', 11, False)} {c['n_stars']:>6} {rms:>8}"
+                 + ("" if c.get("estimated", True) else "  not estimated (prior)"))
     L.append("")
     L.append(f"{'camera':<8} {'F (mm)':>12} {'±':>8} {'x0 (px)':>10} {'±':>6} {'y0 (px)':>10} {'±':>6} "
              f"{'k1':>10} {'±':>8} {'k2':>9} {'±':>7}")
     for c in res["cameras"]:
         sd = np.sqrt(np.maximum(np.diag(np.array(c["covariance"]))[3:], 0))
-        L.append(f"{c['id']:<8} {c['focal_length_mm']:>12.5f} {sd[0]:>8.5f} {c['principal_point_px'][0]:>10.3f} "
-                 f"{sd[1]:>6.3f} {c['principal_point_px'][1]:>10.3f} {sd[2]:>6.3f} {c['radial_distortion'][0]:>10.6f} "
-                 f"{sd[3]:>8.6f} {c['radial_distortion'][1]:>9.4f} {sd[4]:>7.4f}")
+        held = [res["intrinsics"] == "fixed" or sd[k] == 0 for k in range(5)]
+        L.append(f"{c['id']:<8} {c['focal_length_mm']:>12.5f} {_sigma(sd[0], '.5f', 8, held[0])} "
+                 f"{c['principal_point_px'][0]:>10.3f} {_sigma(sd[1], '.3f', 6, held[1])} "
+                 f"{c['principal_point_px'][1]:>10.3f} {_sigma(sd[2], '.3f', 6, held[2])} "
+                 f"{c['radial_distortion'][0]:>10.6f} {_sigma(sd[3], '.6f', 8, held[3])} "
+                 f"{c['radial_distortion'][1]:>9.4f} {_sigma(sd[4], '.4f', 7, held[4])}"
+                 + ("" if c.get("estimated", True) else "  not estimated (prior)"))
     if res.get("intrinsic_step_rms_px"):
         L.append("")
         L.append("sequential mode, residual RMS after the intrinsic step: " + ", ".join(
             f"{k} {v:.4f} px" for k, v in res["intrinsic_step_rms_px"].items()))
     ex = res["excluded"]
     L.append("")
-    L.append(f"excluded: {len(ex['beyond_zenith_limit'])} stars beyond the zenith limit, "
-             f"{len(ex['duplicate_star_ids'])} duplicate ids, {len(ex['frames_with_too_few_stars'])} frames with too "
-             f"few stars, cameras without stars: {', '.join(ex['cameras_without_stars']) or 'none'}")
+    L.append(f"excluded: {_count(len(ex['beyond_zenith_limit']), 'star')} beyond the zenith limit, "
+             f"{_count(len(ex['duplicate_star_ids']), 'duplicate id')}, "
+             f"{_count(len(ex['frames_with_too_few_stars']), 'frame')} with too few stars, "
+             + (f"{_count(len(ex['frames_all_stars_rejected']), 'frame')} whose every star was rejected "
+                f"({', '.join(map(str, ex['frames_all_stars_rejected'][:10]))}), "
+                if ex.get("frames_all_stars_rejected") else "")
+             + f"cameras without stars: {', '.join(ex['cameras_without_stars']) or 'none'}")
     if res["outliers"]:
         shown = "; ".join(f"frame {f} {c} {s}" for f, c, s in res["outliers"][:20])
         L.append(f"down-weighted stars: {shown}{' …' if len(res['outliers']) > 20 else ''}")
@@ -173,13 +266,33 @@ def summary_text(res: dict) -> str:
     L.append(f"Earth orientation: {e['source']}; UT1−UTC {e['dut1_s'][0]:+.5f} … {e['dut1_s'][1]:+.5f} s, "
              f"xp {e['xp_arcsec'][0]:.4f} … {e['xp_arcsec'][1]:.4f}″, yp {e['yp_arcsec'][0]:.4f} … "
              f"{e['yp_arcsec'][1]:.4f}″")
-    L.extend(_family_lines(res.get("families", [])))
+    L.extend(family_lines(res.get("families", [])))
     L.append("mapping ±″: RMS over the sensor of the direction error that the joint covariance implies, "
-             "with the rotation common to all cameras (VF) removed")
+             "with the rotation common to all cameras (VF) removed; held: a value held, not estimated (or VF's "
+             "definition, the reference camera's orientation)")
     return "\n".join(L) + "\n"
 
 
-def _family_lines(fams) -> list[str]:
+def _noise_lines(res: dict) -> list[str]:
+    """The star noise per camera: σ per axis from the brightest to the faintest class (noise model)."""
+    L = []
+    for c in res["cameras"]:
+        nm = c.get("noise_model")
+        if not nm or not nm.get("sigma_px"):
+            continue
+        sig = [x for x in nm["sigma_px"] if x is not None]
+        if not sig:
+            continue
+        if len(sig) == 1:
+            L.append(f"star noise {c['id']}: {sig[0]:.3f} px per axis, one level for all stars")
+        else:
+            by = "flux" if nm["brightness"] == "flux" else "catalog magnitude"
+            L.append(f"star noise {c['id']}: {sig[-1]:.3f} px per axis (brightest class) … {sig[0]:.3f} px "
+                     f"(faintest), {len(sig)} classes of 1 mag by {by}")
+    return L
+
+
+def family_lines(fams) -> list[str]:
     """Per extra factor family: its variables ± 1σ (a rotation as ψ, ϑ, γ with ″), χ² per residual and
     its noise scale."""
     L = []
@@ -237,8 +350,6 @@ def camchain_dict(res: dict) -> dict:
 def write_outputs(out_dir, files: dict[str, str | bytes]) -> Path:
     """Write ``files`` (name → text or bytes) as the calibration output ``out_dir`` (outputs.OutputDir:
     refused unless new, empty or an earlier calibration output; only its files are replaced)."""
-    from factorgraph_cal.io.outputs import OutputDir
-
     with OutputDir(out_dir, "calibration", names=list(files)) as od:
         for name, data in files.items():
             od.write(name, data)
@@ -247,11 +358,9 @@ def write_outputs(out_dir, files: dict[str, str | bytes]) -> Path:
 
 
 def calibration_files(cal) -> dict[str, str]:
-    import yaml
-
     res = results_dict(cal)
     camchain = yaml.safe_dump(camchain_dict(res), sort_keys=False, default_flow_style=None)
-    return {"results.json": json.dumps(res, indent=1) + "\n", "summary.txt": summary_text(res),
+    return {"results.json": results_json(res), "summary.txt": summary_text(res),
             "camchain.yaml": camchain, "log.txt": "\n".join(str(line) for line in cal.log) + "\n"}
 
 
@@ -311,11 +420,15 @@ def validate_results(res, path) -> dict:
         _number(c, "pixel_size_um", path, f"{w}.pixel_size_um", 1e-3, 1e3, optional=True)
         for key in ("width_px", "height_px"):  # what the report draws and tabulates, as calibrate writes it
             _number(c, key, path, f"{w}.{key}", 1, 100_000, integer=True)
-        for key in ("mapping_sigma_arcsec", "residual_rms_px", "residual_rms_before_px"):
-            _number(c, key, path, f"{w}.{key}", 0)
+        _check(isinstance(c.get("estimated", True), bool), path, f"{w}.estimated", "true or false")
+        estimated = c.get("estimated", True)  # false: its values are its prior, its sigmas null
+        for key in ("residual_rms_px", "residual_rms_before_px"):  # null: no full-weight stars
+            _number(c, key, path, f"{w}.{key}", 0, optional=True)
+        _number(c, "mapping_sigma_arcsec", path, f"{w}.mapping_sigma_arcsec", 0, optional=not estimated)
         _number(c, "n_stars", path, f"{w}.n_stars", 0, integer=True)
-        for key in ("ypr_deg", "ypr_sigma_arcsec"):
-            _finite_array(c.get(key), (3,), path, f"{w}.{key}", "three angles")
+        _finite_array(c.get("ypr_deg"), (3,), path, f"{w}.ypr_deg", "three angles")
+        if estimated or c.get("ypr_sigma_arcsec") is not None:
+            _finite_array(c.get("ypr_sigma_arcsec"), (3,), path, f"{w}.ypr_sigma_arcsec", "three angles")
         R = _finite_array(c.get("rotation"), (3, 3), path, f"{w}.rotation", "a rotation")
         _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), path, f"{w}.rotation", "an orthonormal rotation")
         pp = _finite_array(c.get("principal_point_px"), (2,), path, f"{w}.principal_point_px", "a point")
@@ -364,8 +477,25 @@ def validate_results(res, path) -> dict:
            path, "'outliers'", "a list of [frame, camera, star_id]")
     for key in ("excluded", "earth_orientation"):
         _check(key not in res or isinstance(res[key], dict), path, f"'{key}'", "an object")
+    for k, c in enumerate(cams):
+        _validate_noise_model(c.get("noise_model"), path, f"'cameras'[{k}].noise_model")
     _validate_families(res.get("families", []), n, path)
     return res
+
+
+def _validate_noise_model(nm, path, where) -> None:
+    """null (older files), or the brightness classes: edges (k + 1), centres, σ ≥ 0 (px) and counts (k)."""
+    if nm is None:
+        return
+    _check(isinstance(nm, dict) and nm.get("brightness") in ("flux", "catalog"), path, where,
+           "an object with 'brightness' 'flux' or 'catalog'")
+    k = len(nm.get("sigma_px") or [])
+    for key, size in (("edges", k + 1), ("centres", k), ("sigma_px", k), ("n_stars", k)):
+        v = nm.get(key)
+        _check(isinstance(v, list) and len(v) == size and k > 0, path, f"{where}.{key}",
+               f"a list of {size} values (one per brightness class{', and one more' if key == 'edges' else ''})")
+    _check(all(x is None or (isinstance(x, (int, float)) and math.isfinite(x) and x >= 0) for x in nm["sigma_px"]),
+           path, f"{where}.sigma_px", "sigmas ≥ 0 (px) or null")
 
 
 def _validate_families(fams, n_joint: int, path) -> None:

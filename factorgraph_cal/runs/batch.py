@@ -231,7 +231,8 @@ def run_batch(sessions: list, out_dir, options, *, engine="local", jobs=None, sc
             for w in res.get("warnings", ()):
                 say(f"batch: {rows[k]['session']}: warning: {w}")
             if res["status"] == "ok":
-                maps = ", ".join(f"{c} {v:.3f}″" for c, v in res["mapping_sigma_arcsec"].items())
+                maps = ", ".join(f"{c} {v:.3f}″" if v is not None else f"{c} not estimated"
+                                 for c, v in res["mapping_sigma_arcsec"].items())
                 say(f"batch: [{count[0]}/{n_todo}] {rows[k]['session']}: ok, σ0 {res['sigma0']:.4f}, "
                     f"mapping σ {maps} ({res['seconds']:.1f} s)")
             else:

@@ -15,11 +15,18 @@ Stars behind the camera, off the sensor or beyond ``zenith_limit_deg`` are
 dropped.  A fraction ``wrong_id_fraction`` of the detections gets the id of a
 random other star; of those, a share ``wrong_id_near_fraction`` (optional, default 0) gets instead the
 id of the nearest other star detected in the same (frame, camera) — a near miss that is also a
-duplicate id, as real identifiers make them.  The session's factory intrinsics are drawn around the true
+duplicate id, as real identifiers make them — and of those near misses a share ``wrong_id_undetected_fraction``
+(optional, default 0) the id of the nearest star of the whole bundled catalog (fainter stars included) that
+is not detected in that (frame, camera) — the other near miss of a real identifier, which no duplicate
+betrays.  The session's factory intrinsics are drawn around the true
 ones with their sigmas, its nominal orientations around the true ones with
 ``nominal_sigma_deg`` (right perturbation ``R Exp(δ)``); the reference camera
 (the first) is VF itself.  Everything is drawn from one ``numpy`` generator in
 a fixed order, so a seed gives a byte-identical session.
+
+``simulation.unit.unit_config`` makes another night of the same unit: the true cameras (orientations, intrinsics) of an
+earlier simulation's truth.toml and its sensors and sigmas (session.toml beside it) replace the
+configuration's, and the factory values and nominal orientations are drawn anew around them.
 
 With ``images``, 16-bit FITS frames are rendered (Gaussian PSF, sky background,
 shot and read noise); detections.csv then holds the positions at which the
@@ -158,7 +165,7 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
     return float(v)
 
 
-OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction"}  # read with a default, absent from presets
+OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction", "noise.wrong_id_undetected_fraction"}  # read with a default, absent from presets
 MAX_IMAGE_BYTES = 4_000_000_000  # rendered frames are kept in memory until written: a sixth of this machine
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
@@ -331,6 +338,8 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     _num(cfg, "noise.wrong_id_fraction", 0, 1)
     near_fraction = (_num(cfg, "noise.wrong_id_near_fraction", 0, 1)
                      if "wrong_id_near_fraction" in cfg.get("noise", {}) else 0.0)
+    undetected_fraction = (_num(cfg, "noise.wrong_id_undetected_fraction", 0, 1)
+                           if "wrong_id_undetected_fraction" in cfg.get("noise", {}) else 0.0)
 
     truth_cams = _true_cameras(cfg)
     session_cams = _session_cameras(cfg, truth_cams, rng)
@@ -413,7 +422,16 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         x_all, y_all = np.concatenate(rows["x"]), np.concatenate(rows["y"])
         fr_all, cam_all = np.asarray(rows["frame"]), np.asarray(rows["camera"])
         near = rng.random(len(wrong)) < near_fraction
+        if undetected_fraction > 0:  # drawn only when asked for: the sessions without it stay byte for byte
+            undetected = rng.random(len(wrong)) < undetected_fraction
+            full = load_hipparcos()
+            v_full = _unit_vectors(full.ra_rad, full.dec_rad)
     for j, r in enumerate(wrong):
+        if near_fraction > 0 and near[j] and undetected_fraction > 0 and undetected[j]:
+            seen = {true_id[k] for k in np.flatnonzero((fr_all == fr_all[r]) & (cam_all == cam_all[r]))}
+            star_id[r] = _nearest_other(full, v_full, _unit_vectors(cat.ra_rad[cat_rows[r]], cat.dec_rad[cat_rows[r]]),
+                                        seen)
+            continue
         if near_fraction > 0 and near[j]:
             same = np.flatnonzero((fr_all == fr_all[r]) & (cam_all == cam_all[r]) & (true_id != true_id[r]))
             if len(same):
@@ -440,6 +458,7 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                      for i in range(len(timeline))),
         extra={"simulation": {"seed": int(seed), "preset_name": str(_get(cfg, "scene.name")),
                               "images": bool(images), "noise": {k: float(v) for k, v in noise.items()}},
+               **({"unit": dict(cfg["unit"])} if "unit" in cfg else {}),
                "wrong_identifications": [[int(detections.frame[r]), str(detections.camera[r]), str(star_id[r])]
                                          for r in wrong]},
     )
@@ -447,6 +466,19 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                       truth=truth)
     image_arrays = render_images(session, truth_cams, cfg, rng) if images else {}
     return Simulation(session, image_arrays, truth_cams, wrong)
+
+
+def _unit_vectors(ra_rad, dec_rad) -> np.ndarray:
+    """ICRS unit vectors of (ra, dec), rad."""
+    ra, dec = np.asarray(ra_rad, float), np.asarray(dec_rad, float)
+    return np.stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)], axis=-1)
+
+
+def _nearest_other(full, v_full: np.ndarray, v: np.ndarray, excluded: set) -> str:
+    """The id of the catalog star nearest to direction ``v`` whose id is not in ``excluded`` (the stars
+    detected in the frame and camera, the true one among them)."""
+    order = np.argsort(-(v_full @ v))
+    return next(full.star_id[i] for i in order if full.star_id[i] not in excluded)
 
 
 def _rows(R) -> tuple:

@@ -213,12 +213,14 @@ def earth_orientation(t: Time, override=None) -> EarthOrientationUsed:
                                 np.asarray(yp.to_value("arcsec")), "astropy bundled " + " + ".join(sources))
 
 
-def _utc_parts(t: Time):
+def utc_parts(t: Time):
+    """UTC as ERFA's two-part Julian date (jd1, jd2) arrays."""
     t = np.atleast_1d(t.utc)
     return np.asarray(t.jd1, dtype=float), np.asarray(t.jd2, dtype=float)
 
 
-def _tt_parts(utc1, utc2):
+def tt_parts(utc1, utc2):
+    """TT = UTC + ΔAT + 32.184 s (erfa.utctai, erfa.taitt), two-part Julian dates."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year" past the leap-second table
         tai1, tai2 = erfa.utctai(utc1, utc2)
@@ -329,8 +331,8 @@ def apparent_enu_pairs(stars, star_index, times: Time, frame_index, site: Site, 
         raise ValueError(f"model: expected one of {', '.join(MODELS)}, got {model!r}")
     star_index = np.asarray(star_index, dtype=np.int64)
     frame_index = np.asarray(frame_index, dtype=np.int64)
-    utc1, utc2 = _utc_parts(times)
-    tt1, tt2 = _tt_parts(utc1, utc2)
+    utc1, utc2 = utc_parts(times)
+    tt1, tt2 = tt_parts(utc1, utc2)
     take = lambda a: np.asarray(a, dtype=float)[star_index]  # noqa: E731
     args = (take(stars.ra_rad), take(stars.dec_rad), take(stars.pmra_mas_per_yr), take(stars.pmdec_mas_per_yr),
             take(stars.parallax_mas), take(stars.radial_velocity_km_s), take(stars.epoch_jyear))

@@ -1,0 +1,58 @@
+"""Another night of the same unit (``fgcal simulate --unit OTHER/truth.toml``): the true cameras of an
+earlier simulation, the rest (sky, noise, seed, the factory values and nominal orientations drawn around
+that truth) new."""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.session import read_session
+from factorgraph_cal.simulation.simulate import ConfigError
+
+
+def unit_config(cfg: dict, truth_path) -> dict:
+    """``cfg`` with the cameras of another simulated session, the same unit on another night: from its
+    truth.toml the true orientations and intrinsics, from its session.toml (beside it) the sensors (size,
+    pixel size), the factory sigmas, ``nominal_sigma_deg`` and ``centroid_sigma_px``. The factory values
+    and nominal orientations are then drawn around that truth as for any simulation; sky, noise and seed
+    are the configuration's. ``truth_path``: the truth.toml or the session directory holding it."""
+    path = Path(truth_path)
+    root = path if path.is_dir() else path.parent
+    if not path.is_dir() and path.name != "truth.toml":
+        raise ConfigError(f"--unit {path}: expected the truth.toml of a simulated session (or its directory)")
+    if not (root / "truth.toml").is_file():
+        raise ConfigError(f"--unit {path}: no truth.toml there; expected the truth of a simulated session "
+                          "(fgcal simulate writes it)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = read_session(root)
+    truth = {c.id: c for c in s.truth.cameras}
+    cams = []
+    for k, c in enumerate(s.cameras):
+        t = truth.get(c.id)
+        if t is None or t.focal_length_mm is None or t.principal_point_px is None or t.radial_distortion is None:
+            raise ConfigError(f"--unit {root / 'truth.toml'}: camera {c.id!r} has no true intrinsics there")
+        if k == 0 and not np.allclose(t.R_vf_cam, np.eye(3), atol=1e-12):
+            raise ConfigError(f"--unit {root / 'truth.toml'}: the first camera {c.id!r} is not VF itself "
+                              "(its true rotation is not the identity), as the simulator makes the reference")
+        entry = {"id": c.id, "width_px": int(c.width_px), "height_px": int(c.height_px),
+                 "pixel_size_um": float(c.pixel_size_um), "focal_length_mm": float(t.focal_length_mm),
+                 "focal_length_sigma_mm": float(c.focal_length_sigma_mm),
+                 "principal_point_px": [float(v) for v in t.principal_point_px],
+                 "principal_point_sigma_px": [float(v) for v in c.principal_point_sigma_px],
+                 "radial_distortion": [float(v) for v in t.radial_distortion],
+                 "radial_distortion_sigma": [float(v) for v in c.radial_distortion_sigma],
+                 "ypr_deg": [float(v) for v in rotations.ypr_deg_from_matrix(t.R_vf_cam)],
+                 "nominal_sigma_deg": float(c.nominal_sigma_deg)}
+        if c.centroid_sigma_px is not None:
+            entry["centroid_sigma_px"] = float(c.centroid_sigma_px)
+        cams.append(entry)
+    out = copy.deepcopy(cfg)
+    out["camera"] = cams
+    out["unit"] = {"session": s.name}
+    return out
