@@ -1,0 +1,157 @@
+"""The IMU alignment's gyro family (estimation/imu.py) on a synthetic IMU: the gyros of a unit whose MF
+turns between the simulated frames at a constant inertial rate (so that every frame time is a sample
+boundary and the preintegration is exact), with white rate noise and a constant bias.
+
+Tolerances: preintegration against the closed form of a constant rate, 1e-12 rad (float64 sums over
+10³ samples); Jacobians against central differences, 1e-6 relative (step 1e-6 rad, truncation 1e-12);
+fast = reference path as tests/test_batched.py (1e-9 rad, covariances 1e-7 relative)."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.estimation import calibrate as cal
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import imu
+from factorgraph_cal.geometry import rotations as ro
+from factorgraph_cal.io.tables import parse_utc
+from factorgraph_cal.simulation import simulate as sim
+from factorgraph_cal.sky import astrometry as am
+
+R_VF_MF = ro.matrix_from_ypr_deg([2.0, -1.0, 0.5])
+ARW = 5.8e-7  # rad/s/√Hz (0.002°/√h)
+BIAS = np.array([4e-8, -3e-8, 5e-8])  # rad/s (≈ 0.01°/h)
+RATE_HZ = 50.0
+
+
+def _seconds(utc):
+    _, (days, ns) = parse_utc(utc)
+    return days * 86400.0 + ns * 1e-9
+
+
+def test_preintegration_of_a_constant_rate_is_its_exponential():
+    w = np.array([0.01, -0.02, 0.03])
+    t = np.arange(0, 1201) * 0.01
+    inc = imu.preintegrate(t, np.tile(w, (len(t), 1)), np.array([0.005, 11.995]), [0, 1],
+                           np.array([np.eye(3), np.eye(3)]), ARW)[0]
+    np.testing.assert_allclose(inc.delta_R, gtsam.Rot3.Expmap(w * 11.99).matrix(), atol=1e-12)
+    # the angle random walk over T: N² T per axis
+    np.testing.assert_allclose(np.diag(inc.covariance), ARW**2 * 11.99, rtol=1e-9)
+
+
+def test_gyro_factor_jacobians_against_central_differences():
+    rng = np.random.default_rng(1)
+    Ra, Rb, Q = (ro.exp_so3(rng.normal(size=3)) for _ in range(3))
+    inc = imu.GyroIncrement(0, 1, 0.0, 12.0, ro.exp_so3(rng.normal(scale=0.3, size=3)), -12 * np.eye(3) +
+                            0.1 * rng.normal(size=(3, 3)), np.eye(3) * 1e-12, ro.exp_so3(rng.normal(scale=1e-3, size=3)))
+    b = rng.normal(scale=1e-6, size=3)
+    e, J = imu.gyro_error(inc, Ra, Rb, Q, b, jacobians=True)
+    h = 1e-6
+    for slot, (X, pert) in enumerate(((Ra, "a"), (Rb, "b"), (Q, "q"))):
+        num = np.zeros((3, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h
+            args = {"a": Ra, "b": Rb, "q": Q}
+            plus, minus = dict(args), dict(args)
+            plus[pert], minus[pert] = X @ ro.exp_so3(d), X @ ro.exp_so3(-d)
+            num[:, k] = (imu.gyro_error(inc, plus["a"], plus["b"], plus["q"], b)[0]
+                         - imu.gyro_error(inc, minus["a"], minus["b"], minus["q"], b)[0]) / (2 * h)
+        np.testing.assert_allclose(J[slot], num, rtol=1e-6, atol=1e-8)
+    num = np.zeros((3, 3))
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = 1e-8
+        num[:, k] = (imu.gyro_error(inc, Ra, Rb, Q, b + d)[0] - imu.gyro_error(inc, Ra, Rb, Q, b - d)[0]) / 2e-8
+    np.testing.assert_allclose(J[3], num, rtol=1e-5, atol=1e-8)
+
+
+@pytest.fixture(scope="module")
+def night():
+    """The paper preset with 60-s positions (4 positions: turns about the vertical and a horizontal axis)
+    and a synthetic IMU through the true attitudes."""
+    cfg = sim.load_config("paper")
+    cfg["position"].append({"heading_deg": 60.0, "tilt_deg": -10.0, "duration_s": 60.0})
+    for p in cfg["position"]:
+        p["duration_s"] = 60.0
+    s = sim.simulate(cfg, seed=21).session
+    truth = {f.frame: f.R_enu_vf for f in s.truth.frames}
+    frames = [int(f) for f in s.frames.frame]
+    t = np.array([_seconds(u) for u in s.frames.time_utc])
+    order = np.argsort(t)
+    frames, t = [frames[k] for k in order], t[order]
+    Ri = imu.R_i_enu([s.frames.time_utc[k] for k in order], s.site)
+    rng = np.random.default_rng(5)
+    t_imu, w_imu = [t[0]], [np.zeros(3)]
+    for j in range(len(frames) - 1):
+        R_a = Ri[j] @ truth[frames[j]] @ R_VF_MF
+        R_b = Ri[j + 1] @ truth[frames[j + 1]] @ R_VF_MF
+        T = t[j + 1] - t[j]
+        m = max(1, int(round(T * RATE_HZ)))
+        w = ro.log_so3(R_a.T @ R_b) / T
+        dt = T / m
+        for k in range(1, m + 1):
+            t_imu.append(t[j] + k * dt)
+            w_imu.append(w + BIAS + rng.normal(scale=ARW / np.sqrt(dt), size=3))
+    return s, frames, t, Ri, np.array(t_imu), np.array(w_imu)
+
+
+def _family(s, frames, t, Ri, t_imu, w_imu, problem):
+    index = {int(f): n for n, f in enumerate(problem.frame_numbers)}
+    keep = [k for k, f in enumerate(frames) if f in index]
+    incs = imu.preintegrate(t_imu, w_imu, t[keep], [index[frames[k]] for k in keep], Ri[keep], ARW)
+    return imu.GyroFamily(incs, np.eye(3), np.radians(5.0), 1e-6)
+
+
+def _fit(night, fast, sigma_c_rad=ARCSEC_RAD, max_outer=15):
+    s = night[0]
+    pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
+    fam = _family(*night, pb)
+    return pb, cal.fit(pb, gr.GraphOptions(True, sigma_c_rad, None), families=(fam,), fast=fast,
+                       max_outer=max_outer)
+
+
+@pytest.mark.filterwarnings("ignore::factorgraph_cal.errors.CalibrationWarning")
+def test_imu_family_fast_equals_reference_and_finds_the_mounting(night):
+    """With the image-motion variables on (their traces on frames the family touches), both paths
+    alike; the outer loop does not settle here (see the next test), which both paths do the same."""
+    pb, fa = _fit(night, True)
+    _, fr = _fit(night, False)
+    for n in range(pb.n_frames):
+        R = fa.values.atRot3(gr.A(n)).matrix().T @ fr.values.atRot3(gr.A(n)).matrix()
+        assert np.max(np.abs(R - np.eye(3))) < 1e-9
+    Qa, Qr = fa.values.atRot3(imu.MOUNT(0)).matrix(), fr.values.atRot3(imu.MOUNT(0)).matrix()
+    assert np.max(np.abs(Qa.T @ Qr - np.eye(3))) < 1e-9
+    keys = [imu.MOUNT(0), imu.BIAS(0)]
+    Pa, Pr = fa.joint_covariance(keys), fr.joint_covariance(keys)
+    d = np.sqrt(np.outer(np.diag(Pr), np.diag(Pr)))
+    assert np.max(np.abs(Pa - Pr) / d) < 1e-7
+    assert fa.family_scales["imu"] == pytest.approx(fr.family_scales["imu"], rel=1e-7)
+    # against the truth: the estimated VF differs from the true one by a constant D (the reference
+    # camera's principal point), so R_est ≈ Dᵀ R_vf_mf; with D removed within 3σ per axis
+    truth = {f.frame: f.R_enu_vf for f in night[0].truth.frames}
+    U, _, Vt = np.linalg.svd(sum(truth[int(pb.frame_numbers[n])].T @ fa.values.atRot3(gr.A(n)).matrix()
+                                 for n in range(pb.n_frames)))
+    D = U @ Vt
+    err = ro.log_so3(Qa.T @ D.T @ R_VF_MF)
+    sig = np.sqrt(np.diag(fa.joint_covariance([imu.MOUNT(0)]) * fa.variance_factor))
+    assert np.all(np.abs(err) < 3 * sig), (err / ARCSEC_RAD, sig / ARCSEC_RAD)
+    # every axis determined by the gyros, not the 5° (18 000″) prior: 13″, 13″, 2.6″ here (a minute per
+    # position, three turns mostly about the vertical; the issue's ≈ 1″ needs a night of positions)
+    assert np.all(sig < 60 * ARCSEC_RAD)
+    b = fa.values.atVector(imu.BIAS(0))
+    sb = np.sqrt(np.diag(fa.joint_covariance([imu.BIAS(0)]) * fa.variance_factor))
+    assert np.all(np.abs(b - BIAS) < 3 * sb)
+
+
+def test_gyro_variance_component_recovers_the_stated_noise(night):
+    """The gyros' own variance component with the noise as simulated: its scale → 1 within 4σ of the
+    estimate (relative sd 1/√(2 r), r ≈ 69 increments' residuals). Without the image-motion variables:
+    with them the per-(frame, camera) tilts, which together can mimic a frame rotation, and the gyros
+    trade the frames' noise, and the two variance components drift apart (σ_c up, the gyros' scale down
+    to 0.25 after 15 rounds) — an open point of the IMU alignment (issue 19)."""
+    _, f = _fit(night, True, sigma_c_rad=None, max_outer=30)
+    assert f.converged
+    terms, = f.family_terms
+    assert f.family_scales["imu"] == pytest.approx(1.0, abs=4 / np.sqrt(2 * terms.redundancy))
