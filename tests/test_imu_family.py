@@ -155,3 +155,23 @@ def test_gyro_variance_component_recovers_the_stated_noise(night):
     assert f.converged
     terms, = f.family_terms
     assert f.family_scales["imu"] == pytest.approx(1.0, abs=4 / np.sqrt(2 * terms.redundancy))
+
+
+def test_observability_names_the_weak_axis_and_the_turn_that_fixes_it():
+    """A covariance whose z axis (MF = VF = ENU up here) has σ 500″ and the others 1″: the weak axis is
+    named in MF and VF, 'unobservable' beyond 100× the threshold, 'poorly observable' above it, with a
+    turn about a horizontal axis as the fix (a turn about an axis leaves the error along it unseen)."""
+    as2 = (np.pi / 648000) ** 2
+    P = np.diag([1.0, 1.0, 500.0**2]) * as2
+    obs = imu.observability(P, np.eye(3), np.eye(3))
+    (weak,) = obs["weak"]
+    assert weak["sigma_arcsec"] == pytest.approx(500.0, rel=1e-9)
+    assert abs(weak["axis_mf"][2]) == pytest.approx(1.0) and weak["fix"] == "turn about a horizontal axis"
+    text = imu.observability_warning(obs)
+    assert "poorly observable" in text and "in MF" in text and "σ 500.0″" in text  # the axis' sign is free
+    obs = imu.observability(np.diag([1.0, 1.0, 5000.0**2]) * as2, np.eye(3), np.eye(3))
+    assert "unobservable" in imu.observability_warning(obs)
+    assert imu.observability_warning(imu.observability(np.eye(3) * as2, np.eye(3), np.eye(3))) is None
+    # a weak horizontal axis: the fix is a turn about the vertical or another horizontal axis
+    obs = imu.observability(np.diag([500.0**2, 1.0, 1.0]) * as2, np.eye(3), np.eye(3))
+    assert obs["weak"][0]["fix"].startswith("turn about the vertical")

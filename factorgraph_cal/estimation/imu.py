@@ -158,3 +158,43 @@ def _gyro_factor(inc: GyroIncrement, noise) -> gtsam.CustomFactor:
         return e
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector([ka, kb, MOUNT(0), BIAS(0)]), error)
+
+
+WEAK_ARCSEC = 10.0  # default --imu-weak-arcsec: a direction of R_vf_mf with σ above this is named
+
+
+def observability(P_rot_rad2: np.ndarray, R_vf_mf: np.ndarray, R_enu_vf_typical: np.ndarray,
+                  weak_arcsec: float = WEAK_ARCSEC) -> dict:
+    """The eigen-decomposition of R_vf_mf's covariance (right perturbation, MF axes): σ per principal
+    axis (″), each axis in MF and VF, and the weak ones (σ > ``weak_arcsec``) with what would fix them:
+    a turn about an axis leaves the mounting error along that axis unseen (the increment error is
+    (I − Mᵀ) δq), so a weak axis that was vertical during the turns wants a turn about a horizontal
+    axis, and a horizontal one a turn about the vertical or another horizontal axis.
+    ``R_enu_vf_typical``: an attitude of the session (to say vertical or horizontal)."""
+    w, V = np.linalg.eigh(0.5 * (P_rot_rad2 + P_rot_rad2.T))
+    sig = np.sqrt(np.maximum(w, 0)) / (np.pi / 648000)
+    axes = []
+    for k in np.argsort(-sig):
+        a_mf = V[:, k] / np.linalg.norm(V[:, k])
+        a_vf = R_vf_mf @ a_mf
+        up = float(abs((R_enu_vf_typical @ a_vf)[2]))
+        axes.append({"sigma_arcsec": float(sig[k]), "axis_mf": a_mf.tolist(), "axis_vf": a_vf.tolist(),
+                     "vertical_component": up,
+                     "fix": "turn about a horizontal axis" if up > 0.7 else "turn about the vertical or "
+                                                                              "another horizontal axis"})
+    weak = [a for a in axes if a["sigma_arcsec"] > weak_arcsec]
+    return {"axes": axes, "weak": weak, "weak_arcsec": float(weak_arcsec)}
+
+
+def observability_warning(obs: dict) -> str | None:
+    """The warning text for the weak directions of R_vf_mf (None when none is weak)."""
+    if not obs["weak"]:
+        return None
+    parts = []
+    for a in obs["weak"]:
+        mf = ", ".join(f"{x:+.2f}" for x in a["axis_mf"])
+        vf = ", ".join(f"{x:+.2f}" for x in a["axis_vf"])
+        word = "unobservable" if a["sigma_arcsec"] > 100 * obs["weak_arcsec"] else "poorly observable"
+        parts.append(f"R_vf_mf is {word} about the axis ({mf}) in MF = ({vf}) in VF: σ {a['sigma_arcsec']:.1f}″ "
+                     f"(> {obs['weak_arcsec']:g}″); {a['fix']} would fix it")
+    return "; ".join(parts)
