@@ -14,6 +14,7 @@ from factorgraph_cal.io.session import (
     EarthOrientation,
     Frames,
     Imu,
+    ImuConfig,
     NominalOrientation,
     Session,
     Site,
@@ -164,9 +165,10 @@ def make_small_session() -> Session:
         pmra_mas_per_yr=[-546.01, 1.5], pmdec_mas_per_yr=[-1223.07, -2.25], parallax_mas=[379.21, 0.0],
         epoch_jyear=[1991.25, 2016.0], mag=[-1.46, 9.5], radial_velocity_km_s=[-5.5, 0.0],
     )
-    imu = Imu(
-        time_utc=("2023-10-03T20:15:07.25Z", "2023-10-03T20:15:07.26Z", "2023-10-03T20:15:07.27Z"),
+    imu = Imu(  # three samples spanning the frames (a session with imu.csv has [imu] too)
+        time_utc=("2023-10-03T20:15:07Z", "2023-10-03T20:17:37Z", "2023-10-03T20:20:07Z"),
         gyro_rad_s=[[1e-5, -2e-5, 7.29e-5]] * 3, acc_m_s2=[[0.01, -0.02, 9.81]] * 3,
+        config=ImuConfig(1 / 150, NominalOrientation("ypr_deg", (0.0, 0.0, 0.0)), 1.0, 5.8e-7, 4.8e-8),
     )
     truth = Truth(
         cameras=tuple(TruthCamera(c.id, tuple(tuple(float(v) for v in r) for r in c.R_vf_cam_nominal),

@@ -168,7 +168,7 @@ CASES = [
          "a declination in [-90, 90]"),
     Case("stars_duplicate_id", sub(S, "MY-STAR-1,", "HIP 32349,"), S, "row 2 (line 3) column 'star_id'",
          "already defined"),
-    Case("imu_nan", sub(I_, "2023-10-03T20:15:07.26Z,1e-05", "2023-10-03T20:15:07.26Z,nan"), I_,
+    Case("imu_nan", sub(I_, "2023-10-03T20:17:37Z,1e-05", "2023-10-03T20:17:37Z,nan"), I_,
          "row 2 (line 3) column 'gyro_x_rad_s'", "a finite number"),
     Case("truth_bad_rotation", sub(TR, "rotation = [[1.0, 0.0, 0.0]", "rotation = [[2.0, 0.0, 0.0]"), TR,
          "[[camera]] #1 key 'rotation'", "a proper rotation matrix"),

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from factorgraph_cal.analysis.imu_trajectory import EARTH_RATE_RAD_S, WINDOW_S, analyze, static_threshold_rad_s
 from factorgraph_cal.cli.common import EXIT_OK, printable, _count
 from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.imu import GAP_PERIODS, find_gaps, frames_outside, frames_outside_error, measured_rate_hz
 from factorgraph_cal.io.session import read_session
 from factorgraph_cal.io.tables import parse_utc
 from factorgraph_cal.sky.astrometry import AstrometryError, as_utc_time, earth_orientation
@@ -83,8 +85,10 @@ def cmd_info(args) -> int:
         p("images      " + ", ".join(f"{k}: {v}" for k, v in counts.items()))
     if s.stars is not None:
         p(f"stars.csv   {len(s.stars)} entries override or extend the bundled catalog")
+    imu_error = None
     if s.imu is not None:
-        p(f"imu         {len(s.imu)} samples")
+        lines, imu_error = _imu_lines(s)
+        out.extend(lines)
     if s.truth is not None:
         p(f"truth       {_count(len(s.truth.cameras), 'camera')}, {_count(len(s.truth.frames), 'frame')} "
           "(simulated session)")
@@ -96,4 +100,47 @@ def cmd_info(args) -> int:
                 z = np.degrees(np.arccos(np.clip(up, -1, 1)))
                 p(f"  {tc.id:<10} {z.min():6.2f}° … {z.max():6.2f}°")
     print(printable("\n".join(out)))
+    if imu_error is not None:
+        raise imu_error  # frames outside the IMU's span: exit 2, the file and row named
     return EXIT_OK
+
+
+def _imu_lines(s):
+    """The IMU section: rate, span, gaps, frames, positions and turns (gyros only), observability of
+    R_vf_mf; and the error of :func:`io.imu.check_frames_inside` (None when every frame is inside)."""
+    imu, c = s.imu, s.imu.config
+    out = []
+    p = out.append
+    p(f"imu         {len(imu)} samples, {c.rate_hz:g} Hz nominal, {measured_rate_hz(imu):.6g} Hz measured (median), "
+      f"{imu.time_utc[0]} … {imu.time_utc[-1]} ({imu.t_s[-1] / 60:.1f} min)")
+    ypr = rotations.ypr_deg_from_matrix(c.R_vf_mf_nominal) + 0.0
+    p(f"  nominal   R_vf_mf ψ, ϑ, γ = {ypr[0]:.2f}, {ypr[1]:.2f}, {ypr[2]:.2f} deg (σ {c.nominal_sigma_deg:g}°), "
+      f"time offset {c.time_offset_s:g} s")
+    gaps = find_gaps(imu)
+    limit = f"{GAP_PERIODS:g} periods ({GAP_PERIODS / c.rate_hz:.4g} s)"
+    if gaps:
+        g = max(gaps, key=lambda g: g.duration_s)
+        p(f"  gaps      {len(gaps)} longer than {limit}, {sum(x.duration_s for x in gaps):.6g} s in all; the longest "
+          f"{g.duration_s:.6g} s before {imu.where(g.row)} ({g.start_utc} … {g.end_utc})")
+    else:
+        p(f"  gaps      none longer than {limit}")
+    n_out = len(frames_outside(s))
+    p(f"  frames    {'all ' + str(len(s.frames)) + ' inside' if not n_out else f'{n_out} of {len(s.frames)} OUTSIDE'}"
+      " the IMU's time span")
+    tr = analyze(imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, static_rate_rad_s=static_threshold_rad_s(
+        c.gyro_noise_rad_s_sqrt_hz))
+    p(f"  positions {len(tr.positions)} static (|ω| < {np.degrees(tr.static_rate_rad_s):.2f} °/s over {WINDOW_S:g} s; "
+      f"t from the first sample; the Earth rate is {np.degrees(EARTH_RATE_RAD_S) * 3600:.2f} °/h)")
+    for i, q in enumerate(tr.positions):
+        f = "" if q.f_mf_m_s2 is None else f", |f| {np.linalg.norm(q.f_mf_m_s2):.4f} m/s²"
+        p(f"    P{i + 1:<3} {q.start_s:9.2f} … {q.end_s:9.2f} s ({q.duration_s:8.2f} s), "
+          f"|ω| {np.degrees(np.linalg.norm(q.omega_mf_rad_s)) * 3600:.2f} °/h{f}")
+    p(f"  turns     {len(tr.turns)}" + (" (angle about the axis in MF, from the gyros)" if tr.turns else ""))
+    for i, t in enumerate(tr.turns):
+        axis = ", ".join(f"{v + 0.0:+.4f}" for v in t.axis_mf)
+        p(f"    T{i + 1:<3} {np.degrees(t.angle_rad):9.4f}° about ({axis}), {t.start_s:.2f} … {t.end_s:.2f} s "
+          f"({t.duration_s:.2f} s), peak {np.degrees(t.peak_rate_rad_s):.3f} °/s")
+    if tr.moving_before_s > WINDOW_S or tr.moving_after_s > WINDOW_S:
+        p(f"  moving    {tr.moving_before_s:.2f} s before the first position, {tr.moving_after_s:.2f} s after the last")
+    p(f"  R_vf_mf   {tr.observability.describe()}")
+    return out, frames_outside_error(s)

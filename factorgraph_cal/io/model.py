@@ -5,20 +5,25 @@ applies. Read by :mod:`factorgraph_cal.io.session`, written by :mod:`factorgraph
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta
 from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
 
+import erfa
 import numpy as np
 
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.geometry.camera import Intrinsics
+from factorgraph_cal.io.tables import parse_utc
 from factorgraph_cal.sky.catalog import Catalog, freeze_fields, frozen_array, load_hipparcos
 
 SESSION_FORMAT = "factorgraph-cal-session/1"
 IMAGE_EXTENSIONS = (".fits", ".fit", ".png", ".tif", ".tiff")
 _CAMERA_ID = re.compile(r"[A-Za-z0-9_-]+")
+_EPOCH_1970 = datetime(1970, 1, 1)
 _IMU_COLUMNS = ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2")
 # the numeric columns of stars.csv, in the order they are written (star_id first)
 _STAR_COLUMNS = ("ra_deg", "dec_deg", "pmra_mas_per_yr", "pmdec_mas_per_yr", "parallax_mas", "radial_velocity_km_s",
@@ -62,12 +67,17 @@ class NominalOrientation:
     values: tuple  # as written: 3 floats, 4 floats or 3 rows of 3
 
     @property
-    def R_vf_cam(self) -> np.ndarray:
+    def matrix(self) -> np.ndarray:
+        """The rotation (R_vf_cam of a camera, R_vf_mf of the IMU)."""
         if self.form == "ypr_deg":
             return rotations.matrix_from_ypr_deg(self.values)
         if self.form == "quaternion_wxyz":
             return rotations.matrix_from_quaternion_wxyz(np.array(self.values))
         return rotations.nearest_rotation(np.array(self.values))
+
+    @property
+    def R_vf_cam(self) -> np.ndarray:
+        return self.matrix
 
     @classmethod
     def from_matrix(cls, R_vf_cam) -> "NominalOrientation":
@@ -188,19 +198,97 @@ class StarTable:
                        self.pmdec_mas_per_yr, self.parallax_mas, rv, self.epoch_jyear, self.mag, source="stars.csv")
 
 
+@dataclass(frozen=True)
+class ImuConfig:
+    """The ``[imu]`` table of session.toml (session-format.md), SI units; the optional keys with their
+    defaults (``None``: not given, the accelerometers' noise and bias are then not modelled)."""
+
+    rate_hz: float  # nominal sample rate (samples may be dropped: time_utc rules)
+    nominal: NominalOrientation  # the design R_vf_mf, in the form it was written
+    nominal_sigma_deg: float  # 1-sigma per axis of the design value's error
+    gyro_noise_rad_s_sqrt_hz: float  # white rate noise (angle random walk)
+    gyro_bias_sigma_rad_s: float  # prior on the constant (turn-on) bias per axis
+    gyro_bias_instability_rad_s: float = 0.0  # random-walk bias, rad/s per √s (0: constant bias)
+    gyro_scale_sigma_ppm: float = 0.0  # residual scale-factor error per axis (0: none modelled)
+    accel_noise_m_s2_sqrt_hz: float | None = None
+    accel_bias_sigma_m_s2: float | None = None
+    time_offset_s: float = 0.0  # IMU clock − frame clock
+    time_offset_sigma_s: float = 0.0  # > 0 lets the calibration estimate it
+
+    @property
+    def R_vf_mf_nominal(self) -> np.ndarray:
+        return self.nominal.matrix
+
+
 @dataclass(frozen=True, eq=False)
 class Imu:
-    time_utc: tuple[str, ...]
-    gyro_rad_s: np.ndarray  # (n, 3) in MF
-    acc_m_s2: np.ndarray  # (n, 3) in MF
+    """``imu.csv`` / ``imu.parquet`` with its ``[imu]`` table: sample k holds the mean rates over
+    ``(t_s[k-1], t_s[k]]`` (the first sample's interval starts before the table).
+
+    ``t_s``: elapsed SI seconds since ``time_utc[0]`` (leap seconds counted), on the IMU's clock; computed
+    from ``time_utc`` when not given (the reader gives it, parsed vectorized). ``source`` and ``lines``
+    (the file, the CSV line of each row) only serve messages.
+    """
+
+    time_utc: tuple[str, ...]  # canonical ISO-8601 UTC, strictly increasing
+    gyro_rad_s: np.ndarray  # (n, 3) mean inertial angular rate of MF, in MF
+    acc_m_s2: np.ndarray  # (n, 3) mean specific force, in MF
+    config: ImuConfig | None = None  # the [imu] table (always given by the reader)
+    t_s: np.ndarray | None = None  # (n,) float64
+    source: str | None = None
+    lines: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "gyro_rad_s", frozen_array(np.reshape(self.gyro_rad_s, (-1, 3)), float))
         object.__setattr__(self, "acc_m_s2", frozen_array(np.reshape(self.acc_m_s2, (-1, 3)), float))
         object.__setattr__(self, "time_utc", tuple(self.time_utc))
+        t_s = self.t_s if self.t_s is not None else utc_seconds_since(self.time_utc, self.time_utc[:1])
+        object.__setattr__(self, "t_s", frozen_array(t_s, float))
+        if self.lines is not None:
+            object.__setattr__(self, "lines", frozen_array(self.lines, np.int64))
 
     def __len__(self):
         return len(self.time_utc)
+
+    @property
+    def omega_mf_rad_s(self) -> np.ndarray:
+        """The gyro rates, (n, 3) rad/s in MF (= ``gyro_rad_s``)."""
+        return self.gyro_rad_s
+
+    def where(self, i: int) -> str:
+        """Row ``i`` (0-based) as messages name it: ``row i+1`` (and its CSV line)."""
+        return f"row {i + 1}" + (f" (line {int(self.lines[i])})" if self.lines is not None else "")
+
+
+def utc_elapsed_ns(days, ns_of_day) -> np.ndarray:
+    """Exact sort keys of :func:`tables.parse_utc` → elapsed ns on one continuous scale, from midnight of
+    the earliest day: ``(day − day₀)·86400e9 + ns_of_day + 1e9·(ΔAT(day) − ΔAT(day₀))`` (ΔAT = TAI − UTC),
+    so 23:59:60.x of a leap second falls between 23:59:59.x and the next day's 00:00:00.x."""
+    days = np.asarray(days, dtype=np.int64)
+    uniq, inv = np.unique(days, return_inverse=True)
+    with warnings.catch_warnings():  # erfa.dat warns for dates beyond its table ("dubious year")
+        warnings.simplefilter("ignore")
+        dat = np.array([_dat_s(int(d)) for d in uniq], dtype=np.int64)
+    dat -= dat[0] if len(dat) else 0
+    rel_days = days - (uniq[0] if len(uniq) else 0)
+    return rel_days * 86_400_000_000_000 + np.asarray(ns_of_day, dtype=np.int64) + dat[inv] * 1_000_000_000
+
+
+def _dat_s(days_since_1970: int) -> int:
+    y, m, d = (_EPOCH_1970 + timedelta(days=days_since_1970)).timetuple()[:3]
+    try:
+        return int(round(erfa.dat(y, m, d, 0.0)))
+    except Exception:  # before 1960: no UTC; the scale is then plain UTC seconds
+        return 0
+
+
+def utc_seconds_since(times_utc, t0_utc) -> np.ndarray:
+    """``times_utc`` (ISO-8601) as elapsed SI seconds since ``t0_utc[0]`` (:func:`utc_elapsed_ns`)."""
+    keys = [parse_utc(t)[1] for t in (*t0_utc, *times_utc)]
+    if not keys:
+        return np.zeros(0)
+    e = utc_elapsed_ns([k[0] for k in keys], [k[1] for k in keys])
+    return (e[1:] - e[0]) * 1e-9
 
 
 @dataclass(frozen=True)

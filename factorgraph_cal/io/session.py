@@ -20,9 +20,9 @@ import numpy as np
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.images import check_image_size, decode_image, image_header, mono_image, read_image
+from factorgraph_cal.io.imu import frames_outside_error, parse_imu_config, read_imu
 from factorgraph_cal.io.model import (
     _CAMERA_ID,
-    _IMU_COLUMNS,
     IMAGE_EXTENSIONS,
     SESSION_FORMAT,
     Camera,
@@ -30,6 +30,7 @@ from factorgraph_cal.io.model import (
     EarthOrientation,
     Frames,
     Imu,
+    ImuConfig,
     NominalOrientation,
     Session,
     Site,
@@ -59,7 +60,7 @@ from factorgraph_cal.sky.catalog import Catalog, canonical_star_id, load_hipparc
 
 __all__ = [
     "SESSION_FORMAT", "SessionError", "SessionWarning", "Site", "Weather", "EarthOrientation",
-    "NominalOrientation", "Camera", "Frames", "Detections", "StarTable", "Imu", "TruthCamera",
+    "NominalOrientation", "Camera", "Frames", "Detections", "StarTable", "Imu", "ImuConfig", "TruthCamera",
     "TruthFrame", "Truth", "Session", "read_session", "write_session", "read_image", "image_header",
     "check_image_size", "decode_image", "mono_image", "write_session_files", "duplicate_id_mask", "IMAGE_EXTENSIONS",
 ]
@@ -207,10 +208,24 @@ def _parse_camera(file, i, raw, warn) -> Camera:
     pp_sig = t.vector("principal_point_sigma_px", 2, lo=0, hi=max(w, h), unit="px")
     k = t.vector("radial_distortion", 2, lo=-MAX_DISTORTION, hi=MAX_DISTORTION)
     k_sig = t.vector("radial_distortion_sigma", 2, lo=0, hi=MAX_DISTORTION)
+    nominal = _nominal_orientation(t, label, "R_vf_cam")
+    sigma_deg = t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma")
+    c_sig = t.number("centroid_sigma_px", required=False, lo=0, hi=MAX_CENTROID_SIGMA_PX, lo_open=True, unit="px",
+                     what="a sigma")
+    bad = cm.sensor_problem(cm.Intrinsics(F, pp[0], pp[1], k[0], k[1], a_um * 1e-3), w, h)
+    if bad:
+        raise SessionError(file, label, f"focal_length_mm, pixel_size_um and radial_distortion: {bad}; expected "
+                                        "intrinsics that map the sensor one to one")
+    t.warn_unknown()
+    return Camera(cid, w, h, a_um, F, F_sig, pp, pp_sig, k, k_sig, nominal, sigma_deg, c_sig, bool(reference))
+
+
+def _nominal_orientation(t: _Toml, label: str, what: str) -> NominalOrientation:
+    """Exactly one of ypr_deg, quaternion_wxyz, rotation: the nominal rotation ``what``."""
     present = [key for key in _ORIENTATION_KEYS if t.has(key)]
     if len(present) != 1:
-        raise SessionError(file, label, "expected exactly one of ypr_deg, quaternion_wxyz, rotation "
-                                        f"(the nominal R_vf_cam), got {present or 'none'}")
+        raise SessionError(t.file, label, "expected exactly one of ypr_deg, quaternion_wxyz, rotation "
+                                          f"(the nominal {what}), got {present or 'none'}")
     form = present[0]
     if form == "ypr_deg":
         values = t.vector("ypr_deg", 3, unit="deg")
@@ -222,16 +237,7 @@ def _parse_camera(file, i, raw, warn) -> Camera:
                                              f"got norm {norm:.9g}")
     else:
         values = _matrix3(t, "rotation", t.get("rotation"))
-    sigma_deg = t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma")
-    c_sig = t.number("centroid_sigma_px", required=False, lo=0, hi=MAX_CENTROID_SIGMA_PX, lo_open=True, unit="px",
-                     what="a sigma")
-    bad = cm.sensor_problem(cm.Intrinsics(F, pp[0], pp[1], k[0], k[1], a_um * 1e-3), w, h)
-    if bad:
-        raise SessionError(file, label, f"focal_length_mm, pixel_size_um and radial_distortion: {bad}; expected "
-                                        "intrinsics that map the sensor one to one")
-    t.warn_unknown()
-    return Camera(cid, w, h, a_um, F, F_sig, pp, pp_sig, k, k_sig, NominalOrientation(form, values), sigma_deg,
-                  c_sig, bool(reference))
+    return NominalOrientation(form, values)
 
 
 def _read_toml(path: Path, label: str) -> dict:
@@ -278,6 +284,12 @@ def _parse_manifest(path: Path, label: str, default_name: str, warn):
         )
         e.warn_unknown()
 
+    imu_config = None
+    it = top.table_of("imu", required=False)
+    if it is not None:
+        t_imu = _Toml(label, it, "imu.", warn)
+        imu_config = parse_imu_config(t_imu, _nominal_orientation(t_imu, "[imu]", "R_vf_mf"))
+
     cams_raw = top.get("camera")
     if not isinstance(cams_raw, list) or not cams_raw:
         raise top.error("camera", f"expected one or more [[camera]] tables, got {cams_raw!r}")
@@ -293,7 +305,7 @@ def _parse_manifest(path: Path, label: str, default_name: str, warn):
         raise SessionError(label, "key 'reference'", f"expected at most one camera with reference = true, "
                                                      f"got {', '.join(refs)}")
     top.warn_unknown()
-    return name, site, weather, eop, cameras
+    return name, site, weather, eop, cameras, imu_config
 
 
 # ============================================================================ tables
@@ -427,14 +439,6 @@ def _parse_stars(t: RawTable, warn) -> StarTable:
 
 
 
-
-def _parse_imu(t: RawTable, warn) -> Imu:
-    require_columns(t, ("time_utc",) + _IMU_COLUMNS, (), warn)
-    times = time_column(t, "time_utc", unique=True)
-    cols = [float_column(t, c) for c in _IMU_COLUMNS]
-    return Imu(times, np.stack(cols[:3], axis=1), np.stack(cols[3:], axis=1))
-
-
 def _parse_truth(path: Path, label: str, cameras, frames: Frames, warn) -> Truth:
     doc = _read_toml(path, label)
     cam_ids = {c.id for c in cameras}
@@ -522,7 +526,7 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
     if not manifest.is_file():
         raise SessionError(manifest, "", "is a directory; expected the session's TOML file" if manifest.is_dir()
                            else "required file is missing")
-    name, site, weather, eop, cameras = _parse_manifest(manifest, str(manifest), root.resolve().name, warn)
+    name, site, weather, eop, cameras, imu_config = _parse_manifest(manifest, str(manifest), root.resolve().name, warn)
     frames = _parse_frames(_load_table(root, "frames", required=True), warn)
 
     stars_t = _load_table(root, "stars", required=False)
@@ -541,8 +545,9 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
         raise SessionError(where, "", "the session has no detections and no images; expected detections.csv "
                                       "rows or images/<camera>/<frame>.<ext>")
 
-    imu_t = _load_table(root, "imu", required=False)
-    imu = _parse_imu(imu_t, warn) if imu_t is not None else None
+    imu = _read_imu(root, manifest, imu_config, warn)
+    if imu is not None and (late := frames_outside_error(Session(name, site, cameras, frames, imu=imu))):
+        warn(f"{late}; the IMU-alignment step will refuse this session")
     truth_p = root / "truth.toml"
     if truth_p.exists() and not truth_p.is_file():
         raise SessionError(truth_p, "", "is a directory; expected the simulator's TOML file (or nothing)")
@@ -554,6 +559,18 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
         if entry.name not in known_entries and not entry.name.startswith("."):
             warn(f"{entry}: not part of the session format, ignored")
     return Session(name, site, cameras, frames, weather, eop, detections, stars, images, imu, truth, root)
+
+
+def _read_imu(root: Path, manifest: Path, config, warn) -> Imu | None:
+    """imu.csv / imu.parquet with the [imu] table (io.imu): the two come together or not at all."""
+    found = _find_table(root, "imu", required=False)
+    if found is None and config is not None:
+        raise SessionError(root / "imu.csv", "", "required table is missing: session.toml has an [imu] table "
+                                                 "(expected imu.csv or imu.parquet)")
+    if found is not None and config is None:
+        raise SessionError(manifest, "key 'imu'", f"required table is missing: the session holds "
+                                                  f"{found[0].name}, which needs the [imu] table")
+    return read_imu(*found, config, warn) if found is not None else None
 
 
 class _KnownIds:
