@@ -45,16 +45,35 @@ def _manifest_dict(s: Session) -> dict:
             "radial_distortion": [float(v) for v in c.radial_distortion],
             "radial_distortion_sigma": [float(v) for v in c.radial_distortion_sigma],
         })
-        if c.nominal.form == "rotation":
-            d["rotation"] = [[float(v) for v in row] for row in c.nominal.values]
-        else:
-            d[c.nominal.form] = [float(v) for v in c.nominal.values]
+        d.update(_nominal_entry(c.nominal))
         d["nominal_sigma_deg"] = float(c.nominal_sigma_deg)
         if c.centroid_sigma_px is not None:
             d["centroid_sigma_px"] = float(c.centroid_sigma_px)
         cams.append(d)
     doc["camera"] = cams
+    config = getattr(s.imu, "config", None) if s.imu is not None else None
+    if config is not None:
+        doc["imu"] = _imu_manifest(config)
     return doc
+
+
+def _nominal_entry(nominal) -> dict:
+    """A nominal orientation in the form it was written: ``ypr_deg``, ``quaternion_wxyz`` or ``rotation``."""
+    if nominal.form == "rotation":
+        return {"rotation": [[float(v) for v in row] for row in nominal.values]}
+    return {nominal.form: [float(v) for v in nominal.values]}
+
+
+def _imu_manifest(c) -> dict:
+    """session.toml ``[imu]`` from an ``ImuConfig``, keys in the specification's order; an optional key
+    that is ``None`` (not given) is left out."""
+    d = {"rate_hz": float(c.rate_hz), **_nominal_entry(c.nominal), "nominal_sigma_deg": float(c.nominal_sigma_deg)}
+    for key in ("gyro_noise_rad_s_sqrt_hz", "gyro_bias_sigma_rad_s", "gyro_bias_instability_rad_s",
+                "gyro_scale_sigma_ppm", "accel_noise_m_s2_sqrt_hz", "accel_bias_sigma_m_s2", "time_offset_s",
+                "time_offset_sigma_s"):
+        if (v := getattr(c, key)) is not None:
+            d[key] = float(v)
+    return d
 
 
 def _truth_dict(t: Truth) -> dict:

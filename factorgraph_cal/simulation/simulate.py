@@ -28,6 +28,10 @@ a fixed order, so a seed gives a byte-identical session.
 earlier simulation's truth.toml and its sensors and sigmas (session.toml beside it) replace the
 configuration's, and the factory values and nominal orientations are drawn anew around them.
 
+With an ``[imu]`` table, ``simulation.imu`` adds imu.csv and the ``[imu]`` tables: the mount static in each
+position and turning between them (cosine profile over ``scene.turn_s``), the gyros' exact mean inertial
+rates and the specific force in MF, with bias, scale-factor and white-noise errors (docs/simulation.md).
+
 With ``images``, 16-bit FITS frames are rendered (Gaussian PSF, sky background,
 shot and read noise); detections.csv then holds the positions at which the
 stars were rendered, before any centroid noise (the image supplies that).
@@ -50,6 +54,7 @@ from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.geometry.camera import CAMERA_MODEL
 from factorgraph_cal.sky.catalog import load_hipparcos
+from factorgraph_cal.simulation import imu as imu_sim
 from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.session import (
     _CAMERA_ID,
@@ -165,7 +170,8 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
     return float(v)
 
 
-OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction", "noise.wrong_id_undetected_fraction"}  # read with a default, absent from presets
+OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction", "noise.wrong_id_undetected_fraction",
+                 "imu"}  # read with a default, absent from presets
 MAX_IMAGE_BYTES = 4_000_000_000  # rendered frames are kept in memory until written: a sixth of this machine
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
@@ -313,6 +319,7 @@ class Simulation:
     image_arrays: dict
     truth_cameras: list[TrueCamera]
     wrong_rows: np.ndarray  # detection rows with a wrong star id
+    imu: imu_sim.ImuSimulation | None = None  # with an [imu] table: the IMU's samples, truth and trajectory
 
 
 def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> Simulation:
@@ -450,6 +457,7 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                     np.full(len(timeline), _num(cfg, "scene.exposure_s", lo=0)), frame_position)
     # canonical time strings, as the reader would produce them
     frames = Frames(frames.frame, tuple(parse_utc(t)[0] for t in frames.time_utc), frames.exposure_s, frames.position)
+    imu = _simulate_imu(cfg, R_enu_vf_pos, start_iso, site, offsets, seed) if "imu" in cfg else None
     truth = Truth(
         cameras=tuple(TruthCamera(c.id, _rows(c.R_vf_cam), float(c.intrinsics.focal_length_mm),
                                   (float(c.intrinsics.x0_px), float(c.intrinsics.y0_px)),
@@ -457,15 +465,33 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         frames=tuple(TruthFrame(int(frame_numbers[i]), _rows(R_enu_vf_pos[frame_position[i]]))
                      for i in range(len(timeline))),
         extra={"simulation": {"seed": int(seed), "preset_name": str(_get(cfg, "scene.name")),
-                              "images": bool(images), "noise": {k: float(v) for k, v in noise.items()}},
+                              "images": bool(images), "noise": {k: float(v) for k, v in noise.items()},
+                              **({"imu": imu.settings} if imu else {})},
                **({"unit": dict(cfg["unit"])} if "unit" in cfg else {}),
+               **({"imu": imu.truth_table} if imu else {}),
                "wrong_identifications": [[int(detections.frame[r]), str(detections.camera[r]), str(star_id[r])]
                                          for r in wrong]},
     )
     session = Session(str(_get(cfg, "scene.name")), site, session_cams, frames, weather, None, detections,
-                      truth=truth)
+                      imu=imu.imu if imu else None, truth=truth)
     image_arrays = render_images(session, truth_cams, cfg, rng) if images else {}
-    return Simulation(session, image_arrays, truth_cams, wrong)
+    return Simulation(session, image_arrays, truth_cams, wrong, imu)
+
+
+def _simulate_imu(cfg: dict, R_enu_vf_pos, start_iso: str, site: Site, offsets, seed: int):
+    """The IMU of an ``[imu]`` table (simulation.imu): the mount's trajectory through the positions of
+    ``_timeline``, static while the frames are taken, turning between them."""
+    unknown = sorted(set(cfg["imu"]) - set(imu_sim.CONFIG_KEYS)) if isinstance(cfg["imu"], dict) else []
+    if unknown:
+        warnings.warn(ConfigWarning(f"simulation config: unknown key(s) {', '.join('imu.' + k for k in unknown)} "
+                                    f"(ignored; the keys of [imu]: {', '.join(imu_sim.CONFIG_KEYS)})"), stacklevel=3)
+    durations = [_num({"p": pos}, "p.duration_s", lo=0) for pos in _get(cfg, "position")]
+    trajectory = imu_sim.mount_trajectory(durations, _num(cfg, "scene.turn_s", lo=0), R_enu_vf_pos)
+    try:
+        return imu_sim.simulate_imu(cfg["imu"], trajectory, start_iso, site, float(offsets[0]), float(offsets[-1]),
+                                    seed)
+    except imu_sim.ImuConfigError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _unit_vectors(ra_rad, dec_rad) -> np.ndarray:
