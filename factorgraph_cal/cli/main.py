@@ -22,6 +22,7 @@ from factorgraph_cal.analysis.virtual_camera import SELECTIONS
 from factorgraph_cal.cli.calibrate import cmd_calibrate, cmd_report, cmd_view
 from factorgraph_cal.cli.common import EXIT_BAD_INPUT, _print_warning, printable
 from factorgraph_cal.cli.info import cmd_info
+from factorgraph_cal.cli.init import add_init_parser
 from factorgraph_cal.cli.runs import cmd_batch, cmd_montecarlo
 from factorgraph_cal.cli.sessions import add_unit_argument, cmd_detect, cmd_simulate
 from factorgraph_cal.cli.virtual import cmd_attitude, cmd_study
@@ -163,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     _command(sub, "info", cmd_info, "validate a session and summarize it",
              "Validate a session directory (docs/session-format.md) and summarize it: cameras, frames, time "
              "span, detections and identified fraction per camera.", session="the session directory")
+    add_init_parser(sub)
 
     sim = _command(sub, "simulate", cmd_simulate, "simulate a session with known truth",
                    "Simulate a calibration session of the real sky (Hipparcos, full astrometry) with known truth "

@@ -1,0 +1,333 @@
+"""``fgcal init``: sessions from one's own folders of frames — FITS headers, times in file names, a CSV
+log, two cameras with jittered clocks grouped into frame sets, the errors, links and copies, and the real
+ESA frames from FITS copies with headers to a calibration."""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+import helpers
+from factorgraph_cal.cli.main import main
+from factorgraph_cal.io.importer import angle_deg, iso_to_us, parse_time_source, us_to_iso
+from factorgraph_cal.io.session import read_session
+
+ESA = helpers.SHARED / "data" / "real-sky" / "esa-tetra3"
+
+
+def _fits(path, header: dict, shape=(48, 64), value=100):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h = fits.Header()
+    for k, v in header.items():
+        h[k] = v
+    fits.PrimaryHDU(np.full(shape, value, dtype=np.uint16), header=h).writeto(path)
+
+
+def _png(path, shape=(48, 64)):
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), np.full(shape, 100, dtype=np.uint16))
+
+
+SITE = {"SITELAT": "+52 04 48", "SITELONG": "4 22 12", "SITEELEV": 5.0}
+OPTICS = {"XPIXSZ": 6.9, "YPIXSZ": 6.9, "FOCALLEN": 35.0}
+
+
+def _one_line_error(capsys, *needles):
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [e for e in err if e.startswith("fgcal: error:")]
+    assert len(errors) == 1 and "Traceback" not in "\n".join(err), err
+    for n in needles:
+        assert n in errors[0], errors[0]
+    return errors[0]
+
+
+def test_time_helpers():
+    assert us_to_iso(iso_to_us("2019-07-29T20:47:26.25")) == "2019-07-29T20:47:26.25Z"
+    assert us_to_iso(iso_to_us("2019-07-29T22:47:26+02:00")) == "2019-07-29T20:47:26Z"
+    assert angle_deg("-52 30 00") == -52.5 and angle_deg("52:30:00 S") == -52.5 and angle_deg(4.37) == 4.37
+    assert angle_deg("4d22m12s") == pytest.approx(4.37)
+    with pytest.raises(ValueError, match="named groups"):
+        parse_time_source("filename:(\\d+)")
+    with pytest.raises(ValueError, match="header, filename:REGEX or csv:FILE"):
+        parse_time_source("exif")
+
+
+def test_fits_headers_make_a_session_with_the_guesses_marked(tmp_path, capsys):
+    src = tmp_path / "night"
+    for k in range(4):  # DATE-OBS at the start of a 2 s exposure: the frame time is 1 s later
+        _fits(src / f"img_{k:03d}.fits", {"DATE-OBS": f"2023-10-03T20:15:{10 * k:02d}.000", "EXPTIME": 2.0,
+                                          **SITE, **OPTICS, "AMBTEMP": 4.0, "PRESSURE": 995.0})
+    before = helpers.tree(src)
+    out = tmp_path / "S"
+    assert main(["init", str(out), "--camera", f"cam1={src}", "--copy"]) == 0
+    stdout = capsys.readouterr().out
+    assert "4 frame sets from 4 images" in stdout and "DATE-OBS + EXPTIME/2 (start of exposure)" in stdout
+    assert "session     S" in stdout and "still to check" in stdout and "SITEELEV is usually above sea level" in stdout
+    s = read_session(out)
+    assert s.frames.time_utc == tuple(f"2023-10-03T20:15:{10 * k + 1:02d}Z" for k in range(4))
+    assert list(s.frames.exposure_s) == [2.0] * 4
+    assert s.site.latitude_deg == pytest.approx(52.08) and s.site.longitude_deg == pytest.approx(4.37)
+    assert s.site.height_m == 5.0 and s.weather.pressure_hpa == 995.0 and s.weather.temperature_c == 4.0
+    c = s.cameras[0]
+    assert (c.width_px, c.height_px, c.pixel_size_um, c.focal_length_mm) == (64, 48, 6.9, 35.0)
+    assert c.principal_point_px == (31.5, 23.5) and c.focal_length_sigma_mm == pytest.approx(1.05)
+    text = (out / "session.toml").read_text()
+    assert "principal_point_px = [31.5, 23.5] # GUESSED" in text and "# GUESSED: 3% of the nominal value" in text
+    assert tomllib.loads(text)["camera"][0]["id"] == "cam1"
+    for k in range(4):  # copies, named canonically, the bytes of the source
+        p = out / "images" / "cam1" / f"{k:06d}.fits"
+        assert not p.is_symlink() and p.read_bytes() == (src / f"img_{k:03d}.fits").read_bytes()
+    assert helpers.tree(src) == before
+
+
+def test_header_time_conventions_and_obsgeo(tmp_path, capsys):
+    src = tmp_path / "n"
+    x, y, z = 3924687.7, 299773.2, 5001900.0  # geocentric, near Noordwijk
+    geo = {"OBSGEO-X": x, "OBSGEO-Y": y, "OBSGEO-Z": z, **OPTICS}
+    _fits(src / "a.fits", {"DATE-AVG": "2023-10-03T20:15:00.5", "EXPTIME": 1.0, **geo})  # mid-exposure
+    _fits(src / "b.fits", {"DATE-OBS": ("2023-10-03T20:15:10.5", "UTC mid-exposure"), "EXPTIME": 1.0, **geo})
+    _fits(src / "c.fits", {"DATE-OBS": "2023-10-03", "TIME-OBS": "20:15:20", "EXPTIME": 1.0, **geo})  # old style
+    assert main(["init", str(tmp_path / "S"), "--camera", f"c1={src}"]) == 0
+    s = read_session(tmp_path / "S")
+    assert s.frames.time_utc == ("2023-10-03T20:15:00.5Z", "2023-10-03T20:15:10.5Z", "2023-10-03T20:15:20.5Z")
+    assert s.site.latitude_deg == pytest.approx(51.97, abs=0.05)
+    assert s.site.longitude_deg == pytest.approx(4.37, abs=0.01)
+    for k, name in enumerate("abc"):  # links by default, to the absolute source path
+        link = tmp_path / "S" / "images" / "c1" / f"{k:06d}.fits"
+        assert link.is_symlink() and os.readlink(link) == str((src / f"{name}.fits").absolute())
+
+
+def test_file_name_times_tiff_png_need_site_and_optics(tmp_path, capsys):
+    src = tmp_path / "pngs"
+    for k in range(3):
+        _png(src / f"shot_20191003T2015{10 + 10 * k:02d}.250.png")
+    before = helpers.tree(src)
+    out = tmp_path / "S"
+    rx = r"filename:_(?P<time>\d{8}T\d{6}\.\d+)"
+    assert main(["init", str(out), "--camera", f"cam1={src}"]) == 2  # a PNG has no time in its header
+    _one_line_error(capsys, "shot_20191003T201510.250.png", "--time-source")
+    assert main(["init", str(out), "--camera", f"cam1={src}", "--time-source", rx]) == 2
+    _one_line_error(capsys, "no site", "--site")
+    assert main(["init", str(out), "--camera", f"cam1={src}", "--time-source", rx, "--site", "52.08,4.37,47"]) == 2
+    _one_line_error(capsys, "no pixel size", "--pixel-size-um")
+    assert main(["init", str(out), "--camera", f"cam1={src}", "--time-source", rx, "--site", "52.08,4.37,47",
+                 "--pixel-size-um", "6.9", "--focal-length-mm", "cam1=50"]) == 0
+    assert "mid-exposure" in capsys.readouterr().out
+    s = read_session(out)
+    assert s.frames.time_utc == ("2019-10-03T20:15:10.25Z", "2019-10-03T20:15:20.25Z", "2019-10-03T20:15:30.25Z")
+    assert s.cameras[0].focal_length_mm == 50.0 and s.site.height_m == 47.0
+    assert sorted(p.name for p in (out / "images" / "cam1").iterdir()) == ["000000.png", "000001.png", "000002.png"]
+    # groups year … second in a name
+    out2 = tmp_path / "S2"
+    rx2 = (r"filename:(?P<year>\d{4})(?P<month>\d\d)(?P<day>\d\d)T(?P<hour>\d\d)(?P<minute>\d\d)(?P<second>\d\d)"
+           r"\.(?P<fraction>\d+)")
+    assert main(["init", str(out2), "--camera", f"cam1={src}", "--time-source", rx2, "--site", "52.08,4.37,47",
+                 "--pixel-size-um", "6.9", "--focal-length-mm", "50", "--quiet"]) == 0
+    assert read_session(out2).frames.time_utc == s.frames.time_utc
+    assert helpers.tree(src) == before
+
+
+def test_csv_log_of_frame_times(tmp_path, capsys):
+    a, b = tmp_path / "left", tmp_path / "right"
+    for k in range(3):
+        _fits(a / f"f{k}.fits", OPTICS)
+        _fits(b / f"f{k}.fits", OPTICS)
+    log = tmp_path / "log.csv"
+    rows = [f"{cam},f{k}.fits,2023-10-03T20:15:{10 * k:02d}.{j}Z,0.5" for k in range(3)
+            for cam, j in (("L", "00"), ("R", "03"))]
+    log.write_text("camera,file,time_utc,exposure_s\n" + "\n".join(rows) + "\nR,gone.fits,2023-10-03T21:00:00Z,0.5\n")
+    out = tmp_path / "S"
+    args = ["init", str(out), "--camera", f"L={a}", "--camera", f"R={b}", "--time-source", f"csv:{log}",
+            "--site", "52.08,4.37,47"]
+    assert main(args) == 0
+    cap = capsys.readouterr()
+    assert "1 row name no image" in cap.err and "gone.fits" in cap.err
+    s = read_session(out)
+    assert s.frames.time_utc == tuple(f"2023-10-03T20:15:{10 * k:02d}.015Z" for k in range(3))
+    assert {k for k in s.images} == {(c, k) for c in "LR" for k in range(3)}
+    # a row missing: one line naming the file
+    log.write_text("camera,file,time_utc\nL,f0.fits,2023-10-03T20:15:00Z\n")
+    assert main(args + ["--copy"]) == 2
+    _one_line_error(capsys, "f1.fits", "no row in the CSV log")
+    log.write_text("camera,file,time_utc\nL,f0.fits,yesterday\n")
+    assert main(args) == 2
+    _one_line_error(capsys, "log.csv row 2", "time_utc")
+
+
+def _jittered_cameras(tmp_path, drop=("cam2", 3)):
+    """Two simulated cameras' rendered FITS frames, written as a recorder would: each camera in its own
+    folder under its own names, DATE-OBS at the exposure start with ±20 ms of clock jitter, EXPTIME; one
+    image missing. Returns the session, the folders and the true times."""
+    cfg = tmp_path / "five.toml"
+    cfg.write_text("[[position]]\nheading_deg = 30.0\ntilt_deg = 20.0\nduration_s = 40.0\n")
+    sim = tmp_path / "sim"
+    assert main(["simulate", str(sim), "--preset", "images", "--images", "--config", str(cfg), "--seed", "3",
+                 "--quiet"]) == 0
+    s = read_session(sim)
+    rng = np.random.default_rng(7)
+    folders = {"cam1": tmp_path / "rec" / "left", "cam2": tmp_path / "rec" / "right"}
+    for f, t in zip(s.frames.frame, s.frames.time_utc):
+        for cid, folder in folders.items():
+            if (cid, int(f)) == drop:
+                continue
+            data = fits.getdata(s.images[cid, int(f)])
+            start_us = iso_to_us(t) - 100_000 + int(rng.uniform(-20_000, 20_000))
+            _fits(folder / f"{cid[-1]}-{int(f) + 1:04d}.fits",
+                  {"DATE-OBS": us_to_iso(start_us)[:-1], "EXPTIME": 0.2, **OPTICS, "FOCALLEN": 20.0,
+                   "SITELAT": 52.08, "SITELONG": 4.37, "SITEELEV": 5.0}, value=0)
+            with fits.open(folder / f"{cid[-1]}-{int(f) + 1:04d}.fits", mode="update") as h:
+                h[0].data = data
+    return s, folders
+
+
+def test_two_cameras_with_jittered_clocks_grouped_and_the_orphan_reported(tmp_path, capsys):
+    truth, folders = _jittered_cameras(tmp_path)
+    out = tmp_path / "S"
+    capsys.readouterr()
+    assert main(["init", str(out), "--camera", f"cam1={folders['cam1']}", "--camera", f"cam2={folders['cam2']}"]) == 0
+    stdout = capsys.readouterr().out
+    assert "5 frame sets from 9 images of 2 cameras" in stdout
+    assert "1 frame set without an image of every camera, kept" in stdout
+    assert "cam1 1-0004.fits; no cam2 within 0.1 s" in stdout
+    s = read_session(out)
+    assert len(s.frames) == 5
+    err_s = [(iso_to_us(a) - iso_to_us(b)) / 1e6 for a, b in zip(s.frames.time_utc, truth.frames.time_utc)]
+    assert np.max(np.abs(err_s)) <= 0.020  # the mean of the cameras' jittered mid-exposure times
+    for k in range(5):  # every frame set holds the right images, byte for byte the simulator's
+        for cid in ("cam1", "cam2"):
+            if (cid, k) == ("cam2", 3):
+                assert (cid, k) not in s.images
+                continue
+            assert np.array_equal(fits.getdata(s.images[cid, k]), fits.getdata(truth.images[cid, k]))
+    assert [c.id for c in s.cameras] == ["cam1", "cam2"] and s.cameras[1].nominal_sigma_deg == 30.0
+    assert "camera cam2: nominal orientation ypr_deg = [0, 0, 0]" in stdout
+    # dropped instead
+    assert main(["init", str(tmp_path / "S2"), "--camera", f"cam1={folders['cam1']}", "--camera",
+                 f"cam2={folders['cam2']}", "--unpaired", "drop", "--quiet"]) == 0
+    assert "left out (--unpaired drop)" in capsys.readouterr().out
+    assert len(read_session(tmp_path / "S2").frames) == 4
+    # a tolerance wider than half the frame interval cannot tell the sets apart: one line
+    assert main(["init", str(tmp_path / "S3"), "--camera", f"cam1={folders['cam1']}", "--camera",
+                 f"cam2={folders['cam2']}", "--sync-tolerance-s", "6"]) == 2
+    _one_line_error(capsys, "--sync-tolerance-s", "cannot be told apart")
+
+
+def test_a_camera_whose_clock_is_offset_is_named(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for k in range(4):
+        _fits(a / f"{k}.fits", {"DATE-AVG": f"2023-10-03T20:15:{10 * k:02d}", **OPTICS, **SITE})
+        _fits(b / f"{k}.fits", {"DATE-AVG": f"2023-10-03T20:15:{10 * k + 2:02d}", **OPTICS, **SITE})
+    assert main(["init", str(tmp_path / "S"), "--camera", f"a={a}", "--camera", f"b={b}"]) == 0
+    cap = capsys.readouterr()
+    assert "camera b" in cap.err and "+2.000 s off a's" in cap.err
+    assert "8 frame sets" in cap.out
+
+
+def test_bad_input_is_one_line_naming_the_file(tmp_path, capsys):
+    good = {"DATE-OBS": "2023-10-03T20:15:00", **OPTICS, **SITE}
+    # mixed sizes
+    d = tmp_path / "mixed"
+    _fits(d / "a.fits", good)
+    _fits(d / "b.fits", {**good, "DATE-OBS": "2023-10-03T20:15:10"})
+    _fits(d / "c.fits", {**good, "DATE-OBS": "2023-10-03T20:15:20"}, shape=(40, 64))
+    assert main(["init", str(tmp_path / "o1"), "--camera", f"cam1={d}"]) == 2
+    _one_line_error(capsys, "c.fits", "64×40 px", "one size")
+    # no time in the header
+    d = tmp_path / "notime"
+    _fits(d / "a.fits", {**OPTICS, **SITE})
+    assert main(["init", str(tmp_path / "o2"), "--camera", f"cam1={d}"]) == 2
+    _one_line_error(capsys, "a.fits", "no time in its header")
+    # an unreadable header
+    d = tmp_path / "broken"
+    d.mkdir()
+    (d / "a.fits").write_bytes(b"SIMPLE  = garbage" + b"\0" * 100)
+    assert main(["init", str(tmp_path / "o3"), "--camera", f"cam1={d}"]) == 2
+    _one_line_error(capsys, "a.fits", "FITS")
+    # two images at one instant
+    d = tmp_path / "same"
+    _fits(d / "a.fits", good)
+    _fits(d / "b.fits", good)
+    assert main(["init", str(tmp_path / "o4"), "--camera", f"cam1={d}"]) == 2
+    _one_line_error(capsys, "b.fits", "same time", "a.fits")
+    # a float FITS
+    d = tmp_path / "float"
+    d.mkdir()
+    fits.PrimaryHDU(np.zeros((8, 8), np.float32), header=fits.Header(good.items())).writeto(d / "a.fits")
+    assert main(["init", str(tmp_path / "o5"), "--camera", f"cam1={d}"]) == 2
+    _one_line_error(capsys, "a.fits", "BITPIX = -32")
+    # an empty folder, a missing one, a bad id
+    (tmp_path / "empty").mkdir()
+    assert main(["init", str(tmp_path / "o6"), "--camera", f"cam1={tmp_path / 'empty'}"]) == 2
+    _one_line_error(capsys, "empty", "no FITS, TIFF or PNG")
+    assert main(["init", str(tmp_path / "o7"), "--camera", f"cam1={tmp_path / 'nowhere'}"]) == 2
+    _one_line_error(capsys, "nowhere", "does not exist")
+    assert main(["init", str(tmp_path / "o8"), "--camera", f"cam/1={tmp_path / 'same'}"]) == 2
+    _one_line_error(capsys, "cam/1")
+    # a clock jump: a warning naming the file
+    d = tmp_path / "jump"
+    for k, t in enumerate(["20:15:00", "20:15:10", "20:14:05", "20:15:30"]):
+        _fits(d / f"{k}.fits", {**good, "DATE-OBS": f"2023-10-03T{t}"})
+    assert main(["init", str(tmp_path / "o9"), "--camera", f"cam1={d}"]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "2.fits" in err and "clock jump" in err
+    # none of these left an output behind
+    assert not any((tmp_path / f"o{k}").exists() for k in range(1, 9))
+
+
+def test_outputs_links_and_reruns(tmp_path, capsys):
+    src = tmp_path / "src"
+    for k in range(3):
+        _fits(src / f"{k}.fits", {"DATE-OBS": f"2023-10-03T20:15:{10 * k:02d}", **OPTICS, **SITE})
+    before = helpers.tree(src)
+    out = tmp_path / "S"
+    args = ["init", str(out), "--camera", f"cam1={src}", "--quiet"]
+    assert main(args) == 0
+    assert json.loads((out / ".fgcal-output.json").read_text())["kind"] == "session"
+    assert all((out / "images" / "cam1" / f"{k:06d}.fits").is_symlink() for k in range(3))
+    assert main(args + ["--copy"]) == 0  # the links replaced by copies
+    assert not any(p.is_symlink() for p in (out / "images" / "cam1").iterdir())
+    assert main(args) == 0  # and back to links
+    assert all(p.is_symlink() for p in (out / "images" / "cam1").iterdir())
+    assert helpers.tree(src) == before  # the source never written through a link
+    assert main(["calibrate", str(out), "-o", str(tmp_path / "c"), "--quiet"]) == 2  # flat frames: no stars
+    capsys.readouterr()
+    # a foreign non-empty folder, the source itself, a folder inside the source: refused
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    assert main(["init", str(tmp_path / "mine"), "--camera", f"cam1={src}"]) == 2
+    _one_line_error(capsys, "not an fgcal output")
+    assert main(["init", str(src / "S"), "--camera", f"cam1={src}"]) == 2
+    _one_line_error(capsys, "inside the input")
+    assert helpers.tree(src) == before and (tmp_path / "mine" / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.skipif(not ESA.is_dir(),
+                    reason="../shared/data/real-sky is absent (a fresh clone): real-image tests skipped")
+def test_esa_frames_from_fits_with_headers_to_a_calibration(tmp_path, capsys):
+    """The acceptance: the eight ESA frames written as FITS with DATE-OBS 1 s apart, XPIXSZ = 6.9, FOCALLEN
+    = 35 and the data's site (52.08° N, 4.37° E, README); fgcal init, then fgcal calibrate, no hand-written
+    file: F within 1 % of 35.3 mm, residual RMS ≤ 5″ per axis."""
+    import cv2
+
+    rec = tmp_path / "esa-fits"
+    rec.mkdir()
+    for k, f in enumerate(sorted(ESA.glob("*.tiff"))):
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        h = fits.Header({"DATE-OBS": f"2019-07-29T20:47:{26 + k:02d}", "XPIXSZ": 6.9, "YPIXSZ": 6.9,
+                         "FOCALLEN": 35.0, "SITELAT": 52.08, "SITELONG": 4.37})
+        fits.PrimaryHDU(img, header=h).writeto(rec / f"{f.stem}.fits")
+    session = tmp_path / "esa"
+    assert main(["init", str(session), "--camera", f"cam1={rec}"]) == 0
+    cal = tmp_path / "cal"
+    assert main(["calibrate", str(session), "-o", str(cal), "--quiet", "--no-report"]) == 0
+    cam = json.loads((cal / "results.json").read_text())["cameras"][0]
+    arcsec_per_px = 6.9e-3 / cam["focal_length_mm"] * 180 / np.pi * 3600
+    assert abs(cam["focal_length_mm"] / 35.3 - 1) <= 0.01
+    assert cam["residual_rms_px"] * arcsec_per_px <= 5.0
