@@ -107,7 +107,11 @@ def test_killed_batch_resumes_with_skip_done(sessions, tmp_path, capsys):
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.monotonic() + 300
     try:
-        while not any((out / n / "batch.json").exists() for n in names):
+        # a complete output (its commit rolled forward), not merely its batch.json renamed into place: the
+        # kill may land between the two, and that output is then redone, not skipped
+        fps = {n: batch.session_fingerprint(sessions[n]) for n in names}
+        while not any((out / n / "batch.json").exists() and batch.check_complete(out / n, fps[n], Options())[0]
+                      for n in names):
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.monotonic() < deadline, "no session finished within 300 s"
             time.sleep(0.02)

@@ -18,6 +18,7 @@ from factorgraph_cal.geometry import rotations as ro
 from factorgraph_cal.io.tables import parse_utc
 from factorgraph_cal.simulation import simulate as sim
 from factorgraph_cal.sky import astrometry as am
+from factorgraph_cal.sky.earth_rotation import R_i_enu
 
 R_VF_MF = ro.matrix_from_ypr_deg([2.0, -1.0, 0.5])
 ARW = 5.8e-7  # rad/s/√Hz (0.002°/√h)
@@ -81,7 +82,7 @@ def night():
     t = np.array([_seconds(u) for u in s.frames.time_utc])
     order = np.argsort(t)
     frames, t = [frames[k] for k in order], t[order]
-    Ri = imu.R_i_enu([s.frames.time_utc[k] for k in order], s.site)
+    Ri = R_i_enu([s.frames.time_utc[k] for k in order], s.site)
     rng = np.random.default_rng(5)
     t_imu, w_imu = [t[0]], [np.zeros(3)]
     for j in range(len(frames) - 1):

@@ -5,8 +5,8 @@ inertial space that the gyros integrate:
     R_i_mf(t) = R_i_enu(t) R_enu_vf(t) R_vf_mf,
     ΔR_ab = R_i_mf(t_a)ᵀ R_i_mf(t_b) = Qᵀ R_aᵀ E_ab R_b Q,   E_ab = R_i_enu(t_a)ᵀ R_i_enu(t_b),
 
-with Q = R_vf_mf and R_i_enu from ERFA (precession-nutation, ERA, polar motion: c2t06a, the same chain
-as the astrometry).  The gyro samples (mean inertial rates in MF over each sample's interval) between
+with Q = R_vf_mf and R_i_enu from ERFA (sky/earth_rotation.py: precession-nutation, ERA, polar motion,
+the same chain as the astrometry).  The gyro samples (mean inertial rates in MF over each sample's interval) between
 two consecutive calibrated frames are preintegrated once with GTSAM (``PreintegratedRotation``: the
 increment ΔR̃ at zero bias and its bias Jacobian J, ``ΔR̃(b) ≈ ΔR̃ Exp(J b)``;
 ``PreintegratedAhrsMeasurements``: its covariance from the rate-noise density), and each interval is a
@@ -19,37 +19,18 @@ Frames across a turn (lost to the stars) are linked by one factor over the whole
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
-import erfa
 import gtsam
 import numpy as np
 
 from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
-from factorgraph_cal.sky import astrometry as am
 
 gr.register_key("m", "mounting R_vf_mf of the IMU", 3, "IMU alignment")
 gr.register_key("g", "gyro bias of the IMU (rad/s, MF)", 3, "IMU alignment")
 MOUNT = gtsam.symbol_shorthand.M  # MOUNT(0): R_vf_mf
 BIAS = gtsam.symbol_shorthand.G  # BIAS(0): the constant gyro bias
-
-
-def R_i_enu(time_utc, site, eop_override=None) -> np.ndarray:
-    """(n, 3, 3) rotations ENU → GCRS at the UTC times: ``R_i_enu = C(t)ᵀ R_enu_itrsᵀ`` with
-    ``C = c2t06a`` (GCRS → ITRS: polar motion, ERA, precession-nutation; EOP from the bundled tables or
-    the session's override)."""
-    t = am.as_utc_time(list(time_utc))
-    eop = am.earth_orientation(t, eop_override)
-    utc1, utc2 = am.utc_parts(t)
-    tt1, tt2 = am.tt_parts(utc1, utc2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", erfa.ErfaWarning)
-        ut11, ut12 = erfa.utcut1(utc1, utc2, eop.dut1_s)
-        c2t = erfa.c2t06a(tt1, tt2, ut11, ut12, eop.xp_arcsec * erfa.DAS2R, eop.yp_arcsec * erfa.DAS2R)
-    R_itrs_enu = am.R_enu_itrs(site.latitude_deg, site.longitude_deg).T
-    return np.swapaxes(c2t, 1, 2) @ R_itrs_enu
 
 
 @dataclass(frozen=True)
