@@ -36,7 +36,7 @@ def calibration_options(args):
                    robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
                    zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction,
                    allow_unestimated=getattr(args, "allow_unestimated", False),
-                   noise_model=getattr(args, "noise_model", "brightness"))
+                   noise_model=getattr(args, "noise_model", "brightness"), imu=not getattr(args, "no_imu", False))
 
 
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")

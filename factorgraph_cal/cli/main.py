@@ -109,6 +109,8 @@ def add_calibration_arguments(c) -> None:
                    help="exclude stars farther from the zenith (default 70° full, 50° paper)")
     c.add_argument("--no-refraction", action="store_true",
                    help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
+    c.add_argument("--no-imu", action="store_true",
+                   help="a session with an IMU: calibrate the cameras only (default: R_vf_mf and the gyro bias too)")
     c.add_argument("--allow-unestimated", action="store_true",
                    help="a camera its stars do not determine is marked \"estimated\": false (its prior) instead of exit 2")
 

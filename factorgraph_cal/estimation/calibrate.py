@@ -38,6 +38,7 @@ from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import checks
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import imu_calibration
 from factorgraph_cal.estimation import noise
 from factorgraph_cal.estimation.noise import noise_model
 from factorgraph_cal.estimation.detections import detection_table
@@ -110,6 +111,7 @@ class Options:
     max_outer: int = 15
     families: tuple = ()  # extra factor families (e.g. IMU alignment)
     allow_unestimated: bool = False  # True: a camera its stars do not determine (checks.py) is marked, not an error
+    imu: bool = True  # a session with an IMU: R_vf_mf and the gyro bias in the same graph (joint mode; --no-imu)
     noise_model: str = "brightness"  # the star noise: by brightness per camera, or "single" (one level for all)
 
 
@@ -349,6 +351,7 @@ class Calibration:
     values: gtsam.Values | None = None  # the solution, for factor families that add variables of their own
     families: list = field(default_factory=list)  # FamilyResult per extra factor family
     virtual_camera: dict | None = None  # the virtual camera's predicted accuracy (analysis.attitude_accuracy)
+    imu: dict | None = None  # the IMU alignment (imu_calibration.imu_results), when the session has an IMU
     converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
     detections: object | None = None  # detections.DetectionTable: one record per identified detection
 
@@ -487,8 +490,12 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         gopt = gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
     else:
         gopt = gr.GraphOptions(True, sigma_c, None)
+    families = tuple(options.families)
+    if options.imu and session.imu is not None and options.mode == "joint":
+        say(f"IMU: R_vf_mf and the gyro bias from {len(session.imu)} gyro samples, in the same graph")
+        families += (imu_calibration.gyro_family(session),)
     problem, f, ex.frames_all_rejected = checks.fit_leaving_out_frames(
-        problem, gopt, say, robust=options.robust, robust_px=options.robust_px, families=options.families,
+        problem, gopt, say, robust=options.robust, robust_px=options.robust_px, families=families,
         max_outer=options.max_outer, noise_model=options.noise_model)
     problem_box[:] = [problem]
     if not options.robust:
@@ -537,6 +544,9 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
                 outliers.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
     outliers.sort()
     detections = detection_table(session, directions, problem, f)  # the record: residuals.csv and later stages
+    fam_results = _family_results(f, order)
+    imu_fam = next((r for r in fam_results if r.name == "imu"), None)
+    imu_section = None if imu_fam is None else imu_calibration.imu_results(imu_fam, frames, say=say)
     return Calibration(
         session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
         frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
@@ -546,7 +556,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         residual_rms_before_px=_rms_px(f.residuals_before, f.weights),
         residual_rms_after_px=_rms_px(f.residuals_after, f.weights),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
-        families=_family_results(f, order),
+        families=fam_results, imu=imu_section,
         converged=f.converged and step1_converged, detections=detections,
     )
 

@@ -98,9 +98,13 @@ class GyroFamily(gr.FactorFamily):
     name = "imu"
     own_noise = True
 
-    def __init__(self, increments: list, nominal_R_vf_mf: np.ndarray, nominal_sigma_rad: float,
+    def __init__(self, increments, nominal_R_vf_mf: np.ndarray, nominal_sigma_rad: float,
                  bias_sigma_rad_s: float):
-        self.increments = list(increments)
+        """``increments``: the GyroIncrements, or a function of the problem giving them (so that a
+        calibration that leaves frames out links the frames it keeps)."""
+        self._for_problem = increments if callable(increments) else None
+        self._cache: dict = {}
+        self.increments = [] if callable(increments) else list(increments)
         self.nominal = np.asarray(nominal_R_vf_mf, dtype=float)
         self.nominal_sigma_rad = float(nominal_sigma_rad)
         self.bias_sigma_rad_s = float(bias_sigma_rad_s)
@@ -109,11 +113,19 @@ class GyroFamily(gr.FactorFamily):
         return [gr.FamilyVariable(MOUNT(0), "R_vf_mf", gtsam.Rot3(self.nominal), (1.0, 1.0, 1.0),
                                   ("rot_x", "rot_y", "rot_z")),
                 # a bias correction's effect on a direction over the longest increment, rad per rad/s
-                gr.FamilyVariable(BIAS(0), "gyro_bias_rad_s", np.zeros(3), (self._longest_s(),) * 3,
+                gr.FamilyVariable(BIAS(0), "gyro_bias_rad_s", np.zeros(3), (self._longest_s(problem),) * 3,
                                   ("x", "y", "z"))]
 
-    def _longest_s(self) -> float:
-        return max((inc.t_b_s - inc.t_a_s for inc in self.increments), default=1.0)
+    def increments_of(self, problem) -> list:
+        if self._for_problem is None:
+            return [inc for inc in self.increments if inc.a < problem.n_frames and inc.b < problem.n_frames]
+        key = tuple(int(f) for f in problem.frame_numbers)
+        if key not in self._cache:
+            self._cache = {key: self._for_problem(problem)}
+        return self._cache[key]
+
+    def _longest_s(self, problem) -> float:
+        return max((inc.t_b_s - inc.t_a_s for inc in self.increments_of(problem)), default=1.0)
 
     def factors(self, problem, options, sigma_scale=1.0):
         g = gtsam.NonlinearFactorGraph()
@@ -121,10 +133,9 @@ class GyroFamily(gr.FactorFamily):
                                     gtsam.noiseModel.Isotropic.Sigma(3, self.nominal_sigma_rad)))
         g.add(gtsam.PriorFactorVector(BIAS(0), np.zeros(3),
                                       gtsam.noiseModel.Isotropic.Sigma(3, max(self.bias_sigma_rad_s, 1e-15))))
-        for inc in self.increments:
-            if inc.a < problem.n_frames and inc.b < problem.n_frames:
-                noise = gtsam.noiseModel.Gaussian.Covariance(inc.covariance * sigma_scale ** 2)
-                g.add(_gyro_factor(inc, noise))
+        for inc in self.increments_of(problem):
+            noise = gtsam.noiseModel.Gaussian.Covariance(inc.covariance * sigma_scale ** 2)
+            g.add(_gyro_factor(inc, noise))
         return g
 
 

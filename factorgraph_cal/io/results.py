@@ -125,6 +125,7 @@ def results_dict(cal) -> dict:
         "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n} for f, R, n in cal.frames],
         "families": [_family_section(fr) for fr in getattr(cal, "families", [])],
         "virtual_camera": getattr(cal, "virtual_camera", None),
+        "imu": getattr(cal, "imu", None),
         "seconds": cal.seconds,
     }
 
@@ -193,6 +194,12 @@ def _accuracy_lines(res: dict) -> list[str]:
     missing = [c["id"] for c in cams if not c.get("estimated", True)]
     if missing:
         L.append(f"NOT ESTIMATED (its stars do not determine it; the values shown are its prior): {', '.join(missing)}")
+    im = res.get("imu")
+    if im:
+        y, sy = im["ypr_deg"], im["ypr_sigma_arcsec"]
+        L.append(f"IMU R_vf_mf ({im['mode']}): ψ {y[0]:.5f}° ± {sy[0]:.1f}″, ϑ {y[1]:.5f}° ± {sy[1]:.1f}″, γ {y[2]:.5f}° "
+                 f"± {sy[2]:.1f}″; gyro bias " + ", ".join(f"{np.degrees(b) * 3600:.4f}" for b in im["gyro_bias_rad_s"])
+                 + f" °/h, the gyros' variance factor {im['gyro_variance_factor']:.3f}")
     vc = res.get("virtual_camera")
     if vc:
         L.append(f"virtual camera attitude (all cameras, the {vc['R']} brightest stars; 1σ, medians over "
