@@ -58,6 +58,14 @@ def test_cli_writes_the_imu_section_and_no_imu_leaves_it_out(imu_night, tmp_path
     assert set(res["imu"]) >= {"rotation_vf_mf", "ypr_deg", "rotation_covariance_rad2", "gyro_bias_rad_s",
                                "gyro_bias_sigma_rad_s", "gyro_variance_factor", "mode", "observability"}
     assert "IMU R_vf_mf (joint)" in (out / "summary.txt").read_text(encoding="utf-8")
+    import yaml
+    chain = yaml.safe_load((out / "camchain.yaml").read_text(encoding="utf-8"))
+    R_vf_mf = np.array(res["imu"]["rotation_vf_mf"])
+    for cam in res["cameras"]:  # Kalibr's T_cam_imu: R_cam_imu = R_vf_camᵀ R_vf_mf
+        entry = next(v for k, v in chain.items() if k.startswith("cam") and v["fgcal_id"] == cam["id"])
+        np.testing.assert_allclose(np.array(entry["T_cam_imu"])[:3, :3], np.array(cam["rotation"]).T @ R_vf_mf,
+                                   atol=1e-12)
+    np.testing.assert_allclose(np.array(chain["fgcal_imu"]["T_imu_vf"])[:3, :3], R_vf_mf.T, atol=1e-12)
     assert main(["calibrate", str(imu_night.path), "-o", str(plain), "--no-report", "--quiet", "--no-imu"]) == 0
     assert json.loads((plain / "results.json").read_text(encoding="utf-8"))["imu"] is None
 

@@ -350,7 +350,16 @@ def camchain_dict(res: dict) -> dict:
             T[:3, :3] = R.T @ prev  # R_cn_cnm1 = R_vf_cnᵀ R_vf_cnm1
             entry["T_cn_cnm1"] = T.tolist()
         prev = R
+        if res.get("imu"):  # Kalibr's camchain-imucam: the IMU → camera transform and the clock shift
+            T = np.eye(4)
+            T[:3, :3] = R.T @ np.array(res["imu"]["rotation_vf_mf"])  # R_cam_imu = R_vf_camᵀ R_vf_mf
+            entry["T_cam_imu"] = T.tolist()
+            entry["timeshift_cam_imu"] = float(res["imu"].get("time_offset_s") or 0.0)
         out[f"cam{n}"] = entry
+    if res.get("imu"):
+        T = np.eye(4)
+        T[:3, :3] = np.array(res["imu"]["rotation_vf_mf"]).T  # R_imu_vf = R_vf_mfᵀ
+        out["fgcal_imu"] = {"T_imu_vf": T.tolist(), "fgcal_mode": res["imu"]["mode"]}
     return out
 
 
