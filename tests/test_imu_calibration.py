@@ -76,3 +76,18 @@ def test_a_static_night_warns_that_the_mounting_is_not_observable(tmp_path):
         cal.calibrate(s, cal.Options())
     text = " ".join(str(x.message) for x in w)
     assert "in MF" in text and "would fix it" in text
+
+
+def test_imu_rows_that_stop_before_the_last_frame_exit_2(imu_night, tmp_path, capsys):
+    """A session whose IMU stops before its last frame: the joint calibration needs every frame inside
+    the IMU's span, so exit 2 naming imu.csv and its last row (and --no-imu still calibrates)."""
+    import shutil
+
+    s = tmp_path / "cut"
+    shutil.copytree(imu_night.path, s)
+    lines = (s / "imu.csv").read_text(encoding="utf-8").splitlines(keepends=True)
+    (s / "imu.csv").write_text("".join(lines[: len(lines) // 2]), encoding="utf-8")
+    assert main(["calibrate", str(s), "-o", str(tmp_path / "out"), "--no-report", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "imu.csv" in err and "row" in err and "Traceback" not in err, err
+    assert main(["calibrate", str(s), "-o", str(tmp_path / "out2"), "--no-report", "--quiet", "--no-imu"]) == 0
