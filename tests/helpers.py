@@ -202,3 +202,26 @@ def paper_problem(duration_s: float = 60.0, seed: int = 5):
     s = sim.simulate(cfg, seed=seed).session
     pb, _ = cal.build_problem(s, am.session_star_directions(s, "full", None))
     return pb
+
+
+def study_within_its_prediction(session_dir, tmp_path, bound: float = 0.25) -> dict:
+    """Calibrate ``session_dir`` and run the study (the commands, as a user would); every configuration's
+    σ_X at R = 5, 10, 17 within ``bound`` of its prediction (the issues' 25 %). Returns σ_X (″) by
+    (configuration, R)."""
+    import csv
+
+    from factorgraph_cal.cli.main import main
+
+    out = Path(tmp_path) / "cal"
+    assert main(["calibrate", str(session_dir), "-o", str(out), "--no-report", "--quiet"]) == 0
+    assert main(["study", str(session_dir), "--calibration", str(out / "results.json"), "--quiet"]) == 0
+    with open(out / "study" / "study.csv", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    checked = 0
+    for r in rows:
+        if int(r["R"]) in (5, 10, 17):
+            ratio = float(r["sigma_arcsec"]) / float(r["predicted_sigma_arcsec"])
+            assert 1 - bound <= ratio <= 1 + bound, (r["configuration"], r["R"], ratio)
+            checked += 1
+    assert checked == 7 * 3
+    return {(r["configuration"], int(r["R"])): float(r["sigma_arcsec"]) for r in rows}

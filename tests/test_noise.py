@@ -5,6 +5,8 @@ on a session to the faint limit (the `faint` preset: centroid σ 0.05 px at Hp 4
 import numpy as np
 import pytest
 
+import helpers
+
 from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.estimation import calibrate as cal
 from factorgraph_cal.estimation import noise
@@ -125,23 +127,8 @@ def test_faint_limit_study_matches_its_prediction(tmp_path):
     25 % of its prediction (the issue's bound; with one noise level the predictions are 3–4× too
     pessimistic, set by the faint stars while the study uses the brightest), and every multi-camera
     configuration is ≥ 3× more accurate than every single camera for R ≥ 6."""
-    import csv
-
-    from factorgraph_cal.cli.main import main
-
     s = sim.write_simulation(sim.simulate(sim.load_config("faint"), seed=3), tmp_path / "s")
-    out = tmp_path / "cal"
-    assert main(["calibrate", str(s), "-o", str(out), "--no-report", "--quiet"]) == 0
-    assert main(["study", str(s), "--calibration", str(out / "results.json"), "--quiet"]) == 0
-    rows = list(csv.DictReader(open(out / "study" / "study.csv", encoding="utf-8")))
-    sigma = {(r["configuration"], int(r["R"])): float(r["sigma_arcsec"]) for r in rows}
-    checked = 0
-    for r in rows:
-        if int(r["R"]) in (5, 10, 17):
-            ratio = float(r["sigma_arcsec"]) / float(r["predicted_sigma_arcsec"])
-            assert 0.75 <= ratio <= 1.25, (r["configuration"], r["R"], ratio)
-            checked += 1
-    assert checked == 7 * 3
+    sigma = helpers.study_within_its_prediction(s, tmp_path)
     singles = [c for c in {k[0] for k in sigma} if "+" not in c]
     multis = [c for c in {k[0] for k in sigma} if "+" in c]
     for R in range(6, 18):

@@ -297,13 +297,7 @@ def test_camera_tables_and_the_written_session_are_checked(tmp_path):
 def test_near_miss_wrong_ids_name_a_neighbour_in_the_same_field():
     """noise.wrong_id_near_fraction = 1: every wrong id is that of the nearest other star detected in the
     same (frame, camera), so it appears twice there; the presets (without the key) draw as before."""
-    cfg = sim_mod.load_config("paper")
-    for p in cfg["position"]:
-        p["duration_s"] = 36.0
-    cfg["noise"]["wrong_id_fraction"] = 0.05
-    cfg["noise"]["wrong_id_near_fraction"] = 1.0
-    s = sim_mod.simulate(cfg, seed=4)
-    d = s.session.detections
+    s, d = _near_miss_session(0.05)
     assert len(s.wrong_rows) >= 30
     for r in s.wrong_rows:
         same = (d.frame == d.frame[r]) & (d.camera == d.camera[r])
@@ -314,19 +308,26 @@ def test_near_miss_wrong_ids_name_a_neighbour_in_the_same_field():
         assert d.star_id[nearest] == d.star_id[r] or nearest in s.wrong_rows
 
 
+def _near_miss_session(wrong_fraction: float, undetected: float | None = None):
+    """The paper preset with 36-s positions, ``wrong_fraction`` wrong ids all near misses (and that share
+    of them undetected ones), seed 4: the simulation and its detections."""
+    cfg = sim_mod.load_config("paper")
+    for p in cfg["position"]:
+        p["duration_s"] = 36.0
+    cfg["noise"]["wrong_id_fraction"] = wrong_fraction
+    cfg["noise"]["wrong_id_near_fraction"] = 1.0
+    if undetected is not None:
+        cfg["noise"]["wrong_id_undetected_fraction"] = undetected
+    s = sim_mod.simulate(cfg, seed=4)
+    return s, s.session.detections
+
+
 def test_undetected_near_miss_wrong_ids_name_the_nearest_catalog_star_not_in_the_field():
     """noise.wrong_id_undetected_fraction = 1 (with wrong_id_near_fraction = 1): every wrong id is that of
     the catalog star nearest to the true one (whole bundled catalog, fainter stars included) that is not
     detected in the same (frame, camera): no duplicate betrays it, and it lies within 1° of the true star
     (Hipparcos holds ≈ 2.9 stars per square degree: a nearest neighbour beyond 1° is a 1e-4 event)."""
-    cfg = sim_mod.load_config("paper")
-    for p in cfg["position"]:
-        p["duration_s"] = 36.0
-    cfg["noise"]["wrong_id_fraction"] = 0.02
-    cfg["noise"]["wrong_id_near_fraction"] = 1.0
-    cfg["noise"]["wrong_id_undetected_fraction"] = 1.0
-    s = sim_mod.simulate(cfg, seed=4)
-    d = s.session.detections
+    s, d = _near_miss_session(0.02, undetected=1.0)
     assert len(s.wrong_rows) >= 10
     for r in s.wrong_rows:
         same = (d.frame == d.frame[r]) & (d.camera == d.camera[r])
@@ -335,10 +336,8 @@ def test_undetected_near_miss_wrong_ids_name_the_nearest_catalog_star_not_in_the
     assert len(offsets_arcsec) == len(s.wrong_rows)
     assert 0 < min(offsets_arcsec) and max(offsets_arcsec) < 3600.0  # a neighbour, not a random star
     # the presets without the key draw as before: a session with the key at 0 is the same session
-    cfg["noise"]["wrong_id_undetected_fraction"] = 0.0
-    s0 = sim_mod.simulate(cfg, seed=4)
-    del cfg["noise"]["wrong_id_undetected_fraction"]
-    s1 = sim_mod.simulate(cfg, seed=4)
+    s0, _ = _near_miss_session(0.02, undetected=0.0)
+    s1, _ = _near_miss_session(0.02)
     assert s0.session.detections.star_id.tolist() == s1.session.detections.star_id.tolist()
 
 

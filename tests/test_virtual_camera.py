@@ -366,7 +366,6 @@ def test_study_with_near_miss_duplicate_ids_matches_its_prediction(tmp_path, cap
     study kept them and reported σ_X of 170–5900″ against predictions of 1–19″ on this session; now
     every configuration's σ_X at R = 5, 10, 17 is within 25 % of its prediction (the issue's bound;
     measured worst 24 %, cam3 at R = 17, the single camera's one-σ pessimism of issue 18)."""
-    import csv
 
     cfg = sim.load_config("paper")
     cfg["noise"]["wrong_id_fraction"] = 0.02
@@ -376,17 +375,7 @@ def test_study_with_near_miss_duplicate_ids_matches_its_prediction(tmp_path, cap
     from factorgraph_cal.io.session import duplicate_id_mask
 
     assert duplicate_id_mask(det.frame, det.camera, det.star_id).sum() >= 100  # the near misses made duplicates
-    out = tmp_path / "cal"
-    assert main(["calibrate", str(s), "-o", str(out), "--no-report", "--quiet"]) == 0
-    assert main(["study", str(s), "--calibration", str(out / "results.json"), "--quiet"]) == 0
-    rows = list(csv.DictReader(open(out / "study" / "study.csv", encoding="utf-8")))
-    checked = 0
-    for r in rows:
-        if int(r["R"]) in (5, 10, 17):
-            ratio = float(r["sigma_arcsec"]) / float(r["predicted_sigma_arcsec"])
-            assert 0.75 <= ratio <= 1.25, (r["configuration"], r["R"], ratio)
-            checked += 1
-    assert checked == 7 * 3
+    helpers.study_within_its_prediction(s, tmp_path)
 
 
 # ----------------------------------------------------------------------------- issue 18: screening, noise model
