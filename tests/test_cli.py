@@ -1,5 +1,6 @@
 """The fgcal command line."""
 
+import os
 import subprocess
 import sys
 
@@ -144,8 +145,14 @@ def test_sigterm_during_calibrate_leaves_nothing_half_written(tmp_path):
             interrupted += 1
             assert "interrupted" in err and "Traceback" not in err, err
             assert not out.exists() and not rrd.exists()
-        elif p.returncode == -signal.SIGTERM:  # killed while the interpreter started: nothing was begun
-            assert not out.exists() and not rrd.exists()
+        elif p.returncode == -signal.SIGTERM:
+            # killed before fgcal's handler was in place (the interpreter starting: nothing begun) or after it
+            # was gone (the interpreter exiting, the run done: every output whole, no staging left)
+            if out.exists():
+                assert (out / "results.json").is_file() and rrd.is_file(), (delay, sorted(os.listdir(out)))
+                assert not [x for x in os.listdir(out) if x.startswith(".fgcal-stage")], delay
+            else:
+                assert not rrd.exists()
         else:
             assert p.returncode == 0, err
             assert (out / "results.json").is_file() and rrd.is_file()
