@@ -148,7 +148,7 @@ def _into_calibration_key(fg, f, calibration_key):
 # ============================================================================ a family linking consecutive frames
 
 
-def _right_jacobian_inverse(theta: np.ndarray) -> np.ndarray:
+def right_jacobian_inverse(theta: np.ndarray) -> np.ndarray:
     """``J_r⁻¹(θ) = I + ½[θ×] + (1/θ² − (1 + cos θ)/(2θ sin θ)) [θ×]²`` (SO(3))."""
     th = float(np.linalg.norm(theta))
     W = skew(theta)
@@ -167,7 +167,7 @@ def relative_rotation_error(dR_meas, R_a, R_b, R_vf_mf, jacobians: bool = False)
     e = gtsam.Rot3.Logmap(gtsam.Rot3(dR_meas.T @ M))
     if not jacobians:
         return e, None
-    Jri = _right_jacobian_inverse(e)
+    Jri = right_jacobian_inverse(e)
     return e, (-Jri @ M.T @ Q.T, Jri @ Q.T, Jri @ (np.eye(3) - M.T))
 
 

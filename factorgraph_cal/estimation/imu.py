@@ -85,8 +85,8 @@ def gyro_error(inc: GyroIncrement, R_a, R_b, Q, bias, jacobians: bool = False):
     e, J = fm.relative_rotation_error(D, inc.E_ab.T @ R_a, R_b, Q, jacobians=jacobians)
     if not jacobians:
         return e, None
-    J_l_inv = fm._right_jacobian_inverse(-e)  # J_l⁻¹(θ) = J_r⁻¹(−θ)
-    J_r_Jb = np.linalg.inv(fm._right_jacobian_inverse(Jb))
+    J_l_inv = fm.right_jacobian_inverse(-e)  # J_l⁻¹(θ) = J_r⁻¹(−θ)
+    J_r_Jb = np.linalg.inv(fm.right_jacobian_inverse(Jb))
     return e, (*J, -J_l_inv @ J_r_Jb @ inc.J_bias)
 
 
