@@ -361,12 +361,12 @@ def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
     bright = np.where(np.isfinite(bright), bright, bright_cat)
     out = {}
     frames = det.frame[rows]
-    for f in np.unique(frames[ok]):
-        k = np.flatnonzero(ok & (frames == f))
-        k = k[np.argsort(rows[k], kind="stable")]  # detection order, then brightest first
-        k = k[np.argsort(-bright[k], kind="stable")]
-        r = rows[k]
-        out[int(f)] = FrameStars(int(f), det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k], bright_cat[k])
+    sel = np.flatnonzero(ok)
+    sel = sel[np.lexsort((rows[sel], -bright[sel], frames[sel]))]  # by frame, brightest first, then detection order
+    cuts = np.flatnonzero(np.diff(frames[sel])) + 1
+    for k in np.split(sel, cuts) if len(sel) else []:
+        f, r = int(frames[k[0]]), rows[k]
+        out[f] = FrameStars(f, det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k], bright_cat[k])
     return out
 
 
