@@ -68,6 +68,67 @@ def test_gyro_factor_jacobians_against_central_differences():
     np.testing.assert_allclose(J[3], num, rtol=1e-5, atol=1e-8)
 
 
+def test_scale_and_clock_offset_jacobians_against_central_differences():
+    """The corrected increment D = Exp(−ω_a δt) ΔR̃ Exp(J_b b + J_s s) Exp(ω_b δt) at a nonzero point
+    (b, s, δt all ≠ 0, so every term of ∂e/∂· is exercised): J_bias, J_scale, J_dt against central
+    differences (steps 1e-8 rad/s, 1e-7, 1e-6 s; truncation ≪ the 1e-6 relative tolerance)."""
+    rng = np.random.default_rng(5)
+    Ra, Rb, Q = (ro.exp_so3(rng.normal(size=3)) for _ in range(3))
+    inc = imu.GyroIncrement(0, 1, 0.0, 12.0, ro.exp_so3(rng.normal(scale=0.5, size=3)),
+                            -12 * np.eye(3) + 0.1 * rng.normal(size=(3, 3)), np.eye(3) * 1e-12,
+                            ro.exp_so3(rng.normal(scale=1e-3, size=3)), 2.0 * rng.normal(size=(3, 3)),
+                            rng.normal(scale=0.05, size=3), rng.normal(scale=0.05, size=3))
+    b, s, dt = rng.normal(scale=1e-6, size=3), rng.normal(scale=1e-5, size=3), 0.004
+    _, J = imu.gyro_error(inc, Ra, Rb, Q, b, jacobians=True, scale=s, dt_s=dt)
+    err = lambda b_, s_, dt_: imu.gyro_error(inc, Ra, Rb, Q, b_, scale=s_, dt_s=dt_)[0]  # noqa: E731
+    for slot, h, shift in ((3, 1e-8, lambda d: (b + d, s, dt)), (4, 1e-7, lambda d: (b, s + d, dt))):
+        num = np.column_stack([(err(*shift(h * np.eye(3)[k])) - err(*shift(-h * np.eye(3)[k]))) / (2 * h)
+                               for k in range(3)])
+        np.testing.assert_allclose(J[slot], num, rtol=1e-6, atol=1e-9)
+    num = (err(b, s, dt + 1e-6) - err(b, s, dt - 1e-6)) / 2e-6
+    np.testing.assert_allclose(J[5][:, 0], num, rtol=1e-6, atol=1e-9)
+
+
+def _varying_rates(seed=3, T=20.0, dt=0.01):
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, T + dt / 2, dt)
+    w = np.column_stack([0.3 * np.sin(t), 0.2 * np.cos(0.5 * t), 0.1 + 0.05 * t]) + rng.normal(scale=1e-3,
+                                                                                             size=(len(t), 3))
+    return t, w, np.array([0.005, 3.333, 7.0, 12.5, 19.995])  # frame times inside samples: split pieces
+
+
+def test_numpy_preintegration_equals_gtsams():
+    """The vectorized preintegration (prefix_increments) against GTSAM's PreintegratedRotation (ΔR̃, J_b)
+    and PreintegratedAhrsMeasurements (covariance) on rates that vary sample to sample, frame times
+    splitting samples: 1e-12 (rad, rad per rad/s, relative) — float64 rounding over 2000 pieces."""
+    t, w, tf = _varying_rates()
+    Ri = np.array([np.eye(3)] * len(tf))
+    for a, g in zip(imu.preintegrate(t, w, tf, range(len(tf)), Ri, 1e-4),
+                    imu.preintegrate(t, w, tf, range(len(tf)), Ri, 1e-4, engine="gtsam")):
+        assert np.max(np.abs(a.delta_R - g.delta_R)) < 1e-12
+        assert np.max(np.abs(a.J_bias - g.J_bias)) < 1e-12
+        assert np.max(np.abs(a.covariance - g.covariance)) < 1e-12 * np.max(g.covariance)
+    with pytest.raises(ValueError, match="engine"):
+        imu.preintegrate(t, w, tf, range(len(tf)), Ri, 1e-4, engine="fortran")
+
+
+def test_scale_jacobian_against_integrating_scaled_rates():
+    """J_s (no GTSAM counterpart) against integrating ω̃ ∓ h ω̃ on one axis: the increment's right
+    perturbation per unit scale error, step 1e-6 (truncation ~1e-12 against J_s ~ 1), 1e-8 absolute."""
+    t, w, tf = _varying_rates()
+    Ri = np.array([np.eye(3)] * len(tf))
+    base = imu.preintegrate(t, w, tf, range(len(tf)), Ri, 1e-4)
+    h = 1e-6
+    for ax in range(3):
+        s = np.zeros(3)
+        s[ax] = h
+        plus = imu.preintegrate(t, w - s * w, tf, range(len(tf)), Ri, 1e-4)
+        minus = imu.preintegrate(t, w + s * w, tf, range(len(tf)), Ri, 1e-4)
+        for inc, p_, m_ in zip(base, plus, minus):
+            num = (ro.log_so3(inc.delta_R.T @ p_.delta_R) - ro.log_so3(inc.delta_R.T @ m_.delta_R)) / (2 * h)
+            np.testing.assert_allclose(inc.J_scale[:, ax], num, atol=1e-8)
+
+
 @pytest.fixture(scope="module")
 def night():
     """The paper preset with 60-s positions (4 positions: turns about the vertical and a horizontal axis)

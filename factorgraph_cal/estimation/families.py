@@ -216,3 +216,52 @@ def _relative_rotation_factor(ka: int, kb: int, kq: int, dR: np.ndarray, noise) 
         return e
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector([ka, kb, kq]), error)
+
+
+# ============================================================================ factors evaluated together
+
+
+class BatchedFactors:
+    """Many factors of one kind (rows) as GTSAM CustomFactors whose errors and Jacobians are computed for
+    all rows at once — ``evaluate(inputs, jacobians)`` with ``inputs`` {key: value as an array (a Rot3's
+    matrix)} giving e (N, m) and, if asked, one (N, m, d) Jacobian per key position of the rows — the first
+    time a row asks at a point; every other row then takes its part, once, if its own keys hold the same
+    values (else it computes again: a row is never answered from another point)."""
+
+    def __init__(self, row_keys: list, rotation_keys: set, evaluate):
+        self.row_keys = [list(k) for k in row_keys]
+        self.rotation_keys = set(rotation_keys)
+        self.evaluate = evaluate
+        self.keys = sorted({k for row in self.row_keys for k in row})
+        self.inputs, self.e, self.J = None, None, None
+        self.fresh = np.zeros(len(self.row_keys), dtype=bool)
+
+    def _read(self, values, key) -> np.ndarray:
+        return values.atRot3(key).matrix() if key in self.rotation_keys else values.atVector(key)
+
+    def _compute(self, values, jacobians: bool) -> None:
+        self.inputs = {k: self._read(values, k) for k in self.keys}
+        self.e, self.J = self.evaluate(self.inputs, jacobians)
+        self.fresh[:] = True
+
+    def _answers(self, j: int, values, jacobians: bool) -> bool:
+        if not self.fresh[j] or (jacobians and self.J is None):
+            return False
+        return all((self._read(values, k) == self.inputs[k]).all() for k in self.row_keys[j])
+
+    def factors(self, noises) -> list:
+        """One gtsam.CustomFactor per row (``noises``: its noise model)."""
+        return [gtsam.CustomFactor(noise, gtsam.KeyVector(keys), self._callback(j))
+                for j, (keys, noise) in enumerate(zip(self.row_keys, noises))]
+
+    def _callback(self, j: int):
+        def error(this, values, H):
+            if not self._answers(j, values, H is not None):
+                self._compute(values, H is not None)
+            self.fresh[j] = False
+            if H is not None:
+                for p, J in enumerate(self.J):
+                    H[p] = J[j]
+            return self.e[j]
+
+        return error
