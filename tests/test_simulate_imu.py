@@ -251,3 +251,80 @@ def test_imu_configuration_errors_and_unknown_keys_are_named():
         sm.simulate(sm.merge_config(cfg, {"imu": {"ypr_deg": [1.0, 2.0]}}), seed=1)
     with pytest.warns(sm.ConfigWarning, match=r"unknown key\(s\) imu.rate"):
         sm.simulate(sm.merge_config(cfg, {"imu": {"rate": 50.0}}), seed=1)
+
+
+def _short(extra: dict | None = None, scene: dict | None = None) -> dict:
+    cfg = sm.load_preset("paper-imu")
+    for p in cfg["position"]:
+        p["duration_s"] = 120.0
+    cfg["scene"].update(scene or {})
+    cfg["imu"].update(extra or {})
+    return cfg
+
+
+def test_a_clock_offset_stamps_the_same_samples_later():
+    """clock_offset_s = 5 ms: the same samples (gyro and accelerometer values bit for bit), each stamped
+    5000 µs later; session.toml's [imu] gets time_offset_sigma_s, truth.toml the offset."""
+    base = sm.simulate(_short(), seed=3).session
+    late = sm.simulate(_short({"clock_offset_s": 0.005, "time_offset_sigma_s": 0.02}), seed=3).session
+    np.testing.assert_array_equal(late.imu.gyro_rad_s, base.imu.gyro_rad_s)
+    np.testing.assert_array_equal(late.imu.acc_m_s2, base.imu.acc_m_s2)
+    dt = (am.as_utc_time(list(late.imu.time_utc[:50])) - am.as_utc_time(list(base.imu.time_utc[:50]))).to_value(u.s)
+    np.testing.assert_allclose(dt, 0.005, atol=1e-9)  # µs-exact strings; astropy's difference to 1 ns
+    assert late.imu.config.time_offset_sigma_s == 0.02 and late.imu.config.time_offset_s == 0.0
+    assert late.truth.extra["imu"]["time_offset_s"] == 0.005 and "time_offset_s" not in base.truth.extra["imu"]
+    with pytest.raises(sm.ConfigError, match="clock_offset_s"):
+        sm.simulate(_short({"clock_offset_s": 2.0}), seed=3)
+
+
+def test_a_rocking_mount_moves_the_frames_and_the_gyros_follow():
+    """scene.wobble_deg 0.3 over 40 s: the frames' true attitudes are R_p Exp(a sin(2π n τ) e_x) (at most
+    0.3° from R_p, 0 at a position's ends), and the gyros, integrated with every error off, reach them
+    (as test_integrated_gyro_reproduces_the_frames_true_attitudes, 1e-9 rad)."""
+    off = {k: 0.0 for k in ERRORS_OFF["imu"]}
+    sim = sm.simulate(_short(off, {"wobble_deg": 0.3, "wobble_period_s": 40.0}), seed=1)
+    s = sim.session
+    tr = sim.imu.trajectory
+    truth = {f.frame: f.R_enu_vf for f in s.truth.frames}
+    dev = [np.degrees(rotations.angle_rad(tr.R_enu_vf_pos[p].T @ truth[f]))
+           for f, p in zip(s.frames.frame.tolist(), s.frames.position.tolist())]
+    assert 0.2 < max(dev) <= 0.3 + 1e-9
+    first = [k for k in range(len(dev)) if k == 0 or s.frames.position[k] != s.frames.position[k - 1]]
+    assert max(dev[k] for k in first) < 1e-9
+    R_vf_mf = _R_vf_mf(sim)
+    dt = _dt_s(sim)
+    E = rotations.exp_so3(s.imu.gyro_rad_s * dt[:, None])
+    t_first = am.as_utc_time(s.imu.time_utc[0]) - dt[0] * u.s
+    R = er.R_i_enu(t_first, SITE)[0] @ truth[0] @ R_vf_mf
+    frame_at = dict(zip(s.frames.time_utc, s.frames.frame.tolist()))
+    errs = []
+    for k, time_utc in enumerate(s.imu.time_utc):
+        R = R @ E[k]
+        if time_utc in frame_at:
+            R_i_enu_k = er.R_i_enu(am.as_utc_time(time_utc), SITE)[0]
+            errs.append(rotations.angle_rad(truth[frame_at[time_utc]].T @ R_i_enu_k.T @ R @ R_vf_mf.T))
+    assert len(errs) == len(truth) and max(errs) < 1e-9
+
+
+def test_a_walking_bias_has_the_stated_instability():
+    """gyro_bias_instability_rad_s q: truth.toml's bias at the frames steps by q √Δt per axis between
+    frames (12 s apart: the sample RMS of 3 × 43 steps within 25 % of q √12)."""
+    q = 2e-9
+    sim = sm.simulate(_short({"gyro_bias_instability_rad_s": q}), seed=4)
+    b = np.array(sim.session.truth.extra["imu"]["gyro_bias_at_frames_rad_s"])
+    assert b.shape == (len(sim.session.frames), 3)
+    same = np.diff(sim.session.frames.position) == 0
+    steps = np.diff(b, axis=0)[same]
+    assert abs(np.sqrt(np.mean(steps ** 2)) / (q * np.sqrt(12.0)) - 1) < 0.25
+    assert sim.session.imu.config.gyro_bias_instability_rad_s == q
+
+
+def test_another_night_of_the_same_unit_keeps_the_imus_mounting(tmp_path):
+    from factorgraph_cal.simulation.unit import unit_config
+
+    first = sm.write_simulation(sm.simulate(_short(), seed=1), tmp_path / "n1")
+    cfg = _short()
+    cfg["imu"]["ypr_deg"] = [10.0, 1.0, 2.0]  # not this unit's: --unit replaces it with the first night's
+    second = sm.simulate(unit_config(cfg, first / "truth.toml"), seed=2).session
+    R1 = np.array(read_session(first).truth.extra["imu"]["rotation_vf_mf"])
+    np.testing.assert_allclose(np.array(second.truth.extra["imu"]["rotation_vf_mf"]), R1, atol=1e-14)

@@ -14,14 +14,15 @@ Samples at ``t_k`` (``imu.rate_hz``, from ``IMU_MARGIN_S`` before the first fram
 frames' times are sample times when the rate divides the frame period), each the mean over ``(t_{k−1}, t_k]``:
 
     ω_k = Log(R_i_mf(t_{k−1})ᵀ R_i_mf(t_k)) / Δt_k                  (exact: Π Exp(ω_k Δt_k) = R_i_mf(t_0)ᵀ R_i_mf(t_K))
-    ω̃_k = (1 + s_g) ⊙ ω_k + b_g + N_g / √Δt_k · ξ_k                 (scale factor s_g, bias b_g, angle random walk)
+    ω̃_k = (1 + s_g) ⊙ ω_k + b_g(t_k) + N_g / √Δt_k · ξ_k            (scale factor s_g, bias b_g, angle random walk)
     f̃_k = ½ (R_mf_enu(t_{k−1}) + R_mf_enu(t_k)) (0, 0, g) + b_a + N_a / √Δt_k · ζ_k
 
 g is the normal gravity at the site (gravitation and the centrifugal term together, along the geodetic
 up; the deflection of the vertical left out); the IMU sits at the mount's centre of rotation, so turns add
 no linear acceleration; the mean over an interval is the trapezoid of its ends (exact at rest, ≈ 1e-7 m/s²
 during a 3 °/s turn).  s_g ~ N(0, (gyro_scale_sigma_ppm 1e-6)²), b_g ~ N(0, gyro_bias_sigma_rad_s²) and
-b_a ~ N(0, accel_bias_sigma_m_s2²) per axis, constant over the night; ξ, ζ ~ N(0, I).  All are drawn, in
+b_a ~ N(0, accel_bias_sigma_m_s2²) per axis, constant over the night (with ``gyro_bias_instability_rad_s``
+q > 0 the gyro bias walks: ``b_g(t_k) = b_g + q Σ_{j≤k} √Δt_j η_j``, η ~ N(0, I) drawn after ξ, ζ); ξ, ζ ~ N(0, I).  All are drawn, in
 that order, from the IMU's own generator ``default_rng([seed, IMU_STREAM])`` whatever the sigmas are, so
 the stars of a session are those of the same configuration without ``[imu]``, and setting one error to 0
 leaves the others as they were.  Written values are rounded to ``GYRO_DIGITS`` / ``ACC_DIGITS``
@@ -49,7 +50,9 @@ IMU_MARGIN_S = 1.0  # the IMU records from this long before the first frame to t
 MAX_IMU_SAMPLES = 10_000_000  # a night of 8 h at 100 Hz is 2.9 M
 #: the ``[imu]`` keys of a simulation configuration (presets/paper-imu.toml)
 CONFIG_KEYS = ("rate_hz", "ypr_deg", "nominal_ypr_deg", "nominal_sigma_deg", "gyro_noise_rad_s_sqrt_hz",
-               "gyro_bias_sigma_rad_s", "gyro_scale_sigma_ppm", "accel_noise_m_s2_sqrt_hz", "accel_bias_sigma_m_s2")
+               "gyro_bias_sigma_rad_s", "gyro_scale_sigma_ppm", "accel_noise_m_s2_sqrt_hz", "accel_bias_sigma_m_s2",
+               "clock_offset_s", "time_offset_sigma_s",  # optional (0: no offset, not estimated)
+               "gyro_bias_instability_rad_s")  # optional (0: a constant bias)
 
 
 class ImuConfigError(ValueError):
@@ -67,6 +70,8 @@ class MountTrajectory:
     start_s: np.ndarray  # (P,)
     end_s: np.ndarray  # (P,)
     R_enu_vf_pos: np.ndarray  # (P, 3, 3)
+    wobble_rad: float = 0.0  # the mount's wobble about VF x during a position (amplitude)
+    wobble_period_s: float = 60.0
 
     @property
     def turn_rotvec_vf(self) -> np.ndarray:
@@ -84,6 +89,13 @@ class MountTrajectory:
         t = np.atleast_1d(np.asarray(t_s, dtype=float))
         p = np.clip(np.searchsorted(self.start_s, t, side="right") - 1, 0, len(self.start_s) - 1)
         out = self.R_enu_vf_pos[p].copy()
+        if self.wobble_rad > 0:  # R_p Exp(w(t) e_x), w = a sin(2π n τ), n whole periods: 0 at both ends
+            inside = np.flatnonzero((t >= self.start_s[p]) & (t <= self.end_s[p]))
+            pi = p[inside]
+            dur = self.end_s[pi] - self.start_s[pi]
+            n = np.maximum(1, np.round(dur / self.wobble_period_s))
+            w = self.wobble_rad * np.sin(2 * np.pi * n * (t[inside] - self.start_s[pi]) / np.where(dur > 0, dur, 1))
+            out[inside] = out[inside] @ rotations.exp_so3(w[:, None] * np.array([1.0, 0.0, 0.0]))
         turning = np.flatnonzero((t > self.end_s[p]) & (p < len(self.start_s) - 1))
         if turning.size:
             pt = p[turning]
@@ -93,12 +105,17 @@ class MountTrajectory:
         return out
 
 
-def mount_trajectory(durations_s, turn_s: float, R_enu_vf_pos) -> MountTrajectory:
+def mount_trajectory(durations_s, turn_s: float, R_enu_vf_pos, wobble_deg: float = 0.0,
+                     wobble_period_s: float = 60.0) -> MountTrajectory:
     """The positions of ``simulate._timeline``: position p from ``t0_p`` for ``duration_s``, then a turn of
-    ``turn_s``: ``t0_{p+1} = t0_p + duration_p + turn_s``, ``t0_0 = 0``."""
+    ``turn_s``: ``t0_{p+1} = t0_p + duration_p + turn_s``, ``t0_0 = 0``; ``wobble_deg`` > 0: the mount
+    rocks about VF x during the positions, ``a sin(2π n τ)`` over the position (n ≈ duration / period
+    whole periods, so the wobble is 0 where the turns start and end) — the frames then see a varying
+    rate, which makes a clock offset between the IMU and the frames observable."""
     d = np.asarray(durations_s, dtype=float)
     start = np.concatenate([[0.0], np.cumsum(d + turn_s)[:-1]])
-    return MountTrajectory(start, start + d, np.asarray(R_enu_vf_pos, dtype=float).reshape(-1, 3, 3))
+    return MountTrajectory(start, start + d, np.asarray(R_enu_vf_pos, dtype=float).reshape(-1, 3, 3),
+                           float(np.radians(wobble_deg)), float(wobble_period_s))
 
 
 # ============================================================================ measurements
@@ -163,15 +180,21 @@ def _num(cfg: dict, key: str, lo: float = 0.0, positive: bool = False) -> float:
     return float(v)
 
 
-def simulate_imu(imu_cfg: dict, trajectory: MountTrajectory, start_iso: str, site, first_frame_s: float,
-                 last_frame_s: float, seed: int) -> ImuSimulation:
+def simulate_imu(imu_cfg: dict, trajectory: MountTrajectory, start_iso: str, site, frame_offsets_s,
+                 seed: int) -> ImuSimulation:
     """imu.csv and the [imu] tables for the configuration's ``[imu]`` table ``imu_cfg`` (module docstring);
-    ``start_iso``: the canonical ``scene.start_utc``; the frames span ``[first_frame_s, last_frame_s]``."""
+    ``start_iso``: the canonical ``scene.start_utc``; ``frame_offsets_s``: the frames' times from it."""
+    first_frame_s, last_frame_s = float(frame_offsets_s[0]), float(frame_offsets_s[-1])
     if not isinstance(imu_cfg, dict):
         raise ImuConfigError(f"simulation config: key 'imu' expected a table, got {imu_cfg!r}")
     rate = _num(imu_cfg, "rate_hz", positive=True)
     sig = {k: _num(imu_cfg, k) for k in ("nominal_sigma_deg", "gyro_noise_rad_s_sqrt_hz", "gyro_bias_sigma_rad_s",
                                          "gyro_scale_sigma_ppm", "accel_noise_m_s2_sqrt_hz", "accel_bias_sigma_m_s2")}
+    clock = {k: _num(imu_cfg, k) if k in imu_cfg else 0.0 for k in ("time_offset_sigma_s", "gyro_bias_instability_rad_s")}
+    clock["clock_offset_s"] = float(imu_cfg.get("clock_offset_s", 0.0))
+    if not (np.isfinite(clock["clock_offset_s"]) and abs(clock["clock_offset_s"]) < IMU_MARGIN_S):
+        raise ImuConfigError(f"simulation config: key 'imu.clock_offset_s' expected a number of seconds within "
+                             f"±{IMU_MARGIN_S:g} (the IMU's margin around the frames), got {imu_cfg['clock_offset_s']!r}")
     R_vf_mf = rotations.matrix_from_ypr_deg(_vec(imu_cfg, "ypr_deg", 3))
     nominal_ypr = _vec(imu_cfg, "nominal_ypr_deg", 3)
 
@@ -207,20 +230,31 @@ def simulate_imu(imu_cfg: dict, trajectory: MountTrajectory, start_iso: str, sit
     b_a = sig["accel_bias_sigma_m_s2"] * rng.standard_normal(3)
     xi = rng.standard_normal((n, 3))
     zeta = rng.standard_normal((n, 3))
-    gyro = (1.0 + scale) * omega_mf_rad_s + b_g + (sig["gyro_noise_rad_s_sqrt_hz"] / np.sqrt(dt_s))[:, None] * xi
+    q = clock["gyro_bias_instability_rad_s"]
+    b_t = b_g[None, :]  # the bias over each sample: constant, or b_g + q W(t) (drawn last, only when asked)
+    if q > 0:
+        b_t = b_g + q * np.cumsum(np.sqrt(dt_s)[:, None] * rng.standard_normal((n, 3)), axis=0)
+    gyro = (1.0 + scale) * omega_mf_rad_s + b_t + (sig["gyro_noise_rad_s_sqrt_hz"] / np.sqrt(dt_s))[:, None] * xi
     acc = f_mf_m_s2 + b_a + (sig["accel_noise_m_s2_sqrt_hz"] / np.sqrt(dt_s))[:, None] * zeta
 
     config = ImuConfig(
         rate_hz=rate, nominal=NominalOrientation("ypr_deg", tuple(float(v) for v in nominal_ypr)),
         nominal_sigma_deg=sig["nominal_sigma_deg"], gyro_noise_rad_s_sqrt_hz=sig["gyro_noise_rad_s_sqrt_hz"],
-        gyro_bias_sigma_rad_s=sig["gyro_bias_sigma_rad_s"], gyro_bias_instability_rad_s=0.0,
+        gyro_bias_sigma_rad_s=sig["gyro_bias_sigma_rad_s"], gyro_bias_instability_rad_s=q,
         gyro_scale_sigma_ppm=sig["gyro_scale_sigma_ppm"], accel_noise_m_s2_sqrt_hz=sig["accel_noise_m_s2_sqrt_hz"],
-        accel_bias_sigma_m_s2=sig["accel_bias_sigma_m_s2"], time_offset_s=0.0, time_offset_sigma_s=0.0)
-    imu = Imu(canonical_utc(start_iso, t_us[1:]), round_significant(gyro, GYRO_DIGITS),
+        accel_bias_sigma_m_s2=sig["accel_bias_sigma_m_s2"], time_offset_s=0.0,
+        time_offset_sigma_s=clock["time_offset_sigma_s"])
+    # the IMU's clock runs clock_offset_s ahead of the frames': a sample taken at t is stamped t + offset
+    stamp_us = t_us[1:] + int(round(clock["clock_offset_s"] * 1e6))
+    imu = Imu(canonical_utc(start_iso, stamp_us), round_significant(gyro, GYRO_DIGITS),
               round_significant(acc, ACC_DIGITS), config=config, t_s=(t_us[1:] - t_us[1]) * 1e-6)
     truth_table = {"rotation_vf_mf": [[float(v) for v in row] for row in R_vf_mf],
                    "gyro_bias_rad_s": [float(v) for v in b_g], "accel_bias_m_s2": [float(v) for v in b_a],
-                   "gyro_scale_ppm": [float(v) for v in scale * 1e6]}
+                   "gyro_scale_ppm": [float(v) for v in scale * 1e6],
+                   **({"time_offset_s": round(clock["clock_offset_s"], 6)} if clock["clock_offset_s"] else {})}
+    if q > 0:  # the walk at the frames (the sample holding each frame time)
+        k_at = np.clip(np.searchsorted(t_s[1:], np.asarray(frame_offsets_s, dtype=float), side="left"), 0, n - 1)
+        truth_table["gyro_bias_at_frames_rad_s"] = [[float(v) for v in row] for row in b_t[k_at]]
     settings = {"stream": [int(seed), IMU_STREAM], "gravity_m_s2": g, "turn_profile": "cosine",
                 "margin_s": IMU_MARGIN_S, "gyro_digits": GYRO_DIGITS, "acc_digits": ACC_DIGITS}
     return ImuSimulation(imu, truth_table, settings, trajectory, t_s)

@@ -171,7 +171,8 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
 
 
 OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction", "noise.wrong_id_undetected_fraction",
-                 "imu"}  # read with a default, absent from presets
+                 "imu", "scene.wobble_deg", "scene.wobble_period_s", "imu.clock_offset_s", "imu.time_offset_sigma_s",
+                 "imu.gyro_bias_instability_rad_s"}  # read with a default, absent from presets
 MAX_IMAGE_BYTES = 4_000_000_000  # rendered frames are kept in memory until written: a sixth of this machine
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
@@ -365,6 +366,9 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         R_enu_vf_pos.append(rotations.matrix_from_ypr_deg([_num(w, f"position[{k}].heading_deg"),
                                                            _num(w, f"position[{k}].tilt_deg"), 0.0]))
 
+    trajectory = _trajectory(cfg, R_enu_vf_pos)
+    R_frames = ([R_enu_vf_pos[p] for p in frame_position] if trajectory.wobble_rad == 0
+                else list(trajectory.R_enu_vf(offsets)))  # the mount's attitude at each frame
     rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": [], "x_true": [], "y_true": []}
     for p, R_enu_vf in enumerate(R_enu_vf_pos):
         fidx = np.flatnonzero(frame_position == p)
@@ -391,7 +395,7 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
             sel = frame_index == fi
             s_f, stars_f, zok_f = s_enu[sel], star_index[sel], z_ok[sel]
             for c in truth_cams:
-                s_cam = s_f @ (R_enu_vf @ c.R_vf_cam)  # rows: (R_enu_vf R_vf_cam)ᵀ s_enu
+                s_cam = s_f @ (R_frames[fi] @ c.R_vf_cam)  # rows: (R_enu_vf R_vf_cam)ᵀ s_enu
                 keep = (s_cam[:, 2] > 0) & zok_f
                 s_cam, stars = s_cam[keep], stars_f[keep]
                 common = noise["image_motion_common_arcsec"] * ARCSEC_RAD * rng.standard_normal(2)
@@ -457,12 +461,12 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                     np.full(len(timeline), _num(cfg, "scene.exposure_s", lo=0)), frame_position)
     # canonical time strings, as the reader would produce them
     frames = Frames(frames.frame, tuple(parse_utc(t)[0] for t in frames.time_utc), frames.exposure_s, frames.position)
-    imu = _simulate_imu(cfg, R_enu_vf_pos, start_iso, site, offsets, seed) if "imu" in cfg else None
+    imu = _simulate_imu(cfg, trajectory, start_iso, site, offsets, seed) if "imu" in cfg else None
     truth = Truth(
         cameras=tuple(TruthCamera(c.id, _rows(c.R_vf_cam), float(c.intrinsics.focal_length_mm),
                                   (float(c.intrinsics.x0_px), float(c.intrinsics.y0_px)),
                                   (float(c.intrinsics.k1), float(c.intrinsics.k2))) for c in truth_cams),
-        frames=tuple(TruthFrame(int(frame_numbers[i]), _rows(R_enu_vf_pos[frame_position[i]]))
+        frames=tuple(TruthFrame(int(frame_numbers[i]), _rows(R_frames[i]))
                      for i in range(len(timeline))),
         extra={"simulation": {"seed": int(seed), "preset_name": str(_get(cfg, "scene.name")),
                               "images": bool(images), "noise": {k: float(v) for k, v in noise.items()},
@@ -478,18 +482,24 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     return Simulation(session, image_arrays, truth_cams, wrong, imu)
 
 
-def _simulate_imu(cfg: dict, R_enu_vf_pos, start_iso: str, site: Site, offsets, seed: int):
-    """The IMU of an ``[imu]`` table (simulation.imu): the mount's trajectory through the positions of
-    ``_timeline``, static while the frames are taken, turning between them."""
+def _trajectory(cfg: dict, R_enu_vf_pos) -> "imu_sim.MountTrajectory":
+    """The mount through the positions of ``_timeline``, static while the frames are taken (or rocking by
+    ``scene.wobble_deg`` over ``scene.wobble_period_s``), turning between them."""
+    durations = [_num({"p": pos}, "p.duration_s", lo=0) for pos in _get(cfg, "position")]
+    scene = cfg.get("scene", {})
+    wobble = _num(cfg, "scene.wobble_deg", lo=0, hi=5) if "wobble_deg" in scene else 0.0
+    period = _num(cfg, "scene.wobble_period_s", lo=1) if "wobble_period_s" in scene else 60.0
+    return imu_sim.mount_trajectory(durations, _num(cfg, "scene.turn_s", lo=0), R_enu_vf_pos, wobble, period)
+
+
+def _simulate_imu(cfg: dict, trajectory, start_iso: str, site: Site, offsets, seed: int):
+    """The IMU of an ``[imu]`` table (simulation.imu) on the mount's ``trajectory``."""
     unknown = sorted(set(cfg["imu"]) - set(imu_sim.CONFIG_KEYS)) if isinstance(cfg["imu"], dict) else []
     if unknown:
         warnings.warn(ConfigWarning(f"simulation config: unknown key(s) {', '.join('imu.' + k for k in unknown)} "
                                     f"(ignored; the keys of [imu]: {', '.join(imu_sim.CONFIG_KEYS)})"), stacklevel=3)
-    durations = [_num({"p": pos}, "p.duration_s", lo=0) for pos in _get(cfg, "position")]
-    trajectory = imu_sim.mount_trajectory(durations, _num(cfg, "scene.turn_s", lo=0), R_enu_vf_pos)
     try:
-        return imu_sim.simulate_imu(cfg["imu"], trajectory, start_iso, site, float(offsets[0]), float(offsets[-1]),
-                                    seed)
+        return imu_sim.simulate_imu(cfg["imu"], trajectory, start_iso, site, offsets, seed)
     except imu_sim.ImuConfigError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -1,6 +1,6 @@
 """Another night of the same unit (``fgcal simulate --unit OTHER/truth.toml``): the true cameras of an
-earlier simulation, the rest (sky, noise, seed, the factory values and nominal orientations drawn around
-that truth) new."""
+earlier simulation (and its true R_vf_mf, when both nights have an IMU), the rest (sky, noise, seed, the
+IMU's bias and noise, the factory values and nominal orientations drawn around that truth) new."""
 
 from __future__ import annotations
 
@@ -55,4 +55,9 @@ def unit_config(cfg: dict, truth_path) -> dict:
     out = copy.deepcopy(cfg)
     out["camera"] = cams
     out["unit"] = {"session": s.name}
+    imu_truth = s.truth.extra.get("imu") if s.truth is not None else None
+    if isinstance(out.get("imu"), dict) and imu_truth and "rotation_vf_mf" in imu_truth:
+        # the same unit: the IMU sits where it sat (its bias and noise are the new night's)
+        R_vf_mf = np.asarray(imu_truth["rotation_vf_mf"], dtype=float)
+        out["imu"]["ypr_deg"] = [float(v) for v in rotations.ypr_deg_from_matrix(R_vf_mf)]
     return out
