@@ -91,3 +91,54 @@ def test_imu_rows_that_stop_before_the_last_frame_exit_2(imu_night, tmp_path, ca
     err = capsys.readouterr().err
     assert "imu.csv" in err and "row" in err and "Traceback" not in err, err
     assert main(["calibrate", str(s), "-o", str(tmp_path / "out2"), "--no-report", "--quiet", "--no-imu"]) == 0
+
+
+def _clock_session(tmp_path, wobble_deg, seed=2):
+    cfg = sim.load_config("paper-imu")
+    for p in cfg["position"]:
+        p["duration_s"] = 120.0
+    cfg["scene"]["wobble_deg"], cfg["scene"]["wobble_period_s"] = wobble_deg, 40.0
+    cfg["imu"]["clock_offset_s"], cfg["imu"]["time_offset_sigma_s"] = 0.005, 0.05
+    return read_session(sim.write_simulation(sim.simulate(cfg, seed=seed), tmp_path / f"clock{wobble_deg}"))
+
+
+def test_a_5_ms_clock_offset_is_recovered_when_the_frames_see_the_mount_move(tmp_path):
+    """The IMU's clock 5 ms ahead of the frames', time_offset_sigma_s = 50 ms: a constant offset shifts an
+    increment by (ω_b − Dᵀ ω_a) δt, nothing when the mount is still at both frames (the turns between
+    positions are then wholly inside one increment).  With the mount rocking 0.3° (period 40 s) while the
+    frames are taken, the offset comes back within 3σ and σ is well below 5 ms (0.5 ms here); still, the
+    same night leaves it to its prior (σ > 10 ms)."""
+    s = _clock_session(tmp_path, 0.3)
+    assert s.imu.config.time_offset_sigma_s == 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        im = cal.calibrate(s, cal.Options()).imu
+    assert abs(im["time_offset_s"] - 0.005) < 3 * im["time_offset_sigma_s"], im["time_offset_s"]
+    assert im["time_offset_sigma_s"] < 1.5e-3
+    assert s.truth.extra["imu"]["time_offset_s"] == 0.005
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        still = cal.calibrate(_clock_session(tmp_path, 0.0), cal.Options()).imu
+    assert still["time_offset_sigma_s"] > 10e-3
+
+
+def test_a_random_walk_bias_is_followed_frame_by_frame(tmp_path):
+    """gyro_bias_instability_rad_s q = 2e-9 rad/s/√s (the bias wanders ≈ its own size, 2e-8 rad/s, over
+    the night): the family estimates one bias per increment linked by the walk; against the true bias at
+    each increment's first frame the normalized errors have an RMS near 1 (band 0.5–1.5 for 43 strongly
+    correlated values: a handful of independent ones) and none beyond 4σ."""
+    cfg = sim.load_config("paper-imu")
+    for p in cfg["position"]:
+        p["duration_s"] = 120.0
+    cfg["imu"]["gyro_bias_instability_rad_s"] = 2e-9
+    s = read_session(sim.write_simulation(sim.simulate(cfg, seed=2), tmp_path / "walk"))
+    assert s.imu.config.gyro_bias_instability_rad_s == 2e-9
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        c = cal.calibrate(s, cal.Options())
+    walk, sig = np.array(c.imu["gyro_bias_walk_rad_s"]), np.array(c.imu["gyro_bias_walk_sigma_rad_s"])
+    assert walk.shape == (len(c.frames) - 1, 3) and np.allclose(walk[0], c.imu["gyro_bias_rad_s"])
+    truth = np.array(s.truth.extra["imu"]["gyro_bias_at_frames_rad_s"])
+    row = {int(f): k for k, f in enumerate(s.frames.frame)}
+    z = (walk - truth[[row[f] for f, _, _ in c.frames[:-1]]]) / sig
+    assert 0.5 < np.sqrt(np.mean(z ** 2)) < 1.5 and np.max(np.abs(z)) < 4, z

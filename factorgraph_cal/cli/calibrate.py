@@ -14,7 +14,7 @@ from factorgraph_cal.analysis.virtual_camera import attitude_accuracy
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say, printable
 from factorgraph_cal.estimation.calibrate import Options, calibrate
 from factorgraph_cal.inspection import files as inspection  # residuals.csv, report.html, the --rrd recording
-from factorgraph_cal.inspection import report, viz
+from factorgraph_cal.inspection import gyro, report, viz
 from factorgraph_cal.estimation.detections import MISIDENTIFIED_DEG
 from factorgraph_cal.io.atomic import (
     refuse_input_overlap,
@@ -36,10 +36,12 @@ def calibration_options(args):
                    robust=not args.no_robust, robust_px=args.robust, image_motion=not args.no_image_motion,
                    zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction,
                    allow_unestimated=getattr(args, "allow_unestimated", False),
-                   noise_model=getattr(args, "noise_model", "brightness"), imu=not getattr(args, "no_imu", False))
+                   noise_model=getattr(args, "noise_model", "brightness"), imu=not getattr(args, "no_imu", False),
+                   imu_mode=getattr(args, "imu_mode", "joint"), imu_weak_arcsec=getattr(args, "imu_weak_arcsec", 10.0))
 
 
-OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "report.html")
+OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "gyro_residuals.csv",
+                "report.html")  # gyro_residuals.csv: a session with an IMU only
 
 
 def _record_line(table) -> str:
@@ -97,14 +99,16 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_report(args) -> int:
-    """report.html of a calibration output directory (results.json, residuals.csv, study figures)."""
+    """report.html of a calibration output directory (results.json, residuals.csv, gyro_residuals.csv, study
+    figures)."""
     say = _say(args)
     out = Path(args.output_dir)
     if not out.is_dir():
         raise FileNotFoundError(f"{out}: no such output directory; expected the output of fgcal calibrate")
     res, table = report.load_output(out)  # what is wrong in results.json or residuals.csv, said first
+    gyro_residuals = gyro.load(out, res)  # and in gyro_residuals.csv (None without an IMU)
     with OutputDir(out, "calibration", names=[report.REPORT_FILE], say=say) as od:
-        od.write(report.REPORT_FILE, report.build_html(res, table, out, say))
+        od.write(report.REPORT_FILE, report.build_html(res, table, out, say, gyro=gyro_residuals))
         od.commit(keep=True)
     print(f"wrote {out / report.REPORT_FILE}")
     return EXIT_OK

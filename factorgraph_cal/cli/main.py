@@ -111,6 +111,11 @@ def add_calibration_arguments(c) -> None:
                    help="the site is not known precisely (e.g. an archive): skip refraction, with a warning")
     c.add_argument("--no-imu", action="store_true",
                    help="a session with an IMU: calibrate the cameras only (default: R_vf_mf and the gyro bias too)")
+    c.add_argument("--imu-mode", choices=("joint", "two-stage"), default="joint",
+                   help="joint: the gyro factors in the cameras' graph (default); two-stage: the cameras first, "
+                        "then R_vf_mf and the gyro bias from the frames' attitude increments and covariances")
+    c.add_argument("--imu-weak-arcsec", type=_number_in(0, 1e6, what="a sigma in arc-seconds"), default=10.0,
+                   metavar="ARCSEC", help="name an axis of R_vf_mf whose sigma is above this (default 10″)")
     c.add_argument("--allow-unestimated", action="store_true",
                    help="a camera its stars do not determine is marked \"estimated\": false (its prior) instead of exit 2")
 

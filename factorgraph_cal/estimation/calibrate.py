@@ -34,16 +34,15 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factorgraph_cal.constants import ARCSEC_RAD, MAD_SIGMA
+from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import checks
 from factorgraph_cal.estimation import graph as gr
-from factorgraph_cal.estimation import imu_calibration
+from factorgraph_cal.estimation import imu_calibration, imu_two_stage
 from factorgraph_cal.estimation import noise
 from factorgraph_cal.estimation.noise import noise_model
 from factorgraph_cal.estimation.detections import detection_table
 from factorgraph_cal.estimation.estimator import (
-    GROSS_OUTLIER_FACTOR,
     Fit,
     _check_every_frame_has_weight,
     _rms_px,
@@ -66,38 +65,6 @@ DEFAULT_IMAGE_MOTION_ARCSEC = 1.0  # starting value of σ_c; then estimated
 MIN_STARS_PER_FRAME = 3
 
 
-
-
-
-
-def _warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squares without the robust loss",
-                                          advice: str = "calibrate with the robust loss (without --no-robust)") -> None:
-    """Plain least squares (--no-robust), or a Huber threshold so wide that it is (--robust), lets a
-    misidentified star, hundreds of pixels off, drag the whole solution; warn with their number and the
-    worst, naming frame, camera and star. Only stars that kept more than half their weight count."""
-    keys = list(f.residuals_after)
-    e = np.concatenate([f.residuals_after[k] for k in keys])
-    r = np.linalg.norm(e, axis=1)
-    ok = np.isfinite(r)
-    if not ok.any():
-        return
-    threshold = 4.0 * MAD_SIGMA * float(np.median(np.abs(e[ok])))
-    if threshold <= 1e-9:  # noise-free data: no scale to judge by
-        return
-    weight = np.concatenate([f.weights[k] for k in keys])
-    gross = ok & (r > GROSS_OUTLIER_FACTOR * threshold) & (weight > 0.5)
-    if not gross.any():
-        return
-    rows = np.concatenate([problem.block_rows[k] for k in keys])
-    worst = int(rows[np.nanargmax(np.where(ok, r, -np.inf))])
-    warnings.warn(CalibrationWarning(
-        f"{how}: {int(gross.sum())} stars with full weight have residuals beyond "
-        f"{GROSS_OUTLIER_FACTOR:.0f} × 4 × the MAD sigma of the residuals ({GROSS_OUTLIER_FACTOR * threshold:.2f} px) — the largest "
-        f"{float(np.nanmax(r[ok])):.0f} px, frame {int(det.frame[worst])} camera {det.camera[worst]} "
-        f"{det.star_id[worst]} — and drag the solution (sigma0 {f.scale * np.sqrt(f.variance_factor):.1f}); "
-        f"check those identifications, or {advice}"), stacklevel=2)
-
-
 @dataclass
 class Options:
     mode: str = "joint"  # "joint" | "sequential"
@@ -111,7 +78,9 @@ class Options:
     max_outer: int = 15
     families: tuple = ()  # extra factor families (e.g. IMU alignment)
     allow_unestimated: bool = False  # True: a camera its stars do not determine (checks.py) is marked, not an error
-    imu: bool = True  # a session with an IMU: R_vf_mf and the gyro bias in the same graph (joint mode; --no-imu)
+    imu: bool = True  # a session with an IMU: R_vf_mf and the gyro bias too (--no-imu: the cameras only)
+    imu_mode: str = "joint"  # "joint": in the cameras' graph; "two-stage": from the calibrated frames afterwards
+    imu_weak_arcsec: float = 10.0  # an axis of R_vf_mf with σ above this is named in a warning
     noise_model: str = "brightness"  # the star noise: by brightness per camera, or "single" (one level for all)
 
 
@@ -352,6 +321,7 @@ class Calibration:
     families: list = field(default_factory=list)  # FamilyResult per extra factor family
     virtual_camera: dict | None = None  # the virtual camera's predicted accuracy (analysis.attitude_accuracy)
     imu: dict | None = None  # the IMU alignment (imu_calibration.imu_results), when the session has an IMU
+    imu_residuals: list | None = None  # per gyro increment at the solution (imu_calibration.gyro_residuals)
     converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
     detections: object | None = None  # detections.DetectionTable: one record per identified detection
 
@@ -443,8 +413,14 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
     """Calibrate a session (see the module docstring); a singular system is a CalibrationError that
     names the frame or camera whose variable the stars do not determine."""
     problem_box: list = []
+    if options.imu_mode not in ("joint", "two-stage"):
+        raise ValueError(f"imu_mode: expected 'joint' or 'two-stage', got {options.imu_mode!r}")
     try:
-        return _calibrate(session, options, say, problem_box)
+        c = _calibrate(session, options, say, problem_box)
+        if options.imu and session.imu is not None and options.imu_mode == "two-stage":
+            (say or (lambda m: None))("IMU: R_vf_mf and the gyro bias from the calibrated frames (two-stage)")
+            c.imu = imu_two_stage.two_stage(session, c, options.imu_weak_arcsec, say=say)
+        return c
     except IndeterminateError as exc:
         if problem_box and exc.key is not None and options.mode == "joint":
             what = _describe_key(problem_box[0], exc.key, options.families)
@@ -490,18 +466,15 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         gopt = gr.GraphOptions(False, sigma_c, problem.prior_p.copy())
     else:
         gopt = gr.GraphOptions(True, sigma_c, None)
-    families = tuple(options.families)
-    if options.imu and session.imu is not None and options.mode == "joint":
-        say(f"IMU: R_vf_mf and the gyro bias from {len(session.imu)} gyro samples, in the same graph")
-        families += (imu_calibration.gyro_family(session),)
+    families = tuple(options.families) + imu_calibration.imu_families(session, options, say)
     problem, f, ex.frames_all_rejected = checks.fit_leaving_out_frames(
         problem, gopt, say, robust=options.robust, robust_px=options.robust_px, families=families,
         max_outer=options.max_outer, noise_model=options.noise_model)
     problem_box[:] = [problem]
     if not options.robust:
-        _warn_gross_outliers_in_least_squares(f, problem, session.detections)
+        checks.warn_gross_outliers_in_least_squares(f, problem, session.detections)
     elif options.robust_px is not None:
-        _warn_gross_outliers_in_least_squares(f, problem, session.detections,
+        checks.warn_gross_outliers_in_least_squares(f, problem, session.detections,
                                               f"the robust threshold --robust {options.robust_px:g} px",
                                               "leave --robust to its default (4 × the robust residual sigma)")
     if not options.fix_intrinsics:  # estimated here, or in the sequential mode's first step
@@ -545,8 +518,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     outliers.sort()
     detections = detection_table(session, directions, problem, f)  # the record: residuals.csv and later stages
     fam_results = _family_results(f, order)
-    imu_fam = next((r for r in fam_results if r.name == "imu"), None)
-    imu_section = None if imu_fam is None else imu_calibration.imu_results(imu_fam, frames, say=say)
+    imu_section, imu_rows = imu_calibration.imu_outputs(session, options, families, fam_results, problem, f,
+                                                          frames, P_joint)
     return Calibration(
         session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
         frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
@@ -556,7 +529,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         residual_rms_before_px=_rms_px(f.residuals_before, f.weights),
         residual_rms_after_px=_rms_px(f.residuals_after, f.weights),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
-        families=fam_results, imu=imu_section,
+        families=fam_results, imu=imu_section, imu_residuals=imu_rows,
         converged=f.converged and step1_converged, detections=detections,
     )
 

@@ -1,5 +1,6 @@
 """Checks of a calibration's outcome (issue 18): is every camera estimated, which estimates conflict with
-their priors (and look like swapped labels), and the problem without frames that were left out.
+their priors (and look like swapped labels), the problem without frames that were left out, and the
+warning for misidentified stars that plain least squares lets drag the solution.
 
 The rule for "estimated" (docs/calibration.md, *A camera is estimated or the run says so*): a
 non-reference camera needs at least ``3`` usable stars (its rotation) ``+ 5`` when its intrinsics are
@@ -17,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal.constants import MAD_SIGMA
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import graph as gr
-from factorgraph_cal.estimation.estimator import fit
+from factorgraph_cal.estimation.estimator import GROSS_OUTLIER_FACTOR, fit
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 
@@ -185,3 +187,31 @@ def fit_leaving_out_frames(problem: gr.Problem, gopt: gr.GraphOptions, say, **fi
         left_out += dead
         problem = without_frames(problem, dead)
     raise AssertionError("unreachable")
+
+
+def warn_gross_outliers_in_least_squares(f, problem, det, how: str = "least squares without the robust loss",
+                                          advice: str = "calibrate with the robust loss (without --no-robust)") -> None:
+    """Plain least squares (--no-robust), or a Huber threshold so wide that it is (--robust), lets a
+    misidentified star, hundreds of pixels off, drag the whole solution; warn with their number and the
+    worst, naming frame, camera and star. Only stars that kept more than half their weight count."""
+    keys = list(f.residuals_after)
+    e = np.concatenate([f.residuals_after[k] for k in keys])
+    r = np.linalg.norm(e, axis=1)
+    ok = np.isfinite(r)
+    if not ok.any():
+        return
+    threshold = 4.0 * MAD_SIGMA * float(np.median(np.abs(e[ok])))
+    if threshold <= 1e-9:  # noise-free data: no scale to judge by
+        return
+    weight = np.concatenate([f.weights[k] for k in keys])
+    gross = ok & (r > GROSS_OUTLIER_FACTOR * threshold) & (weight > 0.5)
+    if not gross.any():
+        return
+    rows = np.concatenate([problem.block_rows[k] for k in keys])
+    worst = int(rows[np.nanargmax(np.where(ok, r, -np.inf))])
+    warnings.warn(CalibrationWarning(
+        f"{how}: {int(gross.sum())} stars with full weight have residuals beyond "
+        f"{GROSS_OUTLIER_FACTOR:.0f} × 4 × the MAD sigma of the residuals ({GROSS_OUTLIER_FACTOR * threshold:.2f} px) — the largest "
+        f"{float(np.nanmax(r[ok])):.0f} px, frame {int(det.frame[worst])} camera {det.camera[worst]} "
+        f"{det.star_id[worst]} — and drag the solution (sigma0 {f.scale * np.sqrt(f.variance_factor):.1f}); "
+        f"check those identifications, or {advice}"), stacklevel=2)

@@ -28,6 +28,7 @@ from factorgraph_cal.io.tables import load_json
 
 RESULTS_FORMAT = "factorgraph-cal-results/1"
 JOINT_PARAMETERS = ("rot_x", "rot_y", "rot_z") + cm.INTRINSICS_NAMES  # after "<camera>." in the joint covariance
+IMU_JOINT_PARAMETERS = ("imu.rot_x", "imu.rot_y", "imu.rot_z")  # R_vf_mf's rows after the cameras' (joint IMU mode)
 
 
 # the distributions whose versions change the numbers (recorded in results.json for the report)
@@ -121,13 +122,46 @@ def results_dict(cal) -> dict:
         "residual_rms_after_px": cal.residual_rms_after_px,
         "intrinsic_step_rms_px": cal.intrinsic_step_rms_px,
         "cameras": cams,
-        "covariance": {"parameters": cal.joint_parameters, "matrix": cal.joint_covariance.tolist()},
+        "covariance": _joint_covariance_section(cal),
         "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n} for f, R, n in cal.frames],
         "families": [_family_section(fr) for fr in getattr(cal, "families", [])],
         "virtual_camera": getattr(cal, "virtual_camera", None),
         "imu": getattr(cal, "imu", None),
         "seconds": cal.seconds,
     }
+
+
+def _imu_extra_lines(im: dict) -> list[str]:
+    """summary.txt's lines for what the IMU block estimated besides R_vf_mf and the gyro bias."""
+    L = []
+    if "gyro_scale_ppm" in im:
+        L.append("  gyro scale errors " + ", ".join(f"{v:+.2f} ± {s:.2f}" for v, s in
+                                                zip(im["gyro_scale_ppm"], im["gyro_scale_sigma_ppm"])) + " ppm (x, y, z)")
+    if "time_offset_s" in im:
+        L.append(f"  clock offset IMU − frames {1e3 * im['time_offset_s']:+.3f} ± {1e3 * im['time_offset_sigma_s']:.3f} ms")
+    if "accel_bias_m_s2" in im:
+        L.append("  accelerometer bias " + ", ".join(f"{1e6 * v / 9.80665:+.1f} ± {1e6 * s / 9.80665:.1f}" for v, s in
+                                                  zip(im["accel_bias_m_s2"], im["accel_bias_sigma_m_s2"])) + " µg")
+    obs = im.get("observability") or {}
+    if obs.get("axes"):
+        L.append(f"  R_vf_mf's axes ({obs.get('basis', 'marginal')}): "
+                 + ", ".join(f"{a['sigma_arcsec']:.2f}″" for a in obs["axes"])
+                 + (f"; weak: {len(obs['weak'])} (> {obs['weak_arcsec']:g}″)" if obs.get("weak") else ""))
+    return L
+
+
+def _joint_covariance_section(cal) -> dict:
+    """The cameras' joint covariance, and in the joint IMU mode R_vf_mf's rows ``imu.rot_*`` after them
+    (its covariance and its cross-covariance with the cameras, from the IMU family's result)."""
+    names, P = list(cal.joint_parameters), np.asarray(cal.joint_covariance, dtype=float)
+    fam = next((fr for fr in getattr(cal, "families", []) if fr.name == "imu"), None)
+    if fam is None or not getattr(cal, "imu", None) or cal.imu.get("mode") != "joint":
+        return {"parameters": names, "matrix": P.tolist()}
+    rows = [fam.parameters.index(f"imu.R_vf_mf.{c}") for c in ("rot_x", "rot_y", "rot_z")]
+    C = np.asarray(fam.cross_covariance, dtype=float)[rows].reshape(3, len(names))
+    P_rot = np.asarray(fam.covariance, dtype=float)[np.ix_(rows, rows)]
+    full = np.block([[P.reshape(len(names), len(names)), C.T], [C, P_rot]])
+    return {"parameters": names + list(IMU_JOINT_PARAMETERS), "matrix": full.tolist()}
 
 
 def _finite_or_none(x):
@@ -200,6 +234,7 @@ def _accuracy_lines(res: dict) -> list[str]:
         L.append(f"IMU R_vf_mf ({im['mode']}): ψ {y[0]:.5f}° ± {sy[0]:.1f}″, ϑ {y[1]:.5f}° ± {sy[1]:.1f}″, γ {y[2]:.5f}° "
                  f"± {sy[2]:.1f}″; gyro bias " + ", ".join(f"{np.degrees(b) * 3600:.4f}" for b in im["gyro_bias_rad_s"])
                  + f" °/h, the gyros' variance factor {im['gyro_variance_factor']:.3f}")
+        L.extend(_imu_extra_lines(im))
     vc = res.get("virtual_camera")
     if vc:
         L.append(f"virtual camera attitude (all cameras, the {vc['R']} brightest stars; 1σ, medians over "
@@ -471,6 +506,11 @@ def validate_results(res, path) -> dict:
     seen = set()
     for j, name in enumerate(cov["parameters"]):
         cid, dot, par = name.partition(".")
+        if name in IMU_JOINT_PARAMETERS and name not in seen:
+            _check(isinstance(res.get("imu"), dict), path, f"'covariance'.parameters[{j}]",
+                   f"{name} only with an 'imu' section")
+            seen.add(name)
+            continue
         _check(dot and cid in ids and par in JOINT_PARAMETERS and name not in seen, path,
                f"'covariance'.parameters[{j}]", f"a name '<camera>.<parameter>' not used before, with a camera of "
                f"'cameras' and a parameter of {', '.join(JOINT_PARAMETERS)}, got {name[:60]!r}")
@@ -495,7 +535,8 @@ def validate_results(res, path) -> dict:
         _check(key not in res or isinstance(res[key], dict), path, f"'{key}'", "an object")
     for k, c in enumerate(cams):
         _validate_noise_model(c.get("noise_model"), path, f"'cameras'[{k}].noise_model")
-    _validate_families(res.get("families", []), n, path)
+    # the families' cross-covariances are with the cameras' parameters (not R_vf_mf's rows after them)
+    _validate_families(res.get("families", []), n - sum(p in IMU_JOINT_PARAMETERS for p in cov["parameters"]), path)
     return res
 
 
