@@ -5,6 +5,8 @@ Both read the calibration's results.json and, on the session that was calibrated
 again (analysis/virtual_camera.py, frame_stars). On another session the astrometry runs once. A calibration
 of other cameras (ids, sensor sizes, pixel sizes) is refused (virtual_camera.CalibrationMismatch, exit 2);
 the misidentified stars left are rejected per frame (analysis/consensus.py) before any attitude.
+With an IMU block in results.json, ``fgcal attitude`` also gives the IMU's attitude ``R_enu_mf`` per frame
+with its σ from P_mf (analysis/imu_attitude.py).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.analysis import consensus, study
+from factorgraph_cal.analysis import consensus, imu_attitude, study
 from factorgraph_cal.analysis.virtual_camera import VirtualCamera, attitude_of, frame_stars, sigma_arcsec
 from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say
 from factorgraph_cal.estimation.calibrate import ypr_sigma_arcsec
@@ -28,7 +30,7 @@ from factorgraph_cal.io.atomic import (
     staged_file,
 )
 from factorgraph_cal.io.outputs import OutputDir, refuse_interrupted
-from factorgraph_cal.io.results import ResultsError
+from factorgraph_cal.io.results import ResultsError, read_results
 from factorgraph_cal.io.session import read_session
 from factorgraph_cal.io.tables import SessionError
 
@@ -74,6 +76,9 @@ def _screened_stars(session, vc, say) -> dict:
 ATTITUDE_HEADER_V1 = ("frame,time_utc,psi_deg,theta_deg,gamma_deg,psi_sigma_arcsec,theta_sigma_arcsec,"
                       "gamma_sigma_arcsec,sigma_arcsec,n_stars")  # before issue 18: an earlier run's file is replaced
 ATTITUDE_HEADER = ATTITUDE_HEADER_V1 + ",n_rejected"
+# with an IMU block: R_enu_mf = R_enu_vf R_vf_mf as ψ, ϑ, γ and the 1σ of P_mf (analysis/imu_attitude.py)
+ATTITUDE_HEADER_MF = ("psi_mf_deg,theta_mf_deg,gamma_mf_deg,psi_mf_sigma_arcsec,theta_mf_sigma_arcsec,"
+                      "gamma_mf_sigma_arcsec,sigma_mf_arcsec")
 
 
 def cmd_attitude(args) -> int:
@@ -93,13 +98,14 @@ def cmd_attitude(args) -> int:
     if args.selection != "brightest" and not args.brightest:
         print(f"fgcal: warning: --selection {args.selection} has no effect without --brightest R "
               "(all stars are used)", file=sys.stderr)
+    mount = imu_attitude.mount_from_results(read_results(args.calibration), args.calibration)
     print(vc.describe(session))
     stars = _screened_stars(session, vc, say)
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
     buf = io.StringIO(newline="")
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(ATTITUDE_HEADER.split(","))
-    n_ok = 0
+    w.writerow(ATTITUDE_HEADER.split(",") + (ATTITUDE_HEADER_MF.split(",") if mount is not None else []))
+    n_ok, sigma_mf = 0, []
     for f in sorted(stars):
         a = attitude_of(vc, stars[f], cams, args.brightest, args.selection)
         if a is None:
@@ -107,8 +113,15 @@ def cmd_attitude(args) -> int:
         R, parts, n = a
         ypr = rotations.ypr_deg_from_matrix(R)
         sig = ypr_sigma_arcsec(R, parts["total"])
-        w.writerow([f, times[f], *(f"{v:.8f}" for v in ypr), *(f"{v:.3f}" for v in sig),
-                    f"{sigma_arcsec(parts['total']):.3f}", n, stars[f].n_rejected(cams)])
+        row = [f, times[f], *(f"{v:.8f}" for v in ypr), *(f"{v:.3f}" for v in sig),
+               f"{sigma_arcsec(parts['total']):.3f}", n, stars[f].n_rejected(cams)]
+        if mount is not None:
+            R_mf, P_mf = imu_attitude.imu_attitude(R, parts["total"], mount.R_vf_mf, mount.P_x_mf,
+                                                   mount.cross_covariance(parts["calibration_jacobian"]))
+            sigma_mf.append(sigma_arcsec(P_mf))
+            row += [*(f"{v:.8f}" for v in rotations.ypr_deg_from_matrix(R_mf)),
+                    *(f"{v:.3f}" for v in ypr_sigma_arcsec(R_mf, P_mf)), f"{sigma_mf[-1]:.3f}"]
+        w.writerow(row)
         n_ok += 1
     if n_ok == 0:
         need = f"{args.brightest} " if args.brightest else "2 "
@@ -118,6 +131,10 @@ def cmd_attitude(args) -> int:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
     print(f"wrote {out}: {n_ok} of {len(session.frames)} frames with an attitude from {'+'.join(cams)}"
           + (f", {args.brightest} stars ({args.selection})" if args.brightest else ""))
+    if mount is not None:
+        print(f"with the IMU's attitude R_enu_mf = R_enu_vf R_vf_mf (columns *_mf): median σ "
+              f"{np.median(sigma_mf):.2f}″ from P_mf = Xᵀ P_θ X + P_X + cross terms; cross terms "
+              f"{mount.cross_source}")
     return EXIT_OK
 
 
