@@ -2,13 +2,16 @@
 
 Reads only an output directory of ``fgcal calibrate``: ``results.json``, ``residuals.csv`` (the
 calibration's detection record, residuals.py: one row per identified detection with its weight and
-status; a file of an earlier version, without weights or the status ``misidentified``, is read too)
-and, when ``fgcal study`` has written them, ``study/figure2.png`` and ``study/figure3.png``.
+status; a file of an earlier version, without weights or the status ``misidentified``, is read too),
+``gyro_residuals.csv`` for a session with an IMU (inspection/gyro.py) and, when ``fgcal study`` has
+written them, ``study/figure2.png`` and ``study/figure3.png``.
 Contents, in the order a navigation engineer signs a calibration off:
 
 * summary (session, mode, σ0, residual RMS before and after, outliers, exclusions, the detections
   per status of the record);
 * the parameter table with 1σ (every number is also in a ``data-value`` attribute, full precision);
+* with an IMU: R_vf_mf, the gyro bias, the gyros' variance factor, the observability axes, the
+  gyro-increment residuals over time and per turn (inspection/gyro.py);
 * per camera: residual quiver over the sensor (arrows from the predicted to the measured position,
   ideal-plane residual m − q, scaled up; binned means bold) and the coverage map;
 * residual histograms; residual RMS against radius, magnitude and time; per-frame RMS against UTC;
@@ -36,6 +39,7 @@ from factorgraph_cal.estimation.detections import (
     read_residuals,
 )
 from factorgraph_cal.estimation import noise
+from factorgraph_cal.inspection import gyro as gyro_section
 from factorgraph_cal.io.atomic import staged_file
 from factorgraph_cal.io.results import ResultsError, family_lines, read_results, software_versions
 
@@ -357,8 +361,9 @@ text-align:right}th{background:#eee}td.l,th.l{text-align:left}figure{display:inl
 vertical-align:top}figcaption{font-size:0.8em;max-width:640px}img{max-width:100%}h2{border-bottom:1px solid #ccc}"""
 
 
-def build_html(res: dict, table: DetectionTable, out_dir=None, say=None) -> str:
-    """The report as one HTML string; ``out_dir`` is searched for the study figures."""
+def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=None) -> str:
+    """The report as one HTML string; ``out_dir`` is searched for the study figures; ``gyro``: the
+    gyro_section.GyroResiduals of an IMU calibration (its section shows without the plot when None)."""
     say = say or (lambda m: None)
     cams = res["cameras"]
     plots: list[tuple[str, str, bytes]] = []  # (id, caption, png)
@@ -445,6 +450,7 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None) -> str:
     if res.get("families"):
         H.append("<h2>Extra factor families</h2><pre id=\"families\">"
                  + e("\n".join(family_lines(res["families"])).strip("\n")) + "</pre>")
+    H += gyro_section.section_html(res, gyro, say)
 
     sections = (("Per camera: residuals and coverage over the sensor", ("quiver-", "coverage-")),
                 ("Residual distributions", ("histograms", "vs-")),
@@ -508,7 +514,7 @@ def write_report(out_dir, say=None) -> Path:
     if path.is_dir():
         raise OutputError(f"{path}: is a directory; fgcal report writes the file report.html there (move it away)")
     res, table = load_output(out_dir)
-    text = build_html(res, table, out_dir, say)
+    text = build_html(res, table, out_dir, say, gyro=gyro_section.load(out_dir, res))
     with staged_file(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return path

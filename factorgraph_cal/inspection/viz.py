@@ -34,10 +34,16 @@ of the first pixel):
 * ``world/vf/<cam>/boresight`` — static arrow along the camera's +Z (its optical axis), in CF;
 * ``world/vf/<cam>/stars`` — the measured directions of the frame's stars in CF (calibrated
   intrinsics), so through both transforms they land on ``world/stars``;
+* with an IMU (results.json's ``imu``): ``world/vf/mf`` — static ``Transform3D(mat3x3=R_vf_mf)``: maps
+  MF coordinates into VF, so through ``world/vf`` the IMU's attitude R_enu_mf = R_enu_vf · R_vf_mf;
+  ``world/vf/mf/axes`` — static arrows along MF's x, y, z; ``attitude_mf/psi_deg``, ``theta_deg``,
+  ``gamma_deg`` — ψ, ϑ, γ of R_enu_mf per calibrated frame, beside the stars' ``attitude/…``;
+  ``gyro/e_over_sigma_x``, ``_y``, ``_z`` — each gyro increment's residual over its σ (MF axes,
+  gyro_residuals.csv), at the time of the increment's second frame;
 * ``info`` — static text: session, arrow scale, how to read the views.
 
 A default blueprint is embedded: the cameras' images side by side; the 3-D sky, the per-frame RMS
-and the attitude angles beside them.
+and the attitude angles beside them (with an IMU also R_enu_mf's angles and the gyro residuals).
 """
 
 from __future__ import annotations
@@ -118,7 +124,7 @@ def _sphere_strips() -> list[np.ndarray]:
     return strips
 
 
-def blueprint(camera_ids):
+def blueprint(camera_ids, imu: bool = False):
     import rerun.blueprint as rrb
 
     images = [rrb.Spatial2DView(origin=f"/{_path(c, 'image')}", name=f"{c} image") for c in camera_ids]
@@ -128,7 +134,9 @@ def blueprint(camera_ids):
             rrb.Horizontal(
                 rrb.Spatial3DView(origin="/world", name="sky (ENU, unit sphere)"),
                 rrb.Vertical(rrb.TimeSeriesView(origin="/rms", name="per-frame RMS (px)"),
-                             rrb.TimeSeriesView(origin="/attitude", name="attitude R_enu_vf (deg)")),
+                             rrb.TimeSeriesView(origin="/attitude", name="attitude R_enu_vf (deg)"),
+                             *([rrb.TimeSeriesView(origin="/attitude_mf", name="IMU attitude R_enu_mf (deg)"),
+                                rrb.TimeSeriesView(origin="/gyro", name="gyro residuals e/σ (MF)")] if imu else [])),
             ),
             row_shares=[3, 2],
         ),
@@ -138,8 +146,9 @@ def blueprint(camera_ids):
 
 
 def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: float | None = None,
-           say=None) -> RecordingSummary:
-    """Write the recording to ``path`` (the caller makes it atomic: inspection.py); see the module docstring."""
+           say=None, gyro=None) -> RecordingSummary:
+    """Write the recording to ``path`` (the caller makes it atomic: inspection.py); see the module docstring.
+    ``gyro``: the gyro.GyroResiduals of a calibration with an IMU (its time series), else None."""
     import rerun as rr
 
     say = say or (lambda m: None)
@@ -151,7 +160,9 @@ def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: fl
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"fgcal-{res['session']}", send_properties=False)
     rec.set_log_time_enabled(False)  # deterministic content: only our time lines
     rec.set_log_tick_enabled(False)
-    rec.save(path, default_blueprint=blueprint(camera_ids))
+    im = res.get("imu")
+    R_vf_mf = np.array(im["rotation_vf_mf"], dtype=float) if im else None
+    rec.save(path, default_blueprint=blueprint(camera_ids, imu=bool(im)))
 
     def log(entity, archetype, n, static=False):
         rec.log(entity, archetype, static=static)
@@ -164,7 +175,14 @@ def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: fl
         "from the predicted to the measured position. Grey: used; red: down-weighted; magenta: misidentified "
         f"(the catalog star more than {MISIDENTIFIED_DEG:g}° off); orange: otherwise excluded.\n\n"
         "`world` is ENU (x East, y North, z Up); `world/vf` holds R_enu_vf (VF → ENU) per frame, "
-        "`world/vf/<cam>` R_vf_cam (camera → VF).", media_type="text/markdown"), 1, static=True)
+        "`world/vf/<cam>` R_vf_cam (camera → VF)" + (", `world/vf/mf` R_vf_mf (IMU's MF → VF); `gyro/…` each "
+        "gyro increment's residual over its σ" if im else "") + ".", media_type="text/markdown"), 1, static=True)
+    if im:
+        # R_vf_mf maps MF coordinates into VF (child → parent in rerun): world/vf/mf is the IMU's attitude
+        log("world/vf/mf", rr.Transform3D(mat3x3=R_vf_mf), 1, static=True)
+        log("world/vf/mf/axes", rr.Arrows3D(vectors=np.eye(3) * 0.5, labels=["MF x", "MF y", "MF z"],
+                                            colors=[(255, 120, 120), (120, 255, 120), (120, 160, 255)]), 3,
+            static=True)
     log("world/sphere", rr.LineStrips3D(_sphere_strips(), radii=0.002, colors=(90, 90, 110)), 1, static=True)
     log("world/axes", rr.Arrows3D(vectors=np.eye(3) * 1.1, colors=[(255, 0, 0), (0, 255, 0), (0, 80, 255)],
                                   labels=["E", "N", "U"]), 3, static=True)
@@ -199,6 +217,7 @@ def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: fl
             det_of_frame.setdefault(f, []).append(k)
     intr = {cid: cm.Intrinsics(c["focal_length_mm"], *c["principal_point_px"], *c["radial_distortion"],
                                c["pixel_size_um"] * 1e-3) for cid, c in cams.items()}
+    gyro_of_frame = {} if gyro is None else {int(f): k for k, f in enumerate(gyro.frame_b.tolist())}
     n_frames = len(frame_numbers)
     for j, f in enumerate(frame_numbers):
         if f not in frame_time:
@@ -217,6 +236,14 @@ def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: fl
             ypr = rotations.ypr_deg_from_matrix(R_enu_vf)
             for name, v in zip(("psi_deg", "theta_deg", "gamma_deg"), ypr):
                 log(f"attitude/{name}", rr.Scalars(float(v)), 1)
+            if R_vf_mf is not None:  # the IMU's attitude R_enu_mf = R_enu_vf · R_vf_mf
+                ypr_mf = rotations.ypr_deg_from_matrix(R_enu_vf @ R_vf_mf)
+                for name, v in zip(("psi_deg", "theta_deg", "gamma_deg"), ypr_mf):
+                    log(f"attitude_mf/{name}", rr.Scalars(float(v)), 1)
+        if f in gyro_of_frame:  # the increment ending at this frame
+            z = gyro.normalized[gyro_of_frame[f]]
+            for a, v in zip("xyz", z):
+                log(f"gyro/e_over_sigma_{a}", rr.Scalars(float(v)), 1)
         if len(t):
             log("world/stars", rr.Points3D(t.s_enu, radii=0.003, colors=COLORS["star"]), len(t))
             out = t.status == "outlier"
