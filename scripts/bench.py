@@ -37,6 +37,10 @@ Extra factor families (issue 17; ``--methods ours_fit,ours_fit_family,ours_fit_f
   attitudes, so they agree with the stars to their noise) on the fast path;
 * ``ours_fit_family_reference`` — the same on the reference path (one CustomFactor per (frame,
   camera), GTSAM's LM and Marginals); its solution is compared with ``ours_fit_family``'s.
+
+The IMU (issue 19; ``--imu [--imu-scales 1,4]``, instead of the sizes): ``paper-imu`` (100 Hz, 4 × 396 s) and
+with every position × 4 (seed 1); ``calibrate`` (the session read untimed) with the IMU (``Options()``) and
+without (``Options(imu=False)``), alternating in one run, each in its own process: medians and their ratio.
 """
 
 from __future__ import annotations
@@ -60,6 +64,7 @@ REL_TOL = 1e-12
 SEED_LIMIT_S = 600.0
 METHODS = ["seed_dense_gn", "scipy_trf_sparse", "ours_solve", "ours_end_to_end", "ours_end_to_end_robust"]
 FAMILY_METHODS = ["ours_fit", "ours_fit_family", "ours_fit_family_reference"]
+IMU_METHODS = ["ours_calibrate_imu", "ours_calibrate_no_imu"]
 
 
 # ============================================================================ the common problem
@@ -93,6 +98,56 @@ def write_synthetic_session(n_frames: int, out_dir: Path, mag_limit: float, seed
     sim.write_simulation(sim.simulate(cfg, seed=seed), out_dir)
     (out_dir / "truth.toml").unlink()  # the simulator's truth is no part of a recorded session
     return out_dir
+
+
+def simulate_imu_session(scale: float, out_dir: Path, seed: int = 1) -> Path:
+    """paper-imu with every position's duration × ``scale`` (the turns and the rate as the preset's)."""
+    from factorgraph_cal.simulation import simulate as sim
+    if not (out_dir / "session.toml").exists():
+        cfg = sim.load_config("paper-imu")
+        for pos in cfg["position"]:
+            pos["duration_s"] *= scale
+        sim.write_simulation(sim.simulate(cfg, seed=seed), out_dir)  # truth.toml kept: read untimed
+    return out_dir
+
+
+def run_calibrate_imu(session_dir: Path, imu: bool):
+    """``calibrate`` of an IMU session with the IMU or without it (default options otherwise)."""
+    from factorgraph_cal.estimation import calibrate as cal
+    from factorgraph_cal.io.session import read_session
+    s = read_session(session_dir)
+    t0 = time.perf_counter()
+    c = cal.calibrate(s, cal.Options(imu=imu))
+    seconds = time.perf_counter() - t0
+    assert (c.imu is not None) == imu
+    return dict(seconds=seconds, iterations=c.iterations, n_frames=len(c.frames), n_obs=c.n_observations,
+                n_gyro=len(s.imu)), dict(R_enu_vf=np.array([R for _, R, _ in c.frames]))
+
+
+def imu_main(a, env) -> int:
+    """The IMU case: per scale, both methods alternating ``a.repeats`` times; medians, ratio (the issue: ≤ 3×)."""
+    rows, lines = [], []
+    for scale in [float(x) for x in a.imu_scales.split(",")]:
+        reps = {m: [] for m in IMU_METHODS}
+        session_dir = simulate_imu_session(scale, a.workdir / f"session-paper-imu-x{scale:g}")
+        for r in range(a.repeats):
+            for m in IMU_METHODS:
+                reps[m].append(run_method(m, a.workdir / "none.pkl", session_dir, a.workdir / f"sol-{m}.npz", env))
+                print(f"  paper-imu × {scale:g} {m} repeat {r + 1}: {reps[m][-1]['seconds']:.3f} s, "
+                      f"{reps[m][-1]['peak_rss_mb']:.0f} MB", flush=True)
+        med = {m: statistics.median(x["seconds"] for x in reps[m]) for m in IMU_METHODS}
+        first, ratio = reps[IMU_METHODS[0]][0], med["ours_calibrate_imu"] / med["ours_calibrate_no_imu"]
+        rows += [dict(reps[m][0], method=m, scale=scale, seconds=med[m], seconds_all=[x["seconds"] for x in reps[m]],
+                      peak_rss_mb=max(x["peak_rss_mb"] for x in reps[m]), ratio_imu_vs_no_imu=ratio) for m in IMU_METHODS]
+        lines.append(f"| paper-imu, positions × {scale:g} | {first['n_frames']} | {first['n_obs']} | {first['n_gyro']} | "
+                     f"{med['ours_calibrate_imu']:.2f} s | {med['ours_calibrate_no_imu']:.2f} s | {ratio:.2f}× "
+                     f"({'within' if ratio <= 3 else 'outside'} ≤ 3×) |")
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=1))
+    print(f"\n`calibrate` with the IMU against without it, median of {a.repeats} (each in its own process)\n"
+          "| session | frames | observations | gyro samples | with IMU | without | ratio |\n|---|---|---|---|---|---|---|\n"
+          + "\n".join(lines))
+    return 0
 
 
 def build_case(session_dir: Path, case_file: Path) -> dict:
@@ -326,7 +381,9 @@ def run_fit_family(case, family: bool, fast: bool):
 
 
 def worker(method: str, case_file: Path, session_dir: Path, sol_file: Path):
-    if method in FAMILY_METHODS:
+    if method in IMU_METHODS:
+        row, sol = run_calibrate_imu(session_dir, method == "ours_calibrate_imu")
+    elif method in FAMILY_METHODS:
         with open(case_file, "rb") as fh:
             case = pickle.load(fh)
         row, sol = run_fit_family(case, method != "ours_fit", method != "ours_fit_family_reference")
@@ -381,6 +438,8 @@ def main(argv=None):
     ap.add_argument("--long-run-s", type=float, default=240.0,
                     help="a run expected to take longer (extrapolated from the smaller sizes) is repeated once "
                          "only; one expected to exceed 4× this is skipped and its estimate printed")
+    ap.add_argument("--imu", action="store_true", help="the IMU case (paper-imu) instead of the sizes")
+    ap.add_argument("--imu-scales", default="1,4", help="with --imu: the positions' durations × these")
     ap.add_argument("--worker")
     ap.add_argument("--case", type=Path)
     ap.add_argument("--session", type=Path)
@@ -394,6 +453,8 @@ def main(argv=None):
     methods = a.methods.split(",")
     a.workdir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
+    if a.imu:
+        return imu_main(a, env)
     total_mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     rows, seed_fit = [], []
     for N in sizes:

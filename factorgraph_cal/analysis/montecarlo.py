@@ -22,6 +22,9 @@ covariance, with its 95 % two-sided bounds ``√(χ²_{0.025, 0.975}(N)/N)``; th
 NEES with its 95 % two-sided bounds ``χ²_{0.025, 0.975}(N·dof)/N`` (the sum of N
 independent NEES of an honest, Gaussian estimator is χ² with N·dof degrees of
 freedom), and the fraction of runs whose NEES lies within ``χ²_{0.025, 0.975}(dof)``.
+
+A session with an IMU adds the IMU block (``imu_montecarlo.py``): the raster → MF direction per camera
+(nothing removed), the R_vf_mf error per MF axis (VF's offset removed) and the gyro bias, against their σ.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ import numpy as np
 
 from factorgraph_cal import __version__
 from factorgraph_cal.analysis import evaluate
+from factorgraph_cal.analysis import imu_montecarlo as imu_mc
 from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.estimation import calibrate as calmod
 from factorgraph_cal.geometry import rotations
@@ -210,7 +214,9 @@ def run_statistics(cal, truth) -> dict:
             "nees": _nees(err[idx], P[np.ix_(idx, idx)]) if idx else None,
             "dof": len(idx),
         }
-    return {"cameras": cams, "joint": {"nees": _nees(err, P) if names else None, "dof": len(names)}}
+    imu = imu_mc.run_statistics(cal, truth, est, true_items)  # None without an IMU block
+    return {"cameras": cams, "joint": {"nees": _nees(err, P) if names else None, "dof": len(names)},
+            **({"imu": imu} if imu is not None else {})}
 
 
 def run_seed(cfg: dict, seed: int, options) -> dict:
@@ -252,7 +258,7 @@ def aggregate(runs: list[dict]) -> dict:
     """Per camera and parameter statistics over the successful runs, and the NEES per camera and joint."""
     ok = [r for r in runs if r.get("status") == "ok"]
     n = len(ok)
-    out = {"n_runs": n, "n_failed": len(runs) - n, "parameters": [], "nees": []}
+    out = {"n_runs": n, "n_failed": len(runs) - n, "parameters": [], "nees": [], "imu": None}
     if n == 0:
         return out
     cams = list(ok[0]["cameras"])
@@ -287,6 +293,7 @@ def aggregate(runs: list[dict]) -> dict:
                             "mean_lo95": lo, "mean_hi95": hi,
                             "within_run_bounds": float(np.mean((nees >= one_lo) & (nees <= one_hi))),
                             "run_lo95": one_lo, "run_hi95": one_hi})
+    out["imu"] = imu_mc.aggregate(ok, rms_ratio_bounds)
     return out
 
 
@@ -420,10 +427,19 @@ def table_text(stats: dict) -> str:
         bounds = f"{row['mean_lo95']:.2f} … {row['mean_hi95']:.2f}"
         L.append(f"{row['camera']:<8}{row['dof']:>5}{row['nees_mean']:>9.2f}{bounds:>26}"
                  f"{100 * row['within_run_bounds']:>17.0f}%")
-    return "\n".join(L) + "\n"
+    return "\n".join(L) + "\n" + imu_mc.table_text(stats.get("imu"))
 
 
 # ============================================================================ the study
+
+
+def _imu_progress(b) -> str:
+    if not b:
+        return ""
+    z = [" ".join(f"{e / s:+.1f}" for e, s in zip(b[k], b["rot_sigma_arcsec"]))
+         for k in ("rot_error_arcsec", "rot_error_total_arcsec")]
+    return ("; raster → MF " + ", ".join(f"{v:.2f}″" for v in b["raster_mf_arcsec"].values())
+            + f", R_vf_mf e/σ {z[0]} (D removed), {z[1]} (as is)")
 
 
 def _run_name(seed: int) -> str:
@@ -445,6 +461,7 @@ def _valid_run(r: dict) -> bool:
             ok = ok and _number(c["nees"], True) and isinstance(c["dof"], int)
             ok = ok and all(isinstance(c[t], dict) and all(k in PARAMS and _number(v) for k, v in c[t].items())
                             for t in ("errors", "sigmas")) and set(c["errors"]) == set(c["sigmas"])
+        ok = ok and ("imu" not in r or imu_mc.valid_run(r["imu"]))
         return bool(ok) and all(_number(r.get(k)) for k in ("sigma0", "seconds_total"))
     except (KeyError, TypeError, AttributeError):
         return False
@@ -502,7 +519,8 @@ def _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, lab
             say(f"montecarlo: [{n_done[0]}/{len(todo)}] seed {seed}: joint NEES {res['joint']['nees']:.1f} "
                 f"(dof {res['joint']['dof']}), mapping " + ", ".join(
                     f"{cid} {c['mapping_actual_arcsec']:.3f}/{c['mapping_predicted_arcsec']:.3f}″"
-                    for cid, c in res["cameras"].items()) + f" ({res['seconds_total']:.1f} s)")
+                    for cid, c in res["cameras"].items()) + _imu_progress(res.get("imu"))
+                + f" ({res['seconds_total']:.1f} s)")
         else:
             od.commit(keep=True, remove=[_run_name(seed)])  # a failed run leaves no stale success behind
             say(f"montecarlo: [{n_done[0]}/{len(todo)}] seed {seed}: FAILED: {res.get('error')}")
@@ -523,6 +541,9 @@ def _study(cfg, options, seeds, od, engine, jobs, scheduler, skip_done, say, lab
                                   "seeds": [seeds[0], seeds[-1]] if seeds else [], "options": opts, "config": cfg,
                                   "statistics": stats}, indent=1, default=str) + "\n",
     }
+    if stats["imu"]:
+        files["imu.csv"] = _csv(stats["imu"]["rows"], imu_mc.COLUMNS)
+        files["imu_runs.csv"] = _csv(*imu_mc.runs_rows(ordered))
     for name, text in files.items():
         od.write(name, text)
     plots(ordered, stats, od.stage)
