@@ -237,3 +237,36 @@ def test_observability_names_the_weak_axis_and_the_turn_that_fixes_it():
     # a weak horizontal axis: the fix is a turn about the vertical or another horizontal axis
     obs = imu.observability(np.diag([500.0**2, 1.0, 1.0]) * as2, np.eye(3), np.eye(3))
     assert obs["weak"][0]["fix"].startswith("turn about the vertical")
+
+
+def test_batched_gyro_factors_answer_each_point_as_a_lone_factor_would():
+    """The gyro factors share one vectorized evaluation (families.BatchedFactors); a row is never answered
+    from another point: rows evaluated in turn at two different Values (and at the same point through a
+    copy) give the single-increment gyro_error's whitened value and Jacobians, to 1e-12."""
+    rng = np.random.default_rng(7)
+    incs = [imu.GyroIncrement(n, n + 1, 12.0 * n, 12.0 * (n + 1), ro.exp_so3(rng.normal(scale=0.3, size=3)),
+                              -12 * np.eye(3), ARW**2 * 12 * np.eye(3), np.eye(3)) for n in range(4)]
+    fam = imu.GyroFamily(incs, np.eye(3), 0.01, 1e-6)
+
+    class _Pb:
+        n_frames = 5
+    graph = fam.factors(_Pb(), None, sigma_scale=2.0)
+    gyro = [graph.at(k) for k in range(graph.size()) if isinstance(graph.at(k), gtsam.CustomFactor)]
+
+    def values(seed):
+        r = np.random.default_rng(seed)
+        v = gtsam.Values()
+        for n in range(5):
+            v.insert(gr.A(n), gtsam.Rot3(ro.exp_so3(r.normal(size=3))))
+        v.insert(imu.MOUNT(0), gtsam.Rot3(ro.exp_so3(r.normal(scale=0.01, size=3))))
+        v.insert(imu.BIAS(0), r.normal(scale=1e-6, size=3))
+        return v
+    v1, v2 = values(1), values(2)
+    for k, v in [(0, v1), (1, v2), (2, v1), (3, gtsam.Values(v2)), (1, v1), (0, v2)]:
+        inc = incs[k]
+        e, _ = imu.gyro_error(inc, v.atRot3(gr.A(inc.a)).matrix(), v.atRot3(gr.A(inc.b)).matrix(),
+                              v.atRot3(imu.MOUNT(0)).matrix(), v.atVector(imu.BIAS(0)))
+        w = np.linalg.inv(np.linalg.cholesky(inc.covariance)) / 2.0
+        np.testing.assert_allclose(gyro[k].unwhitenedError(v), w @ e, rtol=1e-12, atol=1e-12)
+        lin = gyro[k].linearize(v)
+        assert np.allclose(lin.jacobian()[1], -(w @ e), rtol=1e-12, atol=1e-12)

@@ -71,77 +71,69 @@ def chain_covariance(gfg: gtsam.GaussianFactorGraph, dims: list, frame_keys: lis
     """ChainCovariance of the Gaussian graph ``gfg`` on the variables ``dims`` ((key, dim) pairs), of which
     ``frame_keys`` (dimension 3 each) are the chain in order; None when two frames that are not
     neighbours share a factor (the system is then not block tridiagonal in that order)."""
-    dim = dict(dims)
     pos = {k: n for n, k in enumerate(frame_keys)}
     border = [(k, d) for k, d in dims if k not in pos]
-    b_at, nb = {}, 0
+    border_at, nb = {}, 0
     for k, d in border:
-        b_at[k] = nb
+        border_at[k] = (nb, d)
         nb += d
-    N = len(frame_keys)
-    if 3 * N + nb <= DENSE_HESSIAN_MAX_DIM:
-        blocks = _blocks_from_dense(gfg, frame_keys, border, N, nb)
-        if blocks is None:
-            return None
-        D, B, C, H_bb = blocks
-        return _solve_chain(frame_keys, border, D, B, C, H_bb)
-    D = np.zeros((N, 3, 3))
-    B = np.zeros((max(N - 1, 0), 3, 3))
-    C = np.zeros((N, 3, nb))
-    H_bb = np.zeros((nb, nb))
+    blocks = information_blocks(gfg, pos, border_at, len(frame_keys), nb)
+    if blocks is None:
+        return None
+    return _solve_chain(frame_keys, border, *blocks)
+
+
+def information_blocks(gfg: gtsam.GaussianFactorGraph, pos: dict, border_at: dict, N: int, nb: int):
+    """The information ``H = Σ A_kᵀ A_k`` of the whitened factors of ``gfg`` in chain form: H_ff's diagonal
+    blocks D (N, 3, 3) and first off-diagonal blocks B (N − 1, 3, 3) (frames at ``pos``), H_fb as C
+    (N, 3, nb) and H_bb (nb, nb) (border variables at ``border_at``: key → (offset, dim)); None when a
+    factor is on another variable or on two frames that are not neighbours.  Factors of one shape (the
+    same border keys in the same places, the same row count) are stacked and their products taken at
+    once: a Python step per factor only to read its Jacobian."""
+    D, B = np.zeros((N, 3, 3)), np.zeros((max(N - 1, 0), 3, 3))
+    C, H_bb = np.zeros((N, 3, nb)), np.zeros((nb, nb))
+    groups: dict = {}
     for j in range(gfg.size()):
         f = gfg.at(j)
         keys = list(f.keys())
+        if any(k not in pos and k not in border_at for k in keys):
+            return None
         A, _ = f.jacobian()  # whitened, columns in the factor's key order
-        cols, at = [], 0
-        for k in keys:
-            cols.append(A[:, at:at + dim[k]])
-            at += dim[k]
-        for u, ku in enumerate(keys):
-            for v, kv in enumerate(keys):
-                if v < u:
-                    continue
-                blk = cols[u].T @ cols[v]
-                pu, pv = pos.get(ku), pos.get(kv)
-                if pu is not None and pv is not None:
-                    if pu == pv:
-                        D[pu] += blk if u == v else blk + blk.T
-                    elif abs(pu - pv) == 1:
-                        if pu < pv:
-                            B[pu] += blk
-                        else:
-                            B[pv] += blk.T
-                    else:
+        sig = tuple(None if k in pos else k for k in keys) + (A.shape[0],)
+        group = groups.setdefault(sig, ([], []))
+        group[0].append(A)
+        group[1].append([pos.get(k, -1) for k in keys])
+    for sig, (As, ps) in groups.items():
+        A, P = np.stack(As), np.array(ps, dtype=int)
+        slots, at = [], 0
+        for k in sig[:-1]:
+            d = 3 if k is None else border_at[k][1]
+            slots.append(slice(at, at + d))
+            at += d
+        for u, ku in enumerate(sig[:-1]):
+            for v in range(u, len(slots)):
+                kv = sig[v]
+                blk = np.einsum("gmi,gmj->gij", A[:, :, slots[u]], A[:, :, slots[v]])
+                if ku is None and kv is None:
+                    step = P[:, v] - P[:, u]
+                    if np.any(np.abs(step) > 1):
                         return None
-                elif pu is not None:
-                    C[pu, :, b_at[kv]:b_at[kv] + dim[kv]] += blk
-                elif pv is not None:
-                    C[pv, :, b_at[ku]:b_at[ku] + dim[ku]] += blk.T
+                    same, up, down = step == 0, step == 1, step == -1
+                    np.add.at(D, P[same, u], blk[same] if u == v else blk[same] + np.swapaxes(blk[same], 1, 2))
+                    np.add.at(B, P[up, u], blk[up])
+                    np.add.at(B, P[down, v], np.swapaxes(blk[down], 1, 2))
+                elif ku is None or kv is None:
+                    (f_slot, key), blk_f = ((u, kv), blk) if ku is None else ((v, ku), np.swapaxes(blk, 1, 2))
+                    o, d = border_at[key]
+                    Cv = C[:, :, o:o + d]
+                    np.add.at(Cv, P[:, f_slot], blk_f)
                 else:
-                    bu, bv = b_at[ku], b_at[kv]
-                    H_bb[bu:bu + dim[ku], bv:bv + dim[kv]] += blk
+                    (ou, du), (ov, dv) = border_at[ku], border_at[kv]
+                    total = blk.sum(axis=0)
+                    H_bb[ou:ou + du, ov:ov + dv] += total
                     if u != v:
-                        H_bb[bv:bv + dim[kv], bu:bu + dim[ku]] += blk.T
-    return _solve_chain(frame_keys, border, D, B, C, H_bb)
-
-
-DENSE_HESSIAN_MAX_DIM = 4000  # up to this size GTSAM's dense Hessian (≤ 128 MB) is the quicker way to the blocks
-
-
-def _blocks_from_dense(gfg, frame_keys, border, N, nb):
-    """(D, B, C, H_bb) read from GTSAM's dense Hessian in the order frames, border; None when H_ff has a
-    block beyond the first off-diagonal."""
-    order = gtsam.Ordering()
-    for k in list(frame_keys) + [k for k, _ in border]:
-        order.push_back(k)
-    H, _ = gfg.hessian(order)
-    F = 3 * N
-    Hff = H[:F, :F].reshape(N, 3, N, 3).transpose(0, 2, 1, 3)  # (N, N, 3, 3) blocks
-    n = np.arange(N)
-    far = np.abs(n[:, None] - n[None, :]) > 1
-    if np.any(Hff[far] != 0.0):
-        return None
-    return (Hff[n, n].copy(), Hff[n[:-1], n[1:]].copy(), H[:F, F:].reshape(N, 3, nb).copy(), H[F:, F:].copy())
+                        H_bb[ov:ov + dv, ou:ou + du] += total.T
+    return D, B, C, H_bb
 
 
 def _solve_chain(frame_keys, border, D, B, C, H_bb) -> ChainCovariance:
@@ -183,3 +175,16 @@ def chain_or_none(gfg, dims, frame_keys) -> ChainCovariance | None:
                           and np.all(np.diagonal(ch.Z_nn, axis1=1, axis2=2) > 0)):
         return None
     return ch
+
+
+def trace_with(ch: ChainCovariance, gfg: gtsam.GaussianFactorGraph) -> float | None:
+    """``tr(P H_g)`` of the chain's covariance P with the information H_g of the Gaussian graph ``gfg``
+    (a family's linearized factors, on chain frames and border variables): Förstner's absorbed part of
+    its redundancy, ``Σ_k tr(A_k P_k A_kᵀ)``, from the band of P in one pass; None when ``gfg`` is on
+    another variable or links frames that are not neighbours."""
+    blocks = information_blocks(gfg, ch.pos, ch.border_at, len(ch.pos), ch.P_bb.shape[0])
+    if blocks is None:
+        return None
+    D, B, C, H_bb = blocks
+    return float(np.sum(ch.P_nn * D) + 2.0 * np.sum(ch.P_next * B) + 2.0 * np.sum(ch.P_fb * C)
+                 + np.sum(ch.P_bb * H_bb))

@@ -156,7 +156,7 @@ def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M,
     r_stars = 2R + Σ m_f − M − r_t − Σ r_f (families.py); a family with its own variance component
     s_f² ← s_f² χ²_f / r_f.  ``scale`` None: the stars' noise is the brightness model instead (``noise``:
     (its largest relative change this round, its message); noise.py).  Converged when the scales,
-    σ_c, the noise model and the weights change by < 1e-3."""
+    σ_c, the noise model and the weights change by < 1e-3 (a family's noise scale: by < family_tolerance)."""
     absorbed, new_sigma_c = 0.0, sigma_c
     if sigma_c is not None:
         absorbed = _tilt_redundancy(tr_p, sigma_c)
@@ -184,8 +184,18 @@ def _variance_round(outer, n_lm, t_sq, tr_p, sigma_c, history, chi2_in, n_in, M,
                   if threshold is not None else ""))
     converged = ((abs(new_scale / scale - 1) < 1e-3 if scale is not None else noise[0] < 1e-3) and w_change < 1e-3
                  and (sigma_c is None or abs(new_sigma_c / sigma_c - 1) < 1e-3)
-                 and all(abs(new_fam[k] / family_scales[k] - 1) < 1e-3 for k in new_fam))
+                 and all(abs(new_fam[t.name] / family_scales[t.name] - 1) < family_tolerance(t) for t in family_terms
+                         if t.name in new_fam))
     return _VarianceRound(new_scale, new_sigma_c, message, converged, new_fam)
+
+
+def family_tolerance(t) -> float:
+    """The relative change of a family's noise scale below which the outer loop calls it settled: 1e-3,
+    or a tenth of the scale's own standard error 1/√(2 r_f) when that is larger — a variance component
+    from r_f redundant residuals is known only to that; iterating it finer changes the solution by a
+    small fraction of that fraction of the difference between the family's and the stars' solutions (a
+    gyro chain of 400 residuals: 0.35 %, where its fixed point creeps by 0.1–0.5 % a round)."""
+    return max(1e-3, 0.1 / np.sqrt(2.0 * max(t.redundancy, 1.0)))
 
 
 def _tilt_redundancy(tr_p, sigma_c) -> float:
@@ -341,8 +351,12 @@ class _FastPath(_Path):
 
     def family_terms(self, with_redundancy: bool = True) -> list:
         values = self.fg._family_values(self.st)
+        chain = None
+        if with_redundancy and any(f.own_noise for f in self.extra):
+            self._covariances()
+            chain = self.fg._chain
         return [fm.family_terms(f, f.factors(self.problem, self.opts, self.family_scales[f.name]), values,
-                                self.problem, self.opts, self.joint if with_redundancy else None)
+                                self.problem, self.opts, self.joint if with_redundancy else None, chain)
                 for f in self.extra]
 
     def result(self):

@@ -27,11 +27,13 @@ the sensor's mounting ``R_vf_mf``, its factors link consecutive frames.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
+from factorgraph_cal.estimation import chain_covariance as cc
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.geometry.rotations import skew
 
@@ -73,14 +75,20 @@ def redundancy(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, joint_ma
 
 
 def family_terms(fam, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, problem, options,
-                 joint_marginal=None) -> FamilyTerms:
+                 joint_marginal=None, chain=None) -> FamilyTerms:
     """χ², m_f, u_f and r_f of one family's ``graph`` (built at its current noise scale) at ``values``;
     ``joint_marginal`` is needed only for the exact r_f of a family with its own variance component
-    (without it r_f = m_f − u_f, enough for the variance factor, which needs no r_f)."""
+    (without it r_f = m_f − u_f, enough for the variance factor, which needs no r_f); ``chain`` (the fast
+    path's chain_covariance.ChainCovariance, when it has one): r_f = m_f − tr(P H_f) in one pass instead
+    of a joint marginal per factor (the same number)."""
     m = residual_dim(graph)
     u = int(sum(v.dim for v in fam.variables(problem, options)))
-    r = redundancy(graph, values, joint_marginal) if fam.own_noise and joint_marginal is not None else float(m - u)
-    return FamilyTerms(fam.name, 2.0 * float(graph.error(values)), m, u, r, bool(fam.own_noise))
+    chi2 = 2.0 * float(graph.error(values))
+    r = float(m - u)
+    if fam.own_noise and joint_marginal is not None:
+        absorbed = cc.trace_with(chain, graph.linearize(values)) if chain is not None else None
+        r = m - absorbed if absorbed is not None else redundancy(graph, values, joint_marginal)
+    return FamilyTerms(fam.name, chi2, m, u, r, bool(fam.own_noise))
 
 
 # ============================================================================ on the fast path
@@ -226,33 +234,59 @@ class BatchedFactors:
     all rows at once — ``evaluate(inputs, jacobians)`` with ``inputs`` {key: value as an array (a Rot3's
     matrix)} giving e (N, m) and, if asked, one (N, m, d) Jacobian per key position of the rows — the first
     time a row asks at a point; every other row then takes its part, once, if its own keys hold the same
-    values (else it computes again: a row is never answered from another point)."""
+    values (else it computes again: a row is never answered from another point).
 
-    def __init__(self, row_keys: list, rotation_keys: set, evaluate):
+    The rows are whitened here, ``(W e, W J) / scale`` with ``W = L⁻¹`` of each row's covariance
+    ``L Lᵀ`` (``covariances``, (N, m, m)), and their CustomFactors have unit noise: the same factors then
+    serve every round of the outer loop, ``set_scale`` giving the family's current noise scale (a graph
+    holding them is evaluated at the latest scale)."""
+
+    def __init__(self, row_keys: list, rotation_keys: set, evaluate, covariances: np.ndarray):
         self.row_keys = [list(k) for k in row_keys]
         self.rotation_keys = set(rotation_keys)
         self.evaluate = evaluate
         self.keys = sorted({k for row in self.row_keys for k in row})
-        self.inputs, self.e, self.J = None, None, None
+        self.inputs, self.e, self.J, self._at = None, None, None, None
         self.fresh = np.zeros(len(self.row_keys), dtype=bool)
+        self.W = np.linalg.inv(np.linalg.cholesky(np.asarray(covariances, dtype=float)))
+        self.scale = 1.0
+        self._factors = None
+
+    def set_scale(self, scale: float) -> None:
+        if scale != self.scale:
+            self.scale = float(scale)
+            self.fresh[:] = False
 
     def _read(self, values, key) -> np.ndarray:
         return values.atRot3(key).matrix() if key in self.rotation_keys else values.atVector(key)
 
     def _compute(self, values, jacobians: bool) -> None:
         self.inputs = {k: self._read(values, k) for k in self.keys}
-        self.e, self.J = self.evaluate(self.inputs, jacobians)
+        e, J = self.evaluate(self.inputs, jacobians)
+        Ws = self.W / self.scale
+        self.e = np.einsum("nij,nj->ni", Ws, e)
+        self.J = None if J is None else [Ws @ Jk for Jk in J]
         self.fresh[:] = True
+        try:
+            self._at = weakref.ref(values)
+        except TypeError:
+            self._at = None
 
     def _answers(self, j: int, values, jacobians: bool) -> bool:
         if not self.fresh[j] or (jacobians and self.J is None):
             return False
+        if self._at is not None and self._at() is values:
+            # the very Values object of this pass (alive since: the same wrapper, so the same C++ object;
+            # a pass evaluates every row once, so a row is fresh only within the pass that computed it)
+            return True
         return all((self._read(values, k) == self.inputs[k]).all() for k in self.row_keys[j])
 
-    def factors(self, noises) -> list:
-        """One gtsam.CustomFactor per row (``noises``: its noise model)."""
-        return [gtsam.CustomFactor(noise, gtsam.KeyVector(keys), self._callback(j))
-                for j, (keys, noise) in enumerate(zip(self.row_keys, noises))]
+    def factors(self) -> list:
+        """One gtsam.CustomFactor per row (unit noise: the rows are whitened), made once."""
+        if self._factors is None:
+            self._factors = [gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.W.shape[1]), gtsam.KeyVector(keys),
+                                                self._callback(j)) for j, keys in enumerate(self.row_keys)]
+        return self._factors
 
     def _callback(self, j: int):
         def error(this, values, H):

@@ -64,17 +64,55 @@ def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
                      pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw], axis=-1)
 
 
+def _quaternion_of_rotvec(theta: np.ndarray) -> np.ndarray:
+    """Exp(θ) as unit quaternions (w, x, y, z): ``(cos(|θ|/2), sin(|θ|/2) θ/|θ|)``; stacks (N, 3)."""
+    th = np.linalg.norm(theta, axis=1)
+    half = 0.5 * th
+    small = th < 1e-8
+    k = np.where(small, 0.5 - th * th / 48.0, np.sin(half) / np.where(small, 1.0, th))  # sin(θ/2)/θ
+    return np.column_stack([np.cos(half), k[:, None] * theta])
+
+
+def _prefix_product(q: np.ndarray) -> np.ndarray:
+    """C_k = q_0 q_1 … q_k for (N, 4) quaternions: in blocks of ≈ √N, a sequential product along the
+    blocks (vectorized across them), then each block's carry — O(N) work in O(√N) numpy steps."""
+    n = len(q)
+    B = max(1, int(np.ceil(np.sqrt(n))))
+    nb = -(-n // B)
+    blocks = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (nb * B, 1))
+    blocks[:n] = q
+    blocks = blocks.reshape(nb, B, 4)
+    for i in range(1, B):
+        blocks[:, i] = _quat_mul(blocks[:, i - 1], blocks[:, i])
+    carry = np.empty((nb, 4))
+    carry[0] = (1.0, 0.0, 0.0, 0.0)
+    for k in range(1, nb):
+        carry[k] = _quat_mul(carry[k - 1], blocks[k - 1, -1])
+    return _quat_mul(carry[:, None, :], blocks).reshape(nb * B, 4)[:n]
+
+
 def right_jacobian(theta: np.ndarray) -> np.ndarray:
-    """``J_r(θ) = I − (1 − cos θ)/θ² [θ×] + (θ − sin θ)/θ³ [θ×]²`` (SO(3)); stacks (..., 3)."""
+    """``J_r(θ) = I − (1 − cos θ)/θ² [θ×] + (θ − sin θ)/θ³ [θ×]²`` (SO(3)); stacks (..., 3). Written with
+    ``[θ×]² = θθᵀ − θ² I`` entry by entry (the preintegration takes it for every sample of a night)."""
     theta = np.asarray(theta, dtype=float)
-    th2 = np.sum(theta * theta, axis=-1)[..., None, None]
+    th2 = np.sum(theta * theta, axis=-1)
     th = np.sqrt(th2)
     small = th2 < 1e-12
     safe = np.where(small, 1.0, th)
     a = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
     b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (safe - np.sin(safe)) / safe ** 3)
-    W = skew(theta)
-    return np.eye(3) - a * W + b * (W @ W)
+    x, y, z = theta[..., 0], theta[..., 1], theta[..., 2]
+    J = b[..., None, None] * theta[..., :, None] * theta[..., None, :]
+    d = 1.0 - b * th2
+    for i in range(3):
+        J[..., i, i] += d
+    J[..., 0, 1] += a * z
+    J[..., 1, 0] -= a * z
+    J[..., 0, 2] -= a * y
+    J[..., 2, 0] += a * y
+    J[..., 1, 2] += a * x
+    J[..., 2, 1] -= a * x
+    return J
 
 
 def right_jacobian_inverse(theta: np.ndarray) -> np.ndarray:
@@ -115,12 +153,7 @@ def prefix_increments(t_imu_s, omega_mf_rad_s, t_frames_s):
     t, w, tf = (np.asarray(x, dtype=float) for x in (t_imu_s, omega_mf_rad_s, t_frames_s))
     om, dt, j = _pieces(t, w, tf)
     theta = om * dt[:, None]
-    q = rotations.quaternion_wxyz_from_matrix(rotations.exp_so3(theta))
-    step = 1
-    while step < len(q):  # Hillis–Steele scan: C_k = q_0 q_1 … q_k
-        q[step:] = _quat_mul(q[:-step], q[step:])
-        step *= 2
-    C = rotations.matrix_from_quaternion_wxyz(q)
+    C = rotations.matrix_from_quaternion_wxyz(_prefix_product(_quaternion_of_rotvec(theta)))
     n = len(tf) - 1
     last = np.searchsorted(j, np.arange(n), side="right") - 1  # each interval's last piece
     C_b = C[last]
@@ -268,6 +301,7 @@ class GyroFamily(gr.FactorFamily):
         self.time_offset_sigma_s = float(time_offset_sigma_s)
         self.bias_instability_rad_s = float(bias_instability_rad_s)
         self._variables_for: tuple = (None, None)  # (the increments they were made for, the variables)
+        self._batch_for: tuple = (None, None)  # (the increments, their gyro_batch)
 
     def variables(self, problem, options):
         incs = self.increments_of(problem)
@@ -322,9 +356,13 @@ class GyroFamily(gr.FactorFamily):
                 q = self.bias_instability_rad_s * np.sqrt(incs[j + 1].t_a_s - incs[j].t_a_s)
                 g.add(gtsam.BetweenFactorVector(BIAS(j), BIAS(j + 1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, q)))
         if incs:
-            batch = gyro_batch(incs, self.scale_sigma > 0, self.time_offset_sigma_s > 0, self.walks)
-            for factor in batch.factors([gtsam.noiseModel.Gaussian.Covariance(inc.covariance * sigma_scale ** 2)
-                                         for inc in incs]):
+            key = (id(incs), len(incs))
+            if self._batch_for[0] != key:  # made once for these increments; each round sets its scale
+                self._batch_for = (key, gyro_batch(incs, self.scale_sigma > 0, self.time_offset_sigma_s > 0,
+                                                   self.walks))
+            batch = self._batch_for[1]
+            batch.set_scale(sigma_scale)
+            for factor in batch.factors():
                 g.add(factor)
         return g
 
@@ -350,7 +388,8 @@ def gyro_batch(increments, with_scale: bool, with_offset: bool, walk: bool = Fal
         return e, list(J[:4]) + [J[4]] * with_scale + [J[5]] * with_offset
 
     rows = [[gr.A(int(i)), gr.A(int(j)), MOUNT(0), bias_keys[r]] + extra for r, (i, j) in enumerate(zip(a, b))]
-    return fm.BatchedFactors(rows, {gr.A(int(n)) for n in np.union1d(a, b)} | {MOUNT(0)}, evaluate)
+    return fm.BatchedFactors(rows, {gr.A(int(n)) for n in np.union1d(a, b)} | {MOUNT(0)}, evaluate,
+                             np.array([inc.covariance for inc in increments]))
 
 
 WEAK_ARCSEC = 10.0  # default --imu-weak-arcsec: a direction of R_vf_mf with σ above this is named

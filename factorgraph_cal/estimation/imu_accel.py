@@ -200,6 +200,7 @@ class AccelFamily(gr.FactorFamily):
         self.intervals = [] if callable(intervals) else list(intervals)
         self.bias_sigma_m_s2 = float(bias_sigma_m_s2)
         self.gravity_m_s2 = float(gravity_m_s2)
+        self._batch_for: tuple = (None, None)  # (the intervals, their _accel_batch)
 
     def variables(self, problem, options):
         # a bias correction of 1 m/s² turns the measured up by 1/g rad
@@ -220,8 +221,12 @@ class AccelFamily(gr.FactorFamily):
             3, max(self.bias_sigma_m_s2, MIN_BIAS_SIGMA_M_S2))))
         ivs = self.intervals_of(problem)
         if ivs:
-            for factor in _accel_batch(ivs).factors([gtsam.noiseModel.Isotropic.Sigma(2, iv.sigma_rad * sigma_scale)
-                                                     for iv in ivs]):
+            key = (id(ivs), len(ivs))
+            if self._batch_for[0] != key:  # made once for these intervals; each round sets its scale
+                self._batch_for = (key, _accel_batch(ivs))
+            batch = self._batch_for[1]
+            batch.set_scale(sigma_scale)
+            for factor in batch.factors():
                 g.add(factor)
         return g
 
@@ -250,7 +255,8 @@ def _accel_batch(ivs) -> "fm.BatchedFactors":
     def evaluate(x, jacobians):
         return accel_errors(f, np.array([x[k] for k in a]), x[imu.MOUNT(0)], x[ACCEL_BIAS(0)], jacobians)
 
-    return fm.BatchedFactors([[k, imu.MOUNT(0), ACCEL_BIAS(0)] for k in a], set(a) | {imu.MOUNT(0)}, evaluate)
+    return fm.BatchedFactors([[k, imu.MOUNT(0), ACCEL_BIAS(0)] for k in a], set(a) | {imu.MOUNT(0)}, evaluate,
+                             np.array([iv.sigma_rad ** 2 * np.eye(2) for iv in ivs]))
 
 
 def accel_family(session) -> AccelFamily:
