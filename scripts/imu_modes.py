@@ -3,7 +3,7 @@ agree within their combined sigmas"): per seed, R_vf_mf of both modes against th
 offset included, which the covariance describes; and with VF's offset D removed), their σ, the
 difference over the combined σ, the gyro bias's normalized error, and the time of each calibration.
 
-    python scripts/imu_modes.py --seeds 2,3,4,5,6 [--preset paper-imu] [--seconds 396]
+    python scripts/imu_modes.py --seeds 1,2,3,4,5,6,7,8,9,10 [--preset paper-imu] [--seconds 396] [--no-accel]
 """
 
 from __future__ import annotations
@@ -61,7 +61,12 @@ def main() -> None:
     ap.add_argument("--seeds", default="2,3,4,5,6")
     ap.add_argument("--preset", default="paper-imu")
     ap.add_argument("--seconds", type=float, help="every position's duration (default: the preset's)")
+    ap.add_argument("--no-accel", action="store_true",
+                    help="leave the accelerometers out of the joint mode (as the two-stage mode does)")
     a = ap.parse_args()
+    if a.no_accel:
+        from factorgraph_cal.estimation import imu_accel
+        imu_accel.accel_configured = lambda config: False  # noqa: E731 (the joint mode's switch for them)
     seeds = [int(x) for x in a.seeds.split(",")]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -81,6 +86,8 @@ def main() -> None:
         print(f"{mode:9s} over {len(rows)} seeds: actual/predicted RMS per MF axis "
               + ", ".join(f"{x:.2f}" for x in np.sqrt(np.mean(e ** 2, 0)) / np.sqrt(np.mean(s ** 2, 0)))
               + "; median σ (″) " + ", ".join(f"{x:.2f}" for x in np.median(s, 0) / ARCSEC_RAD)
+              + "; RMS error with D removed (″) " + ", ".join(
+                  f"{x:.2f}" for x in np.sqrt(np.mean(np.array([r[mode]["err_D"] for r in rows]) ** 2, 0)) / ARCSEC_RAD)
               + f"; median time {np.median([r[mode]['seconds'] for r in rows]):.1f} s")
     d = np.abs(np.array([r["diff_over_sigma"] for r in rows]))
     print(f"largest |joint − two-stage| / combined σ: {d.max():.2f} (agreement: all < 3)")

@@ -132,19 +132,19 @@ class FastStarGraph:
             self.fam_graph.push_back(fam.factors(pb, self.options, scales.get(fam.name, 1.0)))
         self.touched = np.zeros(pb.n_frames, dtype=bool)
         known = {k for _, _, k in self.layout.keys} | {v.key for v in self.fam_vars}
-        for j in range(self.fam_graph.size()):
-            for key in self.fam_graph.at(j).keys():
-                sym = gtsam.Symbol(key)
-                if chr(sym.chr()) == "a" and sym.index() < pb.n_frames:
-                    self.touched[sym.index()] = True
-                elif key not in known:
-                    raise ValueError(f"a factor of the extra families is on {gtsam.DefaultKeyFormatter(key)}, which "
-                                     "is neither a frame attitude, a camera key of this graph nor a family variable")
+        fam_keys = list(self.fam_graph.keys())  # the keys of all the families' factors (one set, from GTSAM)
+        for key in fam_keys:
+            sym = gtsam.Symbol(key)
+            if chr(sym.chr()) == "a" and sym.index() < pb.n_frames:
+                self.touched[sym.index()] = True
+            elif key not in known:
+                raise ValueError(f"a factor of the extra families is on {gtsam.DefaultKeyFormatter(key)}, which "
+                                 "is neither a frame attitude, a camera key of this graph nor a family variable")
         self.touched_frames = np.flatnonzero(self.touched)
         self.has_families = bool(families)
         self._fam_gaussian = all(not getattr(f, "robust", False) for f in families)
         self._fam_zero = gtsam.VectorValues()
-        for key in {k for j in range(self.fam_graph.size()) for k in self.fam_graph.at(j).keys()}:
+        for key in fam_keys:
             self._fam_zero.insert(key, np.zeros(self._dims_of(key)))
 
     # ------------------------------------------------------------------ state ⇄ gtsam.Values
