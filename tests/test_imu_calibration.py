@@ -142,3 +142,56 @@ def test_a_random_walk_bias_is_followed_frame_by_frame(tmp_path):
     row = {int(f): k for k, f in enumerate(s.frames.frame)}
     z = (walk - truth[[row[f] for f, _, _ in c.frames[:-1]]]) / sig
     assert 0.5 < np.sqrt(np.mean(z ** 2)) < 1.5 and np.max(np.abs(z)) < 4, z
+
+
+def test_a_gyro_glitch_is_down_weighted_by_the_robust_loss(imu_night, tmp_path):
+    """A 1-s glitch of 5e-5 rad/s on gyro x inside the first position (10″ in one increment, ≈ 23σ of its
+    angle random walk): the robust loss down-weights that increment alone (Huber at 4σ; the frames'
+    attitudes take up part of an increment's error — the gyros' redundancy is about a third of their
+    residuals here — so its residual is ≈ 13σ: weight < 0.5) and the bias stays within 3σ of the truth; plain least squares lets it pull the bias off by more
+    than 3σ (5e-5 rad spread over ≈ 500 s of increments: ≈ 1e-7 rad/s against σ ≈ 1.5e-8)."""
+    import shutil
+
+    s_dir = tmp_path / "glitch"
+    shutil.copytree(imu_night.path, s_dir)
+    lines = (s_dir / "imu.csv").read_text(encoding="utf-8").splitlines(keepends=True)
+    for k in range(3001, 3101):  # samples 3000–3099 (t ≈ 29–30 s after the IMU's start), line 1 the header
+        cols = lines[k].rstrip("\n").split(",")
+        cols[1] = repr(float(cols[1]) + 5e-5)
+        lines[k] = ",".join(cols) + "\n"
+    (s_dir / "imu.csv").write_text("".join(lines), encoding="utf-8")
+    s = read_session(s_dir)
+    truth = np.array(s.truth.extra["imu"]["gyro_bias_rad_s"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        robust = cal.calibrate(s, cal.Options())
+        plain = cal.calibrate(s, cal.Options(robust=False))
+    out = robust.imu["gyro_outliers"]
+    assert len(out) == 1 and out[0][2] < 0.5, out
+    t_glitch = s.imu.t_s[3000]
+    row = next(r for r in robust.imu_residuals if r["frame_a"] == out[0][0])
+    assert row["t_a_s"] <= t_glitch <= row["t_b_s"]
+    b, sb = np.array(robust.imu["gyro_bias_rad_s"]), np.array(robust.imu["gyro_bias_sigma_rad_s"])
+    assert np.all(np.abs(b - truth) < 3 * sb)
+    bp, sbp = np.array(plain.imu["gyro_bias_rad_s"]), np.array(plain.imu["gyro_bias_sigma_rad_s"])
+    # plain least squares: no outlier named, the glitch in the bias (≈ 6e-8 rad/s on x, ≥ 10 × the robust
+    # error) and in the gyros' variance factor (≈ 4.6 against ≈ 0.7: the down-weighted increment is left
+    # out of the robust fit's variance component, as a down-weighted star is of the stars')
+    bp = np.array(plain.imu["gyro_bias_rad_s"])
+    assert not plain.imu["gyro_outliers"]
+    assert abs(bp[0] - truth[0]) > 10 * abs(b[0] - truth[0]) and abs(bp[0] - truth[0]) > 3e-8
+    assert plain.imu["gyro_variance_factor"] > 3 * robust.imu["gyro_variance_factor"]
+
+
+def test_gtsams_preintegration_gives_the_same_calibration(imu_night):
+    """--imu-preintegration gtsam (GTSAM's PreintegratedRotation/AhrsMeasurements per sample) against the
+    default numpy engine: the increments agree to 1e-12 (tests/test_imu_family.py), so R_vf_mf and the
+    bias agree far inside their σ (1e-6 σ: the outer loop's iterates may differ in the last bits)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = cal.calibrate(imu_night, cal.Options()).imu
+        g = cal.calibrate(imu_night, cal.Options(imu_preintegration="gtsam")).imu
+    sig = np.sqrt(np.diag(np.array(a["rotation_covariance_rad2"])))
+    d = ro.log_so3(np.array(a["rotation_vf_mf"]).T @ np.array(g["rotation_vf_mf"]))
+    assert np.all(np.abs(d) < 1e-6 * sig)
+    assert np.all(np.abs(np.array(a["gyro_bias_rad_s"]) - g["gyro_bias_rad_s"]) < 1e-6 * np.array(a["gyro_bias_sigma_rad_s"]))

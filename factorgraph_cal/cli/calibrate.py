@@ -37,7 +37,8 @@ def calibration_options(args):
                    zenith_limit_deg=args.zenith_limit, refraction=not args.no_refraction,
                    allow_unestimated=getattr(args, "allow_unestimated", False),
                    noise_model=getattr(args, "noise_model", "brightness"), imu=not getattr(args, "no_imu", False),
-                   imu_mode=getattr(args, "imu_mode", "joint"), imu_weak_arcsec=getattr(args, "imu_weak_arcsec", 10.0))
+                   imu_mode=getattr(args, "imu_mode", "joint"), imu_weak_arcsec=getattr(args, "imu_weak_arcsec", 10.0),
+                   imu_preintegration=getattr(args, "imu_preintegration", "numpy"))
 
 
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "gyro_residuals.csv",

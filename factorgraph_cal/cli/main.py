@@ -114,6 +114,9 @@ def add_calibration_arguments(c) -> None:
     c.add_argument("--imu-mode", choices=("joint", "two-stage"), default="joint",
                    help="joint: the gyro factors in the cameras' graph (default); two-stage: the cameras first, "
                         "then R_vf_mf and the gyro bias from the frames' attitude increments and covariances")
+    c.add_argument("--imu-preintegration", choices=("numpy", "gtsam"), default="numpy",
+                   help="the gyros' preintegration: numpy (default; GTSAM's equations over the whole night at once, "
+                        "equal to GTSAM's to 1e-12) or GTSAM's PreintegratedRotation/AhrsMeasurements per sample")
     c.add_argument("--imu-weak-arcsec", type=_number_in(0, 1e6, what="a sigma in arc-seconds"), default=10.0,
                    metavar="ARCSEC", help="name an axis of R_vf_mf whose sigma is above this (default 10″)")
     c.add_argument("--allow-unestimated", action="store_true",

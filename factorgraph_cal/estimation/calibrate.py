@@ -81,6 +81,7 @@ class Options:
     imu: bool = True  # a session with an IMU: R_vf_mf and the gyro bias too (--no-imu: the cameras only)
     imu_mode: str = "joint"  # "joint": in the cameras' graph; "two-stage": from the calibrated frames afterwards
     imu_weak_arcsec: float = 10.0  # an axis of R_vf_mf with σ above this is named in a warning
+    imu_preintegration: str = "numpy"  # imu.preintegrate's engine: "numpy" or "gtsam"
     noise_model: str = "brightness"  # the star noise: by brightness per camera, or "single" (one level for all)
 
 

@@ -280,6 +280,9 @@ class _ReferencePath(_Path):
         self.e = self._residuals(self.opts)
         return res.n_iterations
 
+    def family_values(self) -> gtsam.Values:
+        return self.values
+
     def _marginals(self):
         if self._marg is None:
             self._marg = marginals(self.graph, self.values)
@@ -340,6 +343,9 @@ class _FastPath(_Path):
         if self._cov is None:
             self._cov = self.fg.covariances(self.lin)
         return self._cov
+
+    def family_values(self) -> gtsam.Values:
+        return self.fg._family_values(self.st)
 
     def joint(self, keys) -> np.ndarray:
         self._covariances()
@@ -409,6 +415,11 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
             w = _huber_weights(np.linalg.norm(e, axis=1), threshold)
         change = float(np.max(np.abs(w - path.stars.weight))) if len(w) else 0.0
         path.set_weights(w)
+        if robust and solved:  # a family with a robust loss of its own (imu.GyroFamily) reweights too
+            values = path.family_values()
+            for f in extra:
+                if hasattr(f, "reweight"):
+                    change = max(change, f.reweight(problem, values, family_scales[f.name]))
         return change
 
     def chi2_full_weight() -> tuple[float, int]:
@@ -417,7 +428,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         return float(np.sum(np.sum(path.e[inl] ** 2, axis=1) / path.stars.sigma_px[inl] ** 2)), int(inl.sum())
 
     sigma_c_history = [sigma_c] if sigma_c is not None else []
-    converged, unsettled, phase_start, rounds = False, "", 0, 0
+    converged, unsettled, phase_start, rounds, solved = False, "", 0, 0, False
     for outer in range(1, 2 * max_outer + 1):
         if outer - phase_start > max_outer:  # each phase (one noise level; by brightness) has max_outer rounds
             break
@@ -426,6 +437,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         _check_every_frame_has_weight(problem, path.frame_weight())
         n_lm = path.solve(star_scale(), sigma_c, family_scales)
         total_iter += n_lm
+        solved = True
         chi2_in, n_in = chi2_full_weight()
         t_sq, tr_p = path.tilts(True) if sigma_c is not None else (None, None)
         terms = path.family_terms() if extra else ()

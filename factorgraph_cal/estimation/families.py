@@ -80,10 +80,15 @@ def family_terms(fam, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, p
     ``joint_marginal`` is needed only for the exact r_f of a family with its own variance component
     (without it r_f = m_f − u_f, enough for the variance factor, which needs no r_f); ``chain`` (the fast
     path's chain_covariance.ChainCovariance, when it has one): r_f = m_f − tr(P H_f) in one pass instead
-    of a joint marginal per factor (the same number)."""
+    of a joint marginal per factor (the same number).  A family with ``outlier_terms(problem, values)``
+    (χ², residual count of its down-weighted rows) has them left out of χ²_f and m_f, as the down-weighted
+    stars are of the stars' variance component."""
     m = residual_dim(graph)
     u = int(sum(v.dim for v in fam.variables(problem, options)))
     chi2 = 2.0 * float(graph.error(values))
+    if hasattr(fam, "outlier_terms"):  # rows its robust loss down-weighted count as outliers, as stars do
+        chi2_out, m_out = fam.outlier_terms(problem, values)
+        chi2, m = chi2 - chi2_out, m - m_out
     r = float(m - u)
     if fam.own_noise and joint_marginal is not None:
         absorbed = cc.trace_with(chain, graph.linearize(values)) if chain is not None else None
@@ -250,6 +255,7 @@ class BatchedFactors:
         self.fresh = np.zeros(len(self.row_keys), dtype=bool)
         self.W = np.linalg.inv(np.linalg.cholesky(np.asarray(covariances, dtype=float)))
         self.scale = 1.0
+        self.weights = np.ones(len(self.row_keys))  # robust (IRLS) weights, set by the outer loop
         self._factors = None
 
     def set_scale(self, scale: float) -> None:
@@ -257,13 +263,23 @@ class BatchedFactors:
             self.scale = float(scale)
             self.fresh[:] = False
 
+    def set_weights(self, weights: np.ndarray) -> None:
+        if not np.array_equal(weights, self.weights):
+            self.weights = np.asarray(weights, dtype=float).copy()
+            self.fresh[:] = False
+
+    def normalized_residuals(self, values) -> np.ndarray:
+        """|W e| / scale per row at ``values``, without the robust weights (the Mahalanobis norm, in σ)."""
+        e, _ = self.evaluate({k: self._read(values, k) for k in self.keys}, False)
+        return np.linalg.norm(np.einsum("nij,nj->ni", self.W, e), axis=1) / self.scale
+
     def _read(self, values, key) -> np.ndarray:
         return values.atRot3(key).matrix() if key in self.rotation_keys else values.atVector(key)
 
     def _compute(self, values, jacobians: bool) -> None:
         self.inputs = {k: self._read(values, k) for k in self.keys}
         e, J = self.evaluate(self.inputs, jacobians)
-        Ws = self.W / self.scale
+        Ws = self.W * (np.sqrt(self.weights) / self.scale)[:, None, None]
         self.e = np.einsum("nij,nj->ni", Ws, e)
         self.J = None if J is None else [Ws @ Jk for Jk in J]
         self.fresh[:] = True

@@ -331,6 +331,40 @@ class GyroFamily(gr.FactorFamily):
     def walks(self) -> bool:
         return self.bias_instability_rad_s > 0
 
+    def batch(self, problem) -> fm.BatchedFactors | None:
+        """The gyro factors of the problem's increments (made once for them)."""
+        incs = self.increments_of(problem)
+        if not incs:
+            return None
+        key = (id(incs), len(incs))
+        if self._batch_for[0] != key:
+            self._batch_for = (key, gyro_batch(incs, self.scale_sigma > 0, self.time_offset_sigma_s > 0, self.walks))
+        return self._batch_for[1]
+
+    def reweight(self, problem, values, sigma_scale: float) -> float:
+        """The robust loss of the gyros, as for the stars: Huber weights ``min(1, k / d)`` on each
+        increment's Mahalanobis residual d (in σ at the gyros' noise scale), k = ROBUST_K; returns the
+        largest change of a weight."""
+        batch = self.batch(problem)
+        if batch is None:
+            return 0.0
+        batch.set_scale(sigma_scale)
+        d = batch.normalized_residuals(values)
+        w = np.minimum(1.0, ROBUST_K / np.maximum(d, 1e-300))
+        change = float(np.max(np.abs(w - batch.weights)))
+        batch.set_weights(w)
+        return change
+
+    def outlier_terms(self, problem, values) -> tuple[float, int]:
+        """(χ², residual count) of the increments the robust loss down-weighted (weight < 1), at ``values``
+        (their weighted whitened residuals, as in the graph's error)."""
+        batch = self.batch(problem)
+        if batch is None or np.all(batch.weights >= 1.0):
+            return 0.0, 0
+        out = batch.weights < 1.0
+        d = batch.normalized_residuals(values)
+        return float(np.sum(batch.weights[out] * d[out] ** 2)), 3 * int(out.sum())
+
     def increments_of(self, problem) -> list:
         if self._for_problem is None:
             return [inc for inc in self.increments if inc.a < problem.n_frames and inc.b < problem.n_frames]
@@ -355,12 +389,8 @@ class GyroFamily(gr.FactorFamily):
             for j in range(len(incs) - 1):
                 q = self.bias_instability_rad_s * np.sqrt(incs[j + 1].t_a_s - incs[j].t_a_s)
                 g.add(gtsam.BetweenFactorVector(BIAS(j), BIAS(j + 1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, q)))
-        if incs:
-            key = (id(incs), len(incs))
-            if self._batch_for[0] != key:  # made once for these increments; each round sets its scale
-                self._batch_for = (key, gyro_batch(incs, self.scale_sigma > 0, self.time_offset_sigma_s > 0,
-                                                   self.walks))
-            batch = self._batch_for[1]
+        batch = self.batch(problem)  # made once for these increments; each round sets its scale
+        if batch is not None:
             batch.set_scale(sigma_scale)
             for factor in batch.factors():
                 g.add(factor)
@@ -392,6 +422,7 @@ def gyro_batch(increments, with_scale: bool, with_offset: bool, walk: bool = Fal
                              np.array([inc.covariance for inc in increments]))
 
 
+ROBUST_K = 4.0  # Huber threshold of a gyro increment's Mahalanobis residual, σ (the stars': 4 × their robust σ)
 WEAK_ARCSEC = 10.0  # default --imu-weak-arcsec: a direction of R_vf_mf with σ above this is named
 
 

@@ -112,10 +112,11 @@ def gyro_residuals(family: imu.GyroFamily, problem, values, noise_scale: float, 
     dt = float(values.atVector(imu.OFFSET(0))[0]) if values.exists(imu.OFFSET(0)) else 0.0
     e, _ = imu.gyro_errors(st, R_a, R_b, Q, b, s, dt)
     turn = np.degrees(rotations.angle_rad(st.delta_R))
+    w = family.batch(problem).weights  # the robust loss's: a down-weighted increment's σ is σ/√w
     return [{"frame_a": int(frame_numbers[inc.a]), "frame_b": int(frame_numbers[inc.b]), "t_a_s": inc.t_a_s,
              "t_b_s": inc.t_b_s, "turn_deg": float(turn[j]), "e_arcsec": (e[j] / ARCSEC_RAD).tolist(),
-             "sigma_arcsec": (noise_scale * np.sqrt(np.diag(inc.covariance)) / ARCSEC_RAD).tolist()}
-            for j, inc in enumerate(incs)]
+             "sigma_arcsec": (noise_scale * np.sqrt(np.diag(inc.covariance) / w[j]) / ARCSEC_RAD).tolist(),
+             "weight": float(w[j])} for j, inc in enumerate(incs)]
 
 
 def imu_families(session, options, say) -> tuple:
@@ -126,7 +127,7 @@ def imu_families(session, options, say) -> tuple:
     cfg = session.imu.config
     extra = [name for name, on in (("scale errors", cfg.gyro_scale_sigma_ppm > 0),
                                    ("clock offset", cfg.time_offset_sigma_s > 0)) if on]
-    fams = (gyro_family(session),)
+    fams = (gyro_family(session, engine=options.imu_preintegration),)
     if imu_accel.accel_configured(cfg):
         fams += (imu_accel.accel_family(session),)
         extra.append("accelerometer bias")
@@ -147,4 +148,5 @@ def imu_outputs(session, options, families, fam_results, problem, fit, frames, P
         section.update(imu_accel.accel_results(accel))
     rows = gyro_residuals(gyro, problem, fit.values, float(result.noise_scale), problem.frame_numbers)
     section["n_increments"] = len(rows)
+    section["gyro_outliers"] = [[r["frame_a"], r["frame_b"], r["weight"]] for r in rows if r["weight"] < 1.0]
     return section, rows

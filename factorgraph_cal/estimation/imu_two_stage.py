@@ -220,7 +220,7 @@ def two_stage(session, cal, weak_arcsec: float = imu.WEAK_ARCSEC, say=None) -> d
     t_s = np.array([a.t_s for a in attitudes])
     Ri = R_i_enu([a.time_utc for a in attitudes], session.site)
     increments = imu.preintegrate(session.imu.t_s, session.imu.gyro_rad_s, t_s, np.arange(len(attitudes)), Ri,
-                                  cfg.gyro_noise_rad_s_sqrt_hz)
+                                  cfg.gyro_noise_rad_s_sqrt_hz, engine=getattr(cal.options, "imu_preintegration", "numpy"))
     sol = solve_mounting(attitudes, increments, P_cal, cfg.R_vf_mf_nominal, np.radians(cfg.nominal_sigma_deg),
                          cfg.gyro_bias_sigma_rad_s, cfg.gyro_scale_sigma_ppm * 1e-6, cfg.time_offset_sigma_s)
     R, b = sol["R_vf_mf"], sol["bias_rad_s"]

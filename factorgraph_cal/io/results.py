@@ -134,6 +134,10 @@ def results_dict(cal) -> dict:
 def _imu_extra_lines(im: dict) -> list[str]:
     """summary.txt's lines for what the IMU block estimated besides R_vf_mf and the gyro bias."""
     L = []
+    if im.get("gyro_outliers"):
+        worst = min(im["gyro_outliers"], key=lambda o: o[2])
+        L.append(f"  {len(im['gyro_outliers'])} gyro increments down-weighted by the robust loss (the worst: frames "
+                 f"{worst[0]}–{worst[1]}, weight {worst[2]:.3f})")
     if "gyro_scale_ppm" in im:
         L.append("  gyro scale errors " + ", ".join(f"{v:+.2f} ± {s:.2f}" for v, s in
                                                 zip(im["gyro_scale_ppm"], im["gyro_scale_sigma_ppm"])) + " ppm (x, y, z)")
