@@ -173,7 +173,6 @@ def test_a_gyro_glitch_is_down_weighted_by_the_robust_loss(imu_night, tmp_path):
     assert row["t_a_s"] <= t_glitch <= row["t_b_s"]
     b, sb = np.array(robust.imu["gyro_bias_rad_s"]), np.array(robust.imu["gyro_bias_sigma_rad_s"])
     assert np.all(np.abs(b - truth) < 3 * sb)
-    bp, sbp = np.array(plain.imu["gyro_bias_rad_s"]), np.array(plain.imu["gyro_bias_sigma_rad_s"])
     # plain least squares: no outlier named, the glitch in the bias (≈ 6e-8 rad/s on x, ≥ 10 × the robust
     # error) and in the gyros' variance factor (≈ 4.6 against ≈ 0.7: the down-weighted increment is left
     # out of the robust fit's variance component, as a down-weighted star is of the stars')
