@@ -141,6 +141,7 @@ class FastStarGraph:
                 raise ValueError(f"a factor of the extra families is on {gtsam.DefaultKeyFormatter(key)}, which "
                                  "is neither a frame attitude, a camera key of this graph nor a family variable")
         self.touched_frames = np.flatnonzero(self.touched)
+        self.families_on_cameras = any(k in {key for _, _, key in self.layout.keys} for k in fam_keys)
         self.has_families = bool(families)
         self._fam_gaussian = all(not getattr(f, "robust", False) for f in families)
         self._fam_zero = gtsam.VectorValues()

@@ -114,6 +114,9 @@ def reduced_graph_with_families(fg, red, st, lam, fam_lin, calibration_key) -> g
     if Mc:
         gfg.push_back(gtsam.HessianFactor(calibration_key, red["S"], red["gc"], 0.0))
         for lf in (fg.priors.linearize(fg._calibration_values(st)), fam_lin):
+            if lf is fam_lin and not fg.families_on_cameras:  # nothing to map: the graph as it is
+                gfg.push_back(lf)
+                continue
             for k in range(lf.size()):
                 gfg.push_back(_into_calibration_key(fg, lf.at(k), calibration_key))
         if lam > 0:
