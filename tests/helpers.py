@@ -8,22 +8,12 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal.geometry import rotations
-from factorgraph_cal.io.session import (
-    Camera,
-    Detections,
-    EarthOrientation,
-    Frames,
-    Imu,
-    ImuConfig,
-    NominalOrientation,
-    Session,
-    Site,
-    StarTable,
-    Truth,
-    TruthCamera,
-    TruthFrame,
-    Weather,
-)
+from factorgraph_cal.io.session import (Camera, Detections, EarthOrientation,
+                                        Frames, Imu, ImuConfig,
+                                        NominalOrientation, Session, Site,
+                                        StarTable, Truth, TruthCamera,
+                                        TruthFrame, Weather, read_session)
+from factorgraph_cal.simulation import simulate as sim
 
 TESTS = Path(__file__).resolve().parent
 DATA = TESTS / "data"
@@ -225,3 +215,12 @@ def study_within_its_prediction(session_dir, tmp_path, bound: float = 0.25) -> d
             checked += 1
     assert checked == 7 * 3
     return {(r["configuration"], int(r["R"])): float(r["sigma_arcsec"]) for r in rows}
+
+
+def imu_session(tmp_path, preset: str, seconds: float, seed: int = 2) -> Session:
+    """A simulated night of an IMU preset (paper-imu, paper-imu-static) with every position ``seconds``
+    long (a minute or two keeps a test short), written under ``tmp_path`` and read back."""
+    cfg = sim.load_config(preset)
+    for p in cfg["position"]:
+        p["duration_s"] = seconds
+    return read_session(sim.write_simulation(sim.simulate(cfg, seed=seed), Path(tmp_path) / preset))

@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import imu_session
 
 from factorgraph_cal.cli.main import main
 from factorgraph_cal.estimation import calibrate as cal
@@ -15,12 +16,7 @@ from factorgraph_cal.geometry import rotations as ro
 from factorgraph_cal.io.session import read_session
 from factorgraph_cal.simulation import simulate as sim
 
-
-def _session(tmp_path, preset, seconds, seed=2):
-    cfg = sim.load_config(preset)
-    for p in cfg["position"]:
-        p["duration_s"] = seconds
-    return read_session(sim.write_simulation(sim.simulate(cfg, seed=seed), tmp_path / preset))
+_session = imu_session  # a shortened IMU night (tests/helpers.py)
 
 
 @pytest.fixture(scope="module")

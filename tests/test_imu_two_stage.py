@@ -9,24 +9,19 @@ import warnings
 import gtsam
 import numpy as np
 import pytest
+from helpers import imu_session
 
 from factorgraph_cal.estimation import calibrate as cal
 from factorgraph_cal.estimation import imu
 from factorgraph_cal.estimation import imu_two_stage as ts
 from factorgraph_cal.geometry import rotations as ro
-from factorgraph_cal.io.session import read_session
-from factorgraph_cal.simulation import simulate as sim
 
 ARCSEC = np.pi / 648000
 KEYS = {"rotation_vf_mf", "ypr_deg", "ypr_sigma_arcsec", "rotation_covariance_rad2", "gyro_bias_rad_s",
         "gyro_bias_sigma_rad_s", "gyro_variance_factor", "n_increments", "mode", "observability"}
 
 
-def _session(tmp_path, preset, seconds, seed=2):
-    cfg = sim.load_config(preset)
-    for p in cfg["position"]:
-        p["duration_s"] = seconds
-    return read_session(sim.write_simulation(sim.simulate(cfg, seed=seed), tmp_path / preset))
+_session = imu_session  # a shortened IMU night (tests/helpers.py)
 
 
 @pytest.fixture(scope="module")

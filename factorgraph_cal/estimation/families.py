@@ -318,3 +318,22 @@ class BatchedFactors:
             return self.e[j]
 
         return error
+
+
+class PerProblem:
+    """A family's rows (increments, intervals) for the frames of a problem: given rows — those whose
+    frames ``a`` and ``b`` are both in it — or a function of the problem, called once per set of frames
+    (so that a calibration that leaves frames out links the frames it keeps)."""
+
+    def __init__(self, rows_or_function):
+        self._function = rows_or_function if callable(rows_or_function) else None
+        self.rows = [] if callable(rows_or_function) else list(rows_or_function)
+        self._cache: dict = {}
+
+    def of(self, problem) -> list:
+        if self._function is None:
+            return [r for r in self.rows if r.a < problem.n_frames and r.b < problem.n_frames]
+        key = tuple(int(f) for f in problem.frame_numbers)
+        if key not in self._cache:
+            self._cache = {key: self._function(problem)}
+        return self._cache[key]

@@ -291,9 +291,7 @@ class GyroFamily(gr.FactorFamily):
                  bias_instability_rad_s: float = 0.0):
         """``increments``: the GyroIncrements, or a function of the problem giving them (so that a
         calibration that leaves frames out links the frames it keeps)."""
-        self._for_problem = increments if callable(increments) else None
-        self._cache: dict = {}
-        self.increments = [] if callable(increments) else list(increments)
+        self._rows = fm.PerProblem(increments)
         self.nominal = np.asarray(nominal_R_vf_mf, dtype=float)
         self.nominal_sigma_rad = float(nominal_sigma_rad)
         self.bias_sigma_rad_s = float(bias_sigma_rad_s)
@@ -366,12 +364,7 @@ class GyroFamily(gr.FactorFamily):
         return float(np.sum(batch.weights[out] * d[out] ** 2)), 3 * int(out.sum())
 
     def increments_of(self, problem) -> list:
-        if self._for_problem is None:
-            return [inc for inc in self.increments if inc.a < problem.n_frames and inc.b < problem.n_frames]
-        key = tuple(int(f) for f in problem.frame_numbers)
-        if key not in self._cache:
-            self._cache = {key: self._for_problem(problem)}
-        return self._cache[key]
+        return self._rows.of(problem)
 
     def factors(self, problem, options, sigma_scale=1.0):
         g = gtsam.NonlinearFactorGraph()

@@ -195,9 +195,7 @@ class AccelFamily(gr.FactorFamily):
         """``intervals``: the AccelIntervals, or a function of the problem giving them (so that a
         calibration that leaves frames out uses the frames it keeps); ``gravity_m_s2`` only scales a bias
         correction into a direction for the convergence test."""
-        self._for_problem = intervals if callable(intervals) else None
-        self._cache: dict = {}
-        self.intervals = [] if callable(intervals) else list(intervals)
+        self._rows = fm.PerProblem(intervals)
         self.bias_sigma_m_s2 = float(bias_sigma_m_s2)
         self.gravity_m_s2 = float(gravity_m_s2)
         self._batch_for: tuple = (None, None)  # (the intervals, their _accel_batch)
@@ -208,12 +206,7 @@ class AccelFamily(gr.FactorFamily):
                                   ("x", "y", "z"))]
 
     def intervals_of(self, problem) -> list:
-        if self._for_problem is None:
-            return [iv for iv in self.intervals if iv.a < problem.n_frames]
-        key = tuple(int(f) for f in problem.frame_numbers)
-        if key not in self._cache:
-            self._cache = {key: self._for_problem(problem)}
-        return self._cache[key]
+        return self._rows.of(problem)
 
     def factors(self, problem, options, sigma_scale=1.0):
         g = gtsam.NonlinearFactorGraph()
