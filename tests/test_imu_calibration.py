@@ -13,6 +13,7 @@ from helpers import imu_session
 from factorgraph_cal.cli.main import main
 from factorgraph_cal.estimation import calibrate as cal
 from factorgraph_cal.geometry import rotations as ro
+from factorgraph_cal.io.imu import frame_times_s
 from factorgraph_cal.io.session import read_session
 from factorgraph_cal.simulation import simulate as sim
 
@@ -190,3 +191,30 @@ def test_gtsams_preintegration_gives_the_same_calibration(imu_night):
     d = ro.log_so3(np.array(a["rotation_vf_mf"]).T @ np.array(g["rotation_vf_mf"]))
     assert np.all(np.abs(d) < 1e-6 * sig)
     assert np.all(np.abs(np.array(a["gyro_bias_rad_s"]) - g["gyro_bias_rad_s"]) < 1e-6 * np.array(a["gyro_bias_sigma_rad_s"]))
+
+
+def test_an_accelerometer_glitch_is_down_weighted_by_the_robust_loss(imu_night, tmp_path):
+    """+0.01 m/s² on acc x for 1 s inside the first position: the mean specific force of that 12-s
+    interval turns by ≈ 0.01/9.8/12 rad ≈ 18″ against its σ ≈ 1.2″; the accelerometers' robust loss
+    (the stars', Huber at 4σ) down-weights that interval alone and the accelerometer bias stays within 3σ."""
+    import shutil
+
+    s_dir = tmp_path / "acc-glitch"
+    shutil.copytree(imu_night.path, s_dir)
+    lines = (s_dir / "imu.csv").read_text(encoding="utf-8").splitlines(keepends=True)
+    for k in range(3001, 3101):  # samples 3000–3099, t ≈ 29–30 s after the IMU's start
+        cols = lines[k].rstrip("\n").split(",")
+        cols[4] = repr(float(cols[4]) + 0.01)
+        lines[k] = ",".join(cols) + "\n"
+    (s_dir / "imu.csv").write_text("".join(lines), encoding="utf-8")
+    s = read_session(s_dir)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        im = cal.calibrate(s, cal.Options()).imu
+    out = im["accel_outliers"]
+    assert len(out) == 1 and out[0][2] < 0.5, out
+    t = dict(zip(s.frames.frame.tolist(), frame_times_s(s)))  # s on the IMU's axis
+    assert t[out[0][0]] < s.imu.t_s[3000] <= t[out[0][1]]
+    b, sb = np.array(im["accel_bias_m_s2"]), np.array(im["accel_bias_sigma_m_s2"])
+    assert np.all(np.abs(b - np.array(s.truth.extra["imu"]["accel_bias_m_s2"])) < 3 * sb)
+    assert not im["gyro_outliers"]

@@ -337,3 +337,34 @@ class PerProblem:
         if key not in self._cache:
             self._cache = {key: self._function(problem)}
         return self._cache[key]
+
+
+ROBUST_K = 4.0  # Huber threshold of a batched row's Mahalanobis residual, σ (the stars': 4 × their robust σ)
+
+
+class RobustRows:
+    """The stars' robust loss for a family whose rows are one BatchedFactors (``self.batch(problem)``):
+    the outer loop calls ``reweight`` after each solve (Huber weights ``min(1, k / d)`` on each row's
+    Mahalanobis residual d, in σ at the family's noise scale, k = ROBUST_K) and family_terms
+    ``outlier_terms`` (the down-weighted rows left out of the family's variance component)."""
+
+    def reweight(self, problem, values, sigma_scale: float) -> float:
+        """Set the rows' weights at ``values``; the largest change of a weight."""
+        batch = self.batch(problem)
+        if batch is None:
+            return 0.0
+        batch.set_scale(sigma_scale)
+        w = np.minimum(1.0, ROBUST_K / np.maximum(batch.normalized_residuals(values), 1e-300))
+        change = float(np.max(np.abs(w - batch.weights)))
+        batch.set_weights(w)
+        return change
+
+    def outlier_terms(self, problem, values) -> tuple[float, int]:
+        """(χ², residual count) of the rows the robust loss down-weighted (weight < 1), at ``values``
+        (their weighted whitened residuals, as in the graph's error)."""
+        batch = self.batch(problem)
+        if batch is None or np.all(batch.weights >= 1.0):
+            return 0.0, 0
+        out = batch.weights < 1.0
+        d = batch.normalized_residuals(values)
+        return float(np.sum(batch.weights[out] * d[out] ** 2)), batch.W.shape[1] * int(out.sum())

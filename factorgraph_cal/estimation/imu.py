@@ -273,12 +273,13 @@ def gyro_error(inc: GyroIncrement, R_a, R_b, Q, bias, jacobians: bool = False, s
     return e[0], (None if J is None else tuple(x[0] for x in J))
 
 
-class GyroFamily(gr.FactorFamily):
+class GyroFamily(fm.RobustRows, gr.FactorFamily):
     """The IMU alignment's family: variables R_vf_mf (prior at the design value ``nominal`` with
     ``nominal_sigma_rad`` per axis), the constant gyro bias (prior 0 ± ``bias_sigma_rad_s``), when
     ``scale_sigma`` > 0 the gyros' scale errors (diagonal, prior 0 ± it, dimensionless) and when
     ``time_offset_sigma_s`` > 0 the clock offset beyond [imu]'s time_offset_s; one gyro factor per
-    GyroIncrement, with its own variance component (the gyros' noise scale, reported).  With
+    GyroIncrement, with its own variance component (the gyros' noise scale, reported) and the stars'
+    robust loss (families.RobustRows: a glitch in the gyros is down-weighted).  With
     ``bias_instability_rad_s`` q > 0 the bias is a random walk: one bias per increment (BIAS(j), at its
     first frame), consecutive ones linked by ``b_{j+1} − b_j ~ N(0, q² (t_{j+1} − t_j) I)`` (a process
     model: not scaled by the gyros' variance component)."""
@@ -339,30 +340,6 @@ class GyroFamily(gr.FactorFamily):
             self._batch_for = (key, gyro_batch(incs, self.scale_sigma > 0, self.time_offset_sigma_s > 0, self.walks))
         return self._batch_for[1]
 
-    def reweight(self, problem, values, sigma_scale: float) -> float:
-        """The robust loss of the gyros, as for the stars: Huber weights ``min(1, k / d)`` on each
-        increment's Mahalanobis residual d (in σ at the gyros' noise scale), k = ROBUST_K; returns the
-        largest change of a weight."""
-        batch = self.batch(problem)
-        if batch is None:
-            return 0.0
-        batch.set_scale(sigma_scale)
-        d = batch.normalized_residuals(values)
-        w = np.minimum(1.0, ROBUST_K / np.maximum(d, 1e-300))
-        change = float(np.max(np.abs(w - batch.weights)))
-        batch.set_weights(w)
-        return change
-
-    def outlier_terms(self, problem, values) -> tuple[float, int]:
-        """(χ², residual count) of the increments the robust loss down-weighted (weight < 1), at ``values``
-        (their weighted whitened residuals, as in the graph's error)."""
-        batch = self.batch(problem)
-        if batch is None or np.all(batch.weights >= 1.0):
-            return 0.0, 0
-        out = batch.weights < 1.0
-        d = batch.normalized_residuals(values)
-        return float(np.sum(batch.weights[out] * d[out] ** 2)), 3 * int(out.sum())
-
     def increments_of(self, problem) -> list:
         return self._rows.of(problem)
 
@@ -415,7 +392,6 @@ def gyro_batch(increments, with_scale: bool, with_offset: bool, walk: bool = Fal
                              np.array([inc.covariance for inc in increments]))
 
 
-ROBUST_K = 4.0  # Huber threshold of a gyro increment's Mahalanobis residual, σ (the stars': 4 × their robust σ)
 WEAK_ARCSEC = 10.0  # default --imu-weak-arcsec: a direction of R_vf_mf with σ above this is named
 
 

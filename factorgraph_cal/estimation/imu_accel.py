@@ -182,10 +182,10 @@ def accel_error(iv: AccelInterval, R_a, Q, bias, jacobians: bool = False):
                -B_UP.T @ R_enu_mf @ (np.eye(3) - np.outer(d, d)) / norm)
 
 
-class AccelFamily(gr.FactorFamily):
+class AccelFamily(fm.RobustRows, gr.FactorFamily):
     """The accelerometer factors of the IMU alignment: variable the constant bias b_a (prior 0 ±
     ``bias_sigma_m_s2`` per axis); one factor per AccelInterval on A(a), the mounting imu.MOUNT(0) and b_a,
-    with its own variance component.  Always used together with imu.GyroFamily, which declares (and puts a
+    with its own variance component and the stars' robust loss (families.RobustRows).  Always used together with imu.GyroFamily, which declares (and puts a
     prior on) MOUNT(0): this family does not declare it, so that the mounting is counted once."""
 
     name = "imu accel"
@@ -212,16 +212,22 @@ class AccelFamily(gr.FactorFamily):
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.PriorFactorVector(ACCEL_BIAS(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
             3, max(self.bias_sigma_m_s2, MIN_BIAS_SIGMA_M_S2))))
-        ivs = self.intervals_of(problem)
-        if ivs:
-            key = (id(ivs), len(ivs))
-            if self._batch_for[0] != key:  # made once for these intervals; each round sets its scale
-                self._batch_for = (key, _accel_batch(ivs))
-            batch = self._batch_for[1]
+        batch = self.batch(problem)  # made once for these intervals; each round sets its scale
+        if batch is not None:
             batch.set_scale(sigma_scale)
             for factor in batch.factors():
                 g.add(factor)
         return g
+
+    def batch(self, problem) -> "fm.BatchedFactors | None":
+        """The accelerometer factors of the problem's intervals (made once for them)."""
+        ivs = self.intervals_of(problem)
+        if not ivs:
+            return None
+        key = (id(ivs), len(ivs))
+        if self._batch_for[0] != key:
+            self._batch_for = (key, _accel_batch(ivs))
+        return self._batch_for[1]
 
 
 def accel_errors(f_mf_m_s2: np.ndarray, R_a: np.ndarray, Q, bias, jacobians: bool = False):

@@ -146,6 +146,10 @@ def imu_outputs(session, options, families, fam_results, problem, fit, frames, P
     accel = next((r for r in fam_results if r.name == imu_accel.AccelFamily.name), None)
     if accel is not None:
         section.update(imu_accel.accel_results(accel))
+        fam = next(f for f in families if isinstance(f, imu_accel.AccelFamily))
+        ivs, batch = fam.intervals_of(problem), fam.batch(problem)
+        section["accel_outliers"] = [[int(problem.frame_numbers[iv.a]), int(problem.frame_numbers[iv.b]), float(w)]
+                                     for iv, w in zip(ivs, batch.weights) if w < 1.0]
     rows = gyro_residuals(gyro, problem, fit.values, float(result.noise_scale), problem.frame_numbers)
     section["n_increments"] = len(rows)
     section["gyro_outliers"] = [[r["frame_a"], r["frame_b"], r["weight"]] for r in rows if r["weight"] < 1.0]

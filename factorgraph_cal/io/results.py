@@ -138,6 +138,8 @@ def _imu_extra_lines(im: dict) -> list[str]:
         worst = min(im["gyro_outliers"], key=lambda o: o[2])
         L.append(f"  {len(im['gyro_outliers'])} gyro increments down-weighted by the robust loss (the worst: frames "
                  f"{worst[0]}–{worst[1]}, weight {worst[2]:.3f})")
+    if im.get("accel_outliers"):
+        L.append(f"  {len(im['accel_outliers'])} accelerometer intervals down-weighted by the robust loss")
     if "gyro_scale_ppm" in im:
         L.append("  gyro scale errors " + ", ".join(f"{v:+.2f} ± {s:.2f}" for v, s in
                                                 zip(im["gyro_scale_ppm"], im["gyro_scale_sigma_ppm"])) + " ppm (x, y, z)")
