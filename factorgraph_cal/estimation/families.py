@@ -348,6 +348,14 @@ class RobustRows:
     Mahalanobis residual d, in σ at the family's noise scale, k = ROBUST_K) and family_terms
     ``outlier_terms`` (the down-weighted rows left out of the family's variance component)."""
 
+    def add_rows(self, graph: gtsam.NonlinearFactorGraph, problem, sigma_scale: float) -> None:
+        """Add the problem's rows (their factors made once) to ``graph`` at the round's noise scale."""
+        batch = self.batch(problem)
+        if batch is not None:
+            batch.set_scale(sigma_scale)
+            for factor in batch.factors():
+                graph.add(factor)
+
     def reweight(self, problem, values, sigma_scale: float) -> float:
         """Set the rows' weights at ``values``; the largest change of a weight."""
         batch = self.batch(problem)

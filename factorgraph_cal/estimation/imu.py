@@ -359,11 +359,7 @@ class GyroFamily(fm.RobustRows, gr.FactorFamily):
             for j in range(len(incs) - 1):
                 q = self.bias_instability_rad_s * np.sqrt(incs[j + 1].t_a_s - incs[j].t_a_s)
                 g.add(gtsam.BetweenFactorVector(BIAS(j), BIAS(j + 1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, q)))
-        batch = self.batch(problem)  # made once for these increments; each round sets its scale
-        if batch is not None:
-            batch.set_scale(sigma_scale)
-            for factor in batch.factors():
-                g.add(factor)
+        self.add_rows(g, problem, sigma_scale)
         return g
 
 

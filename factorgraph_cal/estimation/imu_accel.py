@@ -212,11 +212,7 @@ class AccelFamily(fm.RobustRows, gr.FactorFamily):
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.PriorFactorVector(ACCEL_BIAS(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
             3, max(self.bias_sigma_m_s2, MIN_BIAS_SIGMA_M_S2))))
-        batch = self.batch(problem)  # made once for these intervals; each round sets its scale
-        if batch is not None:
-            batch.set_scale(sigma_scale)
-            for factor in batch.factors():
-                g.add(factor)
+        self.add_rows(g, problem, sigma_scale)
         return g
 
     def batch(self, problem) -> "fm.BatchedFactors | None":
