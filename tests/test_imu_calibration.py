@@ -55,6 +55,11 @@ def test_cli_writes_the_imu_section_and_no_imu_leaves_it_out(imu_night, tmp_path
     assert set(res["imu"]) >= {"rotation_vf_mf", "ypr_deg", "rotation_covariance_rad2", "gyro_bias_rad_s",
                                "gyro_bias_sigma_rad_s", "gyro_variance_factor", "mode", "observability"}
     assert "IMU R_vf_mf (joint)" in (out / "summary.txt").read_text(encoding="utf-8")
+    # before the solve, from the gyros alone: the preset's turns (120° about the vertical, 26° about a
+    # horizontal axis, 120° back; the Earth's 15″/s during each turn is below the 0.5° tolerance)
+    before = res["imu"]["observability"]["before_solve"]
+    assert before["verdict"] == "observable"
+    assert np.allclose([t["angle_deg"] for t in before["turns"]], [120.0, 26.0, 120.0], atol=0.5)
     import yaml
     chain = yaml.safe_load((out / "camchain.yaml").read_text(encoding="utf-8"))
     R_vf_mf = np.array(res["imu"]["rotation_vf_mf"])
@@ -70,7 +75,8 @@ def test_cli_writes_the_imu_section_and_no_imu_leaves_it_out(imu_night, tmp_path
 def test_a_static_night_warns_that_the_mounting_is_not_observable(tmp_path):
     s = _session(tmp_path, "paper-imu-static", 240.0)
     with pytest.warns(cal.CalibrationWarning, match="(unobservable|poorly observable) about the axis") as w:
-        cal.calibrate(s, cal.Options())
+        c = cal.calibrate(s, cal.Options())
+    assert c.imu["observability"]["before_solve"]["verdict"] == "no turn"  # the gyros said so before the solve
     text = " ".join(str(x.message) for x in w)
     assert "in MF" in text and "would fix it" in text
 

@@ -115,11 +115,17 @@ def static_intervals(t_imu_s, acc_mf_m_s2, t_frames_s, frame_index, static_spans
     return out
 
 
-def static_spans_s(session) -> np.ndarray:
-    """``(P, 2)`` the gyros' static positions (start_s, end_s) on the IMU's time axis, found as ``fgcal info``
-    finds them (analysis/imu_trajectory.analyze with the noise-aware threshold)."""
+def gyro_trajectory(session):
+    """The gyros' positions and turns (analysis/imu_trajectory.analyze with the noise-aware threshold), as
+    ``fgcal info`` finds them."""
     im = session.imu
-    tr = analyze(im.t_s, im.gyro_rad_s, static_rate_rad_s=static_threshold_rad_s(im.config.gyro_noise_rad_s_sqrt_hz))
+    return analyze(im.t_s, im.gyro_rad_s, static_rate_rad_s=static_threshold_rad_s(im.config.gyro_noise_rad_s_sqrt_hz))
+
+
+def static_spans_s(session, trajectory=None) -> np.ndarray:
+    """``(P, 2)`` the gyros' static positions (start_s, end_s) on the IMU's time axis (``trajectory``:
+    gyro_trajectory's, when already at hand)."""
+    tr = trajectory if trajectory is not None else gyro_trajectory(session)
     return np.array([(p.start_s, p.end_s) for p in tr.positions], dtype=float).reshape(-1, 2)
 
 
@@ -254,12 +260,13 @@ def _accel_batch(ivs) -> "fm.BatchedFactors":
                              np.array([iv.sigma_rad ** 2 * np.eye(2) for iv in ivs]))
 
 
-def accel_family(session) -> AccelFamily:
+def accel_family(session, trajectory=None) -> AccelFamily:
     """The session's accelerometer factors as an AccelFamily (to go with imu_calibration.gyro_family):
-    the static positions found once, the intervals for the frames of the problem it is used with."""
+    the static positions found once (``trajectory``: gyro_trajectory's, when at hand), the intervals for
+    the frames of the problem it is used with."""
     check_frames_inside(session)
     _require_accel_keys(session)
-    spans = static_spans_s(session)
+    spans = static_spans_s(session, trajectory)
     return AccelFamily(lambda problem: accel_intervals(session, problem, spans),
                        session.imu.config.accel_bias_sigma_m_s2,
                        normal_gravity_m_s2(session.site.latitude_deg, session.site.height_m))

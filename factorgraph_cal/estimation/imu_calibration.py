@@ -127,9 +127,15 @@ def imu_families(session, options, say) -> tuple:
     cfg = session.imu.config
     extra = [name for name, on in (("scale errors", cfg.gyro_scale_sigma_ppm > 0),
                                    ("clock offset", cfg.time_offset_sigma_s > 0)) if on]
-    fams = (gyro_family(session, engine=options.imu_preintegration),)
+    gyro = gyro_family(session, engine=options.imu_preintegration)
+    gyro.trajectory = imu_accel.gyro_trajectory(session)  # before solving: what the turns provide
+    turns = ", ".join(f"{np.degrees(t.angle_rad):.1f}° about ({', '.join(f'{v:+.2f}' for v in t.axis_mf)})"
+                      for t in gyro.trajectory.turns)
+    say(f"IMU before solving, from the gyros alone: turns {turns or 'none'} (MF); R_vf_mf "
+        f"{gyro.trajectory.observability.describe()}")
+    fams = (gyro,)
     if imu_accel.accel_configured(cfg):
-        fams += (imu_accel.accel_family(session),)
+        fams += (imu_accel.accel_family(session, gyro.trajectory),)
         extra.append("accelerometer bias")
     say(f"IMU: R_vf_mf, the gyro bias{''.join(', the ' + e for e in extra)} from {len(session.imu)} samples, "
         "in the same graph")
@@ -143,6 +149,13 @@ def imu_outputs(session, options, families, fam_results, problem, fit, frames, P
     if gyro is None or result is None:
         return None, None
     section = imu_results(result, frames, options.imu_weak_arcsec, session.imu.config, P_cameras)
+    tr = getattr(gyro, "trajectory", None)
+    if tr is not None:  # what the gyros alone said before the solve
+        ob = tr.observability
+        section["observability"]["before_solve"] = {
+            "verdict": ob.verdict, "description": ob.describe(),
+            "turns": [{"angle_deg": float(np.degrees(t.angle_rad)), "axis_mf": [float(v) for v in t.axis_mf],
+                       "start_s": t.start_s, "end_s": t.end_s} for t in tr.turns]}
     accel = next((r for r in fam_results if r.name == imu_accel.AccelFamily.name), None)
     if accel is not None:
         section.update(imu_accel.accel_results(accel))
