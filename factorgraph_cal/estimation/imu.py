@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.geometry import rotations
@@ -400,7 +401,7 @@ def observability(P_rot_rad2: np.ndarray, R_vf_mf: np.ndarray, R_enu_vf_typical:
     axis, and a horizontal one a turn about the vertical or another horizontal axis.
     ``R_enu_vf_typical``: an attitude of the session (to say vertical or horizontal)."""
     w, V = np.linalg.eigh(0.5 * (P_rot_rad2 + P_rot_rad2.T))
-    sig = np.sqrt(np.maximum(w, 0)) / (np.pi / 648000)
+    sig = np.sqrt(np.maximum(w, 0)) / ARCSEC_RAD
     axes = []
     for k in np.argsort(-sig):
         a_mf = V[:, k] / np.linalg.norm(V[:, k])

@@ -13,14 +13,13 @@ import warnings
 
 import numpy as np
 
+from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.errors import CalibrationWarning
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu, imu_accel
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.imu import check_frames_inside, frame_times_s
 from factorgraph_cal.sky.earth_rotation import R_i_enu
-
-ARCSEC_RAD = np.pi / 648000
 
 
 def gyro_family(session, engine: str = "numpy") -> imu.GyroFamily:
