@@ -1,6 +1,6 @@
 """The session as immutable typed objects (session-format.md, ``factorgraph-cal-session/1``): site,
-weather, cameras, frames, detections, stars, IMU samples, truth — and the duplicate-id rule every stage
-applies. Read by :mod:`factorgraph_cal.io.session`, written by :mod:`factorgraph_cal.io.writer`."""
+weather, cameras, frames, detections, stars, IMU samples, the rig's temperatures, truth — and the
+duplicate-id rule every stage applies. Read by :mod:`factorgraph_cal.io.session`, written by :mod:`factorgraph_cal.io.writer`."""
 
 from __future__ import annotations
 
@@ -102,6 +102,10 @@ class Camera:
     nominal_sigma_deg: float
     centroid_sigma_px: float | None = None
     reference: bool = False  # written ``reference = true``
+    # prior of the camera's mid-exposure minus the frame's time (s, |·| <= 1) and its 1σ (> 0; None: not
+    # given, the calibration chooses its default)
+    time_offset_s: float = 0.0
+    time_offset_sigma_s: float | None = None
 
     @property
     def intrinsics_prior(self) -> Intrinsics:
@@ -125,9 +129,28 @@ class Frames:
     time_utc: tuple[str, ...]  # canonical ISO-8601 UTC, ``...Z``
     exposure_s: np.ndarray | None = None  # NaN where a cell was empty
     position: np.ndarray | None = None  # int64
+    temperature_c: np.ndarray | None = None  # the rig's temperature at the frame, °C, as read; NaN where empty
 
     def __post_init__(self):
-        freeze_fields(self, {"frame": np.int64, "time_utc": tuple, "exposure_s": float, "position": np.int64})
+        freeze_fields(self, {"frame": np.int64, "time_utc": tuple, "exposure_s": float, "position": np.int64,
+                             "temperature_c": float})
+
+    def __len__(self):
+        return len(self.frame)
+
+
+@dataclass(frozen=True, eq=False)
+class Temperatures:
+    """``temperatures.csv``: the temperature of a camera at a frame, where the cameras differ; one row
+    per listed (frame, camera), each at most once. It rules over frames.csv's ``temperature_c`` for the
+    cells it lists (an empty or NaN cell lists nothing: frames.csv's value, or the interpolation, fills it)."""
+
+    frame: np.ndarray  # int64, frames of frames.csv
+    camera: np.ndarray  # str, camera ids of session.toml
+    temperature_c: np.ndarray  # °C, NaN where a cell was empty
+
+    def __post_init__(self):
+        freeze_fields(self, {"frame": np.int64, "camera": str, "temperature_c": float})
 
     def __len__(self):
         return len(self.frame)
@@ -315,10 +338,82 @@ class TruthFrame:
 
 
 @dataclass(frozen=True)
+class RigCameraTruth:
+    """One camera's entry of truth.toml ``[[rig.camera]]`` (the simulator's, docs/simulation.md): how it
+    changes with temperature and its clock offset. Its F and R_vf_cam of ``[[camera]]`` hold at the
+    rig's ``reference_temperature_c``."""
+
+    id: str
+    focal_length_ppm_per_k: float = 0.0  # a: F(T) = F·(1 + a·1e-6·(T − T_ref))
+    rotation_rad_per_k: tuple[float, float, float] = (0.0, 0.0, 0.0)  # b: R_vf_cam(T) = R_vf_cam·Exp(b·(T − T_ref))
+    time_offset_s: float = 0.0  # δ: the camera's mid-exposure minus the frame's time
+    temperature_offset_k: float = 0.0  # this camera's temperature minus the rig's
+
+    def focal_length_mm(self, focal_length_ref_mm: float, temperature_c, reference_temperature_c: float):
+        """F(T) (mm; an array for an array of T)."""
+        return focal_length_ref_mm * (1.0 + self.focal_length_ppm_per_k * 1e-6
+                                      * (np.asarray(temperature_c, dtype=float) - reference_temperature_c))
+
+    def R_vf_cam(self, R_vf_cam_ref, temperature_c, reference_temperature_c: float) -> np.ndarray:
+        """R_vf_cam(T) = R_vf_cam · Exp(b (T − T_ref)) (right perturbation, the camera's own axes); (3, 3),
+        or (n, 3, 3) for n temperatures."""
+        dT = np.asarray(temperature_c, dtype=float) - reference_temperature_c
+        return np.asarray(R_vf_cam_ref, dtype=float) @ rotations.exp_so3(
+            np.multiply.outer(dT, np.asarray(self.rotation_rad_per_k, dtype=float)))
+
+
+@dataclass(frozen=True, eq=False)
+class RigTruth:
+    """truth.toml ``[rig]`` (:meth:`Truth.rig`): the reference temperature at which the truth's camera
+    values hold, every camera's thermal coefficients and clock offset, and the rig's true temperature
+    at each frame (before any sensor noise)."""
+
+    reference_temperature_c: float
+    cameras: tuple[RigCameraTruth, ...]
+    temperature_at_frames_c: np.ndarray | None = None  # one per frame of frames.csv, in its order
+
+    def __post_init__(self):
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        freeze_fields(self, {"temperature_at_frames_c": float})
+
+    def camera(self, camera_id: str) -> RigCameraTruth:
+        """The camera's entry; a camera the table does not list does not change (zeros)."""
+        for c in self.cameras:
+            if c.id == camera_id:
+                return c
+        return RigCameraTruth(camera_id)
+
+    def temperature_c(self, camera_id: str) -> np.ndarray | None:
+        """The camera's true temperature at each frame (the rig's plus its offset), or None."""
+        if self.temperature_at_frames_c is None:
+            return None
+        return self.temperature_at_frames_c + self.camera(camera_id).temperature_offset_k
+
+
+def _rig_truth(raw) -> RigTruth | None:
+    """truth.toml's ``[rig]`` table (as tomllib reads it, checked by the reader) as a :class:`RigTruth`."""
+    if not isinstance(raw, Mapping):
+        return None
+    cams = []
+    for c in raw.get("camera", []):
+        cams.append(RigCameraTruth(str(c["id"]), float(c.get("focal_length_ppm_per_k", 0.0)),
+                                   tuple(float(v) for v in c.get("rotation_rad_per_k", (0.0, 0.0, 0.0))),
+                                   float(c.get("time_offset_s", 0.0)), float(c.get("temperature_offset_k", 0.0))))
+    temps = raw.get("temperature_at_frames_c")
+    return RigTruth(float(raw["reference_temperature_c"]), tuple(cams),
+                    None if temps is None else np.asarray(temps, dtype=float))
+
+
+@dataclass(frozen=True)
 class Truth:
     cameras: tuple[TruthCamera, ...] = ()
     frames: tuple[TruthFrame, ...] = ()
     extra: Mapping = field(default_factory=lambda: MappingProxyType({}))  # simulator settings, kept verbatim
+
+    def rig(self) -> RigTruth | None:
+        """truth.toml's ``[rig]`` (the simulator's thermal coefficients, clock offsets and true
+        temperatures), typed; None when the truth has none (a rig that does not change)."""
+        return _rig_truth(self.extra.get("rig"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -335,10 +430,61 @@ class Session:
     imu: Imu | None = None
     truth: Truth | None = None
     path: Path | None = None
+    temperatures: Temperatures | None = None  # temperatures.csv, where the cameras differ
 
     def __post_init__(self):
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "images", MappingProxyType(dict(self.images)))
+
+    def rig_temperature_c(self) -> np.ndarray | None:
+        """Every camera's temperature at every frame, °C: shape (len(frames), len(cameras)), rows in
+        ``frames.frame`` order, columns in ``cameras`` order, every value finite; None when the session
+        records no temperature (neither frames.csv's ``temperature_c`` nor temperatures.csv).
+
+        A cell is temperatures.csv's value where it lists the (frame, camera), else frames.csv's
+        ``temperature_c`` of the frame; a cell neither gives (empty or NaN) is interpolated linearly in
+        time from the camera's nearest recorded frames before and after, and held at the nearest recorded
+        value before the first or after the last (session-format.md, *Temperatures*)."""
+        rig = _rig_temperatures(self)
+        return None if rig is None else rig[0].copy()
+
+    def temperature_interpolated(self) -> np.ndarray | None:
+        """Boolean (len(frames), len(cameras)): the cells of :meth:`rig_temperature_c` that were
+        interpolated (or held beyond the ends) rather than recorded; None without temperatures."""
+        rig = _rig_temperatures(self)
+        return None if rig is None else ~rig[1]
+
+    def temperature_note(self) -> str | None:
+        """One line for the user on the session's temperatures (their range first … last frame in time,
+        the rate by a least-squares line through the recorded values, per camera where they differ, how
+        many frames were interpolated), or that they are constant; None without temperatures."""
+        rig = _rig_temperatures(self)
+        if rig is None:
+            return None
+        T, recorded, t_s = rig
+        n = len(self.frames)
+        n_interp = int(np.count_nonzero(~recorded.all(axis=1)))
+        tail = (f"; {n_interp} of {n} frames interpolated (linearly in time, held beyond the ends)" if n_interp
+                else f"; recorded in all {n} frames")
+        values = T[recorded]
+        if values.size and np.all(values == values[0]):
+            return f"temperature {values[0]:.2f} °C in every frame, constant: nothing to fit a temperature model to" + tail
+        order = np.argsort(t_s, kind="stable")
+        same = all(np.array_equal(T[:, 0], T[:, j]) for j in range(T.shape[1]))
+        cols = [0] if same else range(T.shape[1])
+        parts = []
+        for j in cols:
+            col = T[order, j]
+            lo, hi = float(np.min(T[:, j])), float(np.max(T[:, j]))
+            first, last = float(col[0]), float(col[-1])
+            txt = f"{first:.2f} … {last:.2f} °C"
+            if lo < min(first, last) - 0.005 or hi > max(first, last) + 0.005:
+                txt += f" (range {lo:.2f} … {hi:.2f})"
+            rate = _rate_k_per_h(t_s[recorded[:, j]], T[recorded[:, j], j])
+            txt += ", rate n/a" if rate is None else f", {rate:+.2f} K/h"
+            parts.append(txt if same else f"{self.cameras[j].id} {txt}")
+        head = "temperature " if same else "temperature per camera: "
+        return head + "; ".join(parts) + tail
 
     @property
     def camera_ids(self) -> tuple[str, ...]:
@@ -367,3 +513,42 @@ class Session:
         return self.images.get((camera_id, int(frame)))
 
 
+
+
+def _rate_k_per_h(t_s: np.ndarray, T: np.ndarray) -> float | None:
+    """Least-squares slope of T against time, K/h; None with fewer than two distinct times."""
+    if len(t_s) < 2 or np.ptp(t_s) == 0:
+        return None
+    h = (t_s - t_s.mean()) / 3600.0
+    return float(np.sum(h * (T - T.mean())) / np.sum(h * h))
+
+
+def _rig_temperatures(s: Session):
+    """``(T, recorded, t_s)`` of :meth:`Session.rig_temperature_c`: the filled (frames, cameras) table, the
+    cells given by the files, and the frames' times (s since the first row); None without temperatures."""
+    fr, tt = s.frames, s.temperatures
+    if fr.temperature_c is None and tt is None:
+        return None
+    n, ids = len(fr), [c.id for c in s.cameras]
+    T = np.full((n, len(ids)), np.nan)
+    if fr.temperature_c is not None:
+        T[:] = np.asarray(fr.temperature_c, dtype=float)[:, None]
+    if tt is not None and len(tt):
+        row_of = {f: i for i, f in enumerate(fr.frame.tolist())}
+        col_of = {c: j for j, c in enumerate(ids)}
+        for f, c, v in zip(tt.frame.tolist(), tt.camera.tolist(), tt.temperature_c.tolist()):
+            if v == v and f in row_of and c in col_of:  # NaN: not listed
+                T[row_of[f], col_of[c]] = v
+    recorded = np.isfinite(T)
+    t_s = utc_seconds_since(fr.time_utc, fr.time_utc[:1]) if n else np.zeros(0)
+    for j, cid in enumerate(ids):
+        known = recorded[:, j]
+        if known.all():
+            continue
+        if not known.any():
+            raise ValueError(f"session {s.name!r}: camera {cid!r} has no temperature in any frame (neither "
+                             "temperatures.csv nor frames.csv's temperature_c gives one)")
+        k = np.flatnonzero(known)
+        k = k[np.argsort(t_s[k], kind="stable")]
+        T[~known, j] = np.interp(t_s[~known], t_s[k], T[k, j])  # constant beyond the ends
+    return T, recorded, t_s

@@ -35,6 +35,7 @@ from factorgraph_cal.io.model import (
     Session,
     Site,
     StarTable,
+    Temperatures,
     Truth,
     TruthCamera,
     TruthFrame,
@@ -47,6 +48,7 @@ from factorgraph_cal.io.tables import (
     SessionWarning,
     brief,
     float_column,
+    session_fail,
     int_column,
     load_toml,
     read_csv,
@@ -60,7 +62,7 @@ from factorgraph_cal.sky.catalog import Catalog, canonical_star_id, load_hipparc
 
 __all__ = [
     "SESSION_FORMAT", "SessionError", "SessionWarning", "Site", "Weather", "EarthOrientation",
-    "NominalOrientation", "Camera", "Frames", "Detections", "StarTable", "Imu", "ImuConfig", "TruthCamera",
+    "NominalOrientation", "Camera", "Frames", "Temperatures", "Detections", "StarTable", "Imu", "ImuConfig", "TruthCamera",
     "TruthFrame", "Truth", "Session", "read_session", "write_session", "read_image", "image_header",
     "check_image_size", "decode_image", "mono_image", "write_session_files", "duplicate_id_mask", "IMAGE_EXTENSIONS",
 ]
@@ -79,6 +81,9 @@ MAX_PROPER_MOTION_MAS_PER_YR = 20_000.0  # Barnard's star: 10 400 mas/yr
 MAX_RADIAL_VELOCITY_KM_S = 3_000.0  # the fastest hypervelocity stars: ~1 700 km/s
 MAGNITUDE = (-5.0, 30.0)
 MAX_STAR_ID_CHARS = 64  # "HIP 120404", "Gaia DR3 5853498713190525696", "TYC 4733-1210-1"
+# the rig's temperature (frames.csv temperature_c, temperatures.csv): beyond any night a camera survives
+TEMPERATURE_C = (-100.0, 100.0)
+MAX_TIME_OFFSET_S = 1.0  # [[camera]] time_offset_s: a time tag's offset is milliseconds, never seconds
 
 
 # ============================================================================ session.toml
@@ -216,8 +221,16 @@ def _parse_camera(file, i, raw, warn) -> Camera:
     if bad:
         raise SessionError(file, label, f"focal_length_mm, pixel_size_um and radial_distortion: {bad}; expected "
                                         "intrinsics that map the sensor one to one")
+    dt = t.number("time_offset_s", required=False, unit="s")
+    if dt is not None and abs(dt) > MAX_TIME_OFFSET_S:
+        raise t.error("time_offset_s", f"time_offset_s = {dt:g} is beyond ±{MAX_TIME_OFFSET_S:g} s; expected the "
+                                       "prior of the camera's mid-exposure minus the frame's time in s, within "
+                                       f"±{MAX_TIME_OFFSET_S:g} s (a time tag's offset is milliseconds)")
+    dt_sig = t.number("time_offset_sigma_s", required=False, lo=0, hi=MAX_TIME_OFFSET_S, lo_open=True, unit="s",
+                      what="a sigma of the time offset")
     t.warn_unknown()
-    return Camera(cid, w, h, a_um, F, F_sig, pp, pp_sig, k, k_sig, nominal, sigma_deg, c_sig, bool(reference))
+    return Camera(cid, w, h, a_um, F, F_sig, pp, pp_sig, k, k_sig, nominal, sigma_deg, c_sig, bool(reference),
+                  0.0 if dt is None else dt, dt_sig)
 
 
 def _nominal_orientation(t: _Toml, label: str, what: str) -> NominalOrientation:
@@ -333,8 +346,21 @@ def _load_table(root: Path, stem: str, required: bool) -> RawTable | None:
     return read_csv(path, str(path)) if kind == "csv" else read_parquet(path, str(path))
 
 
+def _temperature_cells(t: RawTable, name: str = "temperature_c") -> np.ndarray:
+    """A temperature column: °C within TEMPERATURE_C, an empty or NaN cell read as NaN (interpolated or
+    filled, session-format.md), but not every cell of the table."""
+    lo, hi = TEMPERATURE_C
+    v = float_column(t, name, what=f"a temperature in °C within {lo:g} … {hi:g} (or an empty cell)",
+                     allow_empty=True, nan_is_empty=True, check=lambda x: lo <= x <= hi)
+    if not np.isfinite(v).any():
+        raise (t.fail or session_fail(t.label))(
+            f"column '{name}'", f"expected at least one temperature in °C, got {'no rows' if not len(v) else 'every cell empty or NaN'} "
+                               "(leave the column out, or the file, when no temperature was recorded)")
+    return v
+
+
 def _parse_frames(t: RawTable, warn) -> Frames:
-    require_columns(t, ("frame", "time_utc"), ("exposure_s", "position"), warn)
+    require_columns(t, ("frame", "time_utc"), ("exposure_s", "position", "temperature_c"), warn)
     frame = int_column(t, "frame", minimum=0)
     first: dict[int, int] = {}
     for i, f in enumerate(frame.tolist()):
@@ -347,7 +373,43 @@ def _parse_frames(t: RawTable, warn) -> Frames:
         exposure = float_column(t, "exposure_s", what="a positive exposure in s", allow_empty=True,
                                 check=lambda x: x > 0)
     position = int_column(t, "position", minimum=0) if "position" in t.columns else None
-    return Frames(frame, times, exposure, position)
+    temperature = _temperature_cells(t) if "temperature_c" in t.columns else None
+    return Frames(frame, times, exposure, position, temperature)
+
+
+def _parse_temperatures(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, warn) -> Temperatures:
+    """temperatures.csv: (frame, camera) of the session, each at most once, °C within TEMPERATURE_C."""
+    require_columns(t, ("frame", "camera", "temperature_c"), (), warn)
+    frame = int_column(t, "frame")
+    known_frames = set(frames.frame.tolist())
+    for i, f in enumerate(frame.tolist()):
+        if f not in known_frames:
+            raise t.error(i, "frame", f"frame {f} is not in frames.csv")
+    cam = str_column(t, "camera")
+    ids = [c.id for c in cameras]
+    for i, c in enumerate(cam):
+        if c not in ids:
+            raise t.error(i, "camera", f"camera '{c}' is not defined in session.toml (cameras: {', '.join(ids)})")
+    first: dict[tuple[int, str], int] = {}
+    for i, key in enumerate(zip(frame.tolist(), cam)):
+        if key in first:
+            raise t.error(i, "camera", f"frame {key[0]} camera {key[1]} is listed twice: already at "
+                                       f"{t.where(first[key])}; expected each (frame, camera) at most once")
+        first[key] = i
+    return Temperatures(frame, np.array(cam, dtype=str), _temperature_cells(t))
+
+
+def _check_every_camera_has_a_temperature(t: RawTable, cameras, frames: Frames, temps: Temperatures) -> None:
+    """With temperatures.csv and no frames.csv column, every camera needs a temperature of its own."""
+    if frames.temperature_c is not None:
+        return
+    given = {c for c, v in zip(temps.camera.tolist(), temps.temperature_c.tolist()) if v == v}
+    missing = [c.id for c in cameras if c.id not in given]
+    if missing:
+        raise (t.fail or session_fail(t.label))(
+            "column 'camera'", f"no temperature for camera(s) {', '.join(missing)}, and frames.csv has no "
+                               "temperature_c column; expected at least one row with a temperature for every "
+                               "camera (or frames.csv's temperature_c for the cameras it does not list)")
 
 
 def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, catalog_ids, warn) -> Detections:
@@ -468,7 +530,43 @@ def _parse_truth(path: Path, label: str, cameras, frames: Frames, warn) -> Truth
                     raise t.error("frame", f"expected a frame number of frames.csv, got {f!r}")
                 sink.append(TruthFrame(f, rot))
             t.warn_unknown()
+    if "rig" in doc:
+        _check_rig_truth(label, doc["rig"], cam_ids, len(frames), warn)
     return Truth(tuple(out_c), tuple(out_f), MappingProxyType(extra))
+
+
+def _check_rig_truth(label: str, raw, cam_ids, n_frames: int, warn) -> None:
+    """truth.toml ``[rig]`` (the simulator's): checked here, kept verbatim in ``Truth.extra``, read through
+    ``Truth.rig()``."""
+    if not isinstance(raw, dict):
+        raise SessionError(label, "key 'rig'", f"expected a table [rig], got {brief(raw)}")
+    t = _Toml(label, raw, "rig.", warn)
+    t.number("reference_temperature_c", lo=TEMPERATURE_C[0], hi=TEMPERATURE_C[1], unit="°C", what="a temperature")
+    temps = t.get("temperature_at_frames_c", required=False)
+    if temps is not None:
+        if not isinstance(temps, list) or len(temps) != n_frames:
+            raise t.error("temperature_at_frames_c", f"expected an array of {n_frames} temperatures (one per frame "
+                                                     f"of frames.csv), got {brief(temps)}")
+        for x in temps:
+            _check_number(t, "temperature_at_frames_c", x, TEMPERATURE_C[0], TEMPERATURE_C[1], False, "°C",
+                          "a temperature")
+    cams = t.get("camera", required=False)
+    if cams is not None and not isinstance(cams, list):
+        raise t.error("camera", f"expected [[rig.camera]] tables, got {brief(cams)}")
+    for i, c in enumerate(cams or []):
+        if not isinstance(c, dict):
+            raise SessionError(label, f"[[rig.camera]] #{i + 1}", f"expected a table, got {brief(c)}")
+        ct = _Toml(label, c, "", warn)
+        ct._where = lambda k, i=i: f"[[rig.camera]] #{i + 1} key '{k}'"  # type: ignore[method-assign]
+        cid = ct.string("id")
+        if cid not in cam_ids:
+            raise ct.error("id", f"camera '{cid}' is not defined in session.toml")
+        ct.number("focal_length_ppm_per_k", required=False, lo=-1e6, hi=1e6, unit="ppm/K")
+        ct.vector("rotation_rad_per_k", 3, required=False, lo=-1.0, hi=1.0, unit="rad/K")
+        ct.number("time_offset_s", required=False, lo=-MAX_TIME_OFFSET_S, hi=MAX_TIME_OFFSET_S, unit="s")
+        ct.number("temperature_offset_k", required=False, lo=-200, hi=200, unit="K")
+        ct.warn_unknown()
+    t.warn_unknown()
 
 
 def _index_images(root: Path, cameras, frames: Frames, warn) -> dict[tuple[str, int], Path]:
@@ -532,6 +630,12 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
     stars_t = _load_table(root, "stars", required=False)
     stars = _parse_stars(stars_t, warn) if stars_t is not None else None
 
+    temps_t = _load_table(root, "temperatures", required=False)
+    temperatures = None
+    if temps_t is not None:
+        temperatures = _parse_temperatures(temps_t, cameras, frames, warn)
+        _check_every_camera_has_a_temperature(temps_t, cameras, frames, temperatures)
+
     det_t = _load_table(root, "detections", required=False)
     detections = None
     if det_t is not None:
@@ -554,11 +658,13 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
     truth = _parse_truth(truth_p, str(truth_p), cameras, frames, warn) if truth_p.is_file() else None
 
     known_entries = {"session.toml", "frames.csv", "frames.parquet", "detections.csv", "detections.parquet",
-                     "stars.csv", "stars.parquet", "images", "imu.csv", "imu.parquet", "truth.toml"}
+                     "stars.csv", "stars.parquet", "images", "imu.csv", "imu.parquet", "truth.toml",
+                     "temperatures.csv", "temperatures.parquet"}
     for entry in sorted(root.iterdir()):
         if entry.name not in known_entries and not entry.name.startswith("."):
             warn(f"{entry}: not part of the session format, ignored")
-    return Session(name, site, cameras, frames, weather, eop, detections, stars, images, imu, truth, root)
+    return Session(name, site, cameras, frames, weather, eop, detections, stars, images, imu, truth, root,
+                   temperatures)
 
 
 def _read_imu(root: Path, manifest: Path, config, warn) -> Imu | None:

@@ -399,8 +399,9 @@ def int_column(t: RawTable, name: str, *, minimum: int | None = None, empty=None
 
 
 def float_column(t: RawTable, name: str, *, what: str = "a finite number", allow_empty: bool = False,
-                 check=None) -> np.ndarray:
-    """Finite floats; empty cells give NaN when ``allow_empty``; ``check(x) -> bool`` on each value."""
+                 check=None, nan_is_empty: bool = False) -> np.ndarray:
+    """Finite floats; empty cells give NaN when ``allow_empty``; ``check(x) -> bool`` on each value;
+    ``nan_is_empty`` (with ``allow_empty``): a NaN cell (``nan`` text, a Parquet NaN) reads as an empty one."""
     col = t.columns[name]
     fast = _float_fast(col, check)
     if fast is not None:
@@ -415,6 +416,9 @@ def float_column(t: RawTable, name: str, *, what: str = "a finite number", allow
         fv = _to_float(v)
         if fv is None:
             raise t.error(i, name, f"expected {what}, got {brief(v)}")
+        if nan_is_empty and allow_empty and fv != fv:
+            out[i] = np.nan
+            continue
         if not math.isfinite(fv) or (check is not None and not check(fv)):
             raise t.error(i, name, f"expected {what}, got {fv!r}")
         out[i] = fv

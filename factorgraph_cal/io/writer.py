@@ -49,6 +49,10 @@ def _manifest_dict(s: Session) -> dict:
         d["nominal_sigma_deg"] = float(c.nominal_sigma_deg)
         if c.centroid_sigma_px is not None:
             d["centroid_sigma_px"] = float(c.centroid_sigma_px)
+        if c.time_offset_s != 0:  # the default 0 is left out: the sessions before issue 25 stay byte for byte
+            d["time_offset_s"] = float(c.time_offset_s)
+        if c.time_offset_sigma_s is not None:
+            d["time_offset_sigma_s"] = float(c.time_offset_sigma_s)
         cams.append(d)
     doc["camera"] = cams
     config = getattr(s.imu, "config", None) if s.imu is not None else None
@@ -106,7 +110,9 @@ def _table_columns(s: Session) -> dict[str, dict[str, tuple[list, list]]]:
         return {name: cells(v) for name, cells in spec if (v := getattr(table, name)) is not None}
 
     out = {"frames": columns(s.frames, [("frame", ints), ("time_utc", strs), ("exposure_s", floats),
-                                        ("position", ints)])}
+                                        ("position", ints), ("temperature_c", floats)])}
+    if s.temperatures is not None:
+        out["temperatures"] = columns(s.temperatures, [("frame", ints), ("camera", strs), ("temperature_c", floats)])
     if s.detections is not None:
         out["detections"] = columns(s.detections, [("frame", ints), ("camera", strs), ("x_px", floats),
                                                    ("y_px", floats), ("flux", floats), ("star_id", strs)])
