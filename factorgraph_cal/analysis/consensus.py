@@ -99,13 +99,13 @@ def screen_frame(vc: vcm.VirtualCamera, fs: vcm.FrameStars) -> np.ndarray:
     e = np.empty((n, 3))
     for cid in np.unique(fs.camera):
         m = fs.camera == cid
-        e[m] = vc.directions_vf(cid, fs.x_px[m], fs.y_px[m])
+        e[m] = vc.directions_vf(cid, fs.x_px[m], fs.y_px[m], fs.u_of(cid))
     sig = fs.sigma_rad(vc)
     keep = consensus(e, fs.s_enu, sig)
     while keep.sum() >= MIN_STARS:
         k = np.flatnonzero(keep)
         R = vcm.pooled_attitude(e[k], fs.s_enu[k], sig[k])
-        P = vcm.error_model(vc, fs.camera[k], fs.x_px[k], fs.y_px[k], e[k], sig[k])["total"]
+        P = vcm.error_model(vc, fs.camera[k], fs.x_px[k], fs.y_px[k], e[k], sig[k], fs.u, R)["total"]
         chi2 = residual_chi2(vc, e[k], fs.s_enu[k], sig[k], R, P)
         worst = int(np.argmax(chi2))
         if chi2[worst] <= REJECT_CHI2:

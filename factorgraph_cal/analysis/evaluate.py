@@ -53,8 +53,17 @@ def mapping_error_arcsec(estimated: list[dict], truth: list[dict], n=11) -> dict
             for c, e, t in zip(estimated, est, tru)}
 
 
-def _param_vector_effect(c: dict, name: str, h: float, n: int) -> np.ndarray:
-    """Central difference of the camera's grid directions w.r.t. one parameter."""
+def _param_vector_effect(c: dict, name: str, h: float, n: int, u: float = 0.0) -> np.ndarray:
+    """Central difference of the camera's grid directions w.r.t. one parameter.  A rig term (rig.py) acts
+    through the covariate ``u`` (K or h from the reference): ``F_ppm_per_*`` as ``F · 1e-6 u`` of F,
+    ``rot_*_per_*`` as ``u`` of the rotation, ``time_offset_s`` not at all (it moves the sky, not the
+    mapping)."""
+    if name == "time_offset_s":
+        return np.zeros(3 * n * n)
+    if "_per_" in name:
+        base = "F_mm" if name.startswith("F_ppm") else name.split("_per_")[0]
+        factor = float(c["p"][0]) * 1e-6 * u if base == "F_mm" else u
+        return factor * _param_vector_effect(c, base, _STEP[base], n) if factor else np.zeros(3 * n * n)
     R, p = np.asarray(c["R_vf_cam"]), np.asarray(c["p"], dtype=float)
 
     def dirs(sign):
@@ -75,9 +84,11 @@ _STEP = {"rot_x": 1e-6, "rot_y": 1e-6, "rot_z": 1e-6, "F_mm": 1e-4, "x0_px": 1e-
 
 
 def predicted_mapping_sigma_arcsec(estimated: list[dict], parameters: list[str], covariance: np.ndarray,
-                                   n=11) -> dict:
+                                   n=11, u: dict | None = None) -> dict:
     """Per camera predicted RMS mapping error (″) from the joint covariance of ``parameters``
-    (names ``"<camera>.<param>"`` as in results.json), common rotation removed."""
+    (names ``"<camera>.<param>"`` as in results.json), common rotation removed; with a changing rig the
+    mapping at covariate ``u`` (camera id → K or h from the reference; default 0: at the reference,
+    where the rig terms do not enter) and ``estimated`` the cameras' values there."""
     ids = [c["id"] for c in estimated]
     by_id = {c["id"]: c for c in estimated}
     dirs = [mapping_directions(c["R_vf_cam"], c["p"], c["pixel_size_mm"], c["width_px"], c["height_px"], n)
@@ -88,7 +99,8 @@ def predicted_mapping_sigma_arcsec(estimated: list[dict], parameters: list[str],
     for j, full in enumerate(parameters):
         cid, name = full.split(".", 1)
         k = ids.index(cid)
-        D[offsets[k]:offsets[k + 1], j] = _param_vector_effect(by_id[cid], name, _STEP[name], n)
+        D[offsets[k]:offsets[k + 1], j] = _param_vector_effect(by_id[cid], name, _STEP.get(name, 0.0), n,
+                                                               (u or {}).get(cid, 0.0))
     E = -rotations.skew(np.concatenate(dirs)).reshape(-1, 3)  # δe = ω × e = −[e×] ω
     Pi = np.eye(len(E)) - E @ np.linalg.pinv(E)
     S = Pi @ D @ covariance @ D.T @ Pi.T

@@ -216,10 +216,10 @@ def star_residuals_arcsec(vc: vcm.VirtualCamera, stars: dict, psi: dict | None =
             m = fs.camera == cid
             if m.sum() < 3:
                 continue
-            e_cam = vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ vc.cameras[cid].R_vf_cam  # camera frame
+            e_cam = vc.directions_vf(cid, fs.x_px[m], fs.y_px[m], fs.u_of(cid)) @ vc.cameras[cid].R_vf_cam  # camera frame
             R_own = rotations.solve_wahba(e_cam, fs.s_enu[m])  # R_enu_cam of this camera alone
             own.append(_angles(e_cam @ R_own.T, fs.s_enu[m]))
-            common.append(_angles(vc.directions_vf(cid, fs.x_px[m], fs.y_px[m]) @ psi[f].T, fs.s_enu[m]))
+            common.append(_angles(vc.directions_vf(cid, fs.x_px[m], fs.y_px[m], fs.u_of(cid)) @ psi[f].T, fs.s_enu[m]))
     return np.concatenate(own) / vcm.ARCSEC_RAD, np.concatenate(common) / vcm.ARCSEC_RAD
 
 

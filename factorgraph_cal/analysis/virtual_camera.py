@@ -57,9 +57,11 @@ from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.estimation import detections as rs
+from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.estimation.noise import NoiseModel, brightness_from_magnitude
 from factorgraph_cal.io.results import ResultsError, read_results
 from factorgraph_cal.io.session import duplicate_id_mask
+from factorgraph_cal.io.model import utc_seconds_since
 from factorgraph_cal.io.tables import SessionError
 from factorgraph_cal.sky import astrometry as am
 
@@ -132,6 +134,38 @@ class VirtualCamera:
     detections: rs.DetectionTable | None = None  # the calibration's record (residuals.csv), None if not there
     session_name: str = ""  # the calibrated session
     session_date: str | None = None  # its UTC date (from the record), None when unknown
+    rig: dict | None = None  # a changing rig (rig.py): kind, unit, reference, w_sky, values {id: [a, b, δ]}, by_frame
+
+    def rig_vector(self, camera_id: str) -> np.ndarray:
+        """Camera ``camera_id``'s rig vector [a, b_x, b_y, b_z, δ] (zeros for a constant rig)."""
+        if self.rig is None or camera_id not in self.rig["values"]:
+            return np.zeros(rg.N_COMPONENTS)
+        return self.rig["values"][camera_id]
+
+    def frame_covariates(self, session) -> dict:
+        """Per frame of ``session`` the rig covariate per camera (K or h from the calibration's reference):
+        the calibration's own for the frames it calibrated, else from ``session``'s temperatures or times."""
+        if self.rig is None or self.rig["kind"] not in ("temperature", "time"):
+            return {}
+        own = self.rig.get("by_frame") or {}
+        out = {}
+        fr = session.frames
+        if self.rig["kind"] == "temperature":
+            T = session.rig_temperature_c() if hasattr(session, "rig_temperature_c") else None
+            if T is None and not own:
+                raise ResultsError("the calibration has a temperature model, but the session records no temperature "
+                                   "(frames.csv temperature_c or temperatures.csv)")
+            col = {c.id: j for j, c in enumerate(session.cameras)}
+            for k, f in enumerate(fr.frame.tolist()):
+                if T is not None:
+                    out[int(f)] = {cid: float(T[k, col[cid]] - self.rig["reference"]) for cid in self.cameras
+                                   if cid in col}
+        else:
+            h = utc_seconds_since(list(fr.time_utc), [self.rig["reference"]]) / 3600.0
+            out = {int(f): {cid: float(h[k]) for cid in self.cameras} for k, f in enumerate(fr.frame.tolist())}
+        if self.is_calibrated_session(session):
+            out.update({int(f): dict(v) for f, v in own.items()})
+        return out
 
     @classmethod
     def from_results(cls, path, session) -> "VirtualCamera":
@@ -164,7 +198,8 @@ class VirtualCamera:
                    sc_arcsec * ARCSEC_RAD, res["model"], res.get("zenith_limit_deg"), res.get("refraction", True),
                    res["reference_camera"],
                    {f["frame"]: np.array(f["rotation"]) for f in res["frames"]},
-                   frozenset(tuple(o) for o in res["outliers"]), detections, str(res.get("session", "")), date)
+                   frozenset(tuple(o) for o in res["outliers"]), detections, str(res.get("session", "")), date,
+                   _rig_of(res))
 
     def describe(self, session) -> str:
         """"calibration of session 'X' (date), applied to session 'Y' (date)"."""
@@ -183,10 +218,14 @@ class VirtualCamera:
         common = [f for f in own if f in rec]
         return bool(common) and all(rec[f] == own[f] for f in common)
 
-    def directions_vf(self, camera_id: str, x_px, y_px) -> np.ndarray:
-        """Unit directions in VF of raster centroids of camera ``camera_id`` (calibrated intrinsics), (k, 3)."""
+    def directions_vf(self, camera_id: str, x_px, y_px, u: float = 0.0) -> np.ndarray:
+        """Unit directions in VF of raster centroids of camera ``camera_id`` (calibrated intrinsics), (k, 3);
+        with a changing rig the camera at covariate ``u`` (rig.camera_at)."""
         c = self.cameras[camera_id]
-        return cm.raster_to_direction(x_px, y_px, c.intrinsics) @ c.R_vf_cam.T
+        if u == 0.0 or self.rig is None:
+            return cm.raster_to_direction(x_px, y_px, c.intrinsics) @ c.R_vf_cam.T
+        R, p = rg.camera_at(c.R_vf_cam, c.intrinsics.vector, self.rig_vector(camera_id), u)
+        return cm.raster_to_direction(x_px, y_px, cm.Intrinsics.from_vector(p, c.intrinsics.pixel_size_mm)) @ R.T
 
     def sigma_rad(self, camera_id: str) -> float:
         """The per-star noise of camera ``camera_id`` as an angle, rad."""
@@ -210,6 +249,26 @@ class VirtualCamera:
             else:
                 out[m] = nm.sigma_of(bc[m] if nm.kind == "catalog" else b[m]) / c.intrinsics.focal_length_px
         return out
+
+
+def _rig_of(res: dict) -> dict | None:
+    """The rig model of a results dict (results.json ``rig`` and each camera's terms), or None."""
+    rig = res.get("rig")
+    if not rig:
+        return None
+    values = {}
+    for c in res["cameras"]:
+        v = np.zeros(rg.N_COMPONENTS)
+        sec = c.get("thermal") or c.get("drift")
+        if sec:
+            per = "k" if "thermal" in c else "hour"
+            v[0] = sec[f"focal_length_ppm_per_{per}"]
+            v[1:4] = sec[f"rotation_rad_per_{per}"]
+        v[4] = c.get("time_offset_s", 0.0)
+        values[c["id"]] = v
+    return {"kind": rig["model"], "unit": rig["unit"], "reference": rig["reference"],
+            "w_sky": np.asarray(rig["w_sky_rad_s"], dtype=float), "values": values,
+            "by_frame": rig.get("covariate_by_frame") or {}}
 
 
 def _record_beside(results_path, res: dict, session) -> rs.DetectionTable | None:
@@ -240,16 +299,21 @@ def _direction_jacobian_p(x_px, y_px, cam: cm.Intrinsics) -> np.ndarray:
     return P[:, :, :2] @ du
 
 
-def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None, sigma_rad=None) -> dict:
+def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None, sigma_rad=None, u=None,
+                R_enu_vf=None) -> dict:
     """P_θ (3×3, rad², VF axes) and its parts for stars ``(camera_ids[r], x_px[r], y_px[r])`` of noise
-    ``sigma_rad[r]`` (default: each camera's one sigma, VirtualCamera.sigma_rad)."""
+    ``sigma_rad[r]`` (default: each camera's one sigma, VirtualCamera.sigma_rad).  With a changing rig
+    (``u``: camera id → covariate of the frame) its terms act as ``a → F·1e-6 u`` of F and ``b → u`` of the
+    camera's rotation; a clock offset δ as a turn of the camera by ``−R_vf_camᵀ R_enu_vfᵀ w_sky δ``
+    (``R_enu_vf``: the frame's attitude; without it δ's rows are left out)."""
     camera_ids = np.asarray(camera_ids)
     x_px, y_px = np.asarray(x_px, float), np.asarray(y_px, float)
+    u = u or {}
     if e_vf is None:
         e_vf = np.empty((len(x_px), 3))
         for cid in np.unique(camera_ids):
             m = camera_ids == cid
-            e_vf[m] = vc.directions_vf(cid, x_px[m], y_px[m])
+            e_vf[m] = vc.directions_vf(cid, x_px[m], y_px[m], u.get(cid, 0.0))
     sig = (np.array([vc.sigma_rad(c) for c in camera_ids]) if sigma_rad is None
            else np.asarray(sigma_rad, float))
     w = 1.0 / sig**2
@@ -276,7 +340,23 @@ def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None, sigma_rad=
         if cid not in blocks:
             kind.append(None)
             continue
-        if pname.startswith("rot_"):
+        if pname == "time_offset_s":
+            if R_enu_vf is None or vc.rig is None:
+                kind.append(None)
+                continue
+            turn = -vc.cameras[cid].R_vf_cam.T @ (np.asarray(R_enu_vf).T @ vc.rig["w_sky"])
+            J[:, j] = blocks[cid]["rot"] @ turn
+            kind.append("rot")
+        elif "_per_" in pname:  # a rig rate: its base parameter's column times the covariate
+            base = pname.split("_per_")[0]
+            uc = u.get(cid, 0.0)
+            if base == "F_ppm":
+                J[:, j] = blocks[cid]["p"][:, 0] * vc.cameras[cid].intrinsics.focal_length_mm * 1e-6 * uc
+                kind.append("p")
+            else:
+                J[:, j] = blocks[cid]["rot"][:, "xyz".index(base[-1])] * uc
+                kind.append("rot")
+        elif pname.startswith("rot_"):
             J[:, j] = blocks[cid]["rot"][:, "xyz".index(pname[-1])]
             kind.append("rot")
         else:
@@ -314,6 +394,10 @@ class FrameStars:
     brightness: np.ndarray  # flux, or 10^(−0.4 mag) where the session has no flux
     catalog_brightness: np.ndarray | None = None  # 10^(−0.4 mag) (a noise model of kind "catalog"); None: brightness
     rejected_camera: np.ndarray | None = None  # cameras of the stars consensus.py rejected; None: not screened
+    u: dict | None = None  # a changing rig: camera id → the frame's covariate (K or h); None: constant
+
+    def u_of(self, camera_id) -> float:
+        return 0.0 if self.u is None else float(self.u.get(str(camera_id), 0.0))
 
     def sigma_rad(self, vc: "VirtualCamera", idx=None) -> np.ndarray:
         """The noise of stars ``idx`` (all by default), rad (VirtualCamera.star_sigma_rad)."""
@@ -359,6 +443,16 @@ def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
     bright = det.flux[rows] if det.flux is not None else np.full(len(rows), np.nan)
     bright_cat = brightness_from_magnitude(mag)
     bright = np.where(np.isfinite(bright), bright, bright_cat)
+    if vc.rig is not None and np.any([vc.rig_vector(c)[4] != 0 for c in vc.cameras]):
+        # a camera's clock offset δ: its stars are where they are at t + δ (rig.py)
+        s_enu = s_enu.copy()
+        cams_of = det.camera[rows]
+        for cid in vc.cameras:
+            d = vc.rig_vector(cid)[4]
+            if d != 0:
+                m = cams_of == cid
+                s_enu[m] = s_enu[m] @ rotations.exp_so3(d * vc.rig["w_sky"]).T
+    cov = vc.frame_covariates(session)
     out = {}
     frames = det.frame[rows]
     sel = np.flatnonzero(ok)
@@ -366,7 +460,8 @@ def frame_stars(session, vc: VirtualCamera, say=None) -> dict:
     cuts = np.flatnonzero(np.diff(frames[sel])) + 1
     for k in np.split(sel, cuts) if len(sel) else []:
         f, r = int(frames[k[0]]), rows[k]
-        out[f] = FrameStars(f, det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k], bright_cat[k])
+        out[f] = FrameStars(f, det.camera[r], det.x_px[r], det.y_px[r], s_enu[k], bright[k], bright_cat[k],
+                            u=cov.get(f))
     return out
 
 
@@ -407,10 +502,10 @@ def attitude_of(vc: VirtualCamera, fs: FrameStars, cameras=None, brightest: int 
     e = np.empty((len(idx), 3))
     for cid in np.unique(cams):
         mm = cams == cid
-        e[mm] = vc.directions_vf(cid, x[mm], y[mm])
+        e[mm] = vc.directions_vf(cid, x[mm], y[mm], fs.u_of(cid))
     sig = fs.sigma_rad(vc, idx)
     R = pooled_attitude(e, fs.s_enu[idx], sig)
-    return R, error_model(vc, cams, x, y, e, sig), len(idx)
+    return R, error_model(vc, cams, x, y, e, sig, fs.u, R), len(idx)
 
 
 SUMMARY_R = 10  # the brightest stars of all cameras for the calibration summary's attitude accuracy

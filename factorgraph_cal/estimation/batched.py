@@ -32,6 +32,7 @@ import numpy as np
 from factorgraph_cal.estimation import chain_covariance as cc
 from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.estimation import stars as sm
 from factorgraph_cal.estimation.solve import (IndeterminateError,
                                               lm_step_outcome)
@@ -79,21 +80,26 @@ class Layout:
     dims: list
     offsets: list
     Mc: int
-    cols: np.ndarray  # (I, 3 + camera model dim)
+    cols: np.ndarray  # (I, nc)
+    nc: int = _NC  # a camera's local columns: rotation, intrinsics, and with a changing rig its vector (rig.py)
 
     @classmethod
     def of(cls, problem: gr.Problem, options: gr.GraphOptions) -> "Layout":
         keys = gr.camera_keys(problem, options)
-        dims = [3 if kind == "rot" else cm.CAMERA_MODEL.dim for _, kind, _ in keys]
+        nc = _NC + (rg.N_COMPONENTS if problem.has_rig else 0)
+        dims = [3 if kind == "rot" else cm.CAMERA_MODEL.dim if kind == "p" else int(problem.rig.free[i].sum())
+                for i, kind, _ in keys]
         offsets = list(np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)) if keys else []
         Mc = int(sum(dims))
-        cols = np.full((problem.n_cameras, _NC), Mc, dtype=np.int64)
+        cols = np.full((problem.n_cameras, nc), Mc, dtype=np.int64)
         for (i, kind, _), off, d in zip(keys, offsets, dims):
             if kind == "rot":
                 cols[i, :3] = np.arange(off, off + 3)
+            elif kind == "p":
+                cols[i, 3:_NC] = np.arange(off, off + d)
             else:
-                cols[i, 3:] = np.arange(off, off + d)
-        return cls(keys, dims, offsets, Mc, cols)
+                cols[i, _NC + problem.rig.free_index(i)] = np.arange(off, off + d)
+        return cls(keys, dims, offsets, Mc, cols, nc)
 
 
 def _prior_graph(problem: gr.Problem, options: gr.GraphOptions) -> gtsam.NonlinearFactorGraph:
@@ -101,6 +107,7 @@ def _prior_graph(problem: gr.Problem, options: gr.GraphOptions) -> gtsam.Nonline
     g = gtsam.NonlinearFactorGraph()
     gr.IntrinsicsPriorFamily().add(g, None, problem, options)
     gr.OrientationPriorFamily().add(g, None, problem, options)
+    gr.RigPriorFamily().add(g, None, problem, options)
     return g
 
 
@@ -159,12 +166,18 @@ class FastStarGraph:
         t = None
         if self.sigma_c is not None:
             t = np.array([values.atVector(gr.tilt_key(pb, n, i)) for (n, i) in self.stars.keys]).reshape(-1, 2)
+        rig = None
+        if pb.has_rig:
+            rig = pb.rig.prior.astype(float).copy()
+            for i in range(pb.n_cameras):
+                if pb.rig.free[i].any() and values.exists(gr.H(i)):
+                    rig[i, pb.rig.free[i]] = values.atVector(gr.H(i))
         extra = None
         if self.fam_vars:
             extra = gtsam.Values()
             for v in self.fam_vars:
                 gr.insert_value(extra, v.key, gr.value_of(values, v) if values.exists(v.key) else v.initial)
-        return State(Rf, Rc, p, t, extra)
+        return State(Rf, Rc, p, t, rig, extra)
 
     def values_from_state(self, st: State, base: gtsam.Values | None = None) -> gtsam.Values:
         """A ``gtsam.Values`` holding the state (other variables of ``base`` kept)."""
@@ -189,7 +202,12 @@ class FastStarGraph:
 
     def _put_calibration(self, st: State, put):
         for i, kind, key in self.layout.keys:
-            put(key, gtsam.Rot3(st.R_vf_cam[i]) if kind == "rot" else np.array(st.p[i], dtype=float))
+            if kind == "rot":
+                put(key, gtsam.Rot3(st.R_vf_cam[i]))
+            elif kind == "p":
+                put(key, np.array(st.p[i], dtype=float))
+            else:
+                put(key, np.array(st.rig[i, self.problem.rig.free[i]], dtype=float))
 
     def _calibration_values(self, st: State) -> gtsam.Values:
         v = gtsam.Values()
@@ -228,7 +246,8 @@ class FastStarGraph:
         sa, lay = self.stars, self.layout
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3  # local columns: a, t
-        X = np.empty((len(sa), 2, nl + _NC + 1))  # [J_a | J_t | J_b | J_p | −r], whitened
+        NC = lay.nc
+        X = np.empty((len(sa), 2, nl + NC + 1))  # [J_a | J_t | J_b | J_p | J_rig | −r], whitened
         e_raw = sa._evaluate(st, X, sa.whitening())
         r = -X[:, :, -1]
         err = 0.5 * float(np.sum(r * r))
@@ -259,11 +278,11 @@ class FastStarGraph:
             s0, s1 = sa.cam_span[i]
             if s1 == s0:
                 continue
-            Xi = X[s0:s1, :, nl:].reshape(-1, _NC + 1)  # [J_c | −r] of camera i
-            HJ = Xi.T @ Xi[:, :_NC]
+            Xi = X[s0:s1, :, nl:].reshape(-1, NC + 1)  # [J_c | −r] of camera i
+            HJ = Xi.T @ Xi[:, :NC]
             ci = lay.cols[i]
-            Hcc[np.ix_(ci, ci)] += HJ[:_NC]
-            np.add.at(gc, ci, HJ[_NC])
+            Hcc[np.ix_(ci, ci)] += HJ[:NC]
+            np.add.at(gc, ci, HJ[NC])
         return Linearization(st, e_raw, err, P, Hcc, gc, nl, fam_lin)
 
     def reduced_system(self, lin, lam: float):
@@ -278,16 +297,17 @@ class FastStarGraph:
         has_t = st.t_rad is not None
         red = {}
         Haa_b = P[:, :3, :3]
-        Hac_b8 = P[:, :3, nl:nl + _NC]
+        NC = lay.nc
+        Hac_b8 = P[:, :3, nl:nl + NC]
         ga_b = P[:, :3, -1]
         if has_t:  # 1. eliminate the image-motion tilt of each block (prior t/σ_c plus damping)
             Htt = P[:, 3:5, 3:5] + (1.0 / self.sigma_c ** 2 + lam) * np.eye(2)
             gt = P[:, 3:5, -1] - st.t_rad / self.sigma_c ** 2
             Htt_inv = np.linalg.inv(Htt)
-            HtY = np.concatenate([P[:, 3:5, :3], P[:, 3:5, nl:nl + _NC]], axis=2)  # (G, 2, 3 + _NC)
+            HtY = np.concatenate([P[:, 3:5, :3], P[:, 3:5, nl:nl + NC]], axis=2)  # (G, 2, 3 + NC)
             E = Htt_inv @ HtY
             u = np.einsum("gij,gj->gi", Htt_inv, gt)
-            corr = np.swapaxes(HtY, 1, 2) @ E  # (G, 3 + _NC, 3 + _NC) = H_Yt H_tt⁻¹ H_tY
+            corr = np.swapaxes(HtY, 1, 2) @ E  # (G, 3 + NC, 3 + NC) = H_Yt H_tt⁻¹ H_tY
             gcorr = np.einsum("gji,gj->gi", HtY, u)
             Haa_b = Haa_b - corr[:, :3, :3]
             Hac_b8 = Hac_b8 - corr[:, :3, 3:]
@@ -304,10 +324,10 @@ class FastStarGraph:
         Haa = np.add.reduceat(Haa_b[fp], fb, axis=0) + lam * np.eye(3)
         ga = np.add.reduceat(ga_b[fp], fb, axis=0)
         Mc1 = lay.Mc + 1
-        colsb = lay.cols[sa.block_cam]  # (G, _NC)
+        colsb = lay.cols[sa.block_cam]  # (G, NC)
         Hac_b = np.zeros((G, 3, Mc1))
         rows = np.arange(G)
-        for j in range(_NC):  # columns of one camera are distinct: no collisions within a block
+        for j in range(NC):  # columns of one camera are distinct: no collisions within a block
             Hac_b[rows, :, colsb[:, j]] += Hac_b8[:, :, j]
         Hac = np.add.reduceat(Hac_b[fp], fb, axis=0)  # (N, 3, Mc+1)
         if lam == 0.0:  # undamped (the covariances): a frame the stars do not determine is named
@@ -400,16 +420,18 @@ class FastStarGraph:
 
     def retract(self, st: State, da, dc, dt, dfam=None) -> State:
         """``R ⊕ δ = R Exp(δ)`` for rotations, ``+`` for vectors (as gtsam.Values.retract)."""
-        out = st.copy() if isinstance(st, State) else State(st.R_enu_vf.copy(), st.R_vf_cam.copy(), st.p.copy(),
-                                                                None if st.t_rad is None else st.t_rad.copy())
+        out = st.copy() if isinstance(st, State) else State(**{f.name: getattr(st.copy(), f.name)
+                                                                 for f in fields(sm.State)})
         if dfam is not None:
             out.extra = st.extra.retract(dfam)
         out.R_enu_vf = st.R_enu_vf @ exp_so3_batch(da)
         for (i, kind, _), off, d in zip(self.layout.keys, self.layout.offsets, self.layout.dims):
             if kind == "rot":
                 out.R_vf_cam[i] = st.R_vf_cam[i] @ exp_so3_batch(dc[None, off:off + 3])[0]
-            else:
+            elif kind == "p":
                 out.p[i] = st.p[i] + dc[off:off + d]
+            else:
+                out.rig[i, self.problem.rig.free[i]] = st.rig[i, self.problem.rig.free[i]] + dc[off:off + d]
         if dt is not None:
             out.t_rad = st.t_rad + dt
         return out
@@ -513,9 +535,10 @@ class FastStarGraph:
                     Paa[n], Pac[n, :, :lay.Mc], Pac[n, :, lay.Mc:] = J[:3, :3], J[:3, 3:], 0.0
             fbl, cb = sa.block_frame, red["colsb"]
             G = len(sa.keys)
-            PY = np.empty((G, 3 + _NC, 3 + _NC))
+            NC = lay.nc
+            PY = np.empty((G, 3 + NC, 3 + NC))
             PY[:, :3, :3] = Paa[fbl]
-            PYac = np.take_along_axis(Pac[fbl], cb[:, None, :].repeat(3, axis=1), axis=2)  # (G, 3, _NC)
+            PYac = np.take_along_axis(Pac[fbl], cb[:, None, :].repeat(3, axis=1), axis=2)  # (G, 3, NC)
             PY[:, :3, 3:] = PYac
             PY[:, 3:, :3] = np.swapaxes(PYac, 1, 2)
             PY[:, 3:, 3:] = Pc[cb[:, :, None], cb[:, None, :]]

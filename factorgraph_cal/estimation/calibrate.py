@@ -27,6 +27,7 @@ the intrinsics held.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from factorgraph_cal.estimation import checks
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu_calibration, imu_two_stage
 from factorgraph_cal.estimation import noise
+from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.estimation.noise import noise_model
 from factorgraph_cal.estimation.detections import detection_table
 from factorgraph_cal.estimation.estimator import (
@@ -83,6 +85,8 @@ class Options:
     imu_weak_arcsec: float = 10.0  # an axis of R_vf_mf with σ above this is named in a warning
     imu_preintegration: str = "numpy"  # imu.preintegrate's engine: "numpy" or "gtsam"
     noise_model: str = "brightness"  # the star noise: by brightness per camera, or "single" (one level for all)
+    rig: str = "auto"  # rig.MODELS: "auto" | "constant" | "temperature" | "time" (a rig that changes in the night)
+    time_offsets: str = "auto"  # the cameras' clock offsets: "auto" (≥ 2 positions) | "estimate" | "hold"
 
 
 @dataclass
@@ -272,6 +276,7 @@ class CameraResult:
     height_px: int
     noise_model: object = None  # noise.NoiseModel: the star noise sigma by brightness class
     estimated: bool = True  # False: its stars do not determine it (checks.py); its values are its prior
+    rig: dict | None = None  # its change terms and clock offset (rig.py; calibrate._rig_result), or None
 
     @property
     def camera_model(self) -> cm.Intrinsics:
@@ -325,6 +330,7 @@ class Calibration:
     imu_residuals: list | None = None  # per gyro increment at the solution (imu_calibration.gyro_residuals)
     converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
     detections: object | None = None  # detections.DetectionTable: one record per identified detection
+    rig: dict | None = None  # the rig model (rig.py): model, unit, reference, notes, covariate per frame and camera
 
 
 def _covariances(fit_: Fit, intr_cov: dict | None = None):
@@ -336,7 +342,7 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
     D = cm.CAMERA_MODEL.dim
     slices, pos = {}, 0
     for i, kind, _ in keys:
-        d = 3 if kind == "rot" else D
+        d = 3 if kind == "rot" else D if kind == "p" else int(problem.rig.free[i].sum())
         slices[(i, kind)] = slice(pos, pos + d)
         pos += d
     # the joint matrix in the order of the results: per camera [rot (non-ref)], then p
@@ -349,9 +355,13 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
         if (i, "p") in slices:
             order.extend(range(slices[(i, "p")].start, slices[(i, "p")].stop))
             full_names += [f"{cid[i]}.{n}" for n in cm.CAMERA_MODEL.names]
+        if (i, "rig") in slices:
+            order.extend(range(slices[(i, "rig")].start, slices[(i, "rig")].stop))
+            comp = rg.component_names(problem.rig.unit)
+            full_names += [f"{cid[i]}.{comp[j]}" for j in problem.rig.free_index(i)]
     order = np.array(order, dtype=int)
     P_joint = P[np.ix_(order, order)] if order.size else np.zeros((0, 0))
-    per_cam = []
+    per_cam, rig_cov = [], []
     for i in range(problem.n_cameras):
         B = np.zeros((3 + D, 3 + D))
         idx = []
@@ -365,7 +375,8 @@ def _covariances(fit_: Fit, intr_cov: dict | None = None):
         if intr_cov is not None and i in intr_cov:
             B[3:, 3:] = intr_cov[i]
         per_cam.append(B)
-    return per_cam, full_names, P_joint, order
+        rig_cov.append(P[slices[(i, "rig")], slices[(i, "rig")]] if (i, "rig") in slices else None)
+    return per_cam, full_names, P_joint, order, rig_cov
 
 
 def _family_results(f: Fit, order: np.ndarray) -> list:
@@ -449,6 +460,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     for line in ex.lines():
         say(line)
     preflight(problem)
+    problem = _with_rig(session, problem, options, say)
+    problem_box[:] = [problem]
     say(f"graph: {checks.count(problem.n_frames, 'frame')}, {checks.count(problem.n_cameras, 'camera')}, "
         f"{checks.count(problem.n_stars(), 'star')}, {len(problem.blocks)} (frame, camera) factors")
     sigma_c = DEFAULT_IMAGE_MOTION_ARCSEC * ARCSEC_RAD if options.image_motion else None
@@ -487,7 +500,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             if bad:
                 raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
                                        "pixel_size_um and focal_length_mm in session.toml and its identifications")
-    per_cam_cov, names, P_joint, order = _covariances(f, intr_cov)
+    per_cam_cov, names, P_joint, order, rig_cov = _covariances(f, intr_cov)
     estimated = checks.estimated_cameras(problem, f.weights, f.options.free_intrinsics,
                                          options.allow_unestimated)
     stars_per_cam = np.zeros(problem.n_cameras, dtype=np.int64)
@@ -504,7 +517,8 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         cams.append(CameraResult(cid, R, np.array(p), per_cam_cov[i], _rms_px(f.residuals_after, f.weights, i),
                                  _rms_px(f.residuals_before, f.weights, i), n_i, i == problem.reference,
                                  problem.pixel_size_mm[i], cam.width_px, cam.height_px,
-                                 noise_model=noise_model(f, i) if estimated[i] else None, estimated=estimated[i]))
+                                 noise_model=noise_model(f, i) if estimated[i] else None, estimated=estimated[i],
+                                 rig=_rig_result(problem, f, i, rig_cov[i])))
     for message in checks.prior_conflicts(problem, [c.R_vf_cam for c in cams], [c.intrinsics for c in cams],
                                           estimated, free_intrinsics=not options.fix_intrinsics):
         warnings.warn(CalibrationWarning(message), stacklevel=3)
@@ -531,8 +545,68 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         residual_rms_after_px=_rms_px(f.residuals_after, f.weights),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
         families=fam_results, imu=imu_section, imu_residuals=imu_rows,
-        converged=f.converged and step1_converged, detections=detections,
+        converged=f.converged and step1_converged, detections=detections, rig=_rig_summary(problem),
     )
+
+
+def _rig_summary(problem: gr.Problem) -> dict | None:
+    """results.json's ``rig``: the model, its unit and reference, the notes, each frame's covariate per camera."""
+    if not problem.has_rig:
+        return None
+    rig = problem.rig
+    by_frame: dict = {}
+    for (frame, i), u in rig.u.items():
+        by_frame.setdefault(str(frame), {})[problem.camera_ids[i]] = float(u)
+    return {"model": rig.kind, "unit": rig.unit, "reference": rig.reference, "notes": list(rig.notes),
+            "w_sky_rad_s": [float(x) for x in rig.w_sky], "covariate_by_frame": by_frame or None}
+
+
+def _with_rig(session, problem: gr.Problem, options: Options, say) -> gr.Problem:
+    """The problem with its rig model (rig.py): ``--rig auto`` takes the temperature model where the
+    session records a temperature that changes, else the constant rig (the adequacy verdict then
+    decides whether the drift model is needed)."""
+    if options.rig not in rg.MODELS:
+        raise ValueError(f"rig: expected one of {rg.MODELS}, got {options.rig!r}")
+    if options.time_offsets not in ("auto", "estimate", "hold"):
+        raise ValueError(f"time_offsets: expected 'auto', 'estimate' or 'hold', got {options.time_offsets!r}")
+    kind = options.rig
+    if kind == "auto":
+        kind = "constant"
+        if _records_changing_temperature(session, problem):
+            kind = "temperature"
+    try:
+        model = rg.for_problem(session, problem, kind, options.time_offsets)
+    except rg.RigError as exc:
+        raise CalibrationError(str(exc)) from None
+    if model is not None:
+        for note in model.notes:
+            say(note)
+        if model.offsets_estimated:
+            say("time offsets: estimated for " + ", ".join(
+                problem.camera_ids[i] for i in range(problem.n_cameras) if model.free[i, 4]))
+    return dataclasses.replace(problem, rig=model)
+
+
+def _records_changing_temperature(session, problem) -> bool:
+    T = session.rig_temperature_c() if hasattr(session, "rig_temperature_c") else None
+    if T is None:
+        return False
+    return float(np.ptp(T)) >= 0.05
+
+
+def _rig_result(problem: gr.Problem, f: Fit, i: int, cov) -> dict | None:
+    """Camera i's rig terms: the model, the reference, each component's value and σ (held ones: σ None)."""
+    if not problem.has_rig:
+        return None
+    rig = problem.rig
+    vec = rig.prior[i].astype(float).copy()
+    if rig.free[i].any():
+        vec[rig.free[i]] = f.values.atVector(gr.H(i))
+    sig = np.full(rg.N_COMPONENTS, np.nan)
+    if cov is not None:
+        sig[rig.free[i]] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return {"kind": rig.kind, "unit": rig.unit, "reference": rig.reference, "values": vec, "sigma": sig,
+            "free": rig.free[i].copy(), "prior_sigma": rig.prior_sigma[i].copy(), "covariance": cov}
 
 
 def _intrinsics_first(problem: gr.Problem, options: Options, say):

@@ -104,8 +104,9 @@ class Fit:
 
 
 def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
-    return 3 * problem.n_frames + 3 * (problem.n_cameras - 1) + (5 * problem.n_cameras if options.free_intrinsics
-                                                                 else 0)
+    return (3 * problem.n_frames + 3 * (problem.n_cameras - 1) + (5 * problem.n_cameras if options.free_intrinsics
+                                                                  else 0)
+            + (int(problem.rig.free.sum()) if problem.has_rig else 0))
 
 
 GROSS_OUTLIER_FACTOR = 10.0  # residuals beyond this × the Huber threshold get weight 0
@@ -385,6 +386,9 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
     say = say or (lambda m: None)
     log: list = []
     extra = tuple(families)
+    if problem.has_rig and not fast:
+        raise ValueError("a changing rig or clock offsets (rig.py) are in the fast path's star equation only; "
+                         "the reference path's factors do not have them")
     path = (_FastPath if fast else _ReferencePath)(problem, gopt, extra, init_values, log)
     if noise_model not in noise.MODELS:
         raise ValueError(f"noise_model: expected one of {noise.MODELS}, got {noise_model!r}")

@@ -33,6 +33,7 @@ A = gtsam.symbol_shorthand.A  # frame attitude R_enu_vf
 C = gtsam.symbol_shorthand.C  # camera orientation R_vf_cam
 K = gtsam.symbol_shorthand.K  # camera intrinsics
 T = gtsam.symbol_shorthand.T  # image motion of a (frame, camera)
+H = gtsam.symbol_shorthand.H  # a camera's rig-change terms and clock offset (rig.py), its free components
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,9 @@ def register_key(letter: str, meaning: str, dim: int | None, owner: str) -> KeyK
 
 for _letter, _meaning, _dim in (("a", "frame attitude R_enu_vf", 3), ("c", "camera orientation R_vf_cam", 3),
                                 ("k", "camera intrinsics", cm.CAMERA_MODEL.dim),
-                                ("t", "image-motion tilt of a (frame, camera)", 2)):
+                                ("t", "image-motion tilt of a (frame, camera)", 2),
+                                ("h", "a camera's change with temperature or time and its clock offset (rig.py)",
+                                 None)):
     register_key(_letter, _meaning, _dim, "stars")
 
 
@@ -97,6 +100,11 @@ class Problem:
     nominal_sigma_rad: np.ndarray  # (I,)
     sensor_px: np.ndarray  # (I, 2) width, height
     brightness_kind: tuple = ()  # per camera: "flux" or "catalog" (what StarBlock.brightness is; noise.py)
+    rig: object = None  # rig.RigModel: a changing rig and clock offsets in the star equation (None: constant)
+
+    @property
+    def has_rig(self) -> bool:
+        return self.rig is not None and self.rig.active
 
     @property
     def n_frames(self) -> int:
@@ -213,6 +221,23 @@ class OrientationPriorFamily(FactorFamily):
                                             gtsam.noiseModel.Isotropic.Sigma(3, problem.nominal_sigma_rad[i])))
 
 
+class RigPriorFamily(FactorFamily):
+    """The weak priors of the rig's change terms and the clock offsets' priors (rig.py)."""
+
+    name = "rig priors"
+
+    def add(self, graph, values, problem, options, sigma_scale=1.0):
+        if not problem.has_rig:
+            return
+        rig = problem.rig
+        for i in range(problem.n_cameras):
+            f = rig.free[i]
+            if f.any():
+                sig = np.maximum(rig.prior_sigma[i, f], _MIN_PRIOR_SIGMA)
+                graph.add(gtsam.PriorFactorVector(H(i), rig.prior[i, f].astype(float),
+                                                  gtsam.noiseModel.Diagonal.Sigmas(sig)))
+
+
 class ImageMotionFamily(FactorFamily):
     name = "image motion"
 
@@ -278,6 +303,8 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
             values.insert(C(i), gtsam.Rot3(R_cam[i]))
         if options.free_intrinsics:
             values.insert(K(i), np.asarray(p[i], dtype=float))
+        if problem.has_rig and problem.rig.free[i].any():
+            values.insert(H(i), problem.rig.initial(i))
     if options.image_motion_sigma_rad is not None:
         for (n, i) in problem.blocks:
             values.insert(tilt_key(problem, n, i), np.zeros(2))
@@ -349,6 +376,8 @@ def camera_keys(problem: Problem, options: GraphOptions) -> list[tuple[int, str,
             out.append((i, "rot", C(i)))
         if options.free_intrinsics:
             out.append((i, "p", K(i)))
+        if problem.has_rig and problem.rig.free[i].any():
+            out.append((i, "rig", H(i)))
     return out
 
 
@@ -359,6 +388,10 @@ def key_scale_rad(problem: Problem, key: int, dim: int, family_scales: dict | No
     if family_scales and key in family_scales:
         return np.asarray(family_scales[key], dtype=float)
     sym = gtsam.Symbol(key)
+    if chr(sym.chr()) == "h":
+        i = sym.index()
+        rho = 0.5 * np.hypot(*problem.sensor_px[i]) * problem.pixel_size_mm[i] / problem.prior_p[i][0]
+        return problem.rig.convergence_scale(i, rho)
     if chr(sym.chr()) != "k":
         return np.ones(dim)
     i = sym.index()

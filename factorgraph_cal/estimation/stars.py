@@ -3,6 +3,9 @@ evaluated on them in one numpy pass (the fast path's residuals and Jacobians; me
 
     v_j = R_enu_vf,nᵀ s_enu,j,   s_j = R_vf_cam,iᵀ v_j,   o_j = s_j + [t_g, 0] × s_j,
     e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px; camera.CAMERA_MODEL)
+
+and, with a changing rig (rig.py; covariate u of the block, camera i's ``[a, b, δ]``):
+``s_j = (Exp(δ_i w_sky)ᵀ R_enu_vf,n R_vf_cam,i Exp(b_i u))ᵀ s_enu,j`` and ``F → F (1 + 1e-6 a_i u)``.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.geometry.camera import CAMERA_MODEL, is_structural_zero
 
 
@@ -47,16 +51,19 @@ def _row_cross(u, s):
 
 @dataclass
 class State:
-    """All variables of the star graph as arrays: R_enu_vf (N,3,3), R_vf_cam (I,3,3), p (I,5), t_rad (G,2)."""
+    """All variables of the star graph as arrays: R_enu_vf (N,3,3), R_vf_cam (I,3,3), p (I,5), t_rad (G,2),
+    and with a changing rig its vector per camera (I, rig.N_COMPONENTS), held components at their priors."""
 
     R_enu_vf: np.ndarray
     R_vf_cam: np.ndarray
     p: np.ndarray
     t_rad: np.ndarray | None
+    rig: np.ndarray | None = None
 
     def copy(self) -> "State":
         return State(self.R_enu_vf.copy(), self.R_vf_cam.copy(), self.p.copy(),
-                     None if self.t_rad is None else self.t_rad.copy())
+                     None if self.t_rad is None else self.t_rad.copy(),
+                     None if self.rig is None else self.rig.copy())
 
 
 class StarArrays:
@@ -88,6 +95,13 @@ class StarArrays:
         # the blocks in frame order, and where each frame's run starts (for the per-frame sums)
         self.frame_perm = np.argsort(self.block_frame, kind="stable")
         self.frame_block_start = np.searchsorted(self.block_frame[self.frame_perm], np.arange(problem.n_frames))
+        # a changing rig (rig.py): its covariate per block and star, and its columns in the Jacobian
+        self.rig = problem.rig if problem.has_rig else None
+        self.n_rig = rg.N_COMPONENTS if self.rig is not None else 0
+        if self.rig is not None:
+            fn = problem.frame_numbers
+            self.block_u = np.array([self.rig.u.get((int(fn[n]), i), 0.0) for (n, i) in self.keys], dtype=float)
+            self.u = self.block_u[self.block]
 
     def __len__(self):
         return len(self.x_px)
@@ -110,9 +124,17 @@ class StarArrays:
             return self._evaluate(st, None), None
         has_t = st.t_rad is not None
         nl, dim = (5 if has_t else 3), CAMERA_MODEL.dim
-        X = np.empty((len(self), 2, nl + 3 + dim + 1))
+        X = np.empty((len(self), 2, nl + 3 + dim + self.n_rig + 1))
         e = self._evaluate(st, X)
         return e, (X[:, :, :3], X[:, :, nl:nl + 3], X[:, :, nl + 3:nl + 3 + dim], X[:, :, 3:5] if has_t else None)
+
+    def rig_jacobian(self, st: State) -> np.ndarray:
+        """∂e/∂(rig vector) (R, 2, rig.N_COMPONENTS) at ``st`` (unwhitened; every component, free or not)."""
+        has_t = st.t_rad is not None
+        nl, dim = (5 if has_t else 3), CAMERA_MODEL.dim
+        X = np.empty((len(self), 2, nl + 3 + dim + self.n_rig + 1))
+        self._evaluate(st, X)
+        return X[:, :, nl + 3 + dim:nl + 3 + dim + self.n_rig].copy()
 
     def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None):
         """Residuals (R, 2); with ``X`` (R, 2, nl + 3 + dim + 1) also the Jacobians written into its
@@ -125,6 +147,15 @@ class StarArrays:
             J_b = J_o [s×],  J_a = J_o R_vf_camᵀ [v×] = J_b R_vf_camᵀ,  J_t = J_o (−[o×])[:, :2]
         """
         Mg = np.einsum("gij,gjk->gik", st.R_enu_vf[self.block_frame], st.R_vf_cam[self.block_cam])  # R_enu_vf R_vf_cam
+        rig = self.rig if st.rig is not None else None
+        p_cols = st.p.T[:, self.cam]
+        if rig is not None:  # Exp(δ w_sky)ᵀ R_enu_vf R_vf_cam Exp(b u) per block, F (1 + 1e-6 a u) per star
+            Rd = exp_so3_batch(st.rig[:, 4:5] * rig.w_sky[None, :])  # (I, 3, 3)
+            Mg = np.einsum("gji,gjk->gik", Rd[self.block_cam], Mg)
+            Mg = np.einsum("gij,gjk->gik", Mg, exp_so3_batch(st.rig[self.block_cam, 1:4] * self.block_u[:, None]))
+            scale_F = 1.0 + 1e-6 * st.rig[self.cam, 0] * self.u
+            p_cols = p_cols.copy()
+            p_cols[0] = p_cols[0] * scale_F
         s = np.einsum("kji,kj->ki", Mg[self.block], self.s_enu)
         sx, sy, sz = s[:, 0], s[:, 1], s[:, 2]
         if st.t_rad is not None:
@@ -133,7 +164,7 @@ class StarArrays:
             ox, oy, oz = sx + ty * sz, sy - tx * sz, sz + tx * sy - ty * sx
         else:
             ox, oy, oz = sx, sy, sz
-        e_cols, J_o, J_p = CAMERA_MODEL.residual_columns(self.x_px, self.y_px, (ox, oy, oz), st.p.T[:, self.cam],
+        e_cols, J_o, J_p = CAMERA_MODEL.residual_columns(self.x_px, self.y_px, (ox, oy, oz), p_cols,
                                                          self.pixel_mm, jacobians=X is not None)
         e = np.empty((len(s), 2))
         e[:, 0], e[:, 1] = e_cols
@@ -157,6 +188,17 @@ class StarArrays:
         for r in (0, 1):
             for c in range(CAMERA_MODEL.dim):
                 Xt[j + c, r] = J_p[r][c]
+        if rig is not None:  # ∂e/∂a = ∂e/∂F_j F u 1e-6, ∂e/∂F = ∂e/∂F_j (1 + 1e-6 a u), ∂e/∂b = J_b u, ∂e/∂δ = −J_b w_cam
+            jr = j + CAMERA_MODEL.dim
+            F_cam = st.p[self.cam, 0]
+            w_cam = np.einsum("gji,j->gi", Mg, rig.w_sky)[self.block]  # the sky's rate in camera axes
+            for r in (0, 1):
+                dF = Xt[j, r].copy()
+                Xt[jr, r] = dF * F_cam * 1e-6 * self.u
+                Xt[j, r] = dF * scale_F
+                Jb = Xt[nl:nl + 3, r]
+                Xt[jr + 1:jr + 4, r] = Jb * self.u
+                Xt[jr + 4, r] = -(Jb[0] * w_cam[:, 0] + Jb[1] * w_cam[:, 1] + Jb[2] * w_cam[:, 2])
         if w is None:
             Xt[-1] = 0.0
         else:

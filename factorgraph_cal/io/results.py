@@ -87,6 +87,7 @@ def results_dict(cal) -> dict:
             "height_px": c.height_px,
             "pixel_size_um": c.pixel_size_mm * 1e3,
             "noise_model": None if getattr(c, "noise_model", None) is None else c.noise_model.to_dict(),
+            **_rig_section(getattr(c, "rig", None)),
         })
     o = cal.options
     return {
@@ -123,12 +124,49 @@ def results_dict(cal) -> dict:
         "intrinsic_step_rms_px": cal.intrinsic_step_rms_px,
         "cameras": cams,
         "covariance": _joint_covariance_section(cal),
-        "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n} for f, R, n in cal.frames],
+        "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n, **_frame_rig(cal, f)} for f, R, n in cal.frames],
+        "rig": getattr(cal, "rig", None),
         "families": [_family_section(fr) for fr in getattr(cal, "families", [])],
         "virtual_camera": getattr(cal, "virtual_camera", None),
         "imu": getattr(cal, "imu", None),
         "seconds": cal.seconds,
     }
+
+
+RIG_JOINT_PARAMETERS = ("F_ppm_per_k", "rot_x_per_k", "rot_y_per_k", "rot_z_per_k", "F_ppm_per_hour", "rot_x_per_hour",
+                        "rot_y_per_hour", "rot_z_per_hour", "time_offset_s")  # a changing rig's rows (rig.py)
+
+
+def _sig_or_none(v):
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def _rig_section(rig: dict | None) -> dict:
+    """A camera's rig terms in results.json: ``thermal`` (per K, at reference_temperature_c) or ``drift``
+    (per hour, from reference_time_utc), each value with its σ (None: held at its prior), and the time
+    offset with its σ; nothing for a constant rig without clock offsets."""
+    if rig is None:
+        return {}
+    v, sg = rig["values"], rig["sigma"]
+    out = {}
+    if rig["kind"] in ("temperature", "time"):
+        per = "k" if rig["unit"] == "K" else "hour"
+        sec = {("reference_temperature_c" if per == "k" else "reference_time_utc"): rig["reference"],
+               f"focal_length_ppm_per_{per}": float(v[0]), f"focal_length_ppm_per_{per}_sigma": _sig_or_none(sg[0]),
+               f"rotation_rad_per_{per}": [float(x) for x in v[1:4]],
+               f"rotation_rad_per_{per}_sigma": [_sig_or_none(x) for x in sg[1:4]]}
+        out["thermal" if per == "k" else "drift"] = sec
+    out["time_offset_s"] = float(v[4])
+    out["time_offset_sigma_s"] = _sig_or_none(sg[4])  # None: held at its prior (the reference camera, one position)
+    out["time_offset_estimated"] = bool(rig["free"][4])
+    return out
+
+
+def _frame_rig(cal, frame: int) -> dict:
+    """A frame's rig covariate per camera (K or h from the reference), when the rig changes."""
+    u = (getattr(cal, "rig", None) or {}).get("covariate_by_frame")
+    return {} if not u or str(frame) not in u else {"rig_covariate": u[str(frame)]}
 
 
 def _imu_extra_lines(im: dict) -> list[str]:
@@ -241,6 +279,7 @@ def _accuracy_lines(res: dict) -> list[str]:
                  f"± {sy[2]:.1f}″; gyro bias " + ", ".join(f"{np.degrees(b) * 3600:.4f}" for b in im["gyro_bias_rad_s"])
                  + f" °/h, the gyros' variance factor {im['gyro_variance_factor']:.3f}")
         L.extend(_imu_extra_lines(im))
+    L.extend(rig_lines(res))
     vc = res.get("virtual_camera")
     if vc:
         L.append(f"virtual camera attitude (all cameras, the {vc['R']} brightest stars; 1σ, medians over "
@@ -250,6 +289,41 @@ def _accuracy_lines(res: dict) -> list[str]:
     if res["intrinsics"] == "estimated" and len(cams) > 1:
         L.append("the per-angle sigmas below are larger: with estimated intrinsics a camera's tilts trade against its "
                  "principal point (1 px ≈ a/F rad), which the mapping includes — the mapping is what counts")
+    return L
+
+
+def rig_lines(res: dict) -> list[str]:
+    """The rig model and each camera's change terms and clock offset, in the summary's units (ppm, ″, ms)."""
+    rig = res.get("rig")
+    if not rig:
+        return []
+    L = []
+    kind = rig.get("model")
+    if kind in ("temperature", "time"):
+        per, unit = ("k", "K") if kind == "temperature" else ("hour", "h")
+        sec = "thermal" if kind == "temperature" else "drift"
+        ref = (f"T0 = {rig['reference']:.2f} °C" if kind == "temperature" else f"t0 = {rig['reference']}")
+        L.append(f"rig model {kind} (every value above and below at {ref}):")
+        for c in res["cameras"]:
+            t = c.get(sec)
+            if not t:
+                continue
+            sa = t.get(f"focal_length_ppm_per_{per}_sigma")
+            rot = t[f"rotation_rad_per_{per}"]
+            rs = t.get(f"rotation_rad_per_{per}_sigma") or [None] * 3
+            rot_txt = ("" if all(x is None for x in rs) else ", rotation " + ", ".join(
+                f"{v / np.radians(1 / 3600):+.3f} ± {sv / np.radians(1 / 3600):.3f}" for v, sv in zip(rot, rs)
+                if sv is not None) + f" ″/{unit} (x, y, z)")
+            L.append(f"  {c['id']}: F {t[f'focal_length_ppm_per_{per}']:+.2f} ± {sa or 0:.2f} ppm/{unit}{rot_txt}")
+    offs = [c for c in res["cameras"] if c.get("time_offset_estimated")]
+    if offs:
+        L.append("time offsets (mid-exposure − frame time): " + ", ".join(
+            f"{c['id']} {1e3 * c['time_offset_s']:+.1f} ± {1e3 * c['time_offset_sigma_s']:.1f} ms" for c in offs)
+            + f" ({next(c['id'] for c in res['cameras'] if c['id'] == res['reference_camera'])} held: "
+              "one with the frame attitudes)")
+    for note in rig.get("notes", []):
+        if note.startswith("time offsets held"):
+            L.append(note)
     return L
 
 
@@ -486,6 +560,7 @@ def validate_results(res, path) -> dict:
         _finite_array(c.get("ypr_deg"), (3,), path, f"{w}.ypr_deg", "three angles")
         if estimated or c.get("ypr_sigma_arcsec") is not None:
             _finite_array(c.get("ypr_sigma_arcsec"), (3,), path, f"{w}.ypr_sigma_arcsec", "three angles")
+        _validate_rig(c, path, w)
         R = _finite_array(c.get("rotation"), (3, 3), path, f"{w}.rotation", "a rotation")
         _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), path, f"{w}.rotation", "an orthonormal rotation")
         pp = _finite_array(c.get("principal_point_px"), (2,), path, f"{w}.principal_point_px", "a point")
@@ -517,9 +592,10 @@ def validate_results(res, path) -> dict:
                    f"{name} only with an 'imu' section")
             seen.add(name)
             continue
-        _check(dot and cid in ids and par in JOINT_PARAMETERS and name not in seen, path,
+        _check(dot and cid in ids and par in JOINT_PARAMETERS + RIG_JOINT_PARAMETERS and name not in seen, path,
                f"'covariance'.parameters[{j}]", f"a name '<camera>.<parameter>' not used before, with a camera of "
-               f"'cameras' and a parameter of {', '.join(JOINT_PARAMETERS)}, got {name[:60]!r}")
+               f"'cameras' and a parameter of {', '.join(JOINT_PARAMETERS + RIG_JOINT_PARAMETERS)}, "
+               f"got {name[:60]!r}")
         seen.add(name)
     frames = res["frames"]
     _check(isinstance(frames, list) and frames, path, "'frames'", "a non-empty list of frame objects")
@@ -544,6 +620,26 @@ def validate_results(res, path) -> dict:
     # the families' cross-covariances are with the cameras' parameters (not R_vf_mf's rows after them)
     _validate_families(res.get("families", []), n - sum(p in IMU_JOINT_PARAMETERS for p in cov["parameters"]), path)
     return res
+
+
+def _validate_rig(c: dict, path, w: str) -> None:
+    """A camera's rig terms (_rig_section), when present: finite numbers of the right shapes."""
+    if "time_offset_s" in c:
+        _number(c, "time_offset_s", path, f"{w}.time_offset_s", -1.0, 1.0)
+        _number(c, "time_offset_sigma_s", path, f"{w}.time_offset_sigma_s", 0, optional=True)
+    for sec, per in (("thermal", "k"), ("drift", "hour")):
+        if sec not in c:
+            continue
+        t = c[sec]
+        _check(isinstance(t, dict), path, f"{w}.{sec}", "an object")
+        _number(t, f"focal_length_ppm_per_{per}", path, f"{w}.{sec}.focal_length_ppm_per_{per}", -1e5, 1e5)
+        _finite_array(t.get(f"rotation_rad_per_{per}"), (3,), path, f"{w}.{sec}.rotation_rad_per_{per}",
+                      "three rates (rad per unit, camera axes)")
+        if sec == "thermal":
+            _number(t, "reference_temperature_c", path, f"{w}.thermal.reference_temperature_c", -100, 100)
+        else:
+            _check(isinstance(t.get("reference_time_utc"), str), path, f"{w}.drift.reference_time_utc",
+                   "an ISO-8601 UTC time")
 
 
 def _validate_noise_model(nm, path, where) -> None:
