@@ -32,6 +32,11 @@ With an ``[imu]`` table, ``simulation.imu`` adds imu.csv and the ``[imu]`` table
 position and turning between them (cosine profile over ``scene.turn_s``), the gyros' exact mean inertial
 rates and the specific force in MF, with bias, scale-factor and white-noise errors (docs/simulation.md).
 
+With a ``[rig]`` table, ``simulation.rig`` makes the rig change during the night: its temperature follows a
+profile, each camera's focal length and orientation its temperature (``F(T) = F (1 + a 1e-6 (T − T_ref))``,
+``R_vf_cam(T) = R_vf_cam Exp(b (T − T_ref))``), each camera's stars are where they are at its mid-exposure
+``t + δ`` (the apparent directions computed at that time), and frames.csv gets ``temperature_c``.
+
 With ``images``, 16-bit FITS frames are rendered (Gaussian PSF, sky background,
 shot and read noise); detections.csv then holds the positions at which the
 stars were rendered, before any centroid noise (the image supplies that).
@@ -42,7 +47,7 @@ from __future__ import annotations
 import copy
 import tomllib
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -55,6 +60,7 @@ from factorgraph_cal.geometry import rotations
 from factorgraph_cal.geometry.camera import CAMERA_MODEL
 from factorgraph_cal.sky.catalog import load_hipparcos
 from factorgraph_cal.simulation import imu as imu_sim
+from factorgraph_cal.simulation import rig as rig_sim
 from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.session import (
     _CAMERA_ID,
@@ -64,6 +70,7 @@ from factorgraph_cal.io.session import (
     NominalOrientation,
     Session,
     Site,
+    Temperatures,
     Truth,
     TruthCamera,
     TruthFrame,
@@ -93,10 +100,18 @@ def preset_names() -> list[str]:
                   if p.name.endswith(".toml"))
 
 
-def load_preset(name: str) -> dict:
+def load_preset(name: str, _seen: tuple = ()) -> dict:
+    """A preset's configuration; a preset with ``extends = "OTHER"`` is OTHER's with its own tables merged
+    in (:func:`merge_config`), e.g. thermal-notemp."""
     if name not in preset_names():
         raise ConfigError(f"unknown preset {name!r} (presets: {', '.join(preset_names())})")
-    return tomllib.loads(resources.files("factorgraph_cal.simulation.presets").joinpath(f"{name}.toml").read_text("utf-8"))
+    doc = tomllib.loads(resources.files("factorgraph_cal.simulation.presets").joinpath(f"{name}.toml").read_text("utf-8"))
+    base = doc.pop("extends", None)
+    if base is None:
+        return doc
+    if base in _seen or base == name:
+        raise ConfigError(f"preset {name!r}: extends {base!r}, which extends it again")
+    return merge_config(load_preset(base, (*_seen, name)), doc)
 
 
 def _config_fail(label) -> Fail:
@@ -172,7 +187,7 @@ def _num(cfg: dict, dotted: str, lo=None, hi=None) -> float:
 
 OPTIONAL_KEYS = {"scene.factory_values", "noise.wrong_id_near_fraction", "noise.wrong_id_undetected_fraction",
                  "imu", "scene.wobble_deg", "scene.wobble_period_s", "imu.clock_offset_s", "imu.time_offset_sigma_s",
-                 "imu.gyro_bias_instability_rad_s"}  # read with a default, absent from presets
+                 "imu.gyro_bias_instability_rad_s", "rig"}  # read with a default, absent from presets
 MAX_IMAGE_BYTES = 4_000_000_000  # rendered frames are kept in memory until written: a sixth of this machine
 MAX_FRAMES = 100_000  # a night at 1 frame/s is 43 200; beyond this a configuration is a typo, not a session
 
@@ -321,6 +336,7 @@ class Simulation:
     truth_cameras: list[TrueCamera]
     wrong_rows: np.ndarray  # detection rows with a wrong star id
     imu: imu_sim.ImuSimulation | None = None  # with an [imu] table: the IMU's samples, truth and trajectory
+    rig: rig_sim.RigSimulation | None = None  # with a [rig] table: temperatures, coefficients, clock offsets
 
 
 def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> Simulation:
@@ -354,6 +370,9 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     timeline = _timeline(cfg)
     t_start = am.as_utc_time(start_iso)
     offsets = np.array([t for _, t, _ in timeline])
+    rig = _rig(cfg, truth_cams, offsets, seed) if "rig" in cfg else None
+    if rig is not None and rig.time_offset_prior_sigma_s is not None:
+        session_cams = tuple(replace(c, time_offset_sigma_s=rig.time_offset_prior_sigma_s) for c in session_cams)
     times = t_start + offsets * u.s
     frame_numbers = np.array([f for f, _, _ in timeline], dtype=np.int64)
     frame_position = np.array([p for _, _, p in timeline], dtype=np.int64)
@@ -369,6 +388,12 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     trajectory = _trajectory(cfg, R_enu_vf_pos)
     R_frames = ([R_enu_vf_pos[p] for p in frame_position] if trajectory.wobble_rad == 0
                 else list(trajectory.R_enu_vf(offsets)))  # the mount's attitude at each frame
+    # a camera whose mid-exposure is t + δ (the [rig]'s time_offset_s): its stars at t + δ, and a rocking
+    # mount's attitude at t + δ (a static one is the position's at any time of it)
+    shifted = {} if rig is None else {c.id: rig.camera(c.id).time_offset_s for c in truth_cams
+                                      if rig.camera(c.id).time_offset_s != 0}
+    R_shifted = {cid: (R_frames if trajectory.wobble_rad == 0 else list(trajectory.R_enu_vf(offsets + dt)))
+                 for cid, dt in shifted.items()}
     rows = {"frame": [], "camera": [], "x": [], "y": [], "flux": [], "star": [], "x_true": [], "y_true": []}
     for p, R_enu_vf in enumerate(R_enu_vf_pos):
         fidx = np.flatnonzero(frame_position == p)
@@ -391,19 +416,33 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         frame_index = np.repeat(fidx, cand.size)
         s_enu = am.apparent_enu_pairs(cat, star_index, times, frame_index, site, atm, eop, "full")
         z_ok = am.zenith_deg_of(s_enu) <= zlimit
+        s_enu_at, z_ok_at = {}, {}  # per time offset δ: the same pairs at t + δ
+        for dt in sorted(set(shifted.values())):
+            times_dt = times + dt * u.s
+            s_enu_at[dt] = am.apparent_enu_pairs(cat, star_index, times_dt, frame_index, site, atm,
+                                                 am.earth_orientation(times_dt), "full")
+            z_ok_at[dt] = am.zenith_deg_of(s_enu_at[dt]) <= zlimit
         for fi in fidx:
             sel = frame_index == fi
             s_f, stars_f, zok_f = s_enu[sel], star_index[sel], z_ok[sel]
             for c in truth_cams:
-                s_cam = s_f @ (R_frames[fi] @ c.R_vf_cam)  # rows: (R_enu_vf R_vf_cam)ᵀ s_enu
-                keep = (s_cam[:, 2] > 0) & zok_f
+                if rig is None:
+                    s_cam = s_f @ (R_frames[fi] @ c.R_vf_cam)  # rows: (R_enu_vf R_vf_cam)ᵀ s_enu
+                    keep = (s_cam[:, 2] > 0) & zok_f
+                else:  # the camera at its temperature, its stars and the mount at its mid-exposure
+                    dt = shifted.get(c.id)
+                    s_c, zok_c = (s_f, zok_f) if dt is None else (s_enu_at[dt][sel], z_ok_at[dt][sel])
+                    R_mount = R_frames[fi] if dt is None else R_shifted[c.id][fi]
+                    s_cam = s_c @ (R_mount @ rig.R_vf_cam(c.id, c.R_vf_cam, fi))
+                    keep = (s_cam[:, 2] > 0) & zok_c
                 s_cam, stars = s_cam[keep], stars_f[keep]
                 common = noise["image_motion_common_arcsec"] * ARCSEC_RAD * rng.standard_normal(2)
                 indep = noise["image_motion_independent_arcsec"] * ARCSEC_RAD * rng.standard_normal((len(stars), 2))
                 delta = np.zeros((len(stars), 3))
                 delta[:, :2] = common + indep
                 s_obs = np.einsum("kij,kj->ki", rotations.exp_so3(delta), s_cam)
-                xy_true = _raster_of(s_obs, c)
+                xy_true = (_raster_of(s_obs, c) if rig is None else CAMERA_MODEL.direction_to_raster(
+                    s_obs, (intr := rig.intrinsics(c.id, c.intrinsics, fi)).vector, intr.pixel_size_mm))
                 mag = cat.mag[stars]
                 sig = np.hypot(noise["centroid_sigma_floor_px"],
                                noise["centroid_sigma_px"] * 10 ** (0.2 * (mag - noise["centroid_mag_ref"])))
@@ -460,7 +499,12 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
     frames = Frames(frame_numbers, tuple(f"{t.isot}Z" for t in times),
                     np.full(len(timeline), _num(cfg, "scene.exposure_s", lo=0)), frame_position)
     # canonical time strings, as the reader would produce them
-    frames = Frames(frames.frame, tuple(parse_utc(t)[0] for t in frames.time_utc), frames.exposure_s, frames.position)
+    frames = Frames(frames.frame, tuple(parse_utc(t)[0] for t in frames.time_utc), frames.exposure_s, frames.position,
+                    None if rig is None else rig.recorded_frames_c)
+    temperatures = None
+    if rig is not None and rig.recorded_cameras:
+        idx, cids, vals = zip(*rig.recorded_cameras)
+        temperatures = Temperatures(frame_numbers[list(idx)], np.array(cids, dtype=str), np.array(vals))
     imu = _simulate_imu(cfg, trajectory, start_iso, site, offsets, seed) if "imu" in cfg else None
     truth = Truth(
         cameras=tuple(TruthCamera(c.id, _rows(c.R_vf_cam), float(c.intrinsics.focal_length_mm),
@@ -470,16 +514,26 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
                      for i in range(len(timeline))),
         extra={"simulation": {"seed": int(seed), "preset_name": str(_get(cfg, "scene.name")),
                               "images": bool(images), "noise": {k: float(v) for k, v in noise.items()},
-                              **({"imu": imu.settings} if imu else {})},
+                              **({"imu": imu.settings} if imu else {}),
+                              **({"rig": rig.settings} if rig else {})},
                **({"unit": dict(cfg["unit"])} if "unit" in cfg else {}),
                **({"imu": imu.truth_table} if imu else {}),
+               **({"rig": rig.truth_table} if rig else {}),
                "wrong_identifications": [[int(detections.frame[r]), str(detections.camera[r]), str(star_id[r])]
                                          for r in wrong]},
     )
     session = Session(str(_get(cfg, "scene.name")), site, session_cams, frames, weather, None, detections,
-                      imu=imu.imu if imu else None, truth=truth)
+                      imu=imu.imu if imu else None, truth=truth, temperatures=temperatures)
     image_arrays = render_images(session, truth_cams, cfg, rng) if images else {}
-    return Simulation(session, image_arrays, truth_cams, wrong, imu)
+    return Simulation(session, image_arrays, truth_cams, wrong, imu, rig)
+
+
+def _rig(cfg: dict, truth_cams, offsets, seed: int) -> "rig_sim.RigSimulation":
+    """The ``[rig]`` table (simulation.rig): the night's temperatures, each camera's a, b and δ."""
+    try:
+        return rig_sim.rig_of(cfg, [c.id for c in truth_cams], offsets, seed)
+    except rig_sim.RigConfigError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _trajectory(cfg: dict, R_enu_vf_pos) -> "imu_sim.MountTrajectory":

@@ -1,5 +1,6 @@
 """Another night of the same unit (``fgcal simulate --unit OTHER/truth.toml``): the true cameras of an
-earlier simulation (and its true R_vf_mf, when both nights have an IMU), the rest (sky, noise, seed, the
+earlier simulation (and its true R_vf_mf, when both nights have an IMU; its rig's thermal coefficients,
+reference temperature and clock offsets, when it has a ``[rig]``), the rest (sky, noise, seed, the
 IMU's bias and noise, the factory values and nominal orientations drawn around that truth) new."""
 
 from __future__ import annotations
@@ -55,9 +56,32 @@ def unit_config(cfg: dict, truth_path) -> dict:
     out = copy.deepcopy(cfg)
     out["camera"] = cams
     out["unit"] = {"session": s.name}
+    rig = s.truth.rig() if s.truth is not None else None
+    if rig is not None:  # the same unit: its lenses, mounts and clocks change as they did (simulation.rig)
+        out["rig"] = _unit_rig(out.get("rig"), rig, [c.id for c in s.cameras])
     imu_truth = s.truth.extra.get("imu") if s.truth is not None else None
     if isinstance(out.get("imu"), dict) and imu_truth and "rotation_vf_mf" in imu_truth:
         # the same unit: the IMU sits where it sat (its bias and noise are the new night's)
         R_vf_mf = np.asarray(imu_truth["rotation_vf_mf"], dtype=float)
         out["imu"]["ypr_deg"] = [float(v) for v in rotations.ypr_deg_from_matrix(R_vf_mf)]
+    return out
+
+
+def _unit_rig(cfg_rig, rig, camera_ids) -> dict:
+    """The configuration's ``[rig]`` with the unit's truth: its reference temperature (at which its F and
+    R_vf_cam hold), each camera's a, b (rad/K, exactly) and δ; the night's temperature profile, noise and
+    each camera's ``temperature_offset_k`` stay the configuration's. Without a ``[rig]`` in the
+    configuration the night is at the reference temperature throughout, none recorded."""
+    out = copy.deepcopy(cfg_rig) if isinstance(cfg_rig, dict) else {"write_temperature": False}
+    out["reference_temperature_c"] = float(rig.reference_temperature_c)
+    given = {e.get("id"): e for e in out.get("camera", []) if isinstance(e, dict)}
+    cams = []
+    for cid in camera_ids:
+        c = rig.camera(cid)
+        entry = {"id": cid, "focal_length_ppm_per_k": float(c.focal_length_ppm_per_k),
+                 "rotation_rad_per_k": [float(v) for v in c.rotation_rad_per_k], "time_offset_s": float(c.time_offset_s)}
+        if "temperature_offset_k" in given.get(cid, {}):
+            entry["temperature_offset_k"] = given[cid]["temperature_offset_k"]
+        cams.append(entry)
+    out["camera"] = cams
     return out
