@@ -6,6 +6,7 @@ import numpy as np
 
 from factorgraph_cal.analysis.imu_trajectory import EARTH_RATE_RAD_S, WINDOW_S, analyze, static_threshold_rad_s
 from factorgraph_cal.cli.common import EXIT_OK, printable, _count
+from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.imu import GAP_PERIODS, find_gaps, frames_outside, frames_outside_error, measured_rate_hz
 from factorgraph_cal.io.session import read_session
@@ -55,12 +56,20 @@ def cmd_info(args) -> int:
         p(f"  {c.id:<10} {f'{c.width_px}×{c.height_px}':>11} {c.pixel_size_um:>8.2f} {c.focal_length_mm:>9.3f} "
           f"{f'{fov[0]:.2f}×{fov[1]:.2f}':>13} {f'{ypr[0]:.2f}, {ypr[1]:.2f}, {ypr[2]:.2f}':>26}")
 
+    offsets = [c for c in s.cameras if c.time_offset_s != 0 or c.time_offset_sigma_s is not None]
+    if offsets:
+        p("time offset prior (mid-exposure − frame time): " + ", ".join(
+            f"{c.id} {c.time_offset_s * 1e3:+.1f} ms"
+            + (f" ± {c.time_offset_sigma_s * 1e3:.1f} ms" if c.time_offset_sigma_s is not None
+               else " (σ: the calibration's default)") for c in s.cameras))
+
     fr = s.frames
     secs = np.array([_utc_seconds(t) for t in fr.time_utc])
     order = np.argsort(secs)
     span = secs[order[-1]] - secs[order[0]]
     p(f"frames      {len(fr)}, {fr.time_utc[order[0]]} … {fr.time_utc[order[-1]]} ({span / 60:.1f} min)"
       + (f", {_count(len(set(fr.position.tolist())), 'position')}" if fr.position is not None else ""))
+    out.extend(_temperature_lines(s))
 
     d = s.detections
     if d is not None and len(d):
@@ -99,10 +108,39 @@ def cmd_info(args) -> int:
                 up = (R_enu_vf @ tc.R_vf_cam)[:, 2, 2]  # ENU up-component of the boresight
                 z = np.degrees(np.arccos(np.clip(up, -1, 1)))
                 p(f"  {tc.id:<10} {z.min():6.2f}° … {z.max():6.2f}°")
+        if (rig := s.truth.rig()) is not None:
+            p(f"  rig (true; F and R_vf_cam at {rig.reference_temperature_c:.2f} °C): " + "; ".join(
+                f"{c.id} {c.focal_length_ppm_per_k:g} ppm/K, "
+                f"[{', '.join(f'{v / ARCSEC_RAD + 0.0:.2f}' for v in c.rotation_rad_per_k)}]″/K, "
+                f"δ {c.time_offset_s * 1e3:+.1f} ms" for c in (rig.camera(cid) for cid in s.camera_ids)))
     print(printable("\n".join(out)))
     if imu_error is not None:
         raise imu_error  # frames outside the IMU's span: exit 2, the file and row named
     return EXIT_OK
+
+
+def _temperature_lines(s) -> list[str]:
+    """The rig's temperature: the session's note (range first … last frame, rate, interpolated frames), the
+    files it came from and, where temperatures.csv makes the cameras differ, one line per camera."""
+    note = s.temperature_note()
+    if note is None:
+        return []
+    src = [name for name, given in (("frames.csv temperature_c", s.frames.temperature_c is not None),
+                                    ("temperatures.csv", s.temperatures is not None)) if given]
+    out = [f"temperature {note.removeprefix('temperature ')}",
+           f"  from {' and '.join(src)}" + (" (temperatures.csv rules where it lists a camera)" if len(src) == 2 else "")
+           + "; a missing cell is interpolated linearly in time per camera, held constant beyond the ends"]
+    T = s.rig_temperature_c()
+    interp = s.temperature_interpolated()
+    if T.shape[1] > 1 and not all(np.array_equal(T[:, 0], T[:, j]) for j in range(T.shape[1])):
+        t_h = np.array([_utc_seconds(t) for t in s.frames.time_utc]) / 3600.0
+        for j, c in enumerate(s.cameras):
+            rec = ~interp[:, j]
+            h = t_h[rec] - t_h[rec].mean()
+            rate = f"{np.sum(h * (T[rec, j] - T[rec, j].mean())) / np.sum(h * h):+.2f} K/h" if np.ptp(h) > 0 else "rate n/a"
+            p = f"  {c.id:<10} {T[:, j].min():7.2f} … {T[:, j].max():7.2f} °C, {rate}, {int(rec.sum())} of {len(rec)} recorded"
+            out.append(p)
+    return out
 
 
 def _imu_lines(s):

@@ -354,8 +354,9 @@ def _temperature_cells(t: RawTable, name: str = "temperature_c") -> np.ndarray:
                      allow_empty=True, nan_is_empty=True, check=lambda x: lo <= x <= hi)
     if not np.isfinite(v).any():
         raise (t.fail or session_fail(t.label))(
-            f"column '{name}'", f"expected at least one temperature in °C, got {'no rows' if not len(v) else 'every cell empty or NaN'} "
-                               "(leave the column out, or the file, when no temperature was recorded)")
+            f"column '{name}'", "expected at least one temperature in °C, but "
+                               f"{'the table has no rows' if not len(v) else 'every cell is empty or NaN'} (leave the "
+                               f"{'file' if 'camera' in t.columns else 'column'} out when no temperature was recorded)")
     return v
 
 
