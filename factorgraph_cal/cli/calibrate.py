@@ -38,7 +38,8 @@ def calibration_options(args):
                    allow_unestimated=getattr(args, "allow_unestimated", False),
                    noise_model=getattr(args, "noise_model", "brightness"), imu=not getattr(args, "no_imu", False),
                    imu_mode=getattr(args, "imu_mode", "joint"), imu_weak_arcsec=getattr(args, "imu_weak_arcsec", 10.0),
-                   imu_preintegration=getattr(args, "imu_preintegration", "numpy"))
+                   imu_preintegration=getattr(args, "imu_preintegration", "numpy"),
+                   rig=getattr(args, "rig", "auto"), time_offsets=getattr(args, "time_offsets", "auto"))
 
 
 OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "residuals.csv", "gyro_residuals.csv",

@@ -119,6 +119,15 @@ def add_calibration_arguments(c) -> None:
                         "equal to GTSAM's to 1e-12) or GTSAM's PreintegratedRotation/AhrsMeasurements per sample")
     c.add_argument("--imu-weak-arcsec", type=_number_in(0, 1e6, what="a sigma in arc-seconds"), default=10.0,
                    metavar="ARCSEC", help="name an axis of R_vf_mf whose sigma is above this (default 10″)")
+    c.add_argument("--rig", choices=("auto", "constant", "temperature", "time"), default="auto",
+                   help="the rig over the night: auto (default: temperature where the session records one that "
+                        "changes, else constant unless the adequacy tests find a change, then time); constant; "
+                        "temperature (F and each camera's orientation linear in the rig's temperature); time "
+                        "(the same, linear per hour)")
+    c.add_argument("--time-offsets", choices=("auto", "estimate", "hold"), default="auto",
+                   help="each non-reference camera's clock offset (mid-exposure − frame time): auto (default: "
+                        "estimated on a night of ≥ 2 positions, where it is observable), estimate, or hold at "
+                        "session.toml's time_offset_s")
     c.add_argument("--allow-unestimated", action="store_true",
                    help="a camera its stars do not determine is marked \"estimated\": false (its prior) instead of exit 2")
 
