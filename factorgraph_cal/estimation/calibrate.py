@@ -42,6 +42,7 @@ from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu_calibration, imu_two_stage
 from factorgraph_cal.estimation import noise
 from factorgraph_cal.estimation import rig as rg
+from factorgraph_cal.estimation import verdict as vd
 from factorgraph_cal.estimation.noise import noise_model
 from factorgraph_cal.estimation.detections import detection_table
 from factorgraph_cal.estimation.estimator import (
@@ -87,6 +88,7 @@ class Options:
     noise_model: str = "brightness"  # the star noise: by brightness per camera, or "single" (one level for all)
     rig: str = "auto"  # rig.MODELS: "auto" | "constant" | "temperature" | "time" (a rig that changes in the night)
     time_offsets: str = "auto"  # the cameras' clock offsets: "auto" (≥ 2 positions) | "estimate" | "hold"
+    adequacy: bool = True  # end with the verdict of the adequacy tests (verdict.py)
 
 
 @dataclass
@@ -331,6 +333,7 @@ class Calibration:
     converged: bool = True  # every outer loop (both steps in the sequential mode) settled before its limit
     detections: object | None = None  # detections.DetectionTable: one record per identified detection
     rig: dict | None = None  # the rig model (rig.py): model, unit, reference, notes, covariate per frame and camera
+    adequacy: dict | None = None  # the verdict and its tests (verdict.py; adequacy.Verdict.to_json)
 
 
 def _covariances(fit_: Fit, intr_cov: dict | None = None):
@@ -429,6 +432,15 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
         raise ValueError(f"imu_mode: expected 'joint' or 'two-stage', got {options.imu_mode!r}")
     try:
         c = _calibrate(session, options, say, problem_box)
+        if options.rig == "auto" and (c.rig is None or c.rig["model"] == "constant") and found_a_change(c.adequacy):
+            (say or (lambda m: None))("--rig auto: the adequacy tests find a change during the night and the session "
+                                      "records no temperature: calibrating again with the drift model (--rig time)")
+            problem_box.clear()
+            c2 = _calibrate(session, dataclasses.replace(options, rig="time"), say, problem_box)
+            c2.rig["notes"].insert(0, "--rig auto chose the drift model: with a constant rig the adequacy tests "
+                                      "found a change during the night")
+            c2.seconds += c.seconds
+            c = c2
         if options.imu and session.imu is not None and options.imu_mode == "two-stage":
             (say or (lambda m: None))("IMU: R_vf_mf and the gyro bias from the calibrated frames (two-stage)")
             c.imu = imu_two_stage.two_stage(session, c, options.imu_weak_arcsec, say=say)
@@ -546,7 +558,28 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
         families=fam_results, imu=imu_section, imu_residuals=imu_rows,
         converged=f.converged and step1_converged, detections=detections, rig=_rig_summary(problem),
+        adequacy=_verdict(session, problem, f, detections, options, say),
     )
+
+
+def _verdict(session, problem, f, detections, options, say) -> dict | None:
+    if not options.adequacy:
+        return None
+    t = time.perf_counter()
+    v = vd.adequacy_of(session, problem, f, detections, say)
+    say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; {time.perf_counter() - t:.1f} s)")
+    return v.to_json()
+
+
+CHANGE_TESTS = ("time_structure", "time_drift", "cross-validation")
+
+
+def found_a_change(adequacy: dict | None) -> bool:
+    """Whether an inadequate verdict's failed tests say the calibration changes during the night."""
+    if not adequacy or adequacy["verdict"] != "inadequate":
+        return False
+    level = adequacy["level"]
+    return any(t["name"].startswith(CHANGE_TESTS) and t["log10_p_value"] < np.log10(level) for t in adequacy["tests"])
 
 
 def _rig_summary(problem: gr.Problem) -> dict | None:

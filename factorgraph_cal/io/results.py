@@ -126,6 +126,7 @@ def results_dict(cal) -> dict:
         "covariance": _joint_covariance_section(cal),
         "frames": [{"frame": f, "rotation": R.tolist(), "n_stars": n, **_frame_rig(cal, f)} for f, R, n in cal.frames],
         "rig": getattr(cal, "rig", None),
+        "adequacy": getattr(cal, "adequacy", None),
         "families": [_family_section(fr) for fr in getattr(cal, "families", [])],
         "virtual_camera": getattr(cal, "virtual_camera", None),
         "imu": getattr(cal, "imu", None),
@@ -292,6 +293,20 @@ def _accuracy_lines(res: dict) -> list[str]:
     return L
 
 
+def verdict_lines(res: dict) -> list[str]:
+    """The adequacy verdict in words: does the model explain the night's data to their noise?"""
+    ad = res.get("adequacy")
+    if not ad:
+        return []
+    if ad["verdict"] == "adequate":
+        return [f"verdict: ADEQUATE — the model explains the residuals to their noise ({len(ad['tests'])} tests: "
+                "the residuals over each sensor and in time, and the night's halves calibrated apart)"]
+    return [f"verdict: INADEQUATE — {ad['advice']}",
+            "  the mapping accuracy below holds only inside the model; tests that failed: " + ", ".join(
+                f"{t['name']}{' ' + t['camera'] if t.get('camera') and t['camera'] not in t['name'] else ''} "
+                f"(χ² {t['statistic']:.0f} on {t['dof']})" for t in ad["tests"] if t["log10_p_value"] < np.log10(ad["level"]))]
+
+
 def rig_lines(res: dict) -> list[str]:
     """The rig model and each camera's change terms and clock offset, in the summary's units (ppm, ″, ms)."""
     rig = res.get("rig")
@@ -333,6 +348,7 @@ def summary_text(res: dict) -> str:
     values), residuals, outliers, exclusions, EOP; a camera not estimated is marked so."""
     L = []
     L.append(f"factorgraph_cal calibration of session {res['session']!r}")
+    L.extend(verdict_lines(res))
     L.extend(_accuracy_lines(res))
     L.append(f"mode {res['mode']}, astrometry model {res['model']}, intrinsics {res['intrinsics']}, "
              f"reference camera {res['reference_camera']}")

@@ -1,0 +1,53 @@
+"""Every calibration ends with a verdict (method.md §11): the adequacy tests of its model on its own
+data — the residual structure over the sensor and in time (adequacy.py, on the detection record's
+stars used at full weight) and the cross-validation of the night's halves (cross_validation.py) — and
+adequacy.verdict's Bonferroni rule over all of them.
+
+Over the sensor, the patterns the calibration fits are removed before the test (adequacy.sensor_structure's
+``fitted``): a shift (each camera's orientation, the reference camera's through the frame attitudes) and a
+roll always; the radial scale and distortion where the intrinsics are estimated.  In time, scale and
+rotation about the boresight are tested (the per-(frame, camera) image-motion tilts absorb each frame's
+shift); with the temperature model, the drift is tested against the temperature.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from factorgraph_cal.estimation import adequacy as aq
+from factorgraph_cal.estimation import cross_validation as cv
+from factorgraph_cal.estimation import graph as gr
+
+
+def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
+    """The verdict of a fit ``f`` of ``problem`` with its detection record ``detections``."""
+    say = say or (lambda m: None)
+    ids = list(problem.camera_ids)
+    det = detections
+    use = (det.status == "used") & np.isfinite(det.sigma_px) & (det.weight >= 1.0) & np.isin(det.camera, ids)
+    use &= np.isfinite(det.ex_px) & np.isfinite(det.ey_px)
+    cam_idx = np.array([ids.index(c) for c in det.camera[use]], dtype=np.int64)
+    sensor = problem.sensor_px
+    p = np.array([f.values.atVector(gr.K(i)) if f.options.free_intrinsics else f.options.fixed_p[i] for i in range(problem.n_cameras)])
+    temperature = None
+    if problem.has_rig and problem.rig.kind == "temperature":
+        u = problem.rig.u
+        temperature = np.array([u.get((int(fr), ids.index(c)), 0.0) for fr, c in zip(det.frame[use], det.camera[use])])
+    fitted = ("shift", "rotation") + (("radial",) if f.options.free_intrinsics else ())
+    tests, notes = [], []
+    args = (cam_idx, det.x_px[use], det.y_px[use], det.ex_px[use], det.ey_px[use], det.sigma_px[use], sensor)
+    if len(cam_idx):
+        s = aq.sensor_structure(*args, camera_ids=ids, x0_px=p[:, 1], y0_px=p[:, 2], fitted=fitted)
+        t = aq.time_structure(cam_idx, det.t_s[use], *args[1:], camera_ids=ids, x0_px=p[:, 1], y0_px=p[:, 2],
+                              temperature_c=temperature)
+        tests += list(s.tests) + list(t.tests)
+        notes += list(s.notes) + list(t.notes)
+    try:
+        cvt = cv.halves_test(problem, f, {c.id: c for c in session.cameras})
+    except Exception as exc:  # the verdict is still given by the other tests; say why this one is missing
+        cvt = []
+        notes.append(f"cross-validation not made ({type(exc).__name__}: {exc})")
+    if not cvt:
+        notes.append("cross-validation: too few frames for two halves")
+    tests += cvt
+    return aq.verdict(tests, notes=notes)
