@@ -9,6 +9,9 @@ import shutil
 import tomllib
 
 import numpy as np
+
+from factorgraph_cal.estimation import rig
+from factorgraph_cal.geometry.rotations import exp_so3
 import pytest
 
 import helpers
@@ -108,7 +111,10 @@ def _fresh_residuals(session, cal, t):
         (i, c), (n, R_enu_vf) = cams[cid], frames[f]
         key = gr.T(n * len(cal.cameras) + i)
         t_rad = cal.values.atVector(key) if cal.values.exists(key) else None
-        block = factors.StarBlock(t.x_px[ks], t.y_px[ks], t.s_enu[ks], np.ones(len(ks)), c.pixel_size_mm)
+        s_enu = t.s_enu[ks]
+        if c.rig is not None:  # the camera's clock offset: its stars where the sky puts them at t + δ (rig.py)
+            s_enu = s_enu @ exp_so3(c.rig["values"][4] * rig.sky_rate_enu(session.site.latitude_deg)).T
+        block = factors.StarBlock(t.x_px[ks], t.y_px[ks], s_enu, np.ones(len(ks)), c.pixel_size_mm)
         e[ks] = factors.star_residuals(block, R_enu_vf, c.R_vf_cam, c.intrinsics, t_rad)[0]
     return e
 

@@ -632,9 +632,7 @@ def _rig_result(problem: gr.Problem, f: Fit, i: int, cov) -> dict | None:
     if not problem.has_rig:
         return None
     rig = problem.rig
-    vec = rig.prior[i].astype(float).copy()
-    if rig.free[i].any():
-        vec[rig.free[i]] = f.values.atVector(gr.H(i))
+    vec = rg.vector_of(problem, f.values, i)
     sig = np.full(rg.N_COMPONENTS, np.nan)
     if cov is not None:
         sig[rig.free[i]] = np.sqrt(np.maximum(np.diag(cov), 0.0))

@@ -40,12 +40,8 @@ MIN_FRAMES_PER_HALF = 3
 
 def _held_rig(problem: gr.Problem, f) -> object:
     """The whole night's rig terms and clock offsets, every component held (rig.RigModel)."""
-    rig = problem.rig
-    prior = rig.prior.astype(float).copy()
-    for i in range(problem.n_cameras):
-        if rig.free[i].any():
-            prior[i, rig.free[i]] = f.values.atVector(gr.H(i))
-    return dataclasses.replace(rig, free=np.zeros_like(rig.free), prior=prior)
+    prior = np.array([rg.vector_of(problem, f.values, i) for i in range(problem.n_cameras)])
+    return dataclasses.replace(problem.rig, free=np.zeros_like(problem.rig.free), prior=prior)
 
 
 def _half(problem: gr.Problem, f, frames_kept: np.ndarray):

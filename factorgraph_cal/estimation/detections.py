@@ -55,6 +55,8 @@ import numpy as np
 
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import factors
+from factorgraph_cal.estimation import rig as rg
+from factorgraph_cal.estimation.stars import exp_so3_batch
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.io.session import duplicate_id_mask
 from factorgraph_cal.io.tables import float_column, int_column, parse_utc, read_csv, str_column
@@ -236,39 +238,29 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
         key = gr.tilt_key(problem, nf, i)
         return values.atVector(key) if opts.image_motion_sigma_rad is not None and values.exists(key) else None
 
+    rig = problem.rig if problem.has_rig else None
     for i, cid in enumerate(problem.camera_ids):  # one pass per camera, its frames' rotations gathered per star
-        ks = np.flatnonzero(calibrated & (i_of == i))
-        if not ks.size:
+        ks_all = np.flatnonzero(calibrated & (i_of == i))
+        if not ks_all.size:
             continue
-        R_vf_cam = np.eye(3) if i == problem.reference else values.atRot3(gr.C(i)).matrix()
-        p = values.atVector(gr.K(i)) if opts.free_intrinsics else opts.fixed_p[i]
+        R_vf_cam0 = np.eye(3) if i == problem.reference else values.atRot3(gr.C(i)).matrix()
+        p0 = values.atVector(gr.K(i)) if opts.free_intrinsics else opts.fixed_p[i]
         a_mm = float(problem.pixel_size_mm[i])
-        model = cm.Intrinsics.from_vector(p, a_mm)
-        nfs = nf_of[ks]
-        for nf in np.unique(nfs[~in_fit[ks]]).tolist():  # left out of the fit: the one measurement equation
-            out = ks[(nfs == nf) & ~in_fit[ks]]
-            block = factors.StarBlock(x_px[out], y_px[out], s_enu[out], np.ones(out.size), a_mm)
-            e = factors.star_residuals(block, R_enu_vf[nf], R_vf_cam, p, tilt(nf, i))[0]
-            ex[out], ey[out] = e[:, 0], e[:, 1]
-        v = np.einsum("kji,kj->ki", R_enu_vf[nfs], s_enu[ks])  # R_enu_vfᵀ s_enu per star
-        o = v @ R_vf_cam  # rows: R_vf_camᵀ v
-        t_rad = np.zeros((ks.size, 3))
-        for nf in np.unique(nfs).tolist():
-            t = tilt(nf, i)
-            if t is not None:
-                t_rad[nfs == nf, :2] = t
-        o = o + np.cross(t_rad, o)  # Exp([t, 0]) s to first order, as star_residuals
-        o = o / np.linalg.norm(o, axis=1, keepdims=True)
-        e_cam = cm.raster_to_direction(x_px[ks], y_px[ks], model)  # measured direction, camera frame
-        miss_deg[ks] = np.degrees(np.arctan2(np.linalg.norm(np.cross(e_cam, o), axis=1), np.sum(e_cam * o, axis=1)))
-        # the predicted position only where the ideal point is near the sensor: a misidentified star's
-        # direction may lie far outside, where the distortion polynomial need not be invertible
-        q = cm.project_ideal_px(o, model)
-        near = np.linalg.norm(q, axis=1) <= np.hypot(*problem.sensor_px[i])
-        if near.any():
-            pred = cm.direction_to_raster(o[near], model)
-            x_pred[ks[near]], y_pred[ks[near]] = pred[:, 0], pred[:, 1]
-        radius[ks] = np.hypot(x_px[ks] - model.x0_px, y_px[ks] - model.y0_px)
+        s_cam = s_enu
+        if rig is not None:  # the camera's clock offset δ: its stars where the sky puts them at t + δ (rig.py)
+            vec = rg.vector_of(problem, values, i)
+            s_cam = s_enu.copy()
+            s_cam[ks_all] = s_enu[ks_all] @ exp_so3_batch((vec[4] * rig.w_sky)[None])[0].T
+        # a rig that changes: one camera per frame (its covariate); else one for the night
+        groups = ([ks_all] if rig is None or not rig.u else
+                  [ks_all[nf_of[ks_all] == nf] for nf in np.unique(nf_of[ks_all]).tolist()])
+        for ks in groups:
+            R_vf_cam, p = R_vf_cam0, p0
+            if rig is not None and rig.u:
+                u = rig.u.get((int(problem.frame_numbers[nf_of[ks[0]]]), i), 0.0)
+                R_vf_cam, p = rg.camera_at(R_vf_cam0, p0, vec, u)
+            _record_rows(ks, nf_of, in_fit, x_px, y_px, s_cam, R_enu_vf, R_vf_cam, p, a_mm, tilt, i, ex, ey,
+                         miss_deg, x_pred, y_pred, radius, problem.sensor_px[i])
 
     beyond = np.asarray(directions.beyond_limit, dtype=bool)
     dup = duplicate_id_mask(frame, camera, star_id, ~beyond)  # as build_problem: among the stars within the limit
@@ -284,6 +276,38 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
                            weight, sigma, status.astype(str))
     return table.select(np.lexsort((star_id, camera, frame)))
 
+
+
+def _record_rows(ks, nf_of, in_fit, x_px, y_px, s_enu, R_enu_vf, R_vf_cam, p, a_mm, tilt, i, ex, ey, miss_deg,
+                 x_pred, y_pred, radius, sensor_px) -> None:
+    """The record's residuals (for the stars left out of the fit), miss angles, predicted positions and radii
+    of rows ``ks`` of camera i, with its ``R_vf_cam`` and ``p`` (at the rows' frame where the rig changes)."""
+    model = cm.Intrinsics.from_vector(p, a_mm)
+    nfs = nf_of[ks]
+    for nf in np.unique(nfs[~in_fit[ks]]).tolist():  # left out of the fit: the one measurement equation
+        out = ks[(nfs == nf) & ~in_fit[ks]]
+        block = factors.StarBlock(x_px[out], y_px[out], s_enu[out], np.ones(out.size), a_mm)
+        e = factors.star_residuals(block, R_enu_vf[nf], R_vf_cam, p, tilt(nf, i))[0]
+        ex[out], ey[out] = e[:, 0], e[:, 1]
+    v = np.einsum("kji,kj->ki", R_enu_vf[nfs], s_enu[ks])  # R_enu_vfᵀ s_enu per star
+    o = v @ R_vf_cam  # rows: R_vf_camᵀ v
+    t_rad = np.zeros((ks.size, 3))
+    for nf in np.unique(nfs).tolist():
+        t = tilt(nf, i)
+        if t is not None:
+            t_rad[nfs == nf, :2] = t
+    o = o + np.cross(t_rad, o)  # Exp([t, 0]) s to first order, as star_residuals
+    o = o / np.linalg.norm(o, axis=1, keepdims=True)
+    e_cam = cm.raster_to_direction(x_px[ks], y_px[ks], model)  # measured direction, camera frame
+    miss_deg[ks] = np.degrees(np.arctan2(np.linalg.norm(np.cross(e_cam, o), axis=1), np.sum(e_cam * o, axis=1)))
+    # the predicted position only where the ideal point is near the sensor: a misidentified star's
+    # direction may lie far outside, where the distortion polynomial need not be invertible
+    q = cm.project_ideal_px(o, model)
+    near = np.linalg.norm(q, axis=1) <= np.hypot(*sensor_px)
+    if near.any():
+        pred = cm.direction_to_raster(o[near], model)
+        x_pred[ks[near]], y_pred[ks[near]] = pred[:, 0], pred[:, 1]
+    radius[ks] = np.hypot(x_px[ks] - model.x0_px, y_px[ks] - model.y0_px)
 
 def residual_table(session, cal) -> DetectionTable:
     """The detection record of ``cal`` (a Calibration of ``session``): the one ``calibrate`` built,

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.geometry.rotations import exp_so3
 from factorgraph_cal.io.model import utc_seconds_since
 
 EARTH_RATE_RAD_S = 7.2921150e-5  # sidereal rotation rate of the Earth
@@ -196,9 +198,15 @@ def for_problem(session, problem, kind: str, time_offsets: str = "auto") -> RigM
 
 def camera_at(R_vf_cam, p, rig_values, u: float):
     """A camera's ``(R_vf_cam(u), p(u))`` from its values at the reference and its rig vector."""
-    from factorgraph_cal.geometry.rotations import exp_so3
-
     v = np.asarray(rig_values, dtype=float)
     p_u = np.array(p, dtype=float)
     p_u[0] = p_u[0] * (1.0 + 1e-6 * v[0] * u)
     return np.asarray(R_vf_cam) @ exp_so3(v[1:4] * u), p_u
+
+
+def vector_of(problem, values, i: int) -> np.ndarray:
+    """Camera i's whole rig vector at a solution (gtsam.Values): the free components from ``H(i)``."""
+    v = problem.rig.prior[i].astype(float).copy()
+    if problem.rig.free[i].any():
+        v[problem.rig.free[i]] = values.atVector(gr.H(i))
+    return v
