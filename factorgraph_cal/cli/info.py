@@ -9,6 +9,7 @@ from factorgraph_cal.cli.common import EXIT_OK, printable, _count
 from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.imu import GAP_PERIODS, find_gaps, frames_outside, frames_outside_error, measured_rate_hz
+from factorgraph_cal.io.model import rate_k_per_h
 from factorgraph_cal.io.session import read_session
 from factorgraph_cal.io.tables import parse_utc
 from factorgraph_cal.sky.astrometry import AstrometryError, as_utc_time, earth_orientation
@@ -133,13 +134,12 @@ def _temperature_lines(s) -> list[str]:
     T = s.rig_temperature_c()
     interp = s.temperature_interpolated()
     if T.shape[1] > 1 and not all(np.array_equal(T[:, 0], T[:, j]) for j in range(T.shape[1])):
-        t_h = np.array([_utc_seconds(t) for t in s.frames.time_utc]) / 3600.0
+        t_s = np.array([_utc_seconds(t) for t in s.frames.time_utc])
         for j, c in enumerate(s.cameras):
             rec = ~interp[:, j]
-            h = t_h[rec] - t_h[rec].mean()
-            rate = f"{np.sum(h * (T[rec, j] - T[rec, j].mean())) / np.sum(h * h):+.2f} K/h" if np.ptp(h) > 0 else "rate n/a"
-            p = f"  {c.id:<10} {T[:, j].min():7.2f} … {T[:, j].max():7.2f} °C, {rate}, {int(rec.sum())} of {len(rec)} recorded"
-            out.append(p)
+            rate = rate_k_per_h(t_s[rec], T[rec, j])
+            out.append(f"  {c.id:<10} {T[:, j].min():7.2f} … {T[:, j].max():7.2f} °C, "
+                       f"{'rate n/a' if rate is None else f'{rate:+.2f} K/h'}, {int(rec.sum())} of {len(rec)} recorded")
     return out
 
 

@@ -444,7 +444,8 @@ class Session:
         A cell is temperatures.csv's value where it lists the (frame, camera), else frames.csv's
         ``temperature_c`` of the frame; a cell neither gives (empty or NaN) is interpolated linearly in
         time from the camera's nearest recorded frames before and after, and held at the nearest recorded
-        value before the first or after the last (session-format.md, *Temperatures*)."""
+        value before the first or after the last (session-format.md, *Temperatures*). A session built in
+        code with a camera that no cell gives a temperature is a ValueError (the reader refuses it)."""
         rig = _rig_temperatures(self)
         return None if rig is None else rig[0].copy()
 
@@ -478,9 +479,10 @@ class Session:
             lo, hi = float(np.min(T[:, j])), float(np.max(T[:, j]))
             first, last = float(col[0]), float(col[-1])
             txt = f"{first:.2f} … {last:.2f} °C"
-            if lo < min(first, last) - 0.005 or hi > max(first, last) + 0.005:
+            margin = max(0.1, 0.05 * (hi - lo))  # a noisy sensor's first reading is not the night's extreme
+            if lo < min(first, last) - margin or hi > max(first, last) + margin:
                 txt += f" (range {lo:.2f} … {hi:.2f})"
-            rate = _rate_k_per_h(t_s[recorded[:, j]], T[recorded[:, j], j])
+            rate = rate_k_per_h(t_s[recorded[:, j]], T[recorded[:, j], j])
             txt += ", rate n/a" if rate is None else f", {rate:+.2f} K/h"
             parts.append(txt if same else f"{self.cameras[j].id} {txt}")
         head = "temperature " if same else "temperature per camera: "
@@ -515,7 +517,7 @@ class Session:
 
 
 
-def _rate_k_per_h(t_s: np.ndarray, T: np.ndarray) -> float | None:
+def rate_k_per_h(t_s: np.ndarray, T: np.ndarray) -> float | None:
     """Least-squares slope of T against time, K/h; None with fewer than two distinct times."""
     if len(t_s) < 2 or np.ptp(t_s) == 0:
         return None
