@@ -186,7 +186,8 @@ def test_one_camera_summary_and_plurals(base, tmp_path, capsys):
     assert "image motion σ_c not estimable with one camera" in captured.out
     assert "graph: 33 frames, 1 camera," in captured.err
     lines = captured.out.splitlines()
-    assert lines[1].startswith("mapping accuracy (1σ, raster → VF over the sensor): cam1 ")
+    assert lines[1].startswith("verdict: ")  # the adequacy verdict first, then the mapping
+    assert lines[2].startswith("mapping accuracy (1σ, raster → VF over the sensor): cam1 ")
     assert "(calibration " in lines[-1] and "total " in lines[-1]
     assert json.loads((out / "results.json").read_text())["image_motion_sigma_arcsec"] is None
 

@@ -169,21 +169,24 @@ def covariates(session, problem, kind: str):
 def for_problem(session, problem, kind: str, time_offsets: str = "auto") -> RigModel | None:
     """The RigModel of ``kind`` ("constant", "temperature", "time") for a problem, or None when nothing of
     it is free. ``time_offsets``: "auto" (estimated for the non-reference cameras on a night of ≥ 2
-    positions), "estimate" or "hold" (at their priors)."""
+    positions when the rig model changes or session.toml gives a camera ``time_offset_sigma_s``; a
+    constant rig without those priors is calibrated as before, offsets held at ``time_offset_s``),
+    "estimate" or "hold" (at their priors)."""
     notes = []
     n_pos = 1
     if session.frames.position is not None:
         fr = session.frames
         row_of = {int(f): k for k, f in enumerate(fr.frame.tolist())}
         n_pos = len({int(fr.position[row_of[int(f)]]) for f in problem.frame_numbers})
-    if time_offsets == "auto":
-        estimate = n_pos >= 2 and problem.n_cameras > 1
-        if problem.n_cameras > 1 and not estimate:
+    cams = [session.camera(c) for c in problem.camera_ids]
+    if time_offsets == "auto":  # on a changing rig's night, or where session.toml gives the offsets a prior
+        asked = kind in ("temperature", "time") or any(c.time_offset_sigma_s is not None for c in cams)
+        estimate = asked and n_pos >= 2 and problem.n_cameras > 1
+        if asked and problem.n_cameras > 1 and not estimate:
             notes.append("time offsets held at their priors: one static position, where a camera's offset is a "
                          "constant rotation its orientation absorbs (not observable)")
     else:
         estimate = time_offsets == "estimate"
-    cams = [session.camera(c) for c in problem.camera_ids]
     prior = [getattr(c, "time_offset_s", 0.0) or 0.0 for c in cams]
     sigma = [getattr(c, "time_offset_sigma_s", None) for c in cams]
     if kind in ("temperature", "time"):
