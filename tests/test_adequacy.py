@@ -320,3 +320,19 @@ def test_the_principal_point_centres_the_patterns():
     assert test.pattern == "radial"
     with pytest.raises(ValueError, match="x0_px"):
         aq.sensor_structure(**a, x0_px=x0[:2], y0_px=y0)
+
+
+def test_fitted_patterns_that_take_every_dof_skip_the_camera_with_a_note():
+    """Two bins (stars in two corners, as a 25° zenith limit leaves them) and the fitted shift, rotation and
+    radial terms (6 coefficients against 4 bin means): nothing left to test — a note, never a χ² on dof ≤ 0
+    (the calibration once stopped on it)."""
+    rng = np.random.default_rng(5)
+    n = 400
+    corner = rng.integers(0, 2, n)
+    x = np.where(corner == 0, rng.uniform(0, 100, n), rng.uniform(900, 1000, n))
+    y = np.where(corner == 0, rng.uniform(0, 100, n), rng.uniform(900, 1000, n))
+    sig = np.full(n, 0.1)
+    s = aq.sensor_structure(np.zeros(n, dtype=int), x, y, rng.normal(0, sig), rng.normal(0, sig), sig,
+                            [(1000, 1000)], camera_ids=["cam1"], grid=(4, 4),
+                            fitted=("shift", "rotation", "radial"))
+    assert not s.tests and len(s.notes) == 1 and "no degree of freedom" in s.notes[0]

@@ -296,6 +296,11 @@ def sensor_structure(camera, x_px, y_px, ex_px, ey_px, sigma_px, sensor_px, *, c
         mb, wb = np.concatenate([mx, my]), np.concatenate([sw, sw])
         A0 = columns(fitted)
         dof = 2 * int(used.sum()) - A0.shape[1]
+        if dof < 1:  # the fitted patterns take every degree of freedom these bins have: nothing left to test
+            notes.append(f"{cid}: residuals over the sensor not tested: {int(used.sum())} bins with "
+                         f"{MIN_STARS_PER_BIN} stars leave no degree of freedom beyond the fitted "
+                         f"{', '.join(fitted)}")
+            continue
         stat = _wls_chi2(mb, wb, A0)
         skipped = int((~used & (counts > 0)).sum())
         what = (f"{cid}: mean residuals in {int(used.sum())} bins of a {nx} × {ny} grid over the sensor against "

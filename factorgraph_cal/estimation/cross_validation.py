@@ -143,6 +143,8 @@ def halves_test(problem: gr.Problem, f, session_cameras) -> list:
 
     everything = np.arange(d.size)
     stat, dof = chi2_of(everything)
+    if dof < 1:
+        return []
     diff = np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600)  # RMS angle of the tangent 2-D
     tests.append(aq.chi2_test("cross-validation (halves of the night)", stat, dof,
                               f"the night's first and second halves calibrated apart (shared parts held): their "
@@ -150,6 +152,8 @@ def halves_test(problem: gr.Problem, f, session_cameras) -> list:
     for k, cid in enumerate(ids):
         sel = np.arange(k * size, (k + 1) * size)
         s_k, dof_k = chi2_of(sel)
+        if dof_k < 1:
+            continue
         diff_k = np.sqrt(np.mean(d[sel].reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600)
         tests.append(aq.chi2_test(f"cross-validation {cid}", s_k, dof_k,
                                   f"{cid}: the halves' mapping difference, RMS {diff_k:.3f}″, against its "
