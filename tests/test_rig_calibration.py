@@ -100,3 +100,75 @@ def test_rig_temperature_without_temperatures_is_exit_2(tmp_path, capsys):
     assert rc == 2
     assert err[-1].startswith("fgcal: error: ") and "records no temperature" in err[-1]
     assert not (tmp_path / "notemp-calibration" / "results.json").exists()
+
+
+def test_the_virtual_camera_applies_each_frames_calibration(thermal, by_temperature):
+    """fgcal attitude's and study's cameras (VirtualCamera) at the coldest and the warmest frame: the VF
+    directions of a sensor grid through the frame's calibration against the truth's at that frame's true
+    temperature, common rotation removed — within 0.3″ RMS per camera (the mapping test above), where the
+    calibration at the reference temperature is ≥ 1″ off at one end; and each camera's stars are taken
+    at t + δ (its s_enu turned by the estimated offset)."""
+    from factorgraph_cal.analysis import evaluate
+    from factorgraph_cal.analysis import virtual_camera as vcm
+    from factorgraph_cal.geometry import rotations
+
+    vc = vcm.VirtualCamera.from_dict(by_temperature, thermal)
+    cov = vc.frame_covariates(thermal)
+    row_of = {int(f): k for k, f in enumerate(thermal.frames.frame.tolist())}
+    worst_at_reference = 0.0
+    for label, f in rev.frames_of_interest(thermal).items():
+        if label == "middle":
+            continue
+        truth = {t["id"]: t for t in rev._truth_items(thermal, row_of[f])}
+        est, tru, ref = [], [], []
+        for cid, c in vc.cameras.items():
+            x, y = evaluate.sensor_grid(c_w := thermal.camera(cid).width_px, thermal.camera(cid).height_px, 7)
+            est.append(vc.directions_vf(cid, x, y, cov[f][cid]))
+            ref.append(vc.directions_vf(cid, x, y, 0.0))
+            t = truth[cid]
+            tru.append(evaluate.mapping_directions(t["R_vf_cam"], t["p"], t["pixel_size_mm"], c_w,
+                                                   thermal.camera(cid).height_px, 7))
+        for dirs in (est, ref):
+            Q = rotations.solve_wahba(np.concatenate(dirs), np.concatenate(tru))
+            err = [np.sqrt(np.mean(evaluate._angle(d @ Q.T, t) ** 2)) / np.radians(1 / 3600) for d, t in zip(dirs, tru)]
+            if dirs is est:
+                assert max(err) <= 0.3, (label, err)
+            else:
+                worst_at_reference = max(worst_at_reference, max(err))
+    assert worst_at_reference >= 1.0
+    # each camera's stars at t + δ: against the same calibration with its offsets zeroed, cam2's catalog
+    # directions turn by |δ w_sky × s| (≈ 0.4″ at 25 ms), cam1's (held at 0) not at all
+    import copy
+    zero = copy.deepcopy(by_temperature)
+    for c in zero["cameras"]:
+        c["time_offset_s"] = 0.0
+    f = rev.frames_of_interest(thermal)["coldest"]
+    fs, fs0 = vcm.frame_stars(thermal, vc)[f], vcm.frame_stars(thermal, vcm.VirtualCamera.from_dict(zero, thermal))[f]
+    assert fs.u == cov[f]
+    w = np.asarray(by_temperature["rig"]["w_sky_rad_s"])
+    for cid in ("cam1", "cam2"):
+        m = fs.camera == cid
+        turned = np.linalg.norm(np.cross(fs.s_enu[m], fs0.s_enu[m]), axis=1)
+        expected = abs(vc.rig_vector(cid)[4]) * np.linalg.norm(np.cross(w, fs0.s_enu[m]), axis=1)
+        assert np.allclose(turned, expected, rtol=1e-3, atol=1e-12)
+    assert abs(vc.rig_vector("cam2")[4] - 0.025) < 0.015
+
+
+def test_camchain_carries_the_clock_offsets_and_the_thermal_terms(by_temperature):
+    chain = rj.camchain_dict(by_temperature)
+    cam2 = next(v for v in chain.values() if v.get("fgcal_id") == "cam2")
+    assert cam2["fgcal_time_offset_s"] == pytest.approx(
+        next(c for c in by_temperature["cameras"] if c["id"] == "cam2")["time_offset_s"], abs=0)
+    assert set(cam2["fgcal_thermal"]) == {"reference_temperature_c", "focal_length_ppm_per_k", "rotation_rad_per_k"}
+
+
+def test_constant_temperature_with_rig_temperature_is_exit_2(tmp_path, capsys):
+    d = tmp_path / "flat"
+    cfg = _short_night("thermal")
+    cfg["position"] = cfg["position"][:3]
+    cfg["rig"]["temperature_end_c"] = cfg["rig"]["temperature_start_c"]
+    cfg["rig"]["temperature_noise_k"] = 0.0
+    sim.write_simulation(sim.simulate(cfg, seed=1), d)
+    rc = main(["calibrate", str(d), "--rig", "temperature", "--no-report", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("fgcal: error: ") and "constant" in err[-1]

@@ -481,11 +481,19 @@ def camchain_dict(res: dict) -> dict:
             T[:3, :3] = R.T @ prev  # R_cn_cnm1 = R_vf_cnᵀ R_vf_cnm1
             entry["T_cn_cnm1"] = T.tolist()
         prev = R
+        delta = float(c.get("time_offset_s") or 0.0)  # the camera's mid-exposure − the frame time (rig.py)
+        if "time_offset_s" in c:
+            entry["fgcal_time_offset_s"] = delta
+        for sec in ("thermal", "drift"):  # the intrinsics and T_vf_cn above hold at the rig's reference
+            if c.get(sec):
+                entry[f"fgcal_{sec}"] = {k: v for k, v in c[sec].items() if not k.endswith("_sigma")}
         if res.get("imu"):  # Kalibr's camchain-imucam: the IMU → camera transform and the clock shift
             T = np.eye(4)
             T[:3, :3] = R.T @ np.array(res["imu"]["rotation_vf_mf"])  # R_cam_imu = R_vf_camᵀ R_vf_mf
             entry["T_cam_imu"] = T.tolist()
-            entry["timeshift_cam_imu"] = float(res["imu"].get("time_offset_s") or 0.0)
+            # Kalibr: t_imu = t_cam + shift; a camera stamped t (frame clock) exposed at t + δ, and the IMU's
+            # clock reads the frame clock + its offset
+            entry["timeshift_cam_imu"] = float(res["imu"].get("time_offset_s") or 0.0) + delta
         out[f"cam{n}"] = entry
     if res.get("imu"):
         T = np.eye(4)
