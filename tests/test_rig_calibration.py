@@ -172,3 +172,19 @@ def test_constant_temperature_with_rig_temperature_is_exit_2(tmp_path, capsys):
     rc = main(["calibrate", str(d), "--rig", "temperature", "--no-report", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("fgcal: error: ") and "constant" in err[-1]
+
+
+def test_report_shows_the_verdict_and_each_position_against_time_and_temperature(thermal, tmp_path):
+    """fgcal calibrate --rig constant on the thermal night: report.html has the verdict with its failed tests
+    marked, and the figures of each position calibrated alone against time and temperature; results.json's
+    positions show the lenses' growth: cam3's F (18 ppm/K truth) rises by ≥ 60 ppm from the warmest to the
+    coldest position (8 K: 144 ppm; each position's σ ≈ 35 ppm)."""
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(thermal.path), "-o", str(out), "--rig", "constant", "--quiet"]) == 0
+    html = (out / "report.html").read_text(encoding="utf-8")
+    assert 'id="verdict"' in html and '<tr class="bad">' in html
+    assert "positions-time" in html and "positions-temperature" in html
+    pos = json.loads((out / "results.json").read_text())["adequacy"]["positions"]
+    assert len(pos) == 12
+    warm, cold = max(pos, key=lambda p: p["temperature_c"]), min(pos, key=lambda p: p["temperature_c"])
+    assert warm["cameras"]["cam3"]["F_ppm"] - cold["cameras"]["cam3"]["F_ppm"] >= 60.0

@@ -567,8 +567,11 @@ def _verdict(session, problem, f, detections, options, say) -> dict | None:
         return None
     t = time.perf_counter()
     v = vd.adequacy_of(session, problem, f, detections, say)
-    say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; {time.perf_counter() - t:.1f} s)")
-    return v.to_json()
+    out = v.to_json()
+    out["positions"] = vd.positions_of(session, problem, f)
+    say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; each of "
+        f"{len(out['positions'])} positions calibrated alone for the report; {time.perf_counter() - t:.1f} s)")
+    return out
 
 
 CHANGE_TESTS = ("time_structure", "time_drift", "cross-validation")

@@ -32,6 +32,7 @@ from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io.model import utc_seconds_since
 
 CV_RCOND = 1e-8  # eigenvalues of C_d below this × the largest carry no information (the removed rotation)
 CV_GRID = 5  # grid points per side of each sensor for the mapping difference
@@ -85,12 +86,68 @@ def _parameters(problem, layout, st, Pc):
     return names, Pc[np.ix_(idx, idx)]
 
 
+def _items(problem, st, session_cameras) -> list[dict]:
+    return [{"id": cid, "R_vf_cam": st.R_vf_cam[i], "p": st.p[i], "pixel_size_mm": problem.pixel_size_mm[i],
+             "width_px": session_cameras[cid].width_px, "height_px": session_cameras[cid].height_px}
+            for i, cid in enumerate(problem.camera_ids)]
+
+
+@dataclasses.dataclass
+class MappingDifference:
+    """Two calibrations' raster → VF mappings on a CV_GRID² grid of each sensor, the rotation common to all
+    cameras removed: ``d = Π (Q g_A − g_B)`` (stacked per camera, ``size`` rows each), its linear map from
+    calibration A's parameters ``A = Π D`` (names), the grid directions ``g_A`` and ``E = −[g_A×]``."""
+
+    d: np.ndarray
+    A: np.ndarray
+    names: list
+    ids: list
+    size: int
+    g: np.ndarray
+
+
+def mapping_difference(items_A: list, items_B: list, names: list) -> MappingDifference:
+    n = CV_GRID
+    gA = np.concatenate([evaluate.mapping_directions(c["R_vf_cam"], c["p"], c["pixel_size_mm"], c["width_px"],
+                                                     c["height_px"], n) for c in items_A])
+    gB = np.concatenate([evaluate.mapping_directions(c["R_vf_cam"], c["p"], c["pixel_size_mm"], c["width_px"],
+                                                     c["height_px"], n) for c in items_B])
+    Q = rotations.solve_wahba(gA, gB)  # B ≈ Q A: the common rotation
+    d = (gA @ Q.T - gB).ravel()
+    ids = [c["id"] for c in items_A]
+    size = 3 * n * n
+    D = np.zeros((d.size, len(names)))
+    for j, full in enumerate(names):
+        cid, pname = full.split(".", 1)
+        k = ids.index(cid)
+        D[k * size:(k + 1) * size, j] = evaluate._param_vector_effect(items_A[k], pname, evaluate._STEP[pname], n)
+    E = -rotations.skew(gA).reshape(-1, 3)
+    Pi = np.eye(len(E)) - E @ np.linalg.pinv(E)
+    return MappingDifference(Pi @ d, Pi @ D, names, ids, size, gA)
+
+
+def chi2_in_range(A: np.ndarray, P: np.ndarray, d: np.ndarray) -> tuple[float, int]:
+    """dᵀ C_d⁺ d with ``C_d = A P Aᵀ``, in the range of A (k parameters, not the grid's rows): with
+    A = U S Vᵀ, C_d = U (S Vᵀ P V S) Uᵀ, so χ² = zᵀ M⁺ z with z = Uᵀ d, M = S Vᵀ P V S (eigenvalues below
+    CV_RCOND × the largest left out); returns (χ², rank)."""
+    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    M = (sv[:, None] * (Vt @ P @ Vt.T)) * sv[None, :]
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    keep = w > CV_RCOND * max(w.max(), 1e-300)
+    z = V[:, keep].T @ (U.T @ d)
+    return float(np.sum(z * z / w[keep])), int(keep.sum())
+
+
+def _rms_arcsec(d: np.ndarray) -> float:
+    """RMS angle (″) of direction differences stacked as 3-vectors (each ⟂ its direction: 2 of 3 components)."""
+    return float(np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600))
+
+
 def halves_test(problem: gr.Problem, f, session_cameras) -> list:
     """The cross-validation of the night's two halves in time (module docstring): one AdequacyTest over
     all cameras and one per camera; [] where a half has fewer than MIN_FRAMES_PER_HALF frames.
-    ``session_cameras``: camera id → io.model.Camera (the sensor sizes)."""
-    if f.families:
-        pass  # the IMU and other families are left out: the cameras' model is tested
+    ``session_cameras``: camera id → io.model.Camera (the sensor sizes).  The IMU and other factor
+    families are left out: the cameras' own model is tested."""
     N = problem.n_frames
     if N < 2 * MIN_FRAMES_PER_HALF:
         return []
@@ -103,59 +160,72 @@ def halves_test(problem: gr.Problem, f, session_cameras) -> list:
         parts.append((st, names, P))
     (stA, names, PA), (stB, namesB, PB) = parts
     assert names == namesB
-    items_A, items_B = [], []
-    for i, cid in enumerate(problem.camera_ids):
-        cam = session_cameras[cid]
-        for items, st in ((items_A, stA), (items_B, stB)):
-            items.append({"id": cid, "R_vf_cam": st.R_vf_cam[i], "p": st.p[i],
-                          "pixel_size_mm": problem.pixel_size_mm[i], "width_px": cam.width_px,
-                          "height_px": cam.height_px})
-    n = CV_GRID
-    gA = [evaluate.mapping_directions(c["R_vf_cam"], c["p"], c["pixel_size_mm"], c["width_px"], c["height_px"], n)
-          for c in items_A]
-    gB = [evaluate.mapping_directions(c["R_vf_cam"], c["p"], c["pixel_size_mm"], c["width_px"], c["height_px"], n)
-          for c in items_B]
-    Q = rotations.solve_wahba(np.concatenate(gA), np.concatenate(gB))  # B ≈ Q A: the common rotation
-    d = (np.concatenate(gA) @ Q.T - np.concatenate(gB)).ravel()
-    D = np.zeros((d.size, len(names)))
-    ids = list(problem.camera_ids)
-    size = 3 * n * n
-    for j, full in enumerate(names):
-        cid, pname = full.split(".", 1)
-        k = ids.index(cid)
-        D[k * size:(k + 1) * size, j] = evaluate._param_vector_effect(items_A[k], pname, evaluate._STEP[pname], n)
-    E = -rotations.skew(np.concatenate(gA)).reshape(-1, 3)
-    Pi = np.eye(len(E)) - E @ np.linalg.pinv(E)
-    d = Pi @ d
-    A = Pi @ D
+    md = mapping_difference(_items(problem, stA, session_cameras), _items(problem, stB, session_cameras), names)
     P = (PA + PB) * f.variance_factor
-    tests = []
-
-    def chi2_of(sel):
-        """dᵀ C_d⁺ d in the k-dimensional range of A (k parameters, not the grid's 3n² rows): with A = U S Vᵀ,
-        C_d = U (S Vᵀ P V S) Uᵀ, so χ² = zᵀ M⁺ z with z = Uᵀ d, M = S Vᵀ P V S."""
-        U, sv, Vt = np.linalg.svd(A[sel], full_matrices=False)
-        M = (sv[:, None] * (Vt @ P @ Vt.T)) * sv[None, :]
-        w, V = np.linalg.eigh(0.5 * (M + M.T))
-        keep = w > CV_RCOND * max(w.max(), 1e-300)
-        z = V[:, keep].T @ (U.T @ d[sel])
-        return float(np.sum(z * z / w[keep])), int(keep.sum())
-
-    everything = np.arange(d.size)
-    stat, dof = chi2_of(everything)
+    stat, dof = chi2_in_range(md.A, P, md.d)
     if dof < 1:
         return []
-    diff = np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600)  # RMS angle of the tangent 2-D
-    tests.append(aq.chi2_test("cross-validation (halves of the night)", stat, dof,
-                              f"the night's first and second halves calibrated apart (shared parts held): their "
-                              f"mapping difference, RMS {diff:.3f}″, against its predicted covariance"))
-    for k, cid in enumerate(ids):
-        sel = np.arange(k * size, (k + 1) * size)
-        s_k, dof_k = chi2_of(sel)
+    tests = [aq.chi2_test("cross-validation (halves of the night)", stat, dof,
+                          f"the night's first and second halves calibrated apart (shared parts held): their "
+                          f"mapping difference, RMS {_rms_arcsec(md.d):.3f}″, against its predicted covariance")]
+    for k, cid in enumerate(md.ids):
+        sel = slice(k * md.size, (k + 1) * md.size)
+        s_k, dof_k = chi2_in_range(md.A[sel], P, md.d[sel])
         if dof_k < 1:
             continue
-        diff_k = np.sqrt(np.mean(d[sel].reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600)
         tests.append(aq.chi2_test(f"cross-validation {cid}", s_k, dof_k,
-                                  f"{cid}: the halves' mapping difference, RMS {diff_k:.3f}″, against its "
-                                  "predicted covariance", camera=cid, pattern="changes during the night"))
+                                  f"{cid}: the halves' mapping difference, RMS {_rms_arcsec(md.d[sel]):.3f}″, "
+                                  "against its predicted covariance", camera=cid, pattern="changes during the night"))
     return tests
+
+
+def per_position(problem: gr.Problem, f, session) -> list[dict]:
+    """Each static position of the night calibrated alone (what the night shares held, as for the halves),
+    for the report's figure of the calibration against time and temperature: per position its frames'
+    mean time (h from the first used frame) and temperature (°C, where recorded), and per camera the
+    focal length's change against the whole night's (ppm, at the rig's reference) and, for a
+    non-reference camera, its turn against the other cameras ω (″, VF axes): the rotation that best maps
+    its grid directions onto the night's after the rotation common to all cameras is removed
+    (``ω = −E_c⁺ d_c``, mapping_difference), each with the 1σ of the position's own calibration.
+    [] for fewer than two positions."""
+    fr = session.frames
+    if fr.position is None:
+        return []
+    row_of = {int(x): k for k, x in enumerate(fr.frame.tolist())}
+    pos = np.array([int(fr.position[row_of[int(x)]]) for x in problem.frame_numbers])
+    positions = [p for p in np.unique(pos).tolist() if np.sum(pos == p) >= MIN_FRAMES_PER_HALF]
+    if len(positions) < 2:
+        return []
+    t_h = utc_seconds_since([fr.time_utc[row_of[int(x)]] for x in problem.frame_numbers],
+                            [fr.time_utc[row_of[int(problem.frame_numbers[0])]]]) / 3600.0
+    T = session.rig_temperature_c() if hasattr(session, "rig_temperature_c") else None
+    cams = {c.id: c for c in session.cameras}
+    opts = gr.GraphOptions(f.options.free_intrinsics, f.sigma_c_rad, f.options.fixed_p)
+    night = bt.FastStarGraph(dataclasses.replace(problem, rig=_held_rig(problem, f) if problem.has_rig else None),
+                             opts).state_from_values(f.values)
+    arc = np.radians(1 / 3600)
+    out = []
+    for p in positions:
+        keep = np.flatnonzero(pos == p)
+        st, Pc, lay = _half(problem, f, keep)
+        names, P = _parameters(problem, lay, st, Pc)
+        P = P * f.variance_factor
+        md = mapping_difference(_items(problem, st, cams), _items(problem, night, cams), names)
+        entry = {"position": int(p), "n_frames": int(keep.size), "t_h": float(np.mean(t_h[keep])),
+                 "temperature_c": (float(np.mean(T[[row_of[int(problem.frame_numbers[n])] for n in keep]]))
+                                   if T is not None else None), "cameras": {}}
+        for i, cid in enumerate(problem.camera_ids):
+            F0 = float(night.p[i, 0])
+            jF = names.index(f"{cid}.F_mm") if f"{cid}.F_mm" in names else None
+            c = {"F_ppm": 1e6 * (float(st.p[i, 0]) / F0 - 1.0),
+                 "F_ppm_sigma": 1e6 * float(np.sqrt(P[jF, jF])) / F0 if jF is not None else None}
+            if i != problem.reference:
+                sel = slice(i * md.size, (i + 1) * md.size)
+                L = -np.linalg.pinv(-rotations.skew(md.g[i * md.size // 3:(i + 1) * md.size // 3]).reshape(-1, 3))
+                omega = L @ md.d[sel]
+                C = L @ md.A[sel] @ P @ md.A[sel].T @ L.T
+                c["turn_arcsec"] = [float(x / arc) for x in omega]
+                c["turn_sigma_arcsec"] = [float(np.sqrt(max(C[k, k], 0.0)) / arc) for k in range(3)]
+            entry["cameras"][cid] = c
+        out.append(entry)
+    return out

@@ -51,3 +51,9 @@ def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
         notes.append("cross-validation: too few frames for two halves")
     tests += cvt
     return aq.verdict(tests, notes=notes)
+
+
+def positions_of(session, problem, f) -> list[dict]:
+    """Each position calibrated alone (cross_validation.per_position), for the report; [] when the
+    night has one position or the solve of one fails (said in the log by the caller)."""
+    return cv.per_position(problem, f, session)

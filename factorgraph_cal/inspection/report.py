@@ -257,6 +257,45 @@ def against_png(cams: list[dict], t: DetectionTable, column: str, xlabel: str) -
     return _png(fig)
 
 
+def positions_png(res: dict, against: str) -> bytes:
+    """Each position calibrated alone (results.json adequacy.positions), per camera (columns): its focal
+    length's change (ppm, top) and, for a non-reference camera, its turn against the other cameras (″, VF x,
+    y, z; bottom), with 1σ error bars, against the position's mean time (h) or temperature (°C); with a
+    changing rig the values are at its reference, so a right model leaves them flat."""
+    plt = _plt()
+    pos = res["adequacy"]["positions"]
+    ids = [c["id"] for c in res["cameras"]]
+    x = np.array([p["t_h"] if against == "time" else p["temperature_c"] for p in pos], dtype=float)
+    xlabel = "mean time of the position (h)" if against == "time" else "mean temperature of the position (°C)"
+    fig, axes = plt.subplots(2, len(ids), figsize=(3.0 * len(ids) + 0.6, 5.0), squeeze=False, sharex=True)
+    dx = 0.012 * max(float(np.ptp(x)), 1e-9)
+    for k, cid in enumerate(ids):
+        top, bottom = axes[0, k], axes[1, k]
+        F = np.array([p["cameras"][cid]["F_ppm"] for p in pos])
+        sF = np.array([p["cameras"][cid]["F_ppm_sigma"] or 0.0 for p in pos])
+        top.errorbar(x, F, sF, fmt="o", ms=3, color="k", capsize=2)
+        top.set_title(cid, fontsize=9)
+        top.set_ylabel("F − the night's F (ppm)", fontsize=8)
+        if "turn_arcsec" in pos[0]["cameras"][cid]:
+            for j, axis in enumerate("xyz"):
+                w = np.array([p["cameras"][cid]["turn_arcsec"][j] for p in pos])
+                sw = np.array([p["cameras"][cid]["turn_sigma_arcsec"][j] for p in pos])
+                bottom.errorbar(x + (j - 1) * dx, w, sw, fmt="s", ms=2.5, color=f"C{j}", capsize=2,
+                                label=f"about VF {axis}")
+            bottom.legend(fontsize=7)
+            bottom.set_ylabel("turn against the other cameras (″)", fontsize=8)
+        else:
+            bottom.text(0.5, 0.5, "the reference camera:\nVF is its frame", ha="center", va="center",
+                        transform=bottom.transAxes, fontsize=8, color="0.4")
+            bottom.set_yticks([])
+        for ax in (top, bottom):
+            ax.axhline(0.0, color="0.6", lw=0.8)
+            ax.grid(True, alpha=0.3)
+        bottom.set_xlabel(xlabel, fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
 def _datetimes(start_utc: str, t_s: np.ndarray):
     """UTC datetimes of ``start + t_s`` (canonical UTC strings end in Z)."""
     base = np.datetime64(start_utc.rstrip("Z").replace(" ", "T")[:29], "ns")
@@ -358,7 +397,8 @@ def _td(key, value, fmt) -> str:
 CSS = """body{font-family:sans-serif;max-width:1200px;margin:1em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;font-size:0.85em;margin:0.5em 0}td,th{border:1px solid #bbb;padding:2px 6px;
 text-align:right}th{background:#eee}td.l,th.l{text-align:left}figure{display:inline-block;margin:0.5em;
-vertical-align:top}figcaption{font-size:0.8em;max-width:640px}img{max-width:100%}h2{border-bottom:1px solid #ccc}"""
+vertical-align:top}figcaption{font-size:0.8em;max-width:640px}img{max-width:100%}h2{border-bottom:1px solid #ccc}
+tr.bad td{background:#fdd}"""
 
 
 def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=None) -> str:
@@ -395,6 +435,17 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
     add("vs-time", "|residual| against time since the first frame: a trend means the mount or the optics moved.",
         lambda: against_png(cams, table, "t_s", "time since the first frame (s)"))
     add("frame-rms", "Per-frame residual RMS per camera against UTC.", lambda: frame_rms_png(cams, table))
+    positions = (res.get("adequacy") or {}).get("positions") or []
+    if len(positions) >= 2:
+        note = ("the rig model's terms held, so the values are at its reference and a right model leaves them flat"
+                if res.get("rig") and res["rig"].get("model") in ("temperature", "time") else
+                "a constant rig: a trend means the calibration changes during the night")
+        add("positions-time", f"Each of the {len(positions)} positions calibrated alone (what the night shares held; "
+            f"{note}): the focal length's change and each non-reference camera's turn against the others, 1σ "
+            "error bars, against the position's mean time.", lambda: positions_png(res, "time"))
+        if all(p.get("temperature_c") is not None for p in positions):
+            add("positions-temperature", "The same against the position's mean temperature.",
+                lambda: positions_png(res, "temperature"))
     for cam in cams:
         if not correlation(cam)[1]:
             say(f"report: {cam['id']} has no estimated parameter: no correlation plot")
@@ -435,6 +486,7 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
         H.append(f'<tr><th class="l">{e(k)}</th><td class="l">{e(v)}</td></tr>')
     H.append("</table>")
 
+    H += _adequacy_html(res, e)
     H.append("<h2>Parameters (1σ, scaled by the variance factor)</h2>")
     rows = parameter_rows(res)
     H.append('<table id="parameters"><tr><th class="l">camera</th>' + "".join(f"<th>{e(h)}</th>"
@@ -455,6 +507,7 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
     sections = (("Per camera: residuals and coverage over the sensor", ("quiver-", "coverage-")),
                 ("Residual distributions", ("histograms", "vs-")),
                 ("Per frame", ("frame-rms",)),
+                ("The night's positions calibrated alone", ("positions-",)),
                 ("Correlations", ("correlation-",)),
                 ("Configuration study (fgcal study)", ("figure",)))
     for title, prefixes in sections:
@@ -506,6 +559,23 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
              f'matplotlib {e(matplotlib.__version__)}</td></tr></table>')
     H.append("</body></html>")
     return "\n".join(H) + "\n"
+
+
+def _adequacy_html(res: dict, e) -> list[str]:
+    """The verdict, its advice and a table of its tests (name, χ², dof, p, what)."""
+    ad = res.get("adequacy")
+    if not ad:
+        return []
+    H = [f'<h2>Verdict: {e(ad["verdict"])}</h2><p id="verdict">{e(ad["advice"])}</p>',
+         '<table id="adequacy"><tr><th class="l">test</th><th>χ²</th><th>dof</th><th>p</th>'
+         '<th class="l">what</th></tr>']
+    for t in ad["tests"]:
+        row = ' class="bad"' if t["log10_p_value"] < np.log10(ad["level"]) else ""
+        H.append(f'<tr{row}><td class="l">{e(t["name"])}</td>'
+                 f'<td>{t["statistic"]:.1f}</td><td>{t["dof"]}</td><td>{t["p_value"]:.3g}</td>'
+                 f'<td class="l">{e(t["what"])}</td></tr>')
+    H.append("</table>")
+    return H
 
 
 def write_report(out_dir, say=None) -> Path:
