@@ -13,6 +13,7 @@ frame is 2.5× the full night's).
 from __future__ import annotations
 
 import json
+import re
 import warnings
 
 import numpy as np
@@ -188,3 +189,25 @@ def test_report_shows_the_verdict_and_each_position_against_time_and_temperature
     assert len(pos) == 12
     warm, cold = max(pos, key=lambda p: p["temperature_c"]), min(pos, key=lambda p: p["temperature_c"])
     assert warm["cameras"]["cam3"]["F_ppm"] - cold["cameras"]["cam3"]["F_ppm"] >= 60.0
+
+
+@pytest.mark.parametrize("edit, where", [
+    (lambda r: r["adequacy"].update(verdict="maybe"), "'adequacy'.verdict"),
+    (lambda r: r["adequacy"]["tests"][0].update(dof=0), "'adequacy'.tests[0].dof"),
+    (lambda r: r["adequacy"]["positions"][0]["cameras"]["cam2"].update(turn_arcsec=[1, 2]),
+     "'adequacy'.positions[0].cameras.cam2.turn_arcsec"),
+    (lambda r: r["rig"].update(w_sky_rad_s="x"), "'rig'.w_sky_rad_s"),
+    (lambda r: r["cameras"][1]["thermal"].update(rotation_rad_per_k=[0, 0]), "'cameras'[1].thermal.rotation_rad_per_k"),
+])
+def test_a_tampered_verdict_or_rig_is_refused_naming_the_key(by_temperature, thermal, tmp_path, edit, where):
+    import copy
+
+    res = copy.deepcopy(by_temperature)
+    res["adequacy"]["positions"] = res["adequacy"].get("positions") or [
+        {"position": 0, "n_frames": 3, "t_h": 0.1, "temperature_c": 8.0, "cameras": {"cam2": {
+            "F_ppm": 1.0, "F_ppm_sigma": 2.0, "turn_arcsec": [0, 0, 0], "turn_sigma_arcsec": [1, 1, 1]}}}]
+    edit(res)
+    p = tmp_path / "results.json"
+    p.write_text(json.dumps(res))
+    with pytest.raises(rj.ResultsError, match=re.escape(where)):
+        rj.read_results(p)

@@ -643,7 +643,61 @@ def validate_results(res, path) -> dict:
         _validate_noise_model(c.get("noise_model"), path, f"'cameras'[{k}].noise_model")
     # the families' cross-covariances are with the cameras' parameters (not R_vf_mf's rows after them)
     _validate_families(res.get("families", []), n - sum(p in IMU_JOINT_PARAMETERS for p in cov["parameters"]), path)
+    _validate_adequacy(res.get("adequacy"), ids, path)
+    _validate_rig_model(res.get("rig"), path)
     return res
+
+
+def _validate_rig_model(rig, path) -> None:
+    """results.json ``rig`` (calibrate._rig_summary), when present."""
+    if rig is None:
+        return
+    _check(isinstance(rig, dict) and rig.get("model") in ("constant", "temperature", "time")
+           and rig.get("unit") in ("K", "h"), path, "'rig'", "an object with model constant|temperature|time and "
+           "unit K|h")
+    _finite_array(rig.get("w_sky_rad_s"), (3,), path, "'rig'.w_sky_rad_s", "the sky's rate in ENU (rad/s)")
+    if rig["model"] == "temperature":
+        _number(rig, "reference", path, "'rig'.reference", -100, 100)
+    by = rig.get("covariate_by_frame")
+    _check(by is None or (isinstance(by, dict) and all(isinstance(v, dict) and all(
+        isinstance(u, (int, float)) and not isinstance(u, bool) and math.isfinite(u) for u in v.values())
+        for v in by.values())), path, "'rig'.covariate_by_frame", "frame → {camera: finite covariate}")
+
+
+def _validate_adequacy(ad, ids, path) -> None:
+    """results.json ``adequacy`` (the verdict, its tests and the positions calibrated alone), when present:
+    what the summary and the report read, typed and finite."""
+    if ad is None:
+        return
+    w = "'adequacy'"
+    _check(isinstance(ad, dict) and ad.get("verdict") in ("adequate", "inadequate"), path, f"{w}.verdict",
+           "adequate or inadequate")
+    _check(isinstance(ad.get("advice"), str), path, f"{w}.advice", "a text")
+    _number(ad, "level", path, f"{w}.level", 0, 1)
+    _check(isinstance(ad.get("tests"), list), path, f"{w}.tests", "a list of tests")
+    for k, t in enumerate(ad["tests"]):
+        wt = f"{w}.tests[{k}]"
+        _check(isinstance(t, dict) and isinstance(t.get("name"), str) and isinstance(t.get("what"), str), path, wt,
+               "a test with a name and a what")
+        _number(t, "statistic", path, f"{wt}.statistic", 0)
+        _number(t, "dof", path, f"{wt}.dof", 1, integer=True)
+        _number(t, "p_value", path, f"{wt}.p_value", 0, 1)
+        _number(t, "log10_p_value", path, f"{wt}.log10_p_value", -1e308, 0)
+    pos = ad.get("positions", [])
+    _check(isinstance(pos, list), path, f"{w}.positions", "a list")
+    for k, p in enumerate(pos):
+        wp = f"{w}.positions[{k}]"
+        _check(isinstance(p, dict) and isinstance(p.get("cameras"), dict) and set(p["cameras"]) <= set(ids), path,
+               wp, "a position with its cameras (ids of 'cameras')")
+        _number(p, "t_h", path, f"{wp}.t_h")
+        _number(p, "temperature_c", path, f"{wp}.temperature_c", -100, 100, optional=True)
+        for cid, c in p["cameras"].items():
+            _check(isinstance(c, dict), path, f"{wp}.cameras.{cid}", "an object")
+            _number(c, "F_ppm", path, f"{wp}.cameras.{cid}.F_ppm")
+            _number(c, "F_ppm_sigma", path, f"{wp}.cameras.{cid}.F_ppm_sigma", 0, optional=True)
+            for key in ("turn_arcsec", "turn_sigma_arcsec"):
+                if key in c:
+                    _finite_array(c[key], (3,), path, f"{wp}.cameras.{cid}.{key}", "three angles (″)")
 
 
 def _validate_rig(c: dict, path, w: str) -> None:
