@@ -154,7 +154,7 @@ def test_summary_opens_with_the_virtual_cameras_accuracy(tmp_path):
     vc = json.loads((out / "results.json").read_text(encoding="utf-8"))["virtual_camera"]
     assert vc["R"] == 10 and vc["n_frames"] == 138
     assert 0.3 < vc["per_frame_sigma_arcsec_median"] < vc["total_sigma_arcsec_median"]
-    assert f"{vc['per_frame_sigma_arcsec_median']:.2f}″ per frame" in lines[2]
+    assert f"{vc['per_frame_sigma_arcsec_median']:.2f}″ per frame" in lines[3]
     # the same numbers from the analysis function itself, on the written results
     from factorgraph_cal.io.session import read_session
     s = read_session("data/sample-session")

@@ -187,8 +187,13 @@ def run_statistics(cal, truth) -> dict:
             "width_px": r.width_px, "height_px": r.height_px} for r in cal.cameras]
     true_items = [dict(e, R_vf_cam=tru[e["id"]].R_vf_cam, p=_truth_vector(tru[e["id"]])) for e in est]
     actual = evaluate.mapping_error_arcsec(est, true_items)
-    names = list(cal.joint_parameters)
-    predicted = (evaluate.predicted_mapping_sigma_arcsec(est, names, cal.joint_covariance) if names
+    # the cameras' own parameters (a changing rig's terms and clock offsets, rig.py, are left out: the truth's
+    # camera values hold at its reference, and the mapping at u = 0 does not depend on them)
+    keep = [j for j, n in enumerate(cal.joint_parameters) if n.split(".", 1)[1] in PARAMS]
+    names = [cal.joint_parameters[j] for j in keep]
+    P_all = np.asarray(cal.joint_covariance)
+    P = P_all[np.ix_(keep, keep)] if keep else np.zeros((0, 0))
+    predicted = (evaluate.predicted_mapping_sigma_arcsec(est, names, P) if names
                  else {e["id"]: 0.0 for e in est})
     by_id = {r.id: r for r in cal.cameras}
     err = np.zeros(len(names))
@@ -200,7 +205,6 @@ def run_statistics(cal, truth) -> dict:
         else:
             k = PARAMS.index(name) - 3
             err[j] = _truth_vector(tru[cid])[k] - r.intrinsics[k]
-    P = np.asarray(cal.joint_covariance)
     sig = np.sqrt(np.diag(P)) if names else np.zeros(0)
     scale = np.array([1 / ARCSEC_RAD if n.split(".", 1)[1].startswith("rot_") else 1.0 for n in names])
     cams = {}

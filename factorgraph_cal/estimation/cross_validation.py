@@ -12,7 +12,8 @@ grid of the sensor, with the rotation common to all cameras removed (analysis/ev
     d = Π (g_A − g_B),   C_d = Π D (P_A + P_B) Dᵀ Πᵀ,   χ² = dᵀ C_d⁺ d,   dof = rank C_d
 
 (``g``: the grid's VF directions, ``D = ∂g/∂θ``, ``P_A, P_B`` the halves' covariances of the cameras'
-parameters; ``C_d⁺`` over the eigenvalues above CV_RCOND × the largest).  The halves' data are
+parameters; ``C_d⁺`` over the eigenvalues above CV_RCOND × the largest and CV_FLOOR_RAD²; each half needs
+MIN_STARS_PER_CAMERA_HALF stars of every camera, else the test is not made and the verdict says so).  The halves' data are
 independent; both carry the same priors, which makes ``P_A + P_B`` an over-estimate of the difference's
 covariance in the directions the priors hold (the test is conservative there, never the reverse).  The
 IMU and other factor families stay out (the cameras' own model is tested).
@@ -34,7 +35,9 @@ from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.model import utc_seconds_since
 
-CV_RCOND = 1e-8  # eigenvalues of C_d below this × the largest carry no information (the removed rotation)
+CV_RCOND = 1e-13  # eigenvalues of C_d below this × the largest are rounding (the removed common rotation) …
+CV_FLOOR_RAD = np.radians(1e-3 / 3600)  # … and so are those of a mapping σ below 0.001″ (poses no real constraint)
+MIN_STARS_PER_CAMERA_HALF = 100  # a part of the night with fewer of a camera's stars is not calibrated apart
 CV_GRID = 5  # grid points per side of each sensor for the mapping difference
 MIN_FRAMES_PER_HALF = 3
 
@@ -133,7 +136,7 @@ def chi2_in_range(A: np.ndarray, P: np.ndarray, d: np.ndarray) -> tuple[float, i
     U, sv, Vt = np.linalg.svd(A, full_matrices=False)
     M = (sv[:, None] * (Vt @ P @ Vt.T)) * sv[None, :]
     w, V = np.linalg.eigh(0.5 * (M + M.T))
-    keep = w > CV_RCOND * max(w.max(), 1e-300)
+    keep = w > max(CV_RCOND * max(w.max(), 1e-300), CV_FLOOR_RAD ** 2)
     z = V[:, keep].T @ (U.T @ d)
     return float(np.sum(z * z / w[keep])), int(keep.sum())
 
@@ -141,6 +144,16 @@ def chi2_in_range(A: np.ndarray, P: np.ndarray, d: np.ndarray) -> tuple[float, i
 def _rms_arcsec(d: np.ndarray) -> float:
     """RMS angle (″) of direction differences stacked as 3-vectors (each ⟂ its direction: 2 of 3 components)."""
     return float(np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600))
+
+
+def stars_per_camera(problem: gr.Problem, frames) -> np.ndarray:
+    """Each camera's star count over the frames (graph indices) ``frames``."""
+    sel = set(int(n) for n in frames)
+    out = np.zeros(problem.n_cameras, dtype=np.int64)
+    for (n, i), b in problem.blocks.items():
+        if n in sel:
+            out[i] += len(b)
+    return out
 
 
 def halves_test(problem: gr.Problem, f, session_cameras) -> list:
@@ -153,6 +166,8 @@ def halves_test(problem: gr.Problem, f, session_cameras) -> list:
         return []
     order = np.argsort(problem.frame_numbers, kind="stable")  # frame numbers follow time (session format)
     halves = (np.sort(order[:N // 2]), np.sort(order[N // 2:]))
+    if min(stars_per_camera(problem, h).min() for h in halves) < MIN_STARS_PER_CAMERA_HALF:
+        return []
     parts = []
     for h in halves:
         st, Pc, lay = _half(problem, f, h)
@@ -193,7 +208,8 @@ def per_position(problem: gr.Problem, f, session) -> list[dict]:
         return []
     row_of = {int(x): k for k, x in enumerate(fr.frame.tolist())}
     pos = np.array([int(fr.position[row_of[int(x)]]) for x in problem.frame_numbers])
-    positions = [p for p in np.unique(pos).tolist() if np.sum(pos == p) >= MIN_FRAMES_PER_HALF]
+    positions = [p for p in np.unique(pos).tolist() if np.sum(pos == p) >= MIN_FRAMES_PER_HALF
+                 and stars_per_camera(problem, np.flatnonzero(pos == p)).min() >= MIN_STARS_PER_CAMERA_HALF]
     if len(positions) < 2:
         return []
     t_h = utc_seconds_since([fr.time_utc[row_of[int(x)]] for x in problem.frame_numbers],

@@ -48,7 +48,8 @@ def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
         cvt = []
         notes.append(f"cross-validation not made ({type(exc).__name__}: {exc})")
     if not cvt:
-        notes.append("cross-validation: too few frames for two halves")
+        notes.append(f"cross-validation not made: a half of the night has fewer than {cv.MIN_FRAMES_PER_HALF} frames "
+                     f"or fewer than {cv.MIN_STARS_PER_CAMERA_HALF} stars of a camera")
     tests += cvt
     return aq.verdict(tests, notes=notes)
 

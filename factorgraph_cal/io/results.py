@@ -298,6 +298,10 @@ def verdict_lines(res: dict) -> list[str]:
     ad = res.get("adequacy")
     if not ad:
         return []
+    if not ad["tests"]:
+        return ["verdict: NOT TESTED — the night has too few stars for the adequacy tests (each camera needs 50 "
+                "over its sensor and in time, each half of the night 100): the mapping accuracy below holds only "
+                "if the model is right"]
     if ad["verdict"] == "adequate":
         return [f"verdict: ADEQUATE — the model explains the residuals to their noise ({len(ad['tests'])} tests: "
                 "the residuals over each sensor and in time, and the night's halves calibrated apart)"]
