@@ -57,17 +57,17 @@ def _with_rig(pb, kind="temperature"):
 
 
 def test_rig_jacobian_columns_match_central_differences(problem):
-    """∂e/∂[a, b, δ] of every star against central differences of the residuals (px): the analytic
+    """∂e/∂[a, b, δ, a2, b2] of every star against central differences of the residuals (px): the analytic
     columns neglect only the rig rotation's own right Jacobian (|b u| ≈ 1e-5 rad: relative 1e-5)."""
     pb = _with_rig(problem)
     opts = gr.GraphOptions(True, None, None)
     fg = bt.FastStarGraph(pb, opts)
     st = fg.state_from_values(gr.initial_values(pb, opts))
-    st.rig = np.array([[12.0, 0.0, 0.0, 0.0, 0.0],
-                       [-8.0, 2e-6, -1e-6, 3e-6, 0.02],
-                       [15.0, -1e-6, 2e-6, -2e-6, -0.03]])
+    st.rig = np.array([[12.0, 0.0, 0.0, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0],
+                       [-8.0, 2e-6, -1e-6, 3e-6, 0.02, -2.0, 3e-7, -2e-7, 1e-7],
+                       [15.0, -1e-6, 2e-6, -2e-6, -0.03, 0.5, -1e-7, 2e-7, -3e-7]])
     J = fg.stars.rig_jacobian(st)
-    steps = [1e-2, 1e-8, 1e-8, 1e-8, 1e-4]  # ppm/K, rad/K, s
+    steps = [1e-2, 1e-8, 1e-8, 1e-8, 1e-4, 1e-3, 1e-9, 1e-9, 1e-9]  # ppm/K, rad/K, s, ppm/K², rad/K²
     e0 = fg.stars.evaluate(st)[0]
     ok = np.isfinite(e0).all(axis=1)
     for c, h in enumerate(steps):
@@ -110,10 +110,14 @@ def test_rig_state_round_trips_through_values(problem):
     opts = gr.GraphOptions(True, None, None)
     fg = bt.FastStarGraph(pb, opts)
     st = fg.state_from_values(gr.initial_values(pb, opts))
-    st.rig[2] = [5.0, 1e-6, 2e-6, 3e-6, 0.01]
+    st.rig[2] = [5.0, 1e-6, 2e-6, 3e-6, 0.01, 0.0, 0.0, 0.0, 0.0]  # the temperature model: no curvature
     back = fg.state_from_values(fg.values_from_state(st))
     assert np.allclose(back.rig[2], st.rig[2], rtol=0, atol=1e-15)
-    assert back.rig[pb.reference, 1:].tolist() == [0.0] * 4  # the reference camera's b and δ are held at 0
+    assert back.rig[pb.reference, 1:].tolist() == [0.0] * 8  # the reference camera's b and δ are held at 0
     names = [k for k in gr.camera_keys(pb, opts) if k[1] == "rig"]
     assert [i for i, _, _ in names] == [0, 1, 2]
     assert fg.layout.dims[-1] == 5 and fg.layout.Mc == 3 * 2 + 5 * 3 + 1 + 5 + 5
+    timed = dataclasses.replace(problem, rig=rg.build("time", "h", "2023-10-03T19:00:00Z", dict(pb.rig.u),
+                                                      pb.n_cameras, pb.reference, [0.0] * 3, [None] * 3, True, 55.7))
+    lay = bt.FastStarGraph(timed, opts).layout
+    assert lay.dims[-1] == 9 and lay.Mc == 3 * 2 + 5 * 3 + 2 + 9 + 9  # a, a2 for the reference; b, b2, δ else

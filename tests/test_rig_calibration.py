@@ -211,3 +211,20 @@ def test_a_tampered_verdict_or_rig_is_refused_naming_the_key(by_temperature, the
     p.write_text(json.dumps(res))
     with pytest.raises(rj.ResultsError, match=re.escape(where)):
         rj.read_results(p)
+
+
+def test_without_a_temperature_auto_finds_the_change_and_fits_the_drift(tmp_path):
+    """The same shortened night without temperature_c (thermal-notemp): --rig auto calibrates a constant rig,
+    its verdict finds the change, and it calibrates again with the drift model (quadratic in time): worst
+    camera ≤ 0.5″ at both ends (the issue's bound; 10 seeds of the full night: docs/calibration.md)."""
+    d = tmp_path / "notemp"
+    sim.write_simulation(sim.simulate(_short_night("thermal-notemp"), seed=3), d)
+    s = read_session(d)
+    res = _calibrate(s, "auto")
+    assert res["rig"]["model"] == "time" and "chose the drift model" in res["rig"]["notes"][0]
+    m = rev.mapping_at_frames(s, res)
+    for label in ("coldest", "warmest"):
+        assert max(m[label]["actual_arcsec"].values()) <= 0.5, (label, m[label])
+    cam3 = next(c for c in res["cameras"] if c["id"] == "cam3")
+    assert "focal_length_ppm_per_hour2" in cam3["drift"]
+    assert "cam3.F_ppm_per_hour2" in res["covariance"]["parameters"]

@@ -56,13 +56,14 @@ def mapping_error_arcsec(estimated: list[dict], truth: list[dict], n=11) -> dict
 def _param_vector_effect(c: dict, name: str, h: float, n: int, u: float = 0.0) -> np.ndarray:
     """Central difference of the camera's grid directions w.r.t. one parameter.  A rig term (rig.py) acts
     through the covariate ``u`` (K or h from the reference): ``F_ppm_per_*`` as ``F · 1e-6 u`` of F,
-    ``rot_*_per_*`` as ``u`` of the rotation, ``time_offset_s`` not at all (it moves the sky, not the
+    ``rot_*_per_*`` as ``u`` of the rotation (u² for the quadratic ``…2`` terms), ``time_offset_s`` not at all (it moves the sky, not the
     mapping)."""
     if name == "time_offset_s":
         return np.zeros(3 * n * n)
     if "_per_" in name:
         base = "F_mm" if name.startswith("F_ppm") else name.split("_per_")[0]
-        factor = float(c["p"][0]) * 1e-6 * u if base == "F_mm" else u
+        uu = u * u if name.endswith("2") else u  # the quadratic terms (…_per_hour2) act through u²
+        factor = float(c["p"][0]) * 1e-6 * uu if base == "F_mm" else uu
         return factor * _param_vector_effect(c, base, _STEP[base], n) if factor else np.zeros(3 * n * n)
     R, p = np.asarray(c["R_vf_cam"]), np.asarray(c["p"], dtype=float)
 

@@ -264,6 +264,8 @@ def _rig_of(res: dict) -> dict | None:
             per = "k" if "thermal" in c else "hour"
             v[0] = sec[f"focal_length_ppm_per_{per}"]
             v[1:4] = sec[f"rotation_rad_per_{per}"]
+            v[5] = sec.get(f"focal_length_ppm_per_{per}2", 0.0)
+            v[6:9] = sec.get(f"rotation_rad_per_{per}2", [0.0, 0.0, 0.0])
         v[4] = c.get("time_offset_s", 0.0)
         values[c["id"]] = v
     return {"kind": rig["model"], "unit": rig["unit"], "reference": rig["reference"],
@@ -347,9 +349,9 @@ def error_model(vc: VirtualCamera, camera_ids, x_px, y_px, e_vf=None, sigma_rad=
             turn = -vc.cameras[cid].R_vf_cam.T @ (np.asarray(R_enu_vf).T @ vc.rig["w_sky"])
             J[:, j] = blocks[cid]["rot"] @ turn
             kind.append("rot")
-        elif "_per_" in pname:  # a rig rate: its base parameter's column times the covariate
+        elif "_per_" in pname:  # a rig rate: its base parameter's column times the covariate (squared: "…2")
             base = pname.split("_per_")[0]
-            uc = u.get(cid, 0.0)
+            uc = u.get(cid, 0.0) ** (2 if pname.endswith("2") else 1)
             if base == "F_ppm":
                 J[:, j] = blocks[cid]["p"][:, 0] * vc.cameras[cid].intrinsics.focal_length_mm * 1e-6 * uc
                 kind.append("p")

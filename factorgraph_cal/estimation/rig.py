@@ -4,8 +4,8 @@ Per camera i, with a per-(frame, camera) covariate u — the rig's temperature `
 ``temperature`` model, or the time ``(t − t0)/3600`` (h) for the ``time`` model — and the camera's
 exposure time-tag offset δ_i (its mid-exposure minus the frame time, s):
 
-    F_i(u)        = F_i · (1 + 1e-6 a_i u)                  (a_i: ppm per K, or per hour)
-    R_vf_cam,i(u) = R_vf_cam,i · Exp(b_i u)                 (b_i: rad per K or per hour, camera axes)
+    F_i(u)        = F_i · (1 + 1e-6 (a_i u + a2_i u²))      (a_i: ppm per K, or per hour)
+    R_vf_cam,i(u) = R_vf_cam,i · Exp(b_i u + b2_i u²)       (b_i: rad per K or per hour, camera axes)
     s_enu(t + δ_i) = Exp(δ_i w_sky) s_enu(t)                (the sky's rotation in ENU, rad/s)
 
 with ``w_sky = −Ω_E (0, cos B, sin B)`` (East, North, Up; B the site's latitude): a fixed inertial
@@ -16,7 +16,11 @@ the frame attitudes, held at its prior; within one static position a δ is a con
 the Earth's axis that R_vf_cam absorbs, so a non-reference δ is estimated only on a night of at least
 two positions.
 
-The rig vector of camera i is ``[a, b_x, b_y, b_z, δ]`` (COMPONENTS); the components the model frees
+The quadratic terms a2, b2 are the drift model's only (a night's cooling curve bends: over two hours of an
+exponential cooling a straight line in time leaves ≈ 0.5 K at the ends, 3× the mapping's σ there); the
+temperature model is linear in T (a lens and a bracket follow their temperature).
+
+The rig vector of camera i is ``[a, b_x, b_y, b_z, δ, a2, b2_x, b2_y, b2_z]`` (COMPONENTS); the components the model frees
 are the key ``H(i)`` of the calibration vector (graph.camera_keys), the others held at their prior
 values.  They enter the stars' measurement equation itself (stars.py), so they are camera keys of the
 fast path's reduced system, not a factor family of their own: their stars count in χ², redundancy and
@@ -40,12 +44,13 @@ from factorgraph_cal.geometry.rotations import exp_so3
 from factorgraph_cal.io.model import utc_seconds_since
 
 EARTH_RATE_RAD_S = 7.2921150e-5  # sidereal rotation rate of the Earth
-COMPONENTS = ("a", "b_x", "b_y", "b_z", "time_offset_s")
+COMPONENTS = ("a", "b_x", "b_y", "b_z", "time_offset_s", "a2", "b2_x", "b2_y", "b2_z")
+QUADRATIC = slice(5, 9)  # a2, b2: the drift model's curvature (per h²)
 N_COMPONENTS = len(COMPONENTS)
 MODELS = ("auto", "constant", "temperature", "time")
 
 #: weak priors of the change terms (1σ): lens materials give |a| of 5–30 ppm/K, brackets tenths of ″/K
-A_PRIOR_SIGMA_PPM = {"K": 100.0, "h": 400.0}
+A_PRIOR_SIGMA_PPM = {"K": 100.0, "h": 400.0}  # and per K², h² for the quadratic terms
 B_PRIOR_SIGMA_RAD = {"K": 10.0 * ARCSEC_RAD, "h": 40.0 * ARCSEC_RAD}
 DEFAULT_TIME_OFFSET_SIGMA_S = 0.1  # a camera's time-tag offset prior when session.toml gives none
 MAX_TIME_OFFSET_S = 1.0
@@ -93,14 +98,16 @@ class RigModel:
         """A unit correction of each free component as its effect on a direction (rad): a in ppm/unit at
         the corner over the covariate's range, b over the range, δ by the sky's rate."""
         du = max(abs(self.u_range[0]), abs(self.u_range[1]), 1e-9)
-        full = np.array([1e-6 * rho_corner * du, du, du, du, float(np.linalg.norm(self.w_sky))])
+        full = np.array([1e-6 * rho_corner * du, du, du, du, float(np.linalg.norm(self.w_sky)),
+                         1e-6 * rho_corner * du * du, du * du, du * du, du * du])
         return full[self.free[i]]
 
 
 def component_names(unit: str) -> tuple:
     """Results names of the rig vector's components (``cam2.F_ppm_per_k`` …)."""
     per = "per_k" if unit == "K" else "per_hour"
-    return (f"F_ppm_{per}", f"rot_x_{per}", f"rot_y_{per}", f"rot_z_{per}", "time_offset_s")
+    return (f"F_ppm_{per}", f"rot_x_{per}", f"rot_y_{per}", f"rot_z_{per}", "time_offset_s",
+            f"F_ppm_{per}2", f"rot_x_{per}2", f"rot_y_{per}2", f"rot_z_{per}2")
 
 
 def build(kind: str, unit: str, reference, u_blocks: dict, n_cameras: int, reference_camera: int,
@@ -117,11 +124,14 @@ def build(kind: str, unit: str, reference, u_blocks: dict, n_cameras: int, refer
         prior[i, 4] = float(time_offset_prior_s[i])
         s = time_offset_sigma_s[i]
         sigma[i, 4] = DEFAULT_TIME_OFFSET_SIGMA_S if s is None else float(s)
-        sigma[i, 0] = A_PRIOR_SIGMA_PPM[unit]
-        sigma[i, 1:4] = B_PRIOR_SIGMA_RAD[unit]
+        sigma[i, 0] = sigma[i, 5] = A_PRIOR_SIGMA_PPM[unit]
+        sigma[i, 1:4] = sigma[i, 6:9] = B_PRIOR_SIGMA_RAD[unit]
         if changing:
             free[i, 0] = True
             free[i, 1:4] = i != reference_camera
+        if kind == "time":  # the cooling curve's bend
+            free[i, 5] = True
+            free[i, 6:9] = i != reference_camera
         free[i, 4] = estimate_offsets and i != reference_camera
     u = {k: float(v) for k, v in u_blocks.items()} if changing else {}
     vals = list(u.values())
@@ -203,8 +213,8 @@ def camera_at(R_vf_cam, p, rig_values, u: float):
     """A camera's ``(R_vf_cam(u), p(u))`` from its values at the reference and its rig vector."""
     v = np.asarray(rig_values, dtype=float)
     p_u = np.array(p, dtype=float)
-    p_u[0] = p_u[0] * (1.0 + 1e-6 * v[0] * u)
-    return np.asarray(R_vf_cam) @ exp_so3(v[1:4] * u), p_u
+    p_u[0] = p_u[0] * (1.0 + 1e-6 * (v[0] * u + v[5] * u * u))
+    return np.asarray(R_vf_cam) @ exp_so3(v[1:4] * u + v[6:9] * u * u), p_u
 
 
 def vector_of(problem, values, i: int) -> np.ndarray:

@@ -5,7 +5,8 @@ evaluated on them in one numpy pass (the fast path's residuals and Jacobians; me
     e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px; camera.CAMERA_MODEL)
 
 and, with a changing rig (rig.py; covariate u of the block, camera i's ``[a, b, δ]``):
-``s_j = (Exp(δ_i w_sky)ᵀ R_enu_vf,n R_vf_cam,i Exp(b_i u))ᵀ s_enu,j`` and ``F → F (1 + 1e-6 a_i u)``.
+``s_j = (Exp(δ_i w_sky)ᵀ R_enu_vf,n R_vf_cam,i Exp(b_i u + b2_i u²))ᵀ s_enu,j`` and
+``F → F (1 + 1e-6 (a_i u + a2_i u²))``.
 """
 
 from __future__ import annotations
@@ -152,8 +153,10 @@ class StarArrays:
         if rig is not None:  # Exp(δ w_sky)ᵀ R_enu_vf R_vf_cam Exp(b u) per block, F (1 + 1e-6 a u) per star
             Rd = exp_so3_batch(st.rig[:, 4:5] * rig.w_sky[None, :])  # (I, 3, 3)
             Mg = np.einsum("gji,gjk->gik", Rd[self.block_cam], Mg)
-            Mg = np.einsum("gij,gjk->gik", Mg, exp_so3_batch(st.rig[self.block_cam, 1:4] * self.block_u[:, None]))
-            scale_F = 1.0 + 1e-6 * st.rig[self.cam, 0] * self.u
+            ub = self.block_u[:, None]
+            Mg = np.einsum("gij,gjk->gik", Mg, exp_so3_batch(st.rig[self.block_cam, 1:4] * ub
+                                                             + st.rig[self.block_cam, 6:9] * ub * ub))
+            scale_F = 1.0 + 1e-6 * (st.rig[self.cam, 0] * self.u + st.rig[self.cam, 5] * self.u * self.u)
             p_cols = p_cols.copy()
             p_cols[0] = p_cols[0] * scale_F
         s = np.einsum("kji,kj->ki", Mg[self.block], self.s_enu)
@@ -199,6 +202,8 @@ class StarArrays:
                 Jb = Xt[nl:nl + 3, r]
                 Xt[jr + 1:jr + 4, r] = Jb * self.u
                 Xt[jr + 4, r] = -(Jb[0] * w_cam[:, 0] + Jb[1] * w_cam[:, 1] + Jb[2] * w_cam[:, 2])
+                Xt[jr + 5, r] = Xt[jr, r] * self.u  # the quadratic terms: the linear ones' columns times u
+                Xt[jr + 6:jr + 9, r] = Xt[jr + 1:jr + 4, r] * self.u
         if w is None:
             Xt[-1] = 0.0
         else:

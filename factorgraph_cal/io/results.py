@@ -135,7 +135,8 @@ def results_dict(cal) -> dict:
 
 
 RIG_JOINT_PARAMETERS = ("F_ppm_per_k", "rot_x_per_k", "rot_y_per_k", "rot_z_per_k", "F_ppm_per_hour", "rot_x_per_hour",
-                        "rot_y_per_hour", "rot_z_per_hour", "time_offset_s")  # a changing rig's rows (rig.py)
+                        "rot_y_per_hour", "rot_z_per_hour", "time_offset_s", "F_ppm_per_hour2", "rot_x_per_hour2",
+                        "rot_y_per_hour2", "rot_z_per_hour2")  # a changing rig's rows (rig.py)
 
 
 def _sig_or_none(v):
@@ -157,6 +158,11 @@ def _rig_section(rig: dict | None) -> dict:
                f"focal_length_ppm_per_{per}": float(v[0]), f"focal_length_ppm_per_{per}_sigma": _sig_or_none(sg[0]),
                f"rotation_rad_per_{per}": [float(x) for x in v[1:4]],
                f"rotation_rad_per_{per}_sigma": [_sig_or_none(x) for x in sg[1:4]]}
+        if rig["free"][5]:  # the drift model's curvature
+            sec.update({f"focal_length_ppm_per_{per}2": float(v[5]),
+                        f"focal_length_ppm_per_{per}2_sigma": _sig_or_none(sg[5]),
+                        f"rotation_rad_per_{per}2": [float(x) for x in v[6:9]],
+                        f"rotation_rad_per_{per}2_sigma": [_sig_or_none(x) for x in sg[6:9]]})
         out["thermal" if per == "k" else "drift"] = sec
     out["time_offset_s"] = float(v[4])
     out["time_offset_sigma_s"] = _sig_or_none(sg[4])  # None: held at its prior (the reference camera, one position)
@@ -333,7 +339,11 @@ def rig_lines(res: dict) -> list[str]:
             rot_txt = ("" if all(x is None for x in rs) else ", rotation " + ", ".join(
                 f"{v / np.radians(1 / 3600):+.3f} ± {sv / np.radians(1 / 3600):.3f}" for v, sv in zip(rot, rs)
                 if sv is not None) + f" ″/{unit} (x, y, z)")
-            L.append(f"  {c['id']}: F {t[f'focal_length_ppm_per_{per}']:+.2f} ± {sa or 0:.2f} ppm/{unit}{rot_txt}")
+            curv = ""
+            if t.get(f"focal_length_ppm_per_{per}2") is not None:
+                curv = (f"; curvature F {t[f'focal_length_ppm_per_{per}2']:+.2f} ± "
+                        f"{t.get(f'focal_length_ppm_per_{per}2_sigma') or 0:.2f} ppm/{unit}²")
+            L.append(f"  {c['id']}: F {t[f'focal_length_ppm_per_{per}']:+.2f} ± {sa or 0:.2f} ppm/{unit}{rot_txt}{curv}")
     offs = [c for c in res["cameras"] if c.get("time_offset_estimated")]
     if offs:
         L.append("time offsets (mid-exposure − frame time): " + ", ".join(
@@ -717,6 +727,10 @@ def _validate_rig(c: dict, path, w: str) -> None:
         _number(t, f"focal_length_ppm_per_{per}", path, f"{w}.{sec}.focal_length_ppm_per_{per}", -1e5, 1e5)
         _finite_array(t.get(f"rotation_rad_per_{per}"), (3,), path, f"{w}.{sec}.rotation_rad_per_{per}",
                       "three rates (rad per unit, camera axes)")
+        if f"focal_length_ppm_per_{per}2" in t:  # the drift model's curvature
+            _number(t, f"focal_length_ppm_per_{per}2", path, f"{w}.{sec}.focal_length_ppm_per_{per}2", -1e5, 1e5)
+            _finite_array(t.get(f"rotation_rad_per_{per}2"), (3,), path, f"{w}.{sec}.rotation_rad_per_{per}2",
+                          "three curvatures (rad per unit², camera axes)")
         if sec == "thermal":
             _number(t, "reference_temperature_c", path, f"{w}.thermal.reference_temperature_c", -100, 100)
         else:
