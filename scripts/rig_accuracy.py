@@ -5,6 +5,10 @@ adequacy verdict.
 
     python scripts/rig_accuracy.py --preset thermal --seeds 1,2,3 --rig temperature,constant
     python scripts/rig_accuracy.py --preset thermal-notemp --seeds 1,2,3 --rig auto
+    python scripts/rig_accuracy.py --preset thermal --seeds 1,2,3 --rig temperature --pp-drift 0.1
+
+``--pp-drift PX_PER_K`` adds a principal-point drift to the truth of every camera ([+p, −p] px/K, cam3
+[−p, +p]), which the calibration's model does not have (rig.py says why it need not).
 
 Prints one line per (seed, model) and a summary per model; --json FILE keeps every number.
 """
@@ -27,10 +31,14 @@ from factorgraph_cal.io.session import read_session
 from factorgraph_cal.simulation import simulate as sim
 
 
-def one(preset: str, seed: int, rigs: list[str], workdir: Path) -> list[dict]:
-    out_dir = workdir / f"{preset}-{seed}"
+def one(preset: str, seed: int, rigs: list[str], workdir: Path, pp_drift: float = 0.0) -> list[dict]:
+    out_dir = workdir / (f"{preset}-{seed}" + (f"-pp{pp_drift:g}" if pp_drift else ""))
     if not out_dir.exists():
-        sim.write_simulation(sim.simulate(sim.load_config(preset), seed=seed), out_dir)
+        cfg = sim.load_config(preset)
+        if pp_drift:
+            for c in cfg["rig"]["camera"]:
+                c["principal_point_px_per_k"] = [-pp_drift, pp_drift] if c["id"] == "cam3" else [pp_drift, -pp_drift]
+        sim.write_simulation(sim.simulate(cfg, seed=seed), out_dir)
     s = read_session(out_dir)
     rows = []
     for rig in rigs:
@@ -59,6 +67,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rig", default="temperature,constant", help="comma-separated --rig models")
     ap.add_argument("--workdir", help="keep the simulated sessions here (default: a temporary folder)")
     ap.add_argument("--json", help="write every number to this file")
+    ap.add_argument("--pp-drift", type=float, default=0.0, metavar="PX_PER_K",
+                    help="a principal-point drift in the truth of every camera (px/K)")
     a = ap.parse_args(argv)
     seeds = [int(x) for x in a.seeds.split(",")]
     rigs = a.rig.split(",")
@@ -67,7 +77,7 @@ def main(argv=None) -> int:
         wd = Path(a.workdir) if a.workdir else Path(tmp)
         wd.mkdir(parents=True, exist_ok=True)
         for seed in seeds:
-            for r in one(a.preset, seed, rigs, wd):
+            for r in one(a.preset, seed, rigs, wd, a.pp_drift):
                 rows.append(r)
                 toff = ", ".join(f"{c} {1e3 * e:+.1f}±{1e3 * s:.1f} ms" for c, (e, s) in r["time_offset_errors_s"].items())
                 print(f"seed {seed:3d} --rig {r['rig']:<11} → {r['model']:<11} worst mapping "

@@ -269,3 +269,23 @@ def test_unknown_rig_keys_are_warned_about():
     cfg["rig"]["temperature_star_c"] = 12.0
     with pytest.warns(sim.ConfigWarning, match=r"unknown key\(s\) rig\.temperature_star_c"):
         sim.simulate(cfg, seed=1)
+
+
+def test_a_principal_point_drift_moves_the_principal_point_in_the_truth_and_the_simulation():
+    """[[rig.camera]] principal_point_px_per_k: the simulator's camera at the frame has x0 + p_x (T − T_ref),
+    y0 + p_y (T − T_ref) (exactly), and truth.toml's [rig] keeps it (Truth.rig reads it back)."""
+    from factorgraph_cal.simulation import rig as srig
+    from factorgraph_cal.geometry import camera as cm
+
+    cfg = sim.load_config("thermal")
+    cfg["rig"]["camera"][1]["principal_point_px_per_k"] = [0.05, -0.02]
+    r = srig.rig_of(cfg, ["cam1", "cam2", "cam3"], np.array([0.0, 3600.0, 7200.0]), seed=1)
+    true = cm.Intrinsics(106.0, 1024.0, 1023.0, 0.0, 0.0, 6.9e-3)
+    dT = r.temperature_c("cam2") - r.reference_temperature_c
+    for k in range(3):
+        c = r.intrinsics("cam2", true, k)
+        assert c.x0_px == pytest.approx(1024.0 + 0.05 * dT[k], abs=1e-12)
+        assert c.y0_px == pytest.approx(1023.0 - 0.02 * dT[k], abs=1e-12)
+    cam2 = next(c for c in r.truth_table["camera"] if c["id"] == "cam2")
+    assert cam2["principal_point_px_per_k"] == [0.05, -0.02]
+    assert "principal_point_px_per_k" not in next(c for c in r.truth_table["camera"] if c["id"] == "cam1")

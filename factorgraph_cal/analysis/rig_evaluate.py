@@ -30,6 +30,7 @@ def _truth_items(session, k: int) -> list[dict]:
             rc = rig.camera(tc.id)
             dT = float(rig.temperature_c(tc.id)[k] - rig.reference_temperature_c)
             p[0] *= 1.0 + 1e-6 * rc.focal_length_ppm_per_k * dT
+            p[1:3] += np.asarray(rc.principal_point_px_per_k, dtype=float) * dT
             R = R @ exp_so3(np.asarray(rc.rotation_rad_per_k, dtype=float) * dT)
         out.append({"id": tc.id, "R_vf_cam": R, "p": p, "pixel_size_mm": cam.pixel_size_um * 1e-3,
                     "width_px": cam.width_px, "height_px": cam.height_px})

@@ -348,6 +348,7 @@ class RigCameraTruth:
     rotation_rad_per_k: tuple[float, float, float] = (0.0, 0.0, 0.0)  # b: R_vf_cam(T) = R_vf_cam·Exp(b·(T − T_ref))
     time_offset_s: float = 0.0  # δ: the camera's mid-exposure minus the frame's time
     temperature_offset_k: float = 0.0  # this camera's temperature minus the rig's
+    principal_point_px_per_k: tuple[float, float] = (0.0, 0.0)  # the principal point's drift (x0, y0)
 
     def focal_length_mm(self, focal_length_ref_mm: float, temperature_c, reference_temperature_c: float):
         """F(T) (mm; an array for an array of T)."""
@@ -398,7 +399,8 @@ def _rig_truth(raw) -> RigTruth | None:
     for c in raw.get("camera", []):
         cams.append(RigCameraTruth(str(c["id"]), float(c.get("focal_length_ppm_per_k", 0.0)),
                                    tuple(float(v) for v in c.get("rotation_rad_per_k", (0.0, 0.0, 0.0))),
-                                   float(c.get("time_offset_s", 0.0)), float(c.get("temperature_offset_k", 0.0))))
+                                   float(c.get("time_offset_s", 0.0)), float(c.get("temperature_offset_k", 0.0)),
+                                   tuple(float(v) for v in c.get("principal_point_px_per_k", (0.0, 0.0)))))
     temps = raw.get("temperature_at_frames_c")
     return RigTruth(float(raw["reference_temperature_c"]), tuple(cams),
                     None if temps is None else np.asarray(temps, dtype=float))

@@ -566,6 +566,7 @@ def _check_rig_truth(label: str, raw, cam_ids, n_frames: int, warn) -> None:
         ct.vector("rotation_rad_per_k", 3, required=False, lo=-1.0, hi=1.0, unit="rad/K")
         ct.number("time_offset_s", required=False, lo=-MAX_TIME_OFFSET_S, hi=MAX_TIME_OFFSET_S, unit="s")
         ct.number("temperature_offset_k", required=False, lo=-200, hi=200, unit="K")
+        ct.vector("principal_point_px_per_k", 2, required=False, lo=-100.0, hi=100.0, unit="px/K")
         ct.warn_unknown()
     t.warn_unknown()
 

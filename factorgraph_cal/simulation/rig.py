@@ -6,6 +6,7 @@ mid-exposure is offset from the frame's time stamp::
 
     T_c(t)        = T_rig(t) + temperature_offset_k_c
     F_c(T)        = F_c · (1 + a_c · 1e-6 · (T − T_ref))                   (a: focal_length_ppm_per_k)
+    x0_c(T), y0_c(T) = x0_c, y0_c + p_c · (T − T_ref)                      (p: principal_point_px_per_k, default 0)
     R_vf_c(T)     = R_vf_c · Exp(b_c · (T − T_ref))                        (b: rotation_arcsec_per_k, camera axes)
     camera c's stars at frame time t are where they are at t + δ_c         (δ: time_offset_s)
 
@@ -19,7 +20,7 @@ of the same configuration without ``[rig]`` where the rig does not change them (
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,7 +37,7 @@ CONFIG_KEYS = ("temperature_start_c", "temperature_end_c", "temperature_profile"
                "temperature_noise_k", "reference_temperature_c", "write_temperature", "time_offset_prior_sigma_s",
                "camera")
 CAMERA_KEYS = ("id", "focal_length_ppm_per_k", "rotation_arcsec_per_k", "rotation_rad_per_k", "time_offset_s",
-               "temperature_offset_k")
+               "temperature_offset_k", "principal_point_px_per_k")
 
 
 class RigConfigError(ValueError):
@@ -50,6 +51,7 @@ class RigCamera:
     rotation_rad_per_k: np.ndarray  # b, (3,) in the camera's axes
     time_offset_s: float  # δ: mid-exposure − frame time
     temperature_offset_k: float  # the camera's temperature − the rig's
+    principal_point_px_per_k: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (x0, y0) drift, px/K
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,8 +77,9 @@ class RigSimulation:
         """The camera's intrinsics at the frame: F(T), the rest as they are."""
         c = self.camera(camera_id)
         dT = self.temperature_c(camera_id)[frame_index] - self.reference_temperature_c
-        return cm.Intrinsics(true.focal_length_mm * (1.0 + c.focal_length_ppm_per_k * 1e-6 * dT), true.x0_px,
-                             true.y0_px, true.k1, true.k2, true.pixel_size_mm)
+        dx, dy = c.principal_point_px_per_k * dT
+        return cm.Intrinsics(true.focal_length_mm * (1.0 + c.focal_length_ppm_per_k * 1e-6 * dT), true.x0_px + dx,
+                             true.y0_px + dy, true.k1, true.k2, true.pixel_size_mm)
 
     def R_vf_cam(self, camera_id: str, R_ref: np.ndarray, frame_index: int) -> np.ndarray:
         """R_vf_cam(T) = R_vf_cam · Exp(b (T − T_ref)) at the frame."""
@@ -92,7 +95,9 @@ class RigSimulation:
                 "camera": [{"id": c.id, "focal_length_ppm_per_k": float(c.focal_length_ppm_per_k),
                             "rotation_rad_per_k": [float(v) for v in c.rotation_rad_per_k],
                             "time_offset_s": float(c.time_offset_s),
-                            "temperature_offset_k": float(c.temperature_offset_k)} for c in self.cameras]}
+                            "temperature_offset_k": float(c.temperature_offset_k),
+                            **({"principal_point_px_per_k": [float(v) for v in c.principal_point_px_per_k]}
+                               if np.any(c.principal_point_px_per_k != 0) else {})} for c in self.cameras]}
 
 
 def _number(table: dict, key: str, where: str, default=None, lo=None, hi=None, positive=False) -> float:
@@ -119,6 +124,15 @@ def _vector3(table: dict, key: str, where: str) -> np.ndarray:
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)):
         raise RigConfigError(f"simulation config: key '{where}{key}' expected 3 finite numbers [x, y, z] (the "
                              f"camera's own axes), got {v!r}")
+    return np.array([float(x) for x in v])
+
+
+def _vector2(table: dict, key: str, where: str) -> np.ndarray:
+    v = table[key]
+    if (not isinstance(v, list) or len(v) != 2
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)):
+        raise RigConfigError(f"simulation config: key '{where}{key}' expected 2 finite numbers [x0, y0] (px/K), "
+                             f"got {v!r}")
     return np.array([float(x) for x in v])
 
 
@@ -203,7 +217,9 @@ def rig_of(cfg: dict, camera_ids: list[str], offsets_s: np.ndarray, seed: int) -
         by_id[cid] = RigCamera(cid, _number(e, "focal_length_ppm_per_k", where, default=0.0, lo=-1e4, hi=1e4), b,
                                _number(e, "time_offset_s", where, default=0.0, lo=-MAX_TIME_OFFSET_S,
                                        hi=MAX_TIME_OFFSET_S),
-                               _number(e, "temperature_offset_k", where, default=0.0, lo=-50.0, hi=50.0))
+                               _number(e, "temperature_offset_k", where, default=0.0, lo=-50.0, hi=50.0),
+                               _vector2(e, "principal_point_px_per_k", where) if "principal_point_px_per_k" in e
+                               else np.zeros(2))
     cams = tuple(by_id.get(cid, RigCamera(cid, 0.0, np.zeros(3), 0.0, 0.0)) for cid in camera_ids)
 
     T_rig = profile_c(kind, start, end, offsets, tau)
