@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import re
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -13,7 +15,7 @@ from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.session import read_session, write_session_files
 from factorgraph_cal.io.tables import SessionError
 from factorgraph_cal.simulation import simulate as sim
-from factorgraph_cal.simulation.unit import unit_config
+from factorgraph_cal.simulation.unit import move_cameras, unit_config
 
 
 def add_unit_argument(p) -> None:
@@ -21,6 +23,42 @@ def add_unit_argument(p) -> None:
     p.add_argument("--unit", type=Path, metavar="OTHER/truth.toml",
                    help="simulate another night of the unit of an earlier simulated session: its true cameras "
                         "(orientations, intrinsics, sensors), new sky, noise, seed and nominal values")
+    p.add_argument("--turn", type=_camera_move(3, "X,Y,Z", "arc-seconds about the camera's own x, y, z axes"),
+                   action="append", default=[], metavar="CAM=X,Y,Z",
+                   help="with --unit: the unit's camera CAM turned by X, Y, Z arc-seconds about its own axes "
+                        "(R_vf_cam Exp(ω)) before this night (truth.toml holds the turned camera); repeat for "
+                        "other cameras; not the reference camera (its orientation is VF itself)")
+    p.add_argument("--shift", type=_camera_move(2, "DX,DY", "pixels"), action="append", default=[],
+                   metavar="CAM=DX,DY",
+                   help="with --unit: the principal point of the unit's camera CAM shifted by DX, DY px; repeatable")
+
+
+_CAMERA_ID = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _camera_move(n: int, form: str, unit: str):
+    """argparse type of --turn/--shift: ``CAM=v1,…,vn`` → (CAM, (v1, …, vn)), finite numbers."""
+    def parse(text: str):
+        cid, eq, rest = text.partition("=")
+        vals = rest.split(",") if eq else []
+        try:
+            v = tuple(float(x) for x in vals)
+        except ValueError:
+            v = ()
+        if not _CAMERA_ID.fullmatch(cid) or len(v) != n or not all(abs(x) < 1e9 for x in v):
+            raise argparse.ArgumentTypeError(f"expected CAM={form} ({n} finite numbers, {unit}), got {text!r}")
+        return cid, v
+    return parse
+
+
+def _moves(pairs, option: str) -> dict:
+    """camera → move of repeated --turn/--shift options; a camera named twice is an error."""
+    out = {}
+    for cid, v in pairs:
+        if cid in out:
+            raise sim.ConfigError(f"{option} {cid}=…: given twice; give each camera's {option[2:]} once")
+        out[cid] = v
+    return out
 
 
 def cmd_simulate(args) -> int:
@@ -28,15 +66,22 @@ def cmd_simulate(args) -> int:
     say = _say(args)
     cfg = sim.load_config(args.preset, args.config)
     unit = getattr(args, "unit", None)
+    turns, shifts = _moves(getattr(args, "turn", []), "--turn"), _moves(getattr(args, "shift", []), "--shift")
+    if (turns or shifts) and unit is None:
+        raise sim.ConfigError(f"{'--turn' if turns else '--shift'}: moves a camera of the unit given by --unit "
+                              "(another night of that unit, after the camera moved); give --unit OTHER/truth.toml")
     if unit is not None:
-        cfg = unit_config(cfg, unit)
+        cfg = move_cameras(unit_config(cfg, unit), turns, shifts)
     if args.config is not None:
         refuse_input_overlap(args.output, [args.config], "new session")
     if unit is not None:
         refuse_input_overlap(args.output, [Path(unit) if Path(unit).is_dir() else Path(unit).parent], "new session")
     with OutputDir(args.output, "session", say=say) as od:  # claimed before the simulation runs
         say(f"simulating preset {args.preset!r}" + (f" with {args.config}" if args.config else "")
-            + (f", the unit of {unit}" if unit is not None else "") + f", seed {args.seed}")
+            + (f", the unit of {unit}" if unit is not None else "")
+            + "".join(f", {c} turned {', '.join(f'{x:g}' for x in w)}″" for c, w in turns.items())
+            + "".join(f", {c}'s principal point shifted {', '.join(f'{x:g}' for x in s)} px" for c, s in shifts.items())
+            + f", seed {args.seed}")
         result = sim.simulate(cfg, seed=args.seed, images=args.images, progress=say)
         out = sim.write_simulation(result, od)
         _kept_note(od, say)

@@ -1,7 +1,8 @@
 """Another night of the same unit (``fgcal simulate --unit OTHER/truth.toml``): the true cameras of an
 earlier simulation (and its true R_vf_mf, when both nights have an IMU; its rig's thermal coefficients,
 reference temperature and clock offsets, when it has a ``[rig]``), the rest (sky, noise, seed, the
-IMU's bias and noise, the factory values and nominal orientations drawn around that truth) new."""
+IMU's bias and noise, the factory values and nominal orientations drawn around that truth) new;
+``move_cameras`` moves one of its cameras first (``--turn``, ``--shift``: a night after the unit changed)."""
 
 from __future__ import annotations
 
@@ -84,4 +85,44 @@ def _unit_rig(cfg_rig, rig, camera_ids) -> dict:
             entry["temperature_offset_k"] = given[cid]["temperature_offset_k"]
         cams.append(entry)
     out["camera"] = cams
+    return out
+
+
+def move_cameras(cfg: dict, turns: dict | None = None, shifts: dict | None = None) -> dict:
+    """``cfg`` (a unit_config) with cameras moved, for ``fgcal simulate --unit … --turn/--shift``: another
+    night of the unit after a camera moved (fgcal compare's tests and study). ``turns``: camera id → a
+    turn (″) about the camera's own x, y, z axes, right perturbation ``R_vf_cam ← R_vf_cam Exp(ω)``;
+    ``shifts``: camera id → its principal point's shift (dx, dy) px. The truth (truth.toml) is the moved
+    camera, and its ``[unit]`` records the moves (``turn_arcsec``, ``shift_px``). An unknown camera, or a
+    turn of the reference camera (the first: its orientation defines VF, so turning it is a turn of VF
+    itself, seen as the other cameras turning the opposite way), is a ConfigError."""
+    turns, shifts = dict(turns or {}), dict(shifts or {})
+    out = copy.deepcopy(cfg)
+    cams = out.get("camera") or []
+    ids = [c.get("id") for c in cams]
+    for option, moves in (("--turn", turns), ("--shift", shifts)):
+        for cid in moves:
+            if cid not in ids:
+                raise ConfigError(f"{option} {cid}=…: no camera {cid!r} in the unit (cameras: "
+                                  f"{', '.join(map(str, ids))})")
+    if ids and ids[0] in turns:
+        raise ConfigError(f"--turn {ids[0]}=…: {ids[0]} is the reference camera, whose orientation defines VF "
+                          "(R_vf_cam = I); turning it is a turn of VF itself, which no star calibration sees — to "
+                          "move it against the others, turn each other camera the opposite way (in its own axes: "
+                          "−R_vf_camᵀ ω)")
+    for c in cams:
+        cid = c["id"]
+        if cid in turns:
+            w = np.radians(np.asarray(turns[cid], dtype=float) / 3600.0)
+            R = rotations.matrix_from_ypr_deg(c["ypr_deg"]) @ rotations.exp_so3(w)
+            c["ypr_deg"] = [float(v) for v in rotations.ypr_deg_from_matrix(R)]
+        if cid in shifts:
+            c["principal_point_px"] = [float(a) + float(b) for a, b in zip(c["principal_point_px"], shifts[cid])]
+    if turns or shifts:
+        unit = dict(out.get("unit") or {})
+        if turns:
+            unit["turn_arcsec"] = {k: [float(v) for v in w] for k, w in turns.items()}
+        if shifts:
+            unit["shift_px"] = {k: [float(v) for v in s] for k, s in shifts.items()}
+        out["unit"] = unit
     return out
