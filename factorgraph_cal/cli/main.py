@@ -20,6 +20,7 @@ from factorgraph_cal import __version__
 from factorgraph_cal.analysis.study import REFERENCES
 from factorgraph_cal.analysis.virtual_camera import SELECTIONS
 from factorgraph_cal.cli.calibrate import cmd_calibrate, cmd_report, cmd_view
+from factorgraph_cal.cli.compare import add_compare_parser
 from factorgraph_cal.cli.common import EXIT_BAD_INPUT, _print_warning, printable
 from factorgraph_cal.cli.info import cmd_info
 from factorgraph_cal.cli.init import add_init_parser
@@ -263,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(the published study; default); 'truth' — a simulated session's true attitudes, the one "
                          "constant rotation between the true and the estimated VF removed (truth.toml needed)")
     add_quiet_argument(st)
+    add_compare_parser(sub)
 
     b = _command(sub, "batch", cmd_batch, "calibrate many sessions, locally or on a Dask cluster",
                  "Calibrate every SESSION as fgcal calibrate does, one job each, into DIR/<session directory "
