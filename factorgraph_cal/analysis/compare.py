@@ -337,18 +337,28 @@ def _test(chi2: float, dof: int) -> dict:
     return {"chi2": float(chi2), "dof": int(dof), "p_value": float(10.0 ** lg), "log10_p_value": float(lg)}
 
 
-def _attribute(lin: _Linear, alpha: float) -> tuple[list, dict, tuple]:
-    """The reference cameras (module docstring) and every camera's test against them."""
+def _attribute(lin: _Linear, alpha: float) -> tuple[list, dict, tuple, list]:
+    """The reference cameras (module docstring), every camera's test against them, the projection, and the
+    alternatives: per camera left out, the others whose leaving out would have left a consistent rest as
+    well (the data do not decide between them: a turn about an axis the other cameras see poorly)."""
     n = lin.n_cams
     lg_level = math.log10(alpha / n)
     ref = list(range(n))
+    alternatives = []
     while True:
         proj = lin.project(ref)
         tests = {k: lin.test(ref, [k], proj) for k in range(n)}
         if len(ref) <= 1 or all(tests[k]["log10_p_value"] >= lg_level for k in ref):
-            return ref, tests, proj
-        rest = {k: lin.test([j for j in ref if j != k], [j for j in ref if j != k]) for k in ref}
-        drop = max(ref, key=lambda k: (rest[k]["log10_p_value"], tests[k]["chi2"]))
+            return ref, tests, proj, alternatives
+        cand = {}
+        for k in ref:
+            rest = [j for j in ref if j != k]
+            pr = lin.project(rest)
+            ok = all(lin.test(rest, [j], pr)["log10_p_value"] >= lg_level for j in rest)
+            cand[k] = (ok, lin.test(rest, rest, pr)["log10_p_value"], tests[k]["chi2"])
+        drop = max(ref, key=lambda k: cand[k])  # a consistent rest first, then the most consistent one
+        if cand[drop][0]:
+            alternatives.append((drop, [k for k in ref if k != drop and cand[k][0]]))
         ref.remove(drop)
 
 
@@ -496,7 +506,13 @@ def _camera_numbers(p: _Pair, lin: _Linear, proj, k: int) -> dict:
             "turn_rad": [float(x) for x in w], "turn_sigma_rad": [_sig(Cw[i, i]) for i in range(3)]}
 
 
-def _attribution_note(ids, ref, changed) -> str:
+def _alternatives(ids, alternatives) -> list[dict]:
+    """compare.json ``alternatives``: per camera left out of the reference cameras, the others that would
+    have explained the difference as well (leaving them out instead also left a consistent rest)."""
+    return [{"left_out": ids[k], "as_well": [ids[j] for j in alt]} for k, alt in alternatives if alt]
+
+
+def _attribution_note(ids, ref, changed, alternatives=()) -> str:
     names = [ids[k] for k in ref]
     if len(ids) == 1:
         return "one camera: only its own mapping's shape can change (its rotation is VF's)"
@@ -507,6 +523,11 @@ def _attribution_note(ids, ref, changed) -> str:
         note += (f" — with one reference camera left, which cameras moved is not observable (a turn of one against "
                  f"{names[0]} is the opposite turn of {names[0]}); changed against it: "
                  f"{', '.join(c for c in changed if c) or 'none'}")
+    amb = [(ids[k], [ids[j] for j in alt]) for k, alt in alternatives if alt]
+    if amb and len(ids) > 2:
+        note += "; not decided by these calibrations: " + "; ".join(
+            f"{' or '.join(a)} instead of {k} would explain the difference as well" for k, a in amb) + \
+            " (a turn about an axis the other cameras see poorly, or a change near the noise)"
     return note
 
 
@@ -525,7 +546,7 @@ def _imu_difference(a: Night, b: Night) -> dict | None:
 def _compare_pair(p: _Pair, alpha: float) -> dict:
     lin = _pair_linear(p)
     n = len(p.ids)
-    ref, tests, proj = _attribute(lin, alpha)
+    ref, tests, proj, alternatives = _attribute(lin, alpha)
     lg_level = math.log10(alpha / n)
     all_test = lin.test(list(range(n)), list(range(n)))
     all_test["changed"] = all_test["log10_p_value"] < math.log10(alpha)
@@ -543,7 +564,8 @@ def _compare_pair(p: _Pair, alpha: float) -> dict:
             "temperature": {"note": _temperature_note(p.plan, p.a, p.b),
                             "compared_at_c": next((v["a_reference_c"] for v in p.plan.values() if v["u_k"]), None)},
             "all_cameras": all_test, "reference_cameras": [p.ids[k] for k in ref],
-            "attribution": _attribution_note(p.ids, ref, changed_ids), "cameras": cams,
+            "alternatives": _alternatives(p.ids, alternatives),
+            "attribution": _attribution_note(p.ids, ref, changed_ids, alternatives), "cameras": cams,
             "imu": _imu_difference(p.a, p.b), "_ref": ref}
 
 
@@ -597,14 +619,14 @@ def _stability(pairs: list[_Pair], alpha: float) -> dict:
     lin = _stacked_linear(pairs)
     ids = pairs[0].ids
     n = len(ids)
-    ref, tests, _ = _attribute(lin, alpha)
+    ref, tests, _, alternatives = _attribute(lin, alpha)
     lg_level = math.log10(alpha / n)
     all_test = lin.test(list(range(n)), list(range(n)))
     cams = [{"id": cid, "changed": bool(tests[k]["log10_p_value"] < lg_level), **tests[k]} for k, cid in enumerate(ids)]
     changed_ids = [c["id"] for c in cams if c["changed"]]
     return {"changed": bool(changed_ids), **all_test, "n_nights": len(pairs) + 1,
-            "reference_cameras": [ids[k] for k in ref], "attribution": _attribution_note(ids, ref, changed_ids),
-            "cameras": cams,
+            "reference_cameras": [ids[k] for k in ref], "alternatives": _alternatives(ids, alternatives),
+            "attribution": _attribution_note(ids, ref, changed_ids, alternatives), "cameras": cams,
             "what": "every night's mapping difference to the first, stacked with the joint covariance of all nights' "
                     "parameters (the first night's in every difference): the χ² of the nights' mappings about their "
                     "weighted mean, dof = rank (≈ (N − 1) × the parameter combinations each mapping sees)"}
