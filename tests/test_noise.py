@@ -150,11 +150,12 @@ def test_summary_opens_with_the_virtual_cameras_accuracy(tmp_path):
     assert main(["calibrate", "data/sample-session", "-o", str(out), "--no-report", "--quiet"]) == 0
     lines = (out / "summary.txt").read_text(encoding="utf-8").splitlines()
     assert lines[1].startswith("verdict: ADEQUATE") and lines[2].startswith("mapping accuracy")
-    assert lines[3].startswith("virtual camera attitude")
+    assert lines[3].startswith("time offsets (mid-exposure − frame time): cam2 ")  # 3 positions: estimated
+    assert lines[4].startswith("virtual camera attitude")
     vc = json.loads((out / "results.json").read_text(encoding="utf-8"))["virtual_camera"]
     assert vc["R"] == 10 and vc["n_frames"] == 138
     assert 0.3 < vc["per_frame_sigma_arcsec_median"] < vc["total_sigma_arcsec_median"]
-    assert f"{vc['per_frame_sigma_arcsec_median']:.2f}″ per frame" in lines[3]
+    assert f"{vc['per_frame_sigma_arcsec_median']:.2f}″ per frame" in lines[4]
     # the same numbers from the analysis function itself, on the written results
     from factorgraph_cal.io.session import read_session
     s = read_session("data/sample-session")

@@ -280,7 +280,7 @@ def _temperature_note(plan: dict, a: Night, b: Night) -> str:
 
 def night_summary(n: Night) -> dict:
     rig = n.res.get("rig") or {}
-    return {"path": str(n.path), "label": n.label, "session": n.res.get("session"), "time_utc": n.time_utc,
+    return {"path": str(n.path.resolve()), "label": n.label, "session": n.res.get("session"), "time_utc": n.time_utc,
             "reference_camera": n.res["reference_camera"], "rig_model": rig.get("model", "constant"),
             "variance_factor": n.res.get("variance_factor"), "intrinsics": n.res.get("intrinsics"),
             "mapping_sigma_arcsec": {c["id"]: c.get("mapping_sigma_arcsec") for c in n.res["cameras"]},

@@ -127,9 +127,8 @@ def add_calibration_arguments(c) -> None:
                         "(the same, linear per hour)")
     c.add_argument("--time-offsets", choices=("auto", "estimate", "hold"), default="auto",
                    help="each non-reference camera's clock offset (mid-exposure − frame time): auto (default: "
-                        "estimated on a night of ≥ 2 positions, where it is observable, when the rig model changes "
-                        "or session.toml gives time_offset_sigma_s), estimate, or hold at session.toml's "
-                        "time_offset_s")
+                        "estimated on a night of ≥ 2 positions, where it is observable; held on one position), "
+                        "estimate, or hold at session.toml's time_offset_s")
     c.add_argument("--allow-unestimated", action="store_true",
                    help="a camera its stars do not determine is marked \"estimated\": false (its prior) instead of exit 2")
 

@@ -179,8 +179,7 @@ def covariates(session, problem, kind: str):
 def for_problem(session, problem, kind: str, time_offsets: str = "auto") -> RigModel | None:
     """The RigModel of ``kind`` ("constant", "temperature", "time") for a problem, or None when nothing of
     it is free. ``time_offsets``: "auto" (estimated for the non-reference cameras on a night of ≥ 2
-    positions when the rig model changes or session.toml gives a camera ``time_offset_sigma_s``; a
-    constant rig without those priors is calibrated as before, offsets held at ``time_offset_s``),
+    positions, where they are observable; held at ``time_offset_s`` on one position, and said so),
     "estimate" or "hold" (at their priors)."""
     notes = []
     n_pos = 1
@@ -189,10 +188,9 @@ def for_problem(session, problem, kind: str, time_offsets: str = "auto") -> RigM
         row_of = {int(f): k for k, f in enumerate(fr.frame.tolist())}
         n_pos = len({int(fr.position[row_of[int(f)]]) for f in problem.frame_numbers})
     cams = [session.camera(c) for c in problem.camera_ids]
-    if time_offsets == "auto":  # on a changing rig's night, or where session.toml gives the offsets a prior
-        asked = kind in ("temperature", "time") or any(c.time_offset_sigma_s is not None for c in cams)
-        estimate = asked and n_pos >= 2 and problem.n_cameras > 1
-        if asked and problem.n_cameras > 1 and not estimate:
+    if time_offsets == "auto":  # where the positions make them observable
+        estimate = n_pos >= 2 and problem.n_cameras > 1
+        if problem.n_cameras > 1 and not estimate:
             notes.append("time offsets held at their priors: one static position, where a camera's offset is a "
                          "constant rotation its orientation absorbs (not observable)")
     else:

@@ -17,6 +17,7 @@ import numpy as np
 from factorgraph_cal.estimation import adequacy as aq
 from factorgraph_cal.estimation import cross_validation as cv
 from factorgraph_cal.estimation import graph as gr
+from factorgraph_cal.estimation.solve import IndeterminateError
 
 
 def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
@@ -44,9 +45,12 @@ def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
         notes += list(s.notes) + list(t.notes)
     try:
         cvt = cv.halves_test(problem, f, {c.id: c for c in session.cameras})
-    except Exception as exc:  # the verdict is still given by the other tests; say why this one is missing
+    except (IndeterminateError, np.linalg.LinAlgError, RuntimeError) as exc:
+        # a half the stars do not determine (its frames' attitudes, a camera seen in one half only): the verdict
+        # is still given by the other tests, and says why this one is missing
         cvt = []
-        notes.append(f"cross-validation not made ({type(exc).__name__}: {exc})")
+        notes.append(f"cross-validation not made: a half of the night does not determine the calibration "
+                     f"({type(exc).__name__}: {exc})")
     if not cvt:
         notes.append(f"cross-validation not made: a half of the night has fewer than {cv.MIN_FRAMES_PER_HALF} frames "
                      f"or fewer than {cv.MIN_STARS_PER_CAMERA_HALF} stars of a camera")
@@ -56,5 +60,8 @@ def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
 
 def positions_of(session, problem, f) -> list[dict]:
     """Each position calibrated alone (cross_validation.per_position), for the report; [] when the
-    night has one position or the solve of one fails (said in the log by the caller)."""
-    return cv.per_position(problem, f, session)
+    night has one position, or a position the stars do not determine alone."""
+    try:
+        return cv.per_position(problem, f, session)
+    except (IndeterminateError, np.linalg.LinAlgError, RuntimeError):
+        return []

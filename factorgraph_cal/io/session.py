@@ -378,9 +378,9 @@ def _parse_frames(t: RawTable, warn) -> Frames:
     return Frames(frame, times, exposure, position, temperature)
 
 
-def _parse_temperatures(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, warn) -> Temperatures:
-    """temperatures.csv: (frame, camera) of the session, each at most once, °C within TEMPERATURE_C."""
-    require_columns(t, ("frame", "camera", "temperature_c"), (), warn)
+def _frame_and_camera_columns(t: RawTable, cameras: tuple[Camera, ...], frames: Frames):
+    """A table's ``frame`` and ``camera`` columns, every frame one of frames.csv's and every camera one of
+    session.toml's (else the row is named)."""
     frame = int_column(t, "frame")
     known_frames = set(frames.frame.tolist())
     for i, f in enumerate(frame.tolist()):
@@ -391,6 +391,13 @@ def _parse_temperatures(t: RawTable, cameras: tuple[Camera, ...], frames: Frames
     for i, c in enumerate(cam):
         if c not in ids:
             raise t.error(i, "camera", f"camera '{c}' is not defined in session.toml (cameras: {', '.join(ids)})")
+    return frame, cam
+
+
+def _parse_temperatures(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, warn) -> Temperatures:
+    """temperatures.csv: (frame, camera) of the session, each at most once, °C within TEMPERATURE_C."""
+    require_columns(t, ("frame", "camera", "temperature_c"), (), warn)
+    frame, cam = _frame_and_camera_columns(t, cameras, frames)
     first: dict[tuple[int, str], int] = {}
     for i, key in enumerate(zip(frame.tolist(), cam)):
         if key in first:
@@ -415,17 +422,8 @@ def _check_every_camera_has_a_temperature(t: RawTable, cameras, frames: Frames, 
 
 def _parse_detections(t: RawTable, cameras: tuple[Camera, ...], frames: Frames, catalog_ids, warn) -> Detections:
     require_columns(t, ("frame", "camera", "x_px", "y_px"), ("flux", "star_id"), warn)
-    frame = int_column(t, "frame")
-    known_frames = set(frames.frame.tolist())
-    for i, f in enumerate(frame.tolist()):
-        if f not in known_frames:
-            raise t.error(i, "frame", f"frame {f} is not in frames.csv")
-    cam = str_column(t, "camera")
+    frame, cam = _frame_and_camera_columns(t, cameras, frames)
     by_id = {c.id: c for c in cameras}
-    for i, c in enumerate(cam):
-        if c not in by_id:
-            raise t.error(i, "camera", f"camera '{c}' is not defined in session.toml "
-                                       f"(cameras: {', '.join(by_id)})")
     x = float_column(t, "x_px", what="a finite raster coordinate in px")
     y = float_column(t, "y_px", what="a finite raster coordinate in px")
     width = np.array([by_id[c].width_px for c in cam], dtype=float)

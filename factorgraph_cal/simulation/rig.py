@@ -118,22 +118,21 @@ def _number(table: dict, key: str, where: str, default=None, lo=None, hi=None, p
     return float(v)
 
 
-def _vector3(table: dict, key: str, where: str) -> np.ndarray:
+def _vector(table: dict, key: str, where: str, n: int, what: str) -> np.ndarray:
+    """``table[key]`` as n finite numbers (else a RigConfigError naming the key and ``what`` they are)."""
     v = table[key]
-    if (not isinstance(v, list) or len(v) != 3
+    if (not isinstance(v, list) or len(v) != n
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)):
-        raise RigConfigError(f"simulation config: key '{where}{key}' expected 3 finite numbers [x, y, z] (the "
-                             f"camera's own axes), got {v!r}")
+        raise RigConfigError(f"simulation config: key '{where}{key}' expected {n} finite numbers {what}, got {v!r}")
     return np.array([float(x) for x in v])
+
+
+def _vector3(table: dict, key: str, where: str) -> np.ndarray:
+    return _vector(table, key, where, 3, "[x, y, z] (the camera's own axes)")
 
 
 def _vector2(table: dict, key: str, where: str) -> np.ndarray:
-    v = table[key]
-    if (not isinstance(v, list) or len(v) != 2
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)):
-        raise RigConfigError(f"simulation config: key '{where}{key}' expected 2 finite numbers [x0, y0] (px/K), "
-                             f"got {v!r}")
-    return np.array([float(x) for x in v])
+    return _vector(table, key, where, 2, "[x0, y0] (px/K)")
 
 
 def _warn_unknown(table: dict, known, where: str) -> None:
