@@ -9,11 +9,11 @@ does (analysis/compare.py, at the default level p < 0.001 / 3 per camera).
 
 * unchanged: PAIRS pairs → the false-alarm rate (the unit called changed), per camera, and χ²/dof;
 * one camera turned by 5″ across its line of sight (cam2 and cam3 in turn, the axis at 36° steps in the
-  camera's x–y plane), SCAN_PAIRS pairs → changed, that camera only, its turn within 3σ of the truth;
+  camera's x–y plane), TURN_PAIRS pairs → changed, that camera only, its turn within 3σ of the truth;
 * the turn scanned over --scan magnitudes (″, across the line of sight) and --boresight-scan (about the
   line of sight, z), SCAN_PAIRS pairs each → the fraction of pairs in which the turned camera is found.
 
-    python scripts/compare_study.py                     # 20 + 10 + 4 × 10 + 4 × 10 pairs: 150 nights
+    python scripts/compare_study.py                     # 20 + 20 + 5 × 10 + 5 × 10 pairs: 160 nights
     python scripts/compare_study.py --pairs 4 --scan-pairs 2 --scan 0.5 --boresight-scan 3   # a smoke run
 
 Nights are kept in --work (default /tmp/compare-study) and reused when run again; --jobs processes
@@ -81,8 +81,9 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=20, help="unchanged pairs (default 20)")
     ap.add_argument("--scan-pairs", type=int, default=10, help="pairs per turn magnitude (default 10)")
     ap.add_argument("--turn", type=float, default=5.0, help="the acceptance's turn (″, default 5)")
-    ap.add_argument("--scan", default="0.2,0.3,0.5,1", help="turns across the line of sight (″)")
-    ap.add_argument("--boresight-scan", default="1,2,3,5", help="turns about the line of sight (″)")
+    ap.add_argument("--scan", default="0.2,0.3,0.5,0.7,1", help="turns across the line of sight (″)")
+    ap.add_argument("--boresight-scan", default="1,2,3,5,7", help="turns about the line of sight (″)")
+    ap.add_argument("--turn-pairs", type=int, default=20, help="pairs with the acceptance's turn (default 20)")
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--work", type=Path, default=Path("/tmp/compare-study"))
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     (work / "nightb.toml").write_text(NIGHT_B)
     nb = str(work / "nightb.toml")
-    n_a = max(args.pairs, args.scan_pairs)
+    n_a = max(args.pairs, args.scan_pairs, args.turn_pairs)
     seeds = [args.first_seed + k for k in range(n_a)]
     a_jobs = [(str(work), f"A{s}", s, None, None, None) for s in seeds]
     pairs = []  # (kind, magnitude, A name, B name, turned camera, turn ″)
@@ -104,11 +105,12 @@ def main(argv=None) -> int:
     scans = [("across", args.turn, "xy")] + [("across", float(m), "xy") for m in args.scan.split(",") if m] + \
             [("boresight", float(m), "z") for m in args.boresight_scan.split(",") if m]
     for i, (kind, m, axis) in enumerate(scans):
-        for k, s in enumerate(seeds[:args.scan_pairs]):
+        for k, s in enumerate(seeds[:args.turn_pairs if i == 0 else args.scan_pairs]):
             cid = "cam2" if k % 2 == 0 else "cam3"
             w = _turn(m, k, axis)
             name = f"T{kind[0]}{m:g}-{s}"
-            b_jobs.append((str(work), name, 2000 + 100 * i + s, str(work / f"A{s}" / "truth.toml"), {cid: w}, nb))
+            seed = 10000 + 2000 * (axis == "z") + 100 * round(10 * m) + s  # one per (axis, turn, pair)
+            b_jobs.append((str(work), name, seed, str(work / f"A{s}" / "truth.toml"), {cid: w}, nb))
             pairs.append((kind if not (i == 0) else "acceptance", m, f"A{s}", name, cid, w))
     print(f"{len(a_jobs) + len(b_jobs)} nights in {work} ({args.jobs} processes)", flush=True)
     times = []
