@@ -38,6 +38,7 @@ import numpy as np
 from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import checks
+from factorgraph_cal.estimation import cross_validation as cv
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu_calibration, imu_two_stage
 from factorgraph_cal.estimation import noise
@@ -334,6 +335,7 @@ class Calibration:
     detections: object | None = None  # detections.DetectionTable: one record per identified detection
     rig: dict | None = None  # the rig model (rig.py): model, unit, reference, notes, covariate per frame and camera
     adequacy: dict | None = None  # the verdict and its tests (verdict.py; adequacy.Verdict.to_json)
+    timings: dict = field(default_factory=dict)  # stage → wall seconds of this calibration
 
 
 def _covariances(fit_: Fit, intr_cov: dict | None = None):
@@ -464,8 +466,17 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     say(f"astrometry ({options.model} model) for {int(session.detections.identified.sum()) if session.detections is not None else 0} identified detections")
     if not options.refraction:
         say("warning: refraction skipped (site not known precisely); the per-frame attitudes absorb the rest")
+    timings: dict = {}
+    mark = [t0]
+
+    def lap(stage: str) -> None:  # the stages' wall time, for the summary's log and scripts/profile_end_to_end.py
+        now = time.perf_counter()
+        timings[stage] = timings.get(stage, 0.0) + now - mark[0]
+        mark[0] = now
+
     directions = am.session_star_directions(session, options.model, options.zenith_limit_deg,
                                             refraction=options.refraction)
+    lap("astrometry")
     problem, ex = build_problem(session, directions)
     problem_box.append(problem)
     ex.unidentified_note = checks.unidentified_note(session)
@@ -493,6 +504,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     else:
         gopt = gr.GraphOptions(True, sigma_c, None)
     families = tuple(options.families) + imu_calibration.imu_families(session, options, say)
+    lap("problem, preflight, rig, sequential step 1")
     problem, f, ex.frames_all_rejected = checks.fit_leaving_out_frames(
         problem, gopt, say, robust=options.robust, robust_px=options.robust_px, families=families,
         max_outer=options.max_outer, noise_model=options.noise_model)
@@ -512,6 +524,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             if bad:
                 raise CalibrationError(f"camera {cid}: the estimated intrinsics are not physical — {bad}; check its "
                                        "pixel_size_um and focal_length_mm in session.toml and its identifications")
+    lap("fit (outer rounds, solves, covariance)")
     per_cam_cov, names, P_joint, order, rig_cov = _covariances(f, intr_cov)
     estimated = checks.estimated_cameras(problem, f.weights, f.options.free_intrinsics,
                                          options.allow_unestimated)
@@ -543,10 +556,15 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
             for r in problem.block_rows[key][f.weights[key] < 1.0]:
                 outliers.append((int(det.frame[r]), str(det.camera[r]), str(det.star_id[r])))
     outliers.sort()
+    lap("results: covariances, checks")
     detections = detection_table(session, directions, problem, f)  # the record: residuals.csv and later stages
+    lap("detection record")
     fam_results = _family_results(f, order)
     imu_section, imu_rows = imu_calibration.imu_outputs(session, options, families, fam_results, problem, f,
                                                           frames, P_joint)
+    lap("families, IMU results")
+    adequacy = _verdict(session, problem, f, detections, options, say)
+    lap("verdict (adequacy tests, halves, positions)")
     return Calibration(
         session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
         frames=frames, sigma0=float(f.scale * np.sqrt(f.variance_factor)), variance_factor=f.variance_factor,
@@ -558,7 +576,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
         families=fam_results, imu=imu_section, imu_residuals=imu_rows,
         converged=f.converged and step1_converged, detections=detections, rig=_rig_summary(problem),
-        adequacy=_verdict(session, problem, f, detections, options, say),
+        adequacy=adequacy, timings=timings,
     )
 
 
@@ -566,9 +584,10 @@ def _verdict(session, problem, f, detections, options, say) -> dict | None:
     if not options.adequacy:
         return None
     t = time.perf_counter()
-    v = vd.adequacy_of(session, problem, f, detections, say)
+    night = cv.Night.of(problem, f)  # the parts' common start, made once
+    v = vd.adequacy_of(session, problem, f, detections, say, night)
     out = v.to_json()
-    out["positions"] = vd.positions_of(session, problem, f)
+    out["positions"] = vd.positions_of(session, problem, f, night)
     say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; each of "
         f"{len(out['positions'])} positions calibrated alone for the report; {time.perf_counter() - t:.1f} s)")
     return out

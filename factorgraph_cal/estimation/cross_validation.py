@@ -38,6 +38,10 @@ from factorgraph_cal.io.model import utc_seconds_since
 CV_RCOND = 1e-13  # eigenvalues of C_d below this × the largest are rounding (the removed common rotation) …
 CV_FLOOR_RAD = np.radians(1e-3 / 3600)  # … and so are those of a mapping σ below 0.001″ (poses no real constraint)
 MIN_STARS_PER_CAMERA_HALF = 100  # a part of the night with fewer of a camera's stars is not calibrated apart
+# a part's solve starts at the night's solution and stops when a step moves a direction by < 0.002″ (the parts
+# differ by their noise, ≈ 0.1″): one or two Gauss–Newton steps instead of the night's 1e-9 rad
+SUB_TOL_RAD = 1e-8
+SUB_REL_TOL = 1e-9
 CV_GRID = 5  # grid points per side of each sensor for the mapping difference
 MIN_FRAMES_PER_HALF = 3
 
@@ -48,28 +52,40 @@ def _held_rig(problem: gr.Problem, f) -> object:
     return dataclasses.replace(problem.rig, free=np.zeros_like(problem.rig.free), prior=prior)
 
 
-def _half(problem: gr.Problem, f, frames_kept: np.ndarray):
-    """(the camera states R_vf_cam (I,3,3), p (I,dim), their covariance in the layout, the layout) of one half."""
-    full_blocks = {k: dataclasses.replace(b, weight=f.weights[k].copy(), sigma_px=f.sigma_px[k].copy())
-                   for k, b in problem.blocks.items()}
-    held = _held_rig(problem, f) if problem.has_rig else None
-    pb = dataclasses.replace(problem, blocks=full_blocks, rig=held)
-    drop = [int(fn) for n, fn in enumerate(problem.frame_numbers) if n not in set(frames_kept.tolist())]
-    sub = checks.without_frames(pb, drop)
-    opts = gr.GraphOptions(f.options.free_intrinsics, f.sigma_c_rad, f.options.fixed_p)
-    fg_full = bt.FastStarGraph(pb, opts)
-    st_full = fg_full.state_from_values(f.values)
-    fg = bt.FastStarGraph(sub, opts)
-    keep_set = {int(problem.frame_numbers[n]) for n in frames_kept}
-    old_n = {int(fn): n for n, fn in enumerate(problem.frame_numbers)}
+@dataclasses.dataclass
+class Night:
+    """The whole night's problem as its parts are calibrated: every block with the night's final weights and
+    sigmas, a changing rig held at the night's values, its graph options and its solution as a state."""
+
+    problem: gr.Problem
+    options: gr.GraphOptions
+    state: object
+    keys: dict  # (n, i) → the block's row of state.t_rad
+
+    @classmethod
+    def of(cls, problem: gr.Problem, f) -> "Night":
+        blocks = {k: dataclasses.replace(b, weight=f.weights[k].copy(), sigma_px=f.sigma_px[k].copy())
+                  for k, b in problem.blocks.items()}
+        pb = dataclasses.replace(problem, blocks=blocks, rig=_held_rig(problem, f) if problem.has_rig else None)
+        opts = gr.GraphOptions(f.options.free_intrinsics, f.sigma_c_rad, f.options.fixed_p)
+        fg = bt.FastStarGraph(pb, opts)
+        return cls(pb, opts, fg.state_from_values(f.values), {k: g for g, k in enumerate(fg.stars.keys)})
+
+
+def _half(night: Night, frames_kept: np.ndarray):
+    """(the state, the covariance of the calibration vector, its layout) of the night's frames ``frames_kept``
+    (graph indices) calibrated alone from the night's solution."""
+    pb, st_full = night.problem, night.state
+    kept = set(frames_kept.tolist())
+    sub = checks.without_frames(pb, [int(fn) for n, fn in enumerate(pb.frame_numbers) if n not in kept])
+    fg = bt.FastStarGraph(sub, night.options)
+    old_n = {int(fn): n for n, fn in enumerate(pb.frame_numbers)}
     t = None
     if st_full.t_rad is not None:
-        g_of = {k: g for g, k in enumerate(fg_full.stars.keys)}
-        t = np.array([st_full.t_rad[g_of[(old_n[int(sub.frame_numbers[n])], i)]] for (n, i) in fg.stars.keys])
+        t = np.array([st_full.t_rad[night.keys[(old_n[int(sub.frame_numbers[n])], i)]] for (n, i) in fg.stars.keys])
     st = bt.State(st_full.R_enu_vf[[old_n[int(fn)] for fn in sub.frame_numbers]], st_full.R_vf_cam.copy(),
                   st_full.p.copy(), t, None if st_full.rig is None else st_full.rig.copy())
-    assert keep_set == {int(x) for x in sub.frame_numbers}
-    res = bt.levenberg_marquardt_fast(fg, st)
+    res = bt.levenberg_marquardt_fast(fg, st, tol_rad=SUB_TOL_RAD, rel_tol=SUB_REL_TOL)
     Pc, _ = fg.covariances(res.linearization)
     return res.state, Pc, fg.layout
 
@@ -156,7 +172,7 @@ def stars_per_camera(problem: gr.Problem, frames) -> np.ndarray:
     return out
 
 
-def halves_test(problem: gr.Problem, f, session_cameras) -> list:
+def halves_test(problem: gr.Problem, f, session_cameras, night: Night | None = None) -> list:
     """The cross-validation of the night's two halves in time (module docstring): one AdequacyTest over
     all cameras and one per camera; [] where a half has fewer than MIN_FRAMES_PER_HALF frames.
     ``session_cameras``: camera id → io.model.Camera (the sensor sizes).  The IMU and other factor
@@ -168,9 +184,10 @@ def halves_test(problem: gr.Problem, f, session_cameras) -> list:
     halves = (np.sort(order[:N // 2]), np.sort(order[N // 2:]))
     if min(stars_per_camera(problem, h).min() for h in halves) < MIN_STARS_PER_CAMERA_HALF:
         return []
+    night = night or Night.of(problem, f)
     parts = []
     for h in halves:
-        st, Pc, lay = _half(problem, f, h)
+        st, Pc, lay = _half(night, h)
         names, P = _parameters(problem, lay, st, Pc)
         parts.append((st, names, P))
     (stA, names, PA), (stB, namesB, PB) = parts
@@ -194,7 +211,7 @@ def halves_test(problem: gr.Problem, f, session_cameras) -> list:
     return tests
 
 
-def per_position(problem: gr.Problem, f, session) -> list[dict]:
+def per_position(problem: gr.Problem, f, session, night: Night | None = None) -> list[dict]:
     """Each static position of the night calibrated alone (what the night shares held, as for the halves),
     for the report's figure of the calibration against time and temperature: per position its frames'
     mean time (h from the first used frame) and temperature (°C, where recorded), and per camera the
@@ -216,22 +233,21 @@ def per_position(problem: gr.Problem, f, session) -> list[dict]:
                             [fr.time_utc[row_of[int(problem.frame_numbers[0])]]]) / 3600.0
     T = session.rig_temperature_c() if hasattr(session, "rig_temperature_c") else None
     cams = {c.id: c for c in session.cameras}
-    opts = gr.GraphOptions(f.options.free_intrinsics, f.sigma_c_rad, f.options.fixed_p)
-    night = bt.FastStarGraph(dataclasses.replace(problem, rig=_held_rig(problem, f) if problem.has_rig else None),
-                             opts).state_from_values(f.values)
+    night = night or Night.of(problem, f)
+    whole = night.state
     arc = np.radians(1 / 3600)
     out = []
     for p in positions:
         keep = np.flatnonzero(pos == p)
-        st, Pc, lay = _half(problem, f, keep)
+        st, Pc, lay = _half(night, keep)
         names, P = _parameters(problem, lay, st, Pc)
         P = P * f.variance_factor
-        md = mapping_difference(_items(problem, st, cams), _items(problem, night, cams), names)
+        md = mapping_difference(_items(problem, st, cams), _items(problem, whole, cams), names)
         entry = {"position": int(p), "n_frames": int(keep.size), "t_h": float(np.mean(t_h[keep])),
                  "temperature_c": (float(np.mean(T[[row_of[int(problem.frame_numbers[n])] for n in keep]]))
                                    if T is not None else None), "cameras": {}}
         for i, cid in enumerate(problem.camera_ids):
-            F0 = float(night.p[i, 0])
+            F0 = float(whole.p[i, 0])
             jF = names.index(f"{cid}.F_mm") if f"{cid}.F_mm" in names else None
             c = {"F_ppm": 1e6 * (float(st.p[i, 0]) / F0 - 1.0),
                  "F_ppm_sigma": 1e6 * float(np.sqrt(P[jF, jF])) / F0 if jF is not None else None}

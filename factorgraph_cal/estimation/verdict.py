@@ -20,8 +20,9 @@ from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation.solve import IndeterminateError
 
 
-def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
-    """The verdict of a fit ``f`` of ``problem`` with its detection record ``detections``."""
+def adequacy_of(session, problem, f, detections, say=None, night=None) -> aq.Verdict:
+    """The verdict of a fit ``f`` of ``problem`` with its detection record ``detections`` (``night``: the
+    cross_validation.Night of the fit, when the caller made it already)."""
     say = say or (lambda m: None)
     ids = list(problem.camera_ids)
     det = detections
@@ -44,7 +45,7 @@ def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
         tests += list(s.tests) + list(t.tests)
         notes += list(s.notes) + list(t.notes)
     try:
-        cvt = cv.halves_test(problem, f, {c.id: c for c in session.cameras})
+        cvt = cv.halves_test(problem, f, {c.id: c for c in session.cameras}, night)
     except (IndeterminateError, np.linalg.LinAlgError, RuntimeError) as exc:
         # a half the stars do not determine (its frames' attitudes, a camera seen in one half only): the verdict
         # is still given by the other tests, and says why this one is missing
@@ -58,10 +59,10 @@ def adequacy_of(session, problem, f, detections, say=None) -> aq.Verdict:
     return aq.verdict(tests, notes=notes)
 
 
-def positions_of(session, problem, f) -> list[dict]:
+def positions_of(session, problem, f, night=None) -> list[dict]:
     """Each position calibrated alone (cross_validation.per_position), for the report; [] when the
     night has one position, or a position the stars do not determine alone."""
     try:
-        return cv.per_position(problem, f, session)
+        return cv.per_position(problem, f, session, night)
     except (IndeterminateError, np.linalg.LinAlgError, RuntimeError):
         return []
