@@ -76,8 +76,7 @@ FIGURE_GRID = 11  # grid points per side of each sensor in compare.html's figure
 INTRINSICS = cm.INTRINSICS_NAMES  # F_mm, x0_px, y0_px, k1, k2
 RIG_TEMPERATURE_ROWS = ("F_ppm_per_k", "rot_x_per_k", "rot_y_per_k", "rot_z_per_k")
 
-if OUTPUT_KIND not in outputs.KINDS:  # an output kind of its own (io/outputs.py lists the others)
-    outputs.KINDS = tuple(outputs.KINDS) + (OUTPUT_KIND,)
+assert OUTPUT_KIND in outputs.KINDS  # an output kind of its own (io/outputs.py lists it)
 
 
 class CompareError(ResultsError):

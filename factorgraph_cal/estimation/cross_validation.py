@@ -149,6 +149,8 @@ def chi2_in_range(A: np.ndarray, P: np.ndarray, d: np.ndarray) -> tuple[float, i
     """dᵀ C_d⁺ d with ``C_d = A P Aᵀ``, in the range of A (k parameters, not the grid's rows): with
     A = U S Vᵀ, C_d = U (S Vᵀ P V S) Uᵀ, so χ² = zᵀ M⁺ z with z = Uᵀ d, M = S Vᵀ P V S (eigenvalues below
     CV_RCOND × the largest left out); returns (χ², rank)."""
+    if A.size == 0:  # nothing estimated (one camera, its intrinsics held): nothing to test
+        return 0.0, 0
     U, sv, Vt = np.linalg.svd(A, full_matrices=False)
     M = (sv[:, None] * (Vt @ P @ Vt.T)) * sv[None, :]
     w, V = np.linalg.eigh(0.5 * (M + M.T))
@@ -158,8 +160,9 @@ def chi2_in_range(A: np.ndarray, P: np.ndarray, d: np.ndarray) -> tuple[float, i
 
 
 def _rms_arcsec(d: np.ndarray) -> float:
-    """RMS angle (″) of direction differences stacked as 3-vectors (each ⟂ its direction: 2 of 3 components)."""
-    return float(np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 1.5) / np.radians(1 / 3600))
+    """RMS angle (″) of direction differences stacked as 3-vectors: ``sqrt(mean |δe|²)``, as the mapping's σ
+    (analysis/evaluate.py) is."""
+    return float(np.sqrt(np.mean(np.sum(d.reshape(-1, 3) ** 2, axis=1))) / np.radians(1 / 3600))
 
 
 def stars_per_camera(problem: gr.Problem, frames) -> np.ndarray:

@@ -58,7 +58,7 @@ JOURNAL = ".fgcal-commit.json"
 JOURNAL_FORMAT = "factorgraph-cal-commit/1"
 LOCK = ".fgcal.lock"
 STAGE_PREFIX = ".fgcal-stage-"
-KINDS = ("calibration", "study", "session", "batch", "montecarlo")
+KINDS = ("calibration", "study", "session", "batch", "montecarlo", "compare")
 _MAX_MANIFEST_BYTES = 64 << 20  # a manifest larger than this is not one of ours
 
 
