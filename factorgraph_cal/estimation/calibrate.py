@@ -38,7 +38,6 @@ import numpy as np
 from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import checks
-from factorgraph_cal.estimation import cross_validation as cv
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu_calibration, imu_two_stage
 from factorgraph_cal.estimation import noise
@@ -434,7 +433,7 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
         raise ValueError(f"imu_mode: expected 'joint' or 'two-stage', got {options.imu_mode!r}")
     try:
         c = _calibrate(session, options, say, problem_box)
-        if options.rig == "auto" and (c.rig is None or c.rig["model"] == "constant") and found_a_change(c.adequacy):
+        if options.rig == "auto" and (c.rig is None or c.rig["model"] == "constant") and vd.found_a_change(c.adequacy):
             (say or (lambda m: None))("--rig auto: the adequacy tests find a change during the night and the session "
                                       "records no temperature: calibrating again with the drift model (--rig time)")
             problem_box.clear()
@@ -483,7 +482,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     for line in ex.lines():
         say(line)
     preflight(problem)
-    problem = _with_rig(session, problem, options, say)
+    problem = rg.with_model(session, problem, options.rig, options.time_offsets, say)
     problem_box[:] = [problem]
     say(f"graph: {checks.count(problem.n_frames, 'frame')}, {checks.count(problem.n_cameras, 'camera')}, "
         f"{checks.count(problem.n_stars(), 'star')}, {len(problem.blocks)} (frame, camera) factors")
@@ -543,7 +542,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
                                  _rms_px(f.residuals_before, f.weights, i), n_i, i == problem.reference,
                                  problem.pixel_size_mm[i], cam.width_px, cam.height_px,
                                  noise_model=noise_model(f, i) if estimated[i] else None, estimated=estimated[i],
-                                 rig=_rig_result(problem, f, i, rig_cov[i])))
+                                 rig=rg.camera_result(problem, f.values, i, rig_cov[i])))
     for message in checks.prior_conflicts(problem, [c.R_vf_cam for c in cams], [c.intrinsics for c in cams],
                                           estimated, free_intrinsics=not options.fix_intrinsics):
         warnings.warn(CalibrationWarning(message), stacklevel=3)
@@ -563,7 +562,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     imu_section, imu_rows = imu_calibration.imu_outputs(session, options, families, fam_results, problem, f,
                                                           frames, P_joint)
     lap("families, IMU results")
-    adequacy = _verdict(session, problem, f, detections, options, say)
+    adequacy = vd.verdict_json(session, problem, f, detections, say) if options.adequacy else None
     lap("verdict (adequacy tests, halves, positions)")
     return Calibration(
         session_name=session.name, options=options, cameras=cams, joint_parameters=names, joint_covariance=P_joint,
@@ -575,91 +574,9 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
         residual_rms_after_px=_rms_px(f.residuals_after, f.weights),
         log=f.log, seconds=time.perf_counter() - t0, intrinsic_step_rms_px=step1_rms, values=f.values,
         families=fam_results, imu=imu_section, imu_residuals=imu_rows,
-        converged=f.converged and step1_converged, detections=detections, rig=_rig_summary(problem),
+        converged=f.converged and step1_converged, detections=detections, rig=rg.summary(problem),
         adequacy=adequacy, timings=timings,
     )
-
-
-def _verdict(session, problem, f, detections, options, say) -> dict | None:
-    if not options.adequacy:
-        return None
-    t = time.perf_counter()
-    night = cv.Night.of(problem, f)  # the parts' common start, made once
-    v = vd.adequacy_of(session, problem, f, detections, say, night)
-    out = v.to_json()
-    out["positions"] = vd.positions_of(session, problem, f, night)
-    say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; each of "
-        f"{len(out['positions'])} positions calibrated alone for the report; {time.perf_counter() - t:.1f} s)")
-    return out
-
-
-CHANGE_TESTS = ("time_structure", "time_drift", "cross-validation")
-
-
-def found_a_change(adequacy: dict | None) -> bool:
-    """Whether an inadequate verdict's failed tests say the calibration changes during the night."""
-    if not adequacy or adequacy["verdict"] != "inadequate":
-        return False
-    level = adequacy["level"]
-    return any(t["name"].startswith(CHANGE_TESTS) and t["log10_p_value"] < np.log10(level) for t in adequacy["tests"])
-
-
-def _rig_summary(problem: gr.Problem) -> dict | None:
-    """results.json's ``rig``: the model, its unit and reference, the notes, each frame's covariate per camera."""
-    if not problem.has_rig:
-        return None
-    rig = problem.rig
-    by_frame: dict = {}
-    for (frame, i), u in rig.u.items():
-        by_frame.setdefault(str(frame), {})[problem.camera_ids[i]] = float(u)
-    return {"model": rig.kind, "unit": rig.unit, "reference": rig.reference, "notes": list(rig.notes),
-            "w_sky_rad_s": [float(x) for x in rig.w_sky], "covariate_by_frame": by_frame or None}
-
-
-def _with_rig(session, problem: gr.Problem, options: Options, say) -> gr.Problem:
-    """The problem with its rig model (rig.py): ``--rig auto`` takes the temperature model where the
-    session records a temperature that changes, else the constant rig (the adequacy verdict then
-    decides whether the drift model is needed)."""
-    if options.rig not in rg.MODELS:
-        raise ValueError(f"rig: expected one of {rg.MODELS}, got {options.rig!r}")
-    if options.time_offsets not in ("auto", "estimate", "hold"):
-        raise ValueError(f"time_offsets: expected 'auto', 'estimate' or 'hold', got {options.time_offsets!r}")
-    kind = options.rig
-    if kind == "auto":
-        kind = "constant"
-        if _records_changing_temperature(session, problem):
-            kind = "temperature"
-    try:
-        model = rg.for_problem(session, problem, kind, options.time_offsets)
-    except rg.RigError as exc:
-        raise CalibrationError(str(exc)) from None
-    if model is not None:
-        for note in model.notes:
-            say(note)
-        if model.offsets_estimated:
-            say("time offsets: estimated for " + ", ".join(
-                problem.camera_ids[i] for i in range(problem.n_cameras) if model.free[i, 4]))
-    return dataclasses.replace(problem, rig=model)
-
-
-def _records_changing_temperature(session, problem) -> bool:
-    T = session.rig_temperature_c() if hasattr(session, "rig_temperature_c") else None
-    if T is None:
-        return False
-    return float(np.ptp(T)) >= 0.05
-
-
-def _rig_result(problem: gr.Problem, f: Fit, i: int, cov) -> dict | None:
-    """Camera i's rig terms: the model, the reference, each component's value and σ (held ones: σ None)."""
-    if not problem.has_rig:
-        return None
-    rig = problem.rig
-    vec = rg.vector_of(problem, f.values, i)
-    sig = np.full(rg.N_COMPONENTS, np.nan)
-    if cov is not None:
-        sig[rig.free[i]] = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return {"kind": rig.kind, "unit": rig.unit, "reference": rig.reference, "values": vec, "sigma": sig,
-            "free": rig.free[i].copy(), "prior_sigma": rig.prior_sigma[i].copy(), "covariance": cov}
 
 
 def _intrinsics_first(problem: gr.Problem, options: Options, say):

@@ -34,11 +34,13 @@ times k1 (≈ 1e-3 of the focal term), below the noise of a night.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from factorgraph_cal.constants import ARCSEC_RAD
+from factorgraph_cal.errors import CalibrationError
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.geometry.rotations import exp_so3
 from factorgraph_cal.io.model import utc_seconds_since
@@ -140,8 +142,8 @@ def build(kind: str, unit: str, reference, u_blocks: dict, n_cameras: int, refer
                     bool(free[:, 4].any()))
 
 
-class RigError(ValueError):
-    """The rig model asked for cannot be fitted to this session (calibrate turns it into exit 2)."""
+class RigError(CalibrationError):
+    """The rig model asked for cannot be fitted to this session (exit 2, as every CalibrationError)."""
 
 
 def covariates(session, problem, kind: str):
@@ -221,3 +223,58 @@ def vector_of(problem, values, i: int) -> np.ndarray:
     if problem.rig.free[i].any():
         v[problem.rig.free[i]] = values.atVector(gr.H(i))
     return v
+
+
+def summary(problem) -> dict | None:
+    """results.json's ``rig``: the model, its unit and reference, the notes, each frame's covariate per camera."""
+    if not problem.has_rig:
+        return None
+    rig = problem.rig
+    by_frame: dict = {}
+    for (frame, i), u in rig.u.items():
+        by_frame.setdefault(str(frame), {})[problem.camera_ids[i]] = float(u)
+    return {"model": rig.kind, "unit": rig.unit, "reference": rig.reference, "notes": list(rig.notes),
+            "w_sky_rad_s": [float(x) for x in rig.w_sky], "covariate_by_frame": by_frame or None}
+
+
+def with_model(session, problem, rig: str, time_offsets: str, say):
+    """The problem with its rig model: ``rig`` "auto" takes the temperature model where the session
+    records a temperature that changes, else the constant rig (the verdict then decides whether the drift
+    model is needed); a model that cannot be fitted is a RigError (a CalibrationError)."""
+    if rig not in MODELS:
+        raise ValueError(f"rig: expected one of {MODELS}, got {rig!r}")
+    if time_offsets not in ("auto", "estimate", "hold"):
+        raise ValueError(f"time_offsets: expected 'auto', 'estimate' or 'hold', got {time_offsets!r}")
+    kind = rig
+    if kind == "auto":
+        kind = "temperature" if records_changing_temperature(session) else "constant"
+    model = for_problem(session, problem, kind, time_offsets)
+    if model is not None:
+        for note in model.notes:
+            say(note)
+        if model.offsets_estimated:
+            say("time offsets: estimated for " + ", ".join(
+                problem.camera_ids[i] for i in range(problem.n_cameras) if model.free[i, 4]))
+    return dataclasses.replace(problem, rig=model)
+
+
+def records_changing_temperature(session) -> bool:
+    """Whether the session records a rig temperature that changes (by ≥ 0.05 K)."""
+    T = session.rig_temperature_c() if hasattr(session, "rig_temperature_c") else None
+    if T is None:
+        return False
+    return float(np.ptp(T)) >= 0.05
+
+
+def camera_result(problem, values, i: int, cov) -> dict | None:
+    """Camera i's rig terms at a solution (gtsam.Values): the model, the reference, each component's value
+    and σ (NaN: held) from its block ``cov`` of the joint covariance."""
+    if not problem.has_rig:
+        return None
+    rig = problem.rig
+    vec = vector_of(problem, values, i)
+    sig = np.full(N_COMPONENTS, np.nan)
+    if cov is not None:
+        sig[rig.free[i]] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return {"kind": rig.kind, "unit": rig.unit, "reference": rig.reference, "values": vec, "sigma": sig,
+            "free": rig.free[i].copy(), "prior_sigma": rig.prior_sigma[i].copy(), "covariance": cov}

@@ -12,6 +12,8 @@ shift); with the temperature model, the drift is tested against the temperature.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from factorgraph_cal.estimation import adequacy as aq
@@ -66,3 +68,28 @@ def positions_of(session, problem, f, night=None) -> list[dict]:
         return cv.per_position(problem, f, session, night)
     except (IndeterminateError, np.linalg.LinAlgError, RuntimeError):
         return []
+
+
+def verdict_json(session, problem, f, detections, say=None) -> dict:
+    """results.json's ``adequacy``: the verdict with its tests (adequacy_of) and each position calibrated
+    alone (positions_of), the night's parts started from one cross_validation.Night."""
+    say = say or (lambda m: None)
+    t = time.perf_counter()
+    night = cv.Night.of(problem, f)  # the parts' common start, made once
+    v = adequacy_of(session, problem, f, detections, say, night)
+    out = v.to_json()
+    out["positions"] = positions_of(session, problem, f, night)
+    say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; each of "
+        f"{len(out['positions'])} positions calibrated alone for the report; {time.perf_counter() - t:.1f} s)")
+    return out
+
+
+CHANGE_TESTS = ("time_structure", "time_drift", "cross-validation")
+
+
+def found_a_change(adequacy: dict | None) -> bool:
+    """Whether an inadequate verdict's failed tests say the calibration changes during the night."""
+    if not adequacy or adequacy["verdict"] != "inadequate":
+        return False
+    level = adequacy["level"]
+    return any(t["name"].startswith(CHANGE_TESTS) and t["log10_p_value"] < np.log10(level) for t in adequacy["tests"])

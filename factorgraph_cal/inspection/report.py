@@ -41,7 +41,8 @@ from factorgraph_cal.estimation.detections import (
 from factorgraph_cal.estimation import noise
 from factorgraph_cal.inspection import gyro as gyro_section
 from factorgraph_cal.io.atomic import staged_file
-from factorgraph_cal.io.results import ResultsError, family_lines, read_results, software_versions
+from factorgraph_cal.io.results import ResultsError, read_results, software_versions
+from factorgraph_cal.io.summary import family_lines
 
 REPORT_FILE = "report.html"
 STUDY_FIGURES = (("figure2", "study/figure2.png", "Figure 2 of the configuration study: per-star residual angles "
