@@ -124,7 +124,7 @@ def add_calibration_arguments(c) -> None:
                    help="the rig over the night: auto (default: temperature where the session records one that "
                         "changes, else constant unless the adequacy tests find a change, then time); constant; "
                         "temperature (F and each camera's orientation linear in the rig's temperature); time "
-                        "(the same, linear per hour)")
+                        "(the same, quadratic in time: per hour and per hour²)")
     c.add_argument("--time-offsets", choices=("auto", "estimate", "hold"), default="auto",
                    help="each non-reference camera's clock offset (mid-exposure − frame time): auto (default: "
                         "estimated on a night of ≥ 2 positions, where it is observable; held on one position), "

@@ -175,7 +175,7 @@ def covariates(session, problem, kind: str):
     t0 = times[int(order[len(order) // 2])]
     h = utc_seconds_since(times, [t0]) / 3600.0
     u = {(f, i): float(h[k]) for k, f in enumerate(used) for i in range(problem.n_cameras)}
-    return u, "h", t0, f"drift model: linear in time from t0 = {t0}, {float(h.min()):+.2f} … {float(h.max()):+.2f} h"
+    return u, "h", t0, f"drift model: quadratic in time from t0 = {t0}, {float(h.min()):+.2f} … {float(h.max()):+.2f} h"
 
 
 def for_problem(session, problem, kind: str, time_offsets: str = "auto") -> RigModel | None:
