@@ -32,7 +32,6 @@ import numpy as np
 from factorgraph_cal.estimation import chain_covariance as cc
 from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
-from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.estimation import stars as sm
 from factorgraph_cal.estimation.solve import (IndeterminateError,
                                               lm_step_outcome)
@@ -86,7 +85,8 @@ class Layout:
     @classmethod
     def of(cls, problem: gr.Problem, options: gr.GraphOptions) -> "Layout":
         keys = gr.camera_keys(problem, options)
-        nc = _NC + (rg.N_COMPONENTS if problem.has_rig else 0)
+        rig_cols = problem.rig.columns if problem.has_rig else ()
+        nc = _NC + len(rig_cols)
         dims = [3 if kind == "rot" else cm.CAMERA_MODEL.dim if kind == "p" else int(problem.rig.free[i].sum())
                 for i, kind, _ in keys]
         offsets = list(np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(int)) if keys else []
@@ -98,7 +98,7 @@ class Layout:
             elif kind == "p":
                 cols[i, 3:_NC] = np.arange(off, off + d)
             else:
-                cols[i, _NC + problem.rig.free_index(i)] = np.arange(off, off + d)
+                cols[i, [_NC + rig_cols.index(int(c)) for c in problem.rig.free_index(i)]] = np.arange(off, off + d)
         return cls(keys, dims, offsets, Mc, cols, nc)
 
 

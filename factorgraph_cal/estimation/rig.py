@@ -93,6 +93,12 @@ class RigModel:
     def free_index(self, i: int) -> np.ndarray:
         return np.flatnonzero(self.free[i])
 
+    @property
+    def columns(self) -> tuple:
+        """The components free in some camera: the rig's columns of the fast path's Jacobian (a held
+        component enters the equation but needs no column)."""
+        return tuple(int(c) for c in np.flatnonzero(self.free.any(axis=0)))
+
     def initial(self, i: int) -> np.ndarray:
         return self.prior[i, self.free[i]].astype(float)
 

@@ -98,7 +98,8 @@ class StarArrays:
         self.frame_block_start = np.searchsorted(self.block_frame[self.frame_perm], np.arange(problem.n_frames))
         # a changing rig (rig.py): its covariate per block and star, and its columns in the Jacobian
         self.rig = problem.rig if problem.has_rig else None
-        self.n_rig = rg.N_COMPONENTS if self.rig is not None else 0
+        self.rig_columns = self.rig.columns if self.rig is not None else ()  # the rig's Jacobian columns
+        self.n_rig = len(self.rig_columns)
         if self.rig is not None:
             fn = problem.frame_numbers
             self.block_u = np.array([self.rig.u.get((int(fn[n]), i), 0.0) for (n, i) in self.keys], dtype=float)
@@ -133,11 +134,11 @@ class StarArrays:
         """∂e/∂(rig vector) (R, 2, rig.N_COMPONENTS) at ``st`` (unwhitened; every component, free or not)."""
         has_t = st.t_rad is not None
         nl, dim = (5 if has_t else 3), CAMERA_MODEL.dim
-        X = np.empty((len(self), 2, nl + 3 + dim + self.n_rig + 1))
-        self._evaluate(st, X)
-        return X[:, :, nl + 3 + dim:nl + 3 + dim + self.n_rig].copy()
+        X = np.empty((len(self), 2, nl + 3 + dim + rg.N_COMPONENTS + 1))
+        self._evaluate(st, X, rig_columns=tuple(range(rg.N_COMPONENTS)))
+        return X[:, :, nl + 3 + dim:nl + 3 + dim + rg.N_COMPONENTS].copy()
 
-    def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None):
+    def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None, rig_columns=None):
         """Residuals (R, 2); with ``X`` (R, 2, nl + 3 + dim + 1) also the Jacobians written into its
         columns ``[J_a | J_t | J_b | J_p | −r]`` (nl = 3 or 5 with image motion, dim the camera model's),
         whitened by ``w`` when given (a star behind the camera gets weight 0 and zero rows).  The camera
@@ -195,15 +196,19 @@ class StarArrays:
             jr = j + CAMERA_MODEL.dim
             F_cam = st.p[self.cam, 0]
             w_cam = np.einsum("gji,j->gi", Mg, rig.w_sky)[self.block]  # the sky's rate in camera axes
+            cols = self.rig_columns if rig_columns is None else rig_columns  # only the free components'
+            u = self.u
             for r in (0, 1):
                 dF = Xt[j, r].copy()
-                Xt[jr, r] = dF * F_cam * 1e-6 * self.u
                 Xt[j, r] = dF * scale_F
                 Jb = Xt[nl:nl + 3, r]
-                Xt[jr + 1:jr + 4, r] = Jb * self.u
-                Xt[jr + 4, r] = -(Jb[0] * w_cam[:, 0] + Jb[1] * w_cam[:, 1] + Jb[2] * w_cam[:, 2])
-                Xt[jr + 5, r] = Xt[jr, r] * self.u  # the quadratic terms: the linear ones' columns times u
-                Xt[jr + 6:jr + 9, r] = Xt[jr + 1:jr + 4, r] * self.u
+                for k, c in enumerate(cols):  # [a, b_x, b_y, b_z, δ, a2, b2_x, b2_y, b2_z] (the quadratic: × u again)
+                    if c in (0, 5):
+                        Xt[jr + k, r] = dF * F_cam * 1e-6 * (u if c == 0 else u * u)
+                    elif c == 4:
+                        Xt[jr + k, r] = -(Jb[0] * w_cam[:, 0] + Jb[1] * w_cam[:, 1] + Jb[2] * w_cam[:, 2])
+                    else:
+                        Xt[jr + k, r] = Jb[(c - 1) % 5] * (u if c < 4 else u * u)
         if w is None:
             Xt[-1] = 0.0
         else:
