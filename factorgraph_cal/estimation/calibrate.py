@@ -404,27 +404,6 @@ def _family_results(f: Fit, order: np.ndarray) -> list:
     return out
 
 
-def _describe_key(problem: gr.Problem, key: int, families=()) -> str:
-    """What a graph key stands for, in the session's terms (frame numbers, camera ids, family variables)."""
-    s = gtsam.Symbol(key)
-    kind, j = chr(s.chr()), int(s.index())
-    cid, I = problem.camera_ids, problem.n_cameras
-    for fam in families:
-        for v in fam.variables(problem, gr.GraphOptions()):
-            if v.key == key:
-                return f"the variable {v.name} of the {fam.name} family"
-    if kind == "a" and j < problem.n_frames:
-        return f"the attitude of frame {int(problem.frame_numbers[j])}"
-    if kind == "c" and j < I:
-        return f"the orientation of camera {cid[j]}"
-    if kind == "k" and j < I:
-        return f"the intrinsics of camera {cid[j]}"
-    if kind == "t" and gr.tilt_block(problem, key)[0] < problem.n_frames:
-        n, i = gr.tilt_block(problem, key)
-        return f"the image motion of frame {int(problem.frame_numbers[n])}, camera {cid[i]}"
-    return f"variable {gtsam.DefaultKeyFormatter(key)}"
-
-
 def calibrate(session, options: Options = Options(), say=None) -> Calibration:
     """Calibrate a session (see the module docstring); a singular system is a CalibrationError that
     names the frame or camera whose variable the stars do not determine."""
@@ -448,7 +427,7 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
         return c
     except IndeterminateError as exc:
         if problem_box and exc.key is not None and options.mode == "joint":
-            what = _describe_key(problem_box[0], exc.key, options.families)
+            what = gr.describe_key(problem_box[0], exc.key, options.families)
         else:  # the sequential mode's first step numbers its variables per camera
             what = f"variable {gtsam.DefaultKeyFormatter(exc.key)}" if exc.key is not None else "a variable"
         raise CalibrationError(

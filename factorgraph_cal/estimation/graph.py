@@ -396,3 +396,26 @@ def key_scale_rad(problem: Problem, key: int, dim: int, family_scales: dict | No
         return np.ones(dim)
     i = sym.index()
     return cm.CAMERA_MODEL.convergence_scale(problem.prior_p[i], problem.pixel_size_mm[i], problem.sensor_px[i])
+
+
+def describe_key(problem: Problem, key: int, families=()) -> str:
+    """What a graph key stands for, in the session's terms (frame numbers, camera ids, family variables)."""
+    s = gtsam.Symbol(key)
+    kind, j = chr(s.chr()), int(s.index())
+    cid, I = problem.camera_ids, problem.n_cameras
+    for fam in families:
+        for v in fam.variables(problem, GraphOptions()):
+            if v.key == key:
+                return f"the variable {v.name} of the {fam.name} family"
+    if kind == "a" and j < problem.n_frames:
+        return f"the attitude of frame {int(problem.frame_numbers[j])}"
+    if kind == "c" and j < I:
+        return f"the orientation of camera {cid[j]}"
+    if kind == "k" and j < I:
+        return f"the intrinsics of camera {cid[j]}"
+    if kind == "h" and j < I:
+        return f"the change with temperature or time, or the clock offset, of camera {cid[j]}"
+    if kind == "t" and tilt_block(problem, key)[0] < problem.n_frames:
+        n, i = tilt_block(problem, key)
+        return f"the image motion of frame {int(problem.frame_numbers[n])}, camera {cid[i]}"
+    return f"variable {gtsam.DefaultKeyFormatter(key)}"
