@@ -134,10 +134,10 @@ class VirtualCamera:
     detections: rs.DetectionTable | None = None  # the calibration's record (residuals.csv), None if not there
     session_name: str = ""  # the calibrated session
     session_date: str | None = None  # its UTC date (from the record), None when unknown
-    rig: dict | None = None  # a changing rig (rig.py): kind, unit, reference, w_sky, values {id: [a, b, δ]}, by_frame
+    rig: dict | None = None  # a changing rig (rig.py): kind, unit, reference, w_sky, values {id: rig vector}, by_frame
 
     def rig_vector(self, camera_id: str) -> np.ndarray:
-        """Camera ``camera_id``'s rig vector [a, b_x, b_y, b_z, δ] (zeros for a constant rig)."""
+        """Camera ``camera_id``'s rig vector [a, b_x, b_y, b_z, δ, a2, b2_x, b2_y, b2_z] (zeros for a constant rig)."""
         if self.rig is None or camera_id not in self.rig["values"]:
             return np.zeros(rg.N_COMPONENTS)
         return self.rig["values"][camera_id]

@@ -4,7 +4,7 @@ evaluated on them in one numpy pass (the fast path's residuals and Jacobians; me
     v_j = R_enu_vf,nᵀ s_enu,j,   s_j = R_vf_cam,iᵀ v_j,   o_j = s_j + [t_g, 0] × s_j,
     e_j = m(x_j, y_j; p_i) − q(o_j; p_i)                                   (px; camera.CAMERA_MODEL)
 
-and, with a changing rig (rig.py; covariate u of the block, camera i's ``[a, b, δ]``):
+and, with a changing rig (rig.py; covariate u of the block, camera i's ``[a, b, δ, a2, b2]``):
 ``s_j = (Exp(δ_i w_sky)ᵀ R_enu_vf,n R_vf_cam,i Exp(b_i u + b2_i u²))ᵀ s_enu,j`` and
 ``F → F (1 + 1e-6 (a_i u + a2_i u²))``.
 """
