@@ -6,22 +6,24 @@ written as residuals.csv; ``fgcal report`` and the recording read it, nothing re
 
 from __future__ import annotations
 
+import json
+import sys
 import time
 from contextlib import ExitStack
 from pathlib import Path
 
 from factorgraph_cal.analysis.virtual_camera import attitude_accuracy
-from factorgraph_cal.cli.common import EXIT_OK, _count, _kept_note, _say, printable
+from factorgraph_cal.cli.common import EXIT_FAILURE, EXIT_OK, _count, _kept_note, _say, printable
 from factorgraph_cal.estimation.calibrate import Options, calibrate
 from factorgraph_cal.inspection import files as inspection  # residuals.csv, report.html, the --rrd recording
 from factorgraph_cal.inspection import gyro, report, viz
-from factorgraph_cal.estimation.detections import MISIDENTIFIED_DEG
 from factorgraph_cal.io.atomic import (
     refuse_input_overlap,
     staged_file,
 )
 from factorgraph_cal.io.outputs import OutputDir
 from factorgraph_cal.io.results import calibration_files, results_dict
+from factorgraph_cal.io.summary import left_out_text
 from factorgraph_cal.runs.batch import load_for_calibration
 
 
@@ -46,14 +48,15 @@ OUTPUT_FILES = ("results.json", "summary.txt", "camchain.yaml", "log.txt", "resi
                 "report.html")  # gyro_residuals.csv: a session with an IMU only
 
 
-def _record_line(table) -> str:
-    """The detection record in one line: rows per status (a misidentified star's catalog direction lies
-    more than MISIDENTIFIED_DEG from its detection)."""
-    counts = table.counts()
-    text = ", ".join(f"{n} {s.replace('_', ' ')}" for s, n in counts.items())
-    mis = "misidentified" in counts
-    note = f" (catalog star > {MISIDENTIFIED_DEG:g}° from its detection: a wrong id)" if mis else ""
-    return f"detections: {text}{note}"
+def _record_line(cal) -> str:
+    """The detection record in one line, in the summary's counts (io/summary.py star_accounting): used at
+    full weight, and the rest by why."""
+    acc = cal.detections.accounting()
+    res = {"excluded": {"beyond_zenith_limit": [], "duplicate_star_ids": []}, "n_observations": cal.n_observations,
+           "n_outliers": len(cal.outliers), "detections": acc}
+    mis, in_fit = acc["by_status"].get("misidentified", 0), acc["misidentified_in_fit"]
+    note = f" (of the misidentified, {mis - in_fit} left out before the fit, {in_fit} in it)" if mis else ""
+    return f"detections: {left_out_text(res)}{note}"
 
 
 def cmd_calibrate(args) -> int:
@@ -78,7 +81,7 @@ def cmd_calibrate(args) -> int:
         say(f"calibrating {session.name!r}: {_count(len(session.cameras), 'camera')}, "
             f"{_count(len(session.frames), 'frame')} ({opts.mode}, {opts.model} model)")
         cal = calibrate(session, opts, say=say)
-        say(_record_line(cal.detections))
+        say(_record_line(cal))
         if all(c.estimated for c in cal.cameras):  # the summary opens with the virtual camera's accuracy
             cal.virtual_camera = attitude_accuracy(results_dict(cal), session, cal.detections)
         files = calibration_files(cal)
@@ -97,6 +100,20 @@ def cmd_calibrate(args) -> int:
           f"(calibration {cal.seconds:.1f} s, total {time.perf_counter() - t0:.1f} s after start-up)")
     if args.rrd is not None and not rrd_inside:
         print(f"wrote {args.rrd}")
+    return _strict_exit(args, json.loads(files["results.json"]))
+
+
+def _strict_exit(args, res: dict) -> int:
+    """``--strict``: exit 1 (after writing everything) for a calibration that did not converge or that the
+    verdict finds inadequate; NOT TESTED (too few stars for the tests) passes."""
+    if not getattr(args, "strict", False):
+        return EXIT_OK
+    wrong = ([] if res.get("converged", True) else ["not converged"]) + (
+        ["inadequate"] if (res.get("adequacy") or {}).get("verdict") == "inadequate" else [])
+    if wrong:
+        print(f"fgcal: --strict: the calibration is {' and '.join(wrong)} (see the summary's verdict); exit 1",
+              file=sys.stderr)
+        return EXIT_FAILURE
     return EXIT_OK
 
 

@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-report", action="store_true", help="do not write OUT/report.html (fgcal report OUT later)")
     c.add_argument("--rrd", type=Path, metavar="FILE",
                    help="also save a rerun recording of the residuals (e.g. OUT/session.rrd; fgcal view OUT)")
+    c.add_argument("--strict", action="store_true",
+                   help="for scripts: exit 1 (outputs still written) when the calibration did not converge or "
+                        "its verdict is inadequate")
     add_quiet_argument(c)
 
     rp = _command(sub, "report", cmd_report, "write report.html of a calibration output directory",

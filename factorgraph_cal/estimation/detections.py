@@ -122,6 +122,15 @@ class DetectionTable:
         """Rows per status, in the order of STATUSES, the statuses present only."""
         return {s: int(np.sum(self.status == s)) for s in STATUSES if np.any(self.status == s)}
 
+    def accounting(self) -> dict:
+        """results.json's ``detections``: the identified detections, the rows per status, and how many of
+        the misidentified ones the fit kept (at the robust loss's weight; the others it left out, beyond the
+        zenith limit or as duplicates) — the one set of counts the summary, the report and the progress
+        line give (io/summary.py ``star_accounting``)."""
+        mis = self.status == "misidentified"
+        return {"identified": len(self), "by_status": self.counts(),
+                "misidentified_in_fit": int(np.sum(mis & np.isfinite(self.weight)))}
+
     def to_csv(self) -> str:
         buf = io.StringIO(newline="")
         w = csv.writer(buf, lineterminator="\n")

@@ -467,8 +467,10 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
             break
     if not converged:
         warnings.warn(CalibrationWarning(
-            f"{label}: the outer loop stopped at its limit of {max_outer} rounds before it settled ({unsettled} in "
-            "the last round, against 0.1 % to stop); the result is reported with \"converged\": false"), stacklevel=3)
+            f"{label}: the outer loop stopped after {rounds} rounds, at its limit of {max_outer} rounds per noise "
+            f"phase{' (one noise level, then by brightness)' if bn_wanted else ''}, before it settled ({unsettled} in "
+            "the last round, against 0.1 % to stop); the result is reported with \"converged\": false (the "
+            "summary's verdict says what to do)"), stacklevel=3)
     # the final solve at the final weights and noise levels gives the covariance and σ̂²
     reweight()
     total_iter += path.solve(star_scale(), sigma_c, family_scales)

@@ -42,7 +42,7 @@ from factorgraph_cal.estimation import noise
 from factorgraph_cal.inspection import gyro as gyro_section
 from factorgraph_cal.io.atomic import staged_file
 from factorgraph_cal.io.results import ResultsError, read_results, software_versions
-from factorgraph_cal.io.summary import family_lines
+from factorgraph_cal.io.summary import family_lines, fit_stars_text, left_out_text
 
 REPORT_FILE = "report.html"
 STUDY_FIGURES = (("figure2", "study/figure2.png", "Figure 2 of the configuration study: per-star residual angles "
@@ -467,10 +467,11 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
     thr = res.get("robust_threshold_px")
     sc = res.get("image_motion_sigma_arcsec")
     ex = res["excluded"]
+    counted = res if res.get("detections") else {**res, "detections": table.accounting()}  # the summary's counts
     H.append('<table id="summary">')
     for k, v in (("mode", res["mode"]), ("astrometry model", res["model"]), ("intrinsics", res["intrinsics"]),
                  ("reference camera", res["reference_camera"]), ("refraction", res.get("refraction", True)),
-                 ("stars used", res["n_observations"]), ("down-weighted (outliers)", res["n_outliers"]),
+                 ("stars", left_out_text(counted)), ("in the fit", fit_stars_text(counted)),
                  ("robust threshold", "off" if thr is None else f"{thr:.4f} px"),
                  ("image motion σ_c", "not modelled" if sc is None else f"{sc:.3f}″"),
                  ("sigma0", f"{res['sigma0']:.4f}"), ("variance factor", f"{res['variance_factor']:.4f}"),
@@ -482,8 +483,8 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
                               f"{len(ex['frames_with_too_few_stars'])} frames with too few stars, "
                               f"{ex['unidentified_detections']} unidentified detections, cameras without stars: "
                               f"{', '.join(ex['cameras_without_stars']) or 'none'}"),
-                 ("detections by status", ", ".join(f"{n} {st.replace('_', ' ')}"
-                                                     for st, n in table.counts().items()))):
+                 ("detections by status (residuals.csv)", ", ".join(f"{n} {st.replace('_', ' ')}"
+                                                                    for st, n in table.counts().items()))):
         H.append(f'<tr><th class="l">{e(k)}</th><td class="l">{e(v)}</td></tr>')
     H.append("</table>")
 

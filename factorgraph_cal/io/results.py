@@ -119,6 +119,8 @@ def results_dict(cal) -> dict:
         },
         "earth_orientation": cal.eop,
         "iterations": cal.iterations,
+        "detections": cal.detections.accounting() if getattr(cal, "detections", None) is not None else None,
+        "outer_round_limit": cal.options.max_outer,  # per noise phase (estimator.py), for NOT CONVERGED's advice
         "converged": bool(cal.converged),  # every outer loop settled before its limit (else a warning said what moved)
         "residual_rms_before_px": cal.residual_rms_before_px,
         "residual_rms_after_px": cal.residual_rms_after_px,

@@ -73,22 +73,100 @@ def _accuracy_lines(res: dict) -> list[str]:
     return L
 
 
+_REASONS = (("misidentified", "misidentified (wrong ids: the catalog star > 1° from its detection)", "misidentified"),
+            ("outlier", "outliers (down-weighted by the robust loss)", "outliers"),
+            ("beyond_zenith", "beyond the zenith limit", "beyond the zenith limit"),
+            ("duplicate_id", "duplicate ids", "duplicate ids"),
+            ("frame_excluded", "in frames left out", "in frames left out"),
+            ("camera_excluded", "of cameras left out", "of cameras left out"))
+
+
+def star_accounting(res: dict) -> dict:
+    """The one set of star counts that the summary, the report, the progress line and the README give:
+    ``identified`` detections, ``used`` at full weight, ``reasons`` {status: count} of the rest, ``in_fit``
+    (the stars the fit saw), ``down_weighted`` (those of them below full weight) and ``misidentified_in_fit``.
+    From results.json's ``detections`` (the detection record), else (an older results.json) from its
+    counts alone."""
+    ex = res["excluded"]
+    n_fit, n_down = int(res["n_observations"]), int(res["n_outliers"])
+    det = res.get("detections")
+    if det:
+        by = {k: int(v) for k, v in det["by_status"].items()}
+        mis_fit = int(det.get("misidentified_in_fit", 0))
+        return {"identified": int(det["identified"]), "used": by.get("used", 0),
+                "reasons": {k: by[k] for k, _, _ in _REASONS if by.get(k)}, "in_fit": n_fit,
+                "down_weighted": n_down, "misidentified_in_fit": mis_fit}
+    reasons = {"outlier": n_down, "beyond_zenith": len(ex["beyond_zenith_limit"]),
+               "duplicate_id": len(ex["duplicate_star_ids"])}
+    reasons = {k: v for k, v in reasons.items() if v}
+    return {"identified": n_fit + reasons.get("beyond_zenith", 0) + reasons.get("duplicate_id", 0),
+            "used": n_fit - n_down, "reasons": reasons, "in_fit": n_fit, "down_weighted": n_down,
+            "misidentified_in_fit": 0}
+
+
+def left_out_text(res: dict, short: bool = False) -> str:
+    """"7870 of 7912 stars used at full weight; 42 left out or down-weighted: 40 misidentified …, 2 outliers …"."""
+    a = star_accounting(res)
+    rest = a["identified"] - a["used"]
+    text = f"{a['used']} of {a['identified']} stars used at full weight"
+    if not rest:
+        return text + ", none left out"
+    words = {k: (s if short else w) for k, w, s in _REASONS}
+    return text + f"; {rest} left out or down-weighted: " + ", ".join(
+        f"{n} {words[k]}" for k, n in a["reasons"].items())
+
+
+def fit_stars_text(res: dict) -> str:
+    """The stars line's counts, in the same terms: in the fit, and which of them the robust loss down-weighted."""
+    a = star_accounting(res)
+    out = a["identified"] - a["in_fit"]
+    head = f"{_count(a['in_fit'], 'star')} in the fit" + (f" ({out} of the {a['identified']} left out)" if out else "")
+    mis, down = a["misidentified_in_fit"], a["down_weighted"]
+    split = (f": {mis} misidentified, {down - mis} outlier{'' if down - mis == 1 else 's'}" if mis and down else "")
+    return f"{head}, {down} down-weighted by the robust loss{split}"
+
+
+SIGMA0_NOTE = ("sigma0: the stars' noise in units of the session's centroid_sigma_px (0.1 px when absent): 1 as "
+               "stated, > 1 noisier, < 1 better; the covariances use the estimated noise either way")
+
+
+def converged_advice(res: dict) -> str:
+    """What NOT CONVERGED means, its limit, and what to do."""
+    limit = res.get("outer_round_limit") or 15
+    return (f"  NOT CONVERGED: the outer loop (noise estimation and robust reweighting) stopped at its limit of "
+            f"{limit} rounds per noise phase (one noise level, then by brightness) before it settled; log.txt's "
+            "last 'outer' rounds show what still moved. The numbers below are the last round's: usable when those "
+            "changes are small. What to do: look at report.html for a camera or frames that do not fit; try "
+            "--noise-model single, a fixed --robust THRESH_PX, or --no-robust; fgcal calibrate --strict exits 1 here")
+
+
 def verdict_lines(res: dict) -> list[str]:
-    """The adequacy verdict in words: does the model explain the night's data to their noise?"""
+    """The one verdict line a newcomer reads first — converged or not, the adequacy verdict, the residuals
+    against the stated noise, the stars left out and why — then, when something is wrong, what to do."""
     ad = res.get("adequacy")
+    conv = res.get("converged", True)
+    state = "converged" if conv else "NOT CONVERGED"
+    sigma0 = f"residuals {res['sigma0']:.2f}× the stated centroid noise (sigma0)"
+    stars = left_out_text(res, short=True)
     if not ad:
-        return []
-    if not ad["tests"]:
-        return ["verdict: NOT TESTED — the night has too few stars for the adequacy tests (each camera needs 50 "
-                "over its sensor and in time, each half of the night 100): the mapping accuracy below holds only "
-                "if the model is right"]
-    if ad["verdict"] == "adequate":
-        return [f"verdict: ADEQUATE — the model explains the residuals to their noise ({len(ad['tests'])} tests: "
-                "the residuals over each sensor and in time, and the night's halves calibrated apart)"]
-    return [f"verdict: INADEQUATE — {ad['advice']}",
-            "  the mapping accuracy below holds only inside the model; tests that failed: " + ", ".join(
-                f"{t['name']}{' ' + t['camera'] if t.get('camera') and t['camera'] not in t['name'] else ''} "
-                f"(χ² {t['statistic']:.0f} on {t['dof']})" for t in ad["tests"] if t["log10_p_value"] < np.log10(ad["level"]))]
+        word, why = "NOT TESTED", "no adequacy tests were made"
+    elif not ad["tests"]:
+        word, why = "NOT TESTED", ("the night has too few stars for the adequacy tests (each camera needs 50 over "
+                                   "its sensor and in time, each half of the night 100): the mapping accuracy "
+                                   "below holds only if the model is right")
+    elif ad["verdict"] == "adequate":
+        word, why = "ADEQUATE", f"the model explains the residuals to their noise ({len(ad['tests'])} tests pass)"
+    else:
+        failed = [t for t in ad["tests"] if t["log10_p_value"] < np.log10(ad["level"])]
+        word, why = "INADEQUATE", f"{len(failed)} of {len(ad['tests'])} tests fail: {ad['advice']}"
+    L = [f"verdict: {word}, {state} — {why}; {sigma0}; {stars}"]
+    if ad and ad["tests"] and ad["verdict"] != "adequate":
+        L.append("  the mapping accuracy below holds only inside the model; tests that failed: " + ", ".join(
+            f"{t['name']}{' ' + t['camera'] if t.get('camera') and t['camera'] not in t['name'] else ''} "
+            f"(χ² {t['statistic']:.0f} on {t['dof']})" for t in ad["tests"] if t["log10_p_value"] < np.log10(ad["level"])))
+    if not conv:
+        L.append(converged_advice(res))
+    return L
 
 
 def rig_lines(res: dict) -> list[str]:
@@ -144,9 +222,9 @@ def summary_text(res: dict) -> str:
     sc = res["image_motion_sigma_arcsec"]
     motion = ("not estimable with one camera (it moves with the frame's attitude)" if sc is None and
               len(res["cameras"]) == 1 else "not modelled" if sc is None else f"{sc:.3f}″")
-    L.append(f"{_count(res['n_observations'], 'star')}, {res['n_outliers']} down-weighted (robust threshold {thr}), "
-             f"sigma0 {res['sigma0']:.4f}, image motion σ_c {motion}, {_count(res['iterations'], 'LM iteration')}"
-             + ("" if res.get("converged", True) else " — NOT CONVERGED: the outer loop stopped at its limit"))
+    L.append(f"{fit_stars_text(res)} (robust threshold {thr}), sigma0 {res['sigma0']:.4f}, image motion σ_c "
+             f"{motion}, {_count(res['iterations'], 'LM iteration')}"
+             + ("" if res.get("converged", True) else " — NOT CONVERGED (see the verdict)"))
     L.append(f"residual RMS per axis: {res['residual_rms_before_px']:.4f} px before, "
              f"{res['residual_rms_after_px']:.4f} px after")
     L.extend(_noise_lines(res))
@@ -178,7 +256,7 @@ def summary_text(res: dict) -> str:
             f"{k} {v:.4f} px" for k, v in res["intrinsic_step_rms_px"].items()))
     ex = res["excluded"]
     L.append("")
-    L.append(f"excluded: {_count(len(ex['beyond_zenith_limit']), 'star')} beyond the zenith limit, "
+    L.append(f"excluded before the fit: {_count(len(ex['beyond_zenith_limit']), 'star')} beyond the zenith limit, "
              f"{_count(len(ex['duplicate_star_ids']), 'duplicate id')}, "
              f"{_count(len(ex['frames_with_too_few_stars']), 'frame')} with too few stars, "
              + (f"{_count(len(ex['frames_all_stars_rejected']), 'frame')} whose every star was rejected "
@@ -196,6 +274,7 @@ def summary_text(res: dict) -> str:
     L.append("mapping ±″: RMS over the sensor of the direction error that the joint covariance implies, "
              "with the rotation common to all cameras (VF) removed; held: a value held, not estimated (or VF's "
              "definition, the reference camera's orientation)")
+    L.append(SIGMA0_NOTE)
     return "\n".join(L) + "\n"
 
 
