@@ -331,3 +331,78 @@ def test_esa_frames_from_fits_with_headers_to_a_calibration(tmp_path, capsys):
     arcsec_per_px = 6.9e-3 / cam["focal_length_mm"] * 180 / np.pi * 3600
     assert abs(cam["focal_length_mm"] / 35.3 - 1) <= 0.01
     assert cam["residual_rms_px"] * arcsec_per_px <= 5.0
+
+
+# ============================================================================ issue 30: nothing lost, headers judged
+
+
+def _links_and_bytes(folder):
+    """name → (link target or None, bytes read through it) of every entry of ``folder``."""
+    return {p.name: (os.readlink(p) if p.is_symlink() else None, p.read_bytes()) for p in sorted(folder.iterdir())}
+
+
+def test_sources_that_are_links_into_the_output_are_refused(tmp_path, capsys):
+    """Issue 30 item 1: source images that are links to (or through) the output's own images are refused
+    before anything is written, in both modes; the output's copies and the links stay readable."""
+    src = tmp_path / "src"
+    for k in range(3):
+        _fits(src / f"{k}.fits", {"DATE-OBS": f"2023-10-03T20:15:{10 * k:02d}", **OPTICS, **SITE}, value=100 + k)
+    out = tmp_path / "A"
+    assert main(["init", str(out), "--camera", f"cam1={src}", "--copy", "--quiet"]) == 0
+    s3 = tmp_path / "s3"
+    s3.mkdir()
+    for p in sorted((out / "images" / "cam1").iterdir()):
+        (s3 / p.name).symlink_to(p)
+    before_out, before_s3 = helpers.tree(out), _links_and_bytes(s3)
+    capsys.readouterr()
+    for mode in ("--link", "--copy"):
+        assert main(["init", str(out), "--camera", f"cam1={s3}", mode, "--quiet"]) == 2
+        _one_line_error(capsys, "s3/000000.fits", "is a link to", str(out / "images" / "cam1" / "000000.fits"),
+                        "inputs are never modified")
+        assert helpers.tree(out) == before_out and _links_and_bytes(s3) == before_s3
+    # a link to a link of a linked session: reached through the output, refused too
+    linked = tmp_path / "L"
+    assert main(["init", str(linked), "--camera", f"cam1={src}", "--quiet"]) == 0
+    s4 = tmp_path / "s4"
+    s4.mkdir()
+    for p in sorted((linked / "images" / "cam1").iterdir()):
+        (s4 / p.name).symlink_to(p)
+    before = helpers.tree(linked)
+    assert main(["init", str(linked), "--camera", f"cam1={s4}", "--quiet"]) == 2
+    _one_line_error(capsys, "s4/000000.fits", "reached through the link")
+    assert helpers.tree(linked) == before
+    assert [v[1][-2880:] for v in _links_and_bytes(s4).values()] == [
+        (src / f"{k}.fits").read_bytes()[-2880:] for k in range(3)]
+
+
+def test_a_refused_init_leaves_the_earlier_sessions_links(tmp_path, capsys, monkeypatch):
+    """Issue 30 item 2: everything is decided before the earlier run's links are removed; a commit refused
+    after that (a file changed meanwhile) puts them back."""
+    src = tmp_path / "src"
+    for k in range(3):
+        _fits(src / f"{k}.fits", {"DATE-OBS": f"2023-10-03T20:15:{10 * k:02d}", **OPTICS, **SITE}, value=100 + k)
+    out = tmp_path / "L"
+    args = ["init", str(out), "--camera", f"cam1={src}", "--quiet"]
+    assert main(args) == 0
+    mine = out / "images" / "cam1" / "000001.fits"
+    mine.unlink()
+    mine.write_bytes((src / "1.fits").read_bytes())  # the user's own copy in place of one link
+    before = helpers.tree(out)
+    capsys.readouterr()
+    for extra in (["--copy"], []):
+        assert main(args + extra) == 2
+        _one_line_error(capsys, str(mine), "refusing to overwrite it")
+        assert helpers.tree(out) == before
+    # refused inside the commit itself (after the links were removed): the links are made again
+    mine.unlink()
+    assert main(args) == 0
+    before = helpers.tree(out)
+    from factorgraph_cal.io import outputs
+
+    def refuse(self, **kw):
+        raise outputs.OutputPathError(f"{self.path / 'session.toml'}: changed while this run was working")
+    monkeypatch.setattr(outputs.OutputDir, "commit", refuse)
+    assert main(args + ["--copy"]) == 2
+    _one_line_error(capsys, "changed while this run was working")
+    assert helpers.tree(out) == before
+    assert all((out / "images" / "cam1" / f"{k:06d}.fits").is_symlink() for k in range(3))

@@ -285,3 +285,50 @@ def refuse_input_overlap(out, inputs, what: str = "output", replaced_whole: bool
         if replaced_whole and any(o in d.parents for d in qs for o in outs):
             raise OutputPathError(f"{out}: the {what} contains the input {p}; inputs are never modified — "
                                   "choose an output that does not hold it (-o)")
+
+
+def link_chain(path, max_links: int = 40) -> tuple[list[str], str]:
+    """(every symbolic link met on the way from ``path`` to what it names, each as the absolute path it
+    was met at; that final real path). A link loop or a chain longer than ``max_links`` is ELOOP."""
+    met: list[str] = []
+    todo = [c for c in os.path.abspath(path).split("/") if c]
+    cur = "/"
+    while todo:
+        c = todo.pop(0)
+        if c in ("", "."):
+            continue
+        if c == "..":
+            cur = os.path.dirname(cur)
+            continue
+        nxt = os.path.join(cur, c)
+        if not os.path.islink(nxt):
+            cur = nxt
+            continue
+        met.append(nxt)
+        if len(met) > max_links:
+            raise OSError(errno.ELOOP, "too many levels of symbolic links", str(path))
+        target = os.readlink(nxt)
+        if target.startswith("/"):
+            cur = "/"
+        todo = [t for t in target.split("/") if t] + todo
+    return met, cur
+
+
+def refuse_files_inside(out, files, what: str) -> None:
+    """Raise OutputPathError when one of ``files`` (inputs) is inside ``out`` or reaches it through a
+    symbolic link anywhere on its way: replacing ``out`` would replace the input (a link into an earlier
+    session's images would be left pointing at itself)."""
+    roots = {os.path.realpath(out), os.path.abspath(out)}
+    inside = lambda p: any(p == r or p.startswith(r.rstrip("/") + "/") for r in roots)  # noqa: E731
+    for f in files:
+        try:
+            met, real = link_chain(f)
+        except OSError as exc:
+            raise OutputPathError(f"{f}: {exc.strerror}; expected an image file") from None
+        hit = next((p for p in [*met, real] if inside(p)), None)
+        if hit is not None:
+            via = ("lies" if not met else f"is a link to {real}," if hit == real
+                   else f"is reached through the link {hit},")
+            raise OutputPathError(f"{f}: {via} inside the {what} {out}; writing {out} would replace it "
+                                  "(inputs are never modified) — copy the images out of it first, or choose "
+                                  "another output")

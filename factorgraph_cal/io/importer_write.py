@@ -20,10 +20,10 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 import tomlkit
 
-from factorgraph_cal.io.atomic import OutputPathError, _inside, safe_relpath
+from factorgraph_cal.io.atomic import OutputPathError, _inside, refuse_files_inside, safe_relpath
 from factorgraph_cal.io.importer import FrameSet, ImageInfo, SiteGuess, _number, site_from_header, us_to_iso
 from factorgraph_cal.io.model import SESSION_FORMAT, Camera, Frames, NominalOrientation, Session, Site, Weather
-from factorgraph_cal.io.outputs import OutputDir
+from factorgraph_cal.io.outputs import JOURNAL, OutputDir
 from factorgraph_cal.io.session import read_session, write_session_files
 from factorgraph_cal.io.tables import SessionError, SessionWarning
 
@@ -303,16 +303,25 @@ def _previous_links(od: OutputDir) -> dict:
                               "yourself, or choose another") from None
 
 
-def _remove_links(root: Path, links: dict) -> None:
-    """Remove the links of ``links`` (rel → target) that still point at their target; never follow one."""
+def _is_our_link(root: Path, rel: str, target: str) -> bool:
+    p = _inside(root, PurePosixPath(rel), make_parents=False)
+    return os.path.islink(p) and os.readlink(p) == target
+
+
+def _remove_links(root: Path, links: dict) -> list[str]:
+    """Remove the links of ``links`` (rel → target) that still point at their target; never follow one.
+    Returns the names removed."""
+    removed = []
     for rel, target in links.items():
         p = _inside(root, PurePosixPath(rel), make_parents=False)
-        if os.path.islink(p) and os.readlink(p) == target:
+        if _is_our_link(root, rel, target):
             os.unlink(p)
+            removed.append(rel)
             d = p.parent
             while d != root and d.is_dir() and not d.is_symlink() and not os.listdir(d):
                 os.rmdir(d)
                 d = d.parent
+    return removed
 
 
 def _make_links(root: Path, links: dict) -> None:
@@ -329,6 +338,7 @@ def write_init_session(out, plan: Plan, *, link: bool = True, header: str = "", 
     targets) or copied; the staged session is read back with read_session before the commit (any warning
     is an error there: the written session must be clean). Returns the session read from ``out``."""
     s = plan.session
+    refuse_files_inside(out, sorted(s.images.values()), "session")
     links = {_image_rel(c, f, p): os.path.abspath(p) for (c, f), p in sorted(s.images.items())}
     with OutputDir(out, "session", say=say) as od:
         write_session_files(replace(s, images={}) if link else s, od)
@@ -351,15 +361,23 @@ def write_init_session(out, plan: Plan, *, link: bool = True, header: str = "", 
         if back.site != s.site or back.cameras != s.cameras or back.frames.time_utc != s.frames.time_utc:
             raise SessionError(Path(out) / "session.toml", "", "the session read back differs from the one planned "
                                                                "(a bug of fgcal init)")
+        # everything is decided before anything is removed: a refusal leaves the earlier session whole
         old = _previous_links(od)
+        ours = {rel for rel, target in old.items() if _is_our_link(od.path, rel, target)}
         for rel in links if link else ():
             p = _inside(od.path, PurePosixPath(rel), make_parents=False)
-            ours = os.path.islink(p) and old.get(rel) == os.readlink(p)
-            if os.path.lexists(p) and rel not in od.previous and not ours:
+            if os.path.lexists(p) and rel not in od.previous and rel not in ours:
                 raise OutputPathError(f"{p}: exists and was not written by fgcal into this output; refusing to "
                                       "overwrite it (move it away)")
-        _remove_links(od.path, old)
-        od.commit()
+        od.check_commit(ours)
+        removed = _remove_links(od.path, old)
+        try:
+            od.commit()
+        except BaseException:
+            if not os.path.lexists(od.path / JOURNAL):  # refused before the commit was decided: links back
+                _make_links(od.path, {r: old[r] for r in removed
+                                      if not os.path.lexists(_inside(od.path, PurePosixPath(r), make_parents=False))})
+            raise
         if link:
             _make_links(od.path, links)
         od.kept = [k for k in od.kept if not (link and k == "images/")]

@@ -406,6 +406,29 @@ class OutputDir:
         root = self._stage
         return sorted(Path(dp, f).relative_to(root).as_posix() for dp, _, fs in os.walk(root) for f in fs)
 
+    def _refusals(self, names, ours=frozenset()) -> dict:
+        """Raise what a commit of ``names`` would be refused for (someone else's file at one of them, an
+        earlier file changed since the claim); ``ours``: names the caller will free first. Changes nothing;
+        returns the earlier files still ours."""
+        for rel in names:
+            safe_relpath(rel)
+            if rel not in ours:
+                self._refuse_foreign(PurePosixPath(rel))
+        # the earlier files must still be ours (unchanged since the claim) to be replaced or removed
+        # (a file whose size, mtime and inode are as at the claim or the last commit is not read again: a
+        # Monte Carlo study commits once per run and would otherwise re-hash every earlier run each time)
+        moved = {r: d for r, d in self.previous.items() if self._stamp(r) != self._stamps.get(r)}
+        same_moved, _, changed = verify_files(self.path, moved)
+        if changed:
+            raise OutputPathError(f"{self.path / changed[0]}: changed while this run was working; nothing was "
+                                  "replaced — move it out of the output and run again")
+        return {r: d for r, d in self.previous.items() if r not in moved or r in same_moved}
+
+    def check_commit(self, ours=frozenset()) -> None:
+        """Refuse now what :meth:`commit` would refuse of the staged files, before the caller removes
+        anything of its own (``ours``: names it frees first, e.g. fgcal init's earlier links)."""
+        self._refusals(self.staged_names(), frozenset(ours))
+
     def commit(self, *, keep: bool = False, remove=()) -> list[str]:
         """Put the staged files in place: the earlier run's files that are not staged again are removed
         (``keep``: kept, except ``remove``). Returns the names written."""
@@ -417,18 +440,7 @@ class OutputDir:
                 raise OutputPathError(f"{fn}: staged output is not a regular file")
             fn.chmod(0o666 & ~_umask())
         new = {rel: sha256_file(stage / rel, sync=True) for rel in names}
-        for rel in names:
-            safe_relpath(rel)
-            self._refuse_foreign(PurePosixPath(rel))
-        # the earlier files must still be ours (unchanged since the claim) to be replaced or removed
-        # (a file whose size, mtime and inode are as at the claim or the last commit is not read again: a
-        # Monte Carlo study commits once per run and would otherwise re-hash every earlier run each time)
-        moved = {r: d for r, d in self.previous.items() if self._stamp(r) != self._stamps.get(r)}
-        same_moved, _, changed = verify_files(self.path, moved)
-        same = {r: d for r, d in self.previous.items() if r not in moved or r in same_moved}
-        if changed:
-            raise OutputPathError(f"{self.path / changed[0]}: changed while this run was working; nothing was "
-                                  "replaced — move it out of the output and run again")
+        same = self._refusals(names)
         gone = [r for r in same if r not in new and (not keep or r in set(remove))]
         files = dict(new)
         if keep:
