@@ -121,3 +121,20 @@ def test_strict_judges_results(sample):
     assert cli_calibrate._strict_exit(ns, {**res, "converged": False}) == 1
     assert cli_calibrate._strict_exit(ns, {**res, "adequacy": {"verdict": "adequate", "tests": []}}) == 0
     assert np.isfinite(res["sigma0"])
+
+
+def test_camchain_says_its_ids_and_the_k1_sign(sample):
+    """Item 10: camchain.yaml opens with Kalibr's ids against the session's and the radtan k1 sign; the
+    radtan k1 is minus the summary's k1 to 1e-3 of itself on the sample (a first-order identity)."""
+    import yaml
+
+    out, res, _ = sample
+    text = (out / "camchain.yaml").read_text()
+    assert "cam0 = cam1, cam1 = cam2, cam2 = cam3" in text.splitlines()[1]
+    assert "radtan's k1 has the opposite sign of the summary's" in text
+    chain = yaml.safe_load(text)
+    for n, c in enumerate(res["cameras"]):
+        entry = chain[f"cam{n}"]
+        assert entry["fgcal_id"] == c["id"]
+        k1_radtan, k1 = entry["distortion_coeffs"][0], c["radial_distortion"][0]
+        assert abs(k1_radtan + k1) <= 1e-3 * abs(k1), (k1_radtan, k1)

@@ -237,6 +237,17 @@ def _family_section(fr) -> dict:
     }
 
 
+def camchain_comment(res: dict) -> str:
+    """camchain.yaml's opening comment: Kalibr's ids against the session's, and radtan's k1 sign."""
+    ids = ", ".join(f"cam{n} = {c['id']}" for n, c in enumerate(res["cameras"]))
+    return ("# camchain.yaml of fgcal calibrate, in Kalibr's camchain form (T_vf_cn: camera n into VF, the reference\n"
+            f"# camera's frame). Kalibr's ids are cam0, cam1, … in the session's camera order: {ids}\n"
+            "# (each entry's fgcal_id). distortion_coeffs are radtan's [k1, k2, p1, p2], refitted to fgcal's model\n"
+            "# (fgcal_radtan_max_error_px): radtan distorts the ideal point, x_d = x_u (1 + k1 r_u² + k2 r_u⁴), while\n"
+            "# fgcal's k1, k2 (summary.txt, results.json) undistort the measured one, x_u = x_d (1 + k1 ρ² + k2 ρ⁴), so\n"
+            "# radtan's k1 has the opposite sign of the summary's (the same r, in units of the focal length).\n")
+
+
 def camchain_dict(res: dict) -> dict:
     """Kalibr-style camchain: pinhole + radtan (k1, k2 fitted to our model; max error recorded)."""
     out = {}
@@ -296,7 +307,7 @@ def write_outputs(out_dir, files: dict[str, str | bytes]) -> Path:
 
 def calibration_files(cal) -> dict[str, str]:
     res = results_dict(cal)
-    camchain = yaml.safe_dump(camchain_dict(res), sort_keys=False, default_flow_style=None)
+    camchain = camchain_comment(res) + yaml.safe_dump(camchain_dict(res), sort_keys=False, default_flow_style=None)
     return {"results.json": results_json(res), "summary.txt": summary_text(res),
             "camchain.yaml": camchain, "log.txt": "\n".join(str(line) for line in cal.log) + "\n"}
 
