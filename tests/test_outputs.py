@@ -600,3 +600,40 @@ def test_sigterm_while_taking_the_lock_strands_no_lock(tmp_path, monkeypatch):
         assert [p.name for p in foreign.iterdir()] == ["mine.txt"]
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+KILLED_IN_THE_COMMIT = """
+import os, signal, sys
+real = os.replace
+def replace(src, dst):  # SIGKILL right after the first file of a decided commit is in place
+    real(src, dst)
+    if os.path.exists(os.path.join(os.path.dirname(str(dst)), ".fgcal-commit.json")) and \\
+            not str(dst).endswith(".fgcal-commit.json"):
+        os.kill(os.getpid(), signal.SIGKILL)
+os.replace = replace
+from factorgraph_cal.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_session_whose_commit_was_killed_is_refused_by_its_readers(tmp_path, capsys):
+    """Issue 30 item 6: fgcal simulate SIGKILLed inside its commit over an earlier session leaves a mix of
+    the two seeds; info and calibrate refuse it (one line naming the folder and what to do) until the next
+    run into it completes the commit."""
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[[position]]\nheading_deg = 30.0\ntilt_deg = 20.0\nduration_s = 40.0\n")
+    s = tmp_path / "S"
+    args = ["simulate", str(s), "--config", str(cfg), "--quiet"]
+    assert main(args + ["--seed", "1"]) == 0
+    script = tmp_path / "killed.py"
+    script.write_text(KILLED_IN_THE_COMMIT)
+    p = subprocess.run([sys.executable, str(script), *args, "--seed", "2"], capture_output=True, timeout=300)
+    assert p.returncode == -signal.SIGKILL and (s / JOURNAL).exists()
+    capsys.readouterr()
+    for argv in (["info", str(s)], ["calibrate", str(s), "-o", str(tmp_path / "cal"), "--quiet"]):
+        assert main(argv) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert str(s) in line and "interrupted while replacing this session" in line and "fgcal simulate" in line
+    assert not (tmp_path / "cal").exists()
+    assert main(args + ["--seed", "2"]) == 0  # completes the commit, then writes seed 2 whole
+    assert not (s / JOURNAL).exists() and main(["info", str(s)]) == 0

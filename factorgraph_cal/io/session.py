@@ -616,6 +616,7 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
     root = Path(path)
     if not root.is_dir():
         raise SessionError(root, "", "expected a session directory (with session.toml and frames.csv)")
+    _refuse_pending_commit(root)
 
     def warn(message: str):
         warnings.warn(message, SessionWarning, stacklevel=3)
@@ -665,6 +666,17 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
             warn(f"{entry}: not part of the session format, ignored")
     return Session(name, site, cameras, frames, weather, eop, detections, stars, images, imu, truth, root,
                    temperatures)
+
+
+def _refuse_pending_commit(root: Path) -> None:
+    """A session whose commit journal is present holds a mix of two runs' files (issue 30): refused."""
+    from factorgraph_cal.io.outputs import JOURNAL
+
+    if (root / JOURNAL).exists() or (root / JOURNAL).is_symlink():
+        raise SessionError(root, "", f"an fgcal run was interrupted while replacing this session (its commit "
+                                     f"journal {JOURNAL} is pending), or is replacing it now; run the command "
+                                     "that wrote it (fgcal simulate, fgcal init) into it again, which completes "
+                                     "the commit first, then retry")
 
 
 def _read_imu(root: Path, manifest: Path, config, warn) -> Imu | None:
