@@ -221,7 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
                  "serve it on localhost and print the address to open.")
     v.add_argument("target", type=Path, metavar="OUT|FILE.rrd")
     v.add_argument("--web", action="store_true", help="serve to a web browser even where a display exists")
-    v.add_argument("--port", type=_int_at_least(1, 65535), help="web viewer port (default: a free one)")
+    v.add_argument("--port", type=_int_at_least(1, 65534),
+                   help="serve the web viewer on PORT and its data (gRPC) on PORT+1, the two ports to forward "
+                        "through an SSH tunnel (default: two free ones)")
 
     d = _command(sub, "detect", cmd_detect, "detect and identify the stars of a session's images",
                  "Detect stars in images/<camera>/<frame>.*, identify them (tetra3rs lost in space, then "

@@ -328,6 +328,14 @@ def rerun_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rerun"]
 
 
+def serve_ports(web_port: int | None) -> tuple[int, int]:
+    """The web viewer's port and the gRPC port its page reads the recording from: ``--port P`` fixes both,
+    P and P + 1 (one pair to forward through an SSH tunnel); without it, two free ones."""
+    if web_port is None:
+        return _free_port(), _free_port()
+    return int(web_port), int(web_port) + 1
+
+
 def serve_command(rrd, web_port: int, grpc_port: int) -> tuple[list[str], str]:
     """The command that serves ``rrd`` to a web viewer on localhost, and the address to open."""
     cmd = rerun_command() + ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
@@ -360,8 +368,11 @@ def view(target, web: bool = False, web_port: int | None = None, out=print) -> i
     if has_display() and not web:
         out(f"opening {rrd} in the rerun viewer")
         return subprocess.call(rerun_command() + [str(rrd)])
-    cmd, url = serve_command(rrd, web_port or _free_port(), _free_port())
+    web, grpc = serve_ports(web_port)
+    cmd, url = serve_command(rrd, web, grpc)
     out(f"serving {rrd} on localhost (no display); open {url}  (Ctrl-C to stop)")
+    out(f"from another machine: ssh -L {web}:127.0.0.1:{web} -L {grpc}:127.0.0.1:{grpc} THIS_HOST, then open the "
+        "same address there (the viewer's page and its data: both ports)")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         return proc.wait()
