@@ -18,9 +18,11 @@ import numpy as np
 
 from factorgraph_cal import __version__
 from factorgraph_cal.analysis.study import REFERENCES
+from factorgraph_cal.analysis.truth_score import TruthError
 from factorgraph_cal.analysis.virtual_camera import SELECTIONS
 from factorgraph_cal.cli.calibrate import cmd_calibrate, cmd_report, cmd_view
 from factorgraph_cal.cli.compare import add_compare_parser
+from factorgraph_cal.cli.evaluate import add_evaluate_parser
 from factorgraph_cal.cli.common import EXIT_BAD_INPUT, _print_warning, printable
 from factorgraph_cal.cli.info import cmd_info
 from factorgraph_cal.cli.init import add_init_parser
@@ -269,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "constant rotation between the true and the estimated VF removed (truth.toml needed)")
     add_quiet_argument(st)
     add_compare_parser(sub)
+    add_evaluate_parser(sub)
 
     b = _command(sub, "batch", cmd_batch, "calibrate many sessions, locally or on a Dask cluster",
                  "Calibrate every SESSION as fgcal calibrate does, one job each, into DIR/<session directory "
@@ -319,7 +322,7 @@ def _main(argv) -> int:
     try:
         return args.func(args)
     except (SessionError, ConfigError, AstrometryError, CalibrationError, EngineError, OutputPathError,
-            ResultsError, OutputError) as exc:
+            ResultsError, OutputError, TruthError) as exc:
         _error(str(exc))
         return EXIT_BAD_INPUT
     except OSError as exc:  # the OS's own (a read-only file system, a full disk, no permission …): path first
