@@ -193,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(truth.toml), and write it in the session format.")
     sim.add_argument("output", type=Path, help="the new session directory (new, empty, or an earlier fgcal session output, whose files are replaced)")
     add_preset_arguments(sim, "named configuration (default: paper, the published experiment)")
-    sim.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0); same seed, same bytes")
+    sim.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0); same seed, same session (the same bytes on one platform)")
     sim.add_argument("--images", action="store_true", help="also render 16-bit FITS frames")
     add_unit_argument(sim)
     add_quiet_argument(sim)
