@@ -136,8 +136,9 @@ def converged_advice(res: dict) -> str:
     return (f"  NOT CONVERGED: the outer loop (noise estimation and robust reweighting) stopped at its limit of "
             f"{limit} rounds per noise phase (one noise level, then by brightness) before it settled; log.txt's "
             "last 'outer' rounds show what still moved. The numbers below are the last round's: usable when those "
-            "changes are small. What to do: look at report.html for a camera or frames that do not fit; try "
-            "--noise-model single, a fixed --robust THRESH_PX, or --no-robust; fgcal calibrate --strict exits 1 here")
+            "changes are small. What to do: on a short night (a few frames) try --no-image-motion (σ_c rests on few "
+            "frames) or --noise-model single; else look at report.html for a camera or frames that do not fit, or "
+            "try a fixed --robust THRESH_PX; fgcal calibrate --strict exits 1 here")
 
 
 def verdict_lines(res: dict) -> list[str]:
