@@ -406,3 +406,124 @@ def test_a_refused_init_leaves_the_earlier_sessions_links(tmp_path, capsys, monk
     _one_line_error(capsys, "changed while this run was working")
     assert helpers.tree(out) == before
     assert all((out / "images" / "cam1" / f"{k:06d}.fits").is_symlink() for k in range(3))
+
+
+def _three(folder, **extra):
+    """Three FITS frames 10 s apart with the good headers, ``extra`` overriding them (None: key left out;
+    a list: one value per image)."""
+    for k in range(3):
+        h = {"DATE-OBS": f"2023-10-03T20:15:{10 * k:02d}", **OPTICS, **SITE}
+        h.update({key: (v[k] if isinstance(v, list) else v) for key, v in extra.items()})
+        _fits(folder / f"{k}.fits", {key: v for key, v in h.items() if v is not None}, value=100 + k)
+
+
+ABSURD = [  # header values (issue 30 items 5, 8; issue 29 item 13) → what the one line says
+    ({"EXPTIME": 1e300}, ("0.fits", "EXPTIME = 1e+300", "an exposure in s in [0, 86400]")),
+    ({"EXPTIME": -1.0}, ("0.fits", "EXPTIME = -1.0", "[0, 86400]")),
+    ({"EXPTIME": "abc"}, ("0.fits", "EXPTIME = 'abc'", "an exposure in s")),
+    ({"DATE-OBS": None, "MJD-OBS": 1e15}, ("0.fits", "MJD-OBS = 1000000000000000.0", "[36934, 88069)")),
+    ({"MJD-AVG": -1e12}, ("0.fits", "MJD-AVG = -1000000000000.0", "a modified Julian date")),
+    ({"DATE-OBS": "not-a-date"}, ("0.fits", "DATE-OBS = 'not-a-date'", "expected an ISO-8601 time")),
+    ({"DATE-OBS": [f"2200-01-01T00:00:{10 * k:02d}" for k in range(3)]},
+     ("0.fits", "DATE-OBS = '2200-01-01T00:00:00'", "between 1960-01-01T00:00:00Z and 2100-01-01T00:00:00Z")),
+    ({"SITELONG": 1e300}, ("0.fits", "SITELONG = 1e+300", "longitude east in degrees in [-180, 360)")),
+    ({"SITELONG": 400}, ("0.fits", "SITELONG = 400", "[-180, 360)")),
+    ({"SITELAT": "52 99 99"}, ("0.fits", "SITELAT = '52 99 99'", "minutes and seconds below 60")),
+    ({"SITELAT": 91.0}, ("0.fits", "SITELAT = 91.0", "latitude north in degrees in [-90, 90]")),
+    ({"SITEELEV": 1e9}, ("0.fits", "SITEELEV = 1000000000.0", "a height in m in [-500, 50000]")),
+    ({"SITELAT": None, "SITELONG": None, "OBSGEO-X": 1e300, "OBSGEO-Y": 0.0, "OBSGEO-Z": 0.0},
+     ("0.fits", "OBSGEO-X = 1e+300", "geocentric metres")),
+    ({"SITELAT": None, "SITELONG": None, "OBSGEO-X": 7e6, "OBSGEO-Y": 0.0, "OBSGEO-Z": 0.0},
+     ("0.fits", "OBSGEO-X/Y/Z", "expected a site on the ground")),
+    ({"FOCALLEN": -5.0}, ("0.fits", "FOCALLEN = -5.0", "a focal length in mm in (0, 100000]")),
+    ({"FOCALLEN": "NaN"}, ("0.fits", "FOCALLEN = 'NaN'", "a focal length in mm")),
+    ({"XPIXSZ": 0.0}, ("0.fits", "XPIXSZ = 0.0", "a pixel size in µm in (0, 100]")),
+    ({"FOCALLEN": [200.0, 20.0, 20.0]}, ("1.fits", "FOCALLEN = 20 mm, but FOCALLEN = 200 mm in 0.fits",
+                                         "1 at 200 mm, 2 at other values", "--focal-length-mm")),
+    ({"XPIXSZ": [6.9, 6.9, 3.45]}, ("2.fits", "XPIXSZ = 3.45 µm, but XPIXSZ = 6.9 µm in 0.fits",
+                                    "--pixel-size-um")),
+]
+
+
+@pytest.mark.parametrize("header, needles", ABSURD, ids=[",".join(h) + f"-{k}" for k, (h, _) in enumerate(ABSURD)])
+def test_absurd_header_values_are_one_line_naming_the_file_and_key(tmp_path, capsys, header, needles):
+    src = tmp_path / "src"
+    _three(src, **header)
+    before = helpers.tree(src)
+    assert main(["init", str(tmp_path / "S"), "--camera", f"cam1={src}", "--quiet"]) == 2
+    _one_line_error(capsys, str(src / needles[0]), *needles[1:])
+    assert not (tmp_path / "S").exists() and helpers.tree(src) == before
+
+
+def test_header_values_in_range_and_the_options_that_override_them(tmp_path, capsys):
+    """A longitude in [180, 360) is taken east (300° → −60°); --site and --focal-length-mm override the
+    headers they replace, absurd or disagreeing; MJD-OBS gives the time."""
+    src = tmp_path / "src"
+    _three(src, SITELONG=300.0, **{"DATE-OBS": None, "MJD-OBS": [60220.84375 + k * 10 / 86400 for k in range(3)]})
+    assert main(["init", str(tmp_path / "S"), "--camera", f"cam1={src}", "--quiet"]) == 0
+    s = read_session(tmp_path / "S")
+    assert s.site.longitude_deg == pytest.approx(-60.0, abs=1e-9)
+    assert s.frames.time_utc == ("2023-10-03T20:15:00Z", "2023-10-03T20:15:10Z", "2023-10-03T20:15:20Z")
+    bad = tmp_path / "bad"
+    _three(bad, SITELONG=1e300, FOCALLEN=[200.0, 20.0, 20.0])
+    assert main(["init", str(tmp_path / "S2"), "--camera", f"cam1={bad}", "--site", "52.08,4.37,-400",
+                 "--focal-length-mm", "20", "--quiet"]) == 0
+    s2 = read_session(tmp_path / "S2")
+    assert (s2.site.longitude_deg, s2.site.height_m, s2.cameras[0].focal_length_mm) == (4.37, -400.0, 20.0)
+
+
+def test_exptime_zero_is_an_unknown_exposure(tmp_path, capsys):
+    """Issue 29 item 13: EXPTIME = 0 is taken as unknown (frames.csv wants an exposure > 0 or none): the
+    session reads back, its times are DATE-OBS unmoved, its exposure cells empty; a CSV log's 0 likewise."""
+    src = tmp_path / "src"
+    _three(src, EXPTIME=0.0)
+    out = tmp_path / "S"
+    assert main(["init", str(out), "--camera", f"cam1={src}"]) == 0
+    stdout = capsys.readouterr().out
+    assert "EXPTIME = 0, taken as unknown, so not moved to mid-exposure" in stdout
+    s = read_session(out)
+    assert s.frames.time_utc == ("2023-10-03T20:15:00Z", "2023-10-03T20:15:10Z", "2023-10-03T20:15:20Z")
+    assert s.frames.exposure_s is None
+    mixed = tmp_path / "mixed"
+    _three(mixed, EXPTIME=[0.0, 2.0, 2.0])
+    assert main(["init", str(tmp_path / "S2"), "--camera", f"cam1={mixed}", "--quiet"]) == 0
+    e = read_session(tmp_path / "S2").frames.exposure_s
+    assert np.isnan(e[0]) and list(e[1:]) == [2.0, 2.0]
+    log = tmp_path / "log.csv"
+    log.write_text("file,time_utc,exposure_s\n" + "".join(f"{k}.fits,2023-10-03T20:15:{10 * k:02d}Z,0\n"
+                                                          for k in range(3)))
+    _three(tmp_path / "noexp", EXPTIME=None)
+    assert main(["init", str(tmp_path / "S3"), "--camera", f"cam1={tmp_path / 'noexp'}", "--time-source",
+                 f"csv:{log}", "--quiet"]) == 0
+    assert read_session(tmp_path / "S3").frames.exposure_s is None
+
+
+def test_a_full_disk_names_the_destination_and_control_characters_are_escaped(tmp_path, capsys, monkeypatch):
+    """Issue 30 item 9: ENOSPC while copying names the file being written (inside OUT), not the source
+    image; names with terminal control characters reach stderr escaped (progress and 'kept' lines)."""
+    src = tmp_path / "rec\x1b[31m"
+    _three(src)
+    out = tmp_path / "S"
+    from factorgraph_cal.io import atomic
+
+    real_write = os.write
+
+    def full(fd, data):
+        if len(data) == 11520:  # an image, not session.toml
+            raise OSError(28, os.strerror(28))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(atomic.os, "write", full)
+    assert main(["init", str(out), "--camera", f"cam1={src}", "--copy", "--quiet"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"fgcal: error: {out}/.fgcal-stage-") and "images/cam1/000000.fits" in line
+    assert "no space left on device" in line and "rec" not in line and not out.exists()
+    monkeypatch.undo()
+    assert main(["init", str(out), "--camera", f"cam1={src}"]) == 0
+    (out / "notes\x07\x1b]0;x.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(["init", str(out), "--camera", f"cam1={src}"]) == 0
+    err = capsys.readouterr().err
+    assert "\x1b" not in err and "\x07" not in err
+    assert "rec\\x1b[31m" in err and "kept what is not this output's (notes\\x07\\x1b]0;x.txt)" in err
+    assert (out / "notes\x07\x1b]0;x.txt").read_text() == "mine"

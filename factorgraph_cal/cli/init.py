@@ -12,6 +12,7 @@ from factorgraph_cal.cli.common import EXIT_OK, _count, _say, printable
 from factorgraph_cal.cli.info import cmd_info
 from factorgraph_cal.io.atomic import refuse_input_overlap
 from factorgraph_cal.io.importer import (
+    HEIGHT_RANGE_M,
     US_PER_S,
     CsvLog,
     InitWarning,
@@ -43,11 +44,11 @@ def _site(text: str) -> tuple[float, float, float]:
     try:
         lat, lon, h = (float(v) for v in text.split(","))
         assert all(math.isfinite(v) for v in (lat, lon, h)) and -90 <= lat <= 90 and -180 <= lon <= 360
-        assert -1000 <= h <= 10000
+        assert HEIGHT_RANGE_M[0] <= h <= HEIGHT_RANGE_M[1]
     except (ValueError, AssertionError):
         raise argparse.ArgumentTypeError("expected LAT,LON,HEIGHT_M (degrees north in [-90, 90], east in "
-                                         f"[-180, 360], metres above the WGS84 ellipsoid in [-1000, 10000]), got "
-                                         f"{text!r}") from None
+                                         "[-180, 360], metres above the WGS84 ellipsoid in "
+                                         f"[{HEIGHT_RANGE_M[0]:g}, {HEIGHT_RANGE_M[1]:g}]), got {text!r}") from None
     return lat, (lon if lon < 180.0 else lon - 360.0), h
 
 

@@ -26,6 +26,14 @@ from factorgraph_cal.io.tables import SessionError, parse_utc
 
 US_PER_S = 1_000_000
 _MAX_CSV_BYTES = 64 << 20
+# the instants fgcal init takes: from the start of UTC's leap-second table to 2100 (ERFA's ΔAT is
+# defined from 1960; beyond its table it is held at its last value)
+T_MIN_US = -315_619_200 * US_PER_S  # 1960-01-01T00:00:00Z
+T_MAX_US = 4_102_444_800 * US_PER_S  # 2100-01-01T00:00:00Z
+_MJD_1970 = 40587.0
+MAX_EXPOSURE_S = 86400.0  # an EXPTIME beyond a day is not a star frame's
+# header ranges: those of session.toml's [site] and of init's --pixel-size-um / --focal-length-mm
+HEIGHT_RANGE_M = (-500.0, 50_000.0)
 
 
 class InitWarning(UserWarning):
@@ -162,10 +170,12 @@ class CsvLog:
             if cell("exposure_s"):
                 try:
                     exp = float(cell("exposure_s"))
-                    assert math.isfinite(exp) and exp >= 0
+                    assert math.isfinite(exp) and 0 <= exp <= MAX_EXPOSURE_S
                 except (ValueError, AssertionError):
-                    raise SessionError(p, f"row {n}", "column 'exposure_s': expected a length in seconds ≥ 0, "
-                                                      f"got {cell('exposure_s')!r}") from None
+                    raise SessionError(p, f"row {n}", "column 'exposure_s': expected a length in seconds in "
+                                                      f"[0, {MAX_EXPOSURE_S:g}] (0: unknown), got "
+                                                      f"{cell('exposure_s')!r}") from None
+                exp = exp or None  # 0: unknown (frames.csv takes an exposure > 0 or none)
             key = (cam, name)
             if key in log.rows:
                 raise SessionError(p, f"row {n}", f"a second row for {name}" + (f" of camera {cam}" if cam else "")
@@ -209,13 +219,15 @@ _SEXAGESIMAL = re.compile(r"([+-]?)\s*(\d+(?:\.\d*)?)(?:[\s:d°]+(\d+(?:\.\d*)?)
 
 def angle_deg(value) -> float | None:
     """An angle from a header: degrees as a number, or text ``±D M S`` / ``±D:M:S`` (with an optional
-    N/S/E/W, S and W negative); None when it is neither."""
+    N/S/E/W, S and W negative); None when it is neither; ValueError for minutes or seconds ≥ 60."""
     v = _number(value)
     if v is not None:
         return v
     m = _SEXAGESIMAL.fullmatch(str(value).strip())
     if m is None:
         return None
+    if any(g is not None and float(g) >= 60 for g in (m[3], m[4])):
+        raise ValueError("expected minutes and seconds below 60")
     deg = float(m[2]) + float(m[3] or 0) / 60 + float(m[4] or 0) / 3600
     return -deg if (m[1] == "-") != (m[5].upper() in ("S", "W")) else deg
 
@@ -229,25 +241,56 @@ class SiteGuess:
     height_note: str = ""  # what the height is (above sea level, not the ellipsoid …)
 
 
-def site_from_header(hdr: dict) -> SiteGuess | None:
-    """The site in a FITS header: SITELAT/SITELONG[/SITEELEV], or OBSGEO-B/L/H, or OBSGEO-X/Y/Z."""
+def header_number(path, hdr: dict, key: str, lo: float, hi: float, what: str, *, lo_open: bool = False,
+                  hi_open: bool = False) -> float | None:
+    """Header value ``key`` as a float in [lo, hi] (``lo_open``/``hi_open``: that end excluded); None when
+    the header lacks it; SessionError naming the file and the key for text or a value outside."""
+    if key not in hdr:
+        return None
+    v = _number(hdr[key])
+    if v is None or (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi):
+        raise SessionError(path, "", f"{key} = {hdr[key]!r}: expected {what} in {'(' if lo_open else '['}{lo:g}, "
+                                     f"{hi:g}{')' if hi_open else ']'}")
+    return v
+
+
+def _header_angle(path, hdr: dict, key: str, lo: float, hi: float, what: str) -> float:
+    try:
+        v = angle_deg(hdr[key])
+    except ValueError as exc:
+        raise SessionError(path, "", f"{key} = {hdr[key]!r}: {exc} (±D M S)") from None
+    if v is None or not (lo <= v < hi if hi == 360 else lo <= v <= hi):
+        raise SessionError(path, "", f"{key} = {hdr[key]!r}: expected {what} in degrees in [{lo:g}, {hi:g}"
+                                     f"{')' if hi == 360 else ']'} (a number, or ±D M S)")
+    return v
+
+
+def site_from_header(hdr: dict, path="header") -> SiteGuess | None:
+    """The site in a FITS header: SITELAT/SITELONG[/SITEELEV], or OBSGEO-B/L[/H], or OBSGEO-X/Y/Z
+    (all zero: none); SessionError naming ``path`` and the key for a value out of its range (latitude
+    in [−90, 90]°, longitude in [−180, 360)°, height in [−500, 50000] m, minutes and seconds < 60)."""
+    lat_of = lambda k: _header_angle(path, hdr, k, -90.0, 90.0, "a latitude north")  # noqa: E731
+    lon_of = lambda k: _header_angle(path, hdr, k, -180.0, 360.0, "a longitude east")  # noqa: E731
+    height_of = lambda k: header_number(path, hdr, k, *HEIGHT_RANGE_M, "a height in m")  # noqa: E731
     if "SITELAT" in hdr and "SITELONG" in hdr:
-        lat, lon = angle_deg(hdr["SITELAT"]), angle_deg(hdr["SITELONG"])
-        if lat is not None and lon is not None:
-            h = _number(hdr.get("SITEELEV"))
-            note = ("SITEELEV is usually above sea level; height_m is above the WGS84 ellipsoid — add the geoid "
-                    "height (EGM96) of the site") if h is not None else ""
-            return SiteGuess(lat, lon, h, "SITELAT/SITELONG" + ("/SITEELEV" if h is not None else ""), note)
+        lat, lon, h = lat_of("SITELAT"), lon_of("SITELONG"), height_of("SITEELEV")
+        note = ("SITEELEV is usually above sea level; height_m is above the WGS84 ellipsoid — add the geoid "
+                "height (EGM96) of the site") if h is not None else ""
+        return SiteGuess(lat, lon, h, "SITELAT/SITELONG" + ("/SITEELEV" if h is not None else ""), note)
     if "OBSGEO-B" in hdr and "OBSGEO-L" in hdr:
-        lat, lon = _number(hdr["OBSGEO-B"]), _number(hdr["OBSGEO-L"])
-        if lat is not None and lon is not None:
-            h = _number(hdr.get("OBSGEO-H"))
-            return SiteGuess(lat, lon, h, "OBSGEO-B/L" + ("/H" if h is not None else ""))
+        lat, lon, h = lat_of("OBSGEO-B"), lon_of("OBSGEO-L"), height_of("OBSGEO-H")
+        return SiteGuess(lat, lon, h, "OBSGEO-B/L" + ("/H" if h is not None else ""))
     if all(k in hdr for k in ("OBSGEO-X", "OBSGEO-Y", "OBSGEO-Z")):
-        xyz = [_number(hdr[k]) for k in ("OBSGEO-X", "OBSGEO-Y", "OBSGEO-Z")]
-        if None not in xyz and math.hypot(*xyz) > 6.0e6:
-            elong, phi, h = erfa.gc2gd(1, np.array(xyz, dtype=float))  # 1 = WGS84
-            return SiteGuess(math.degrees(phi), math.degrees(elong), float(h), "OBSGEO-X/Y/Z")
+        xyz = [header_number(path, hdr, k, -1e8, 1e8, "geocentric metres") for k in ("OBSGEO-X", "OBSGEO-Y",
+                                                                                     "OBSGEO-Z")]
+        if not any(xyz):
+            return None  # all zero: a placeholder, not a site
+        elong, phi, h = erfa.gc2gd(1, np.array(xyz, dtype=float))  # 1 = WGS84
+        if not HEIGHT_RANGE_M[0] <= float(h) <= HEIGHT_RANGE_M[1]:
+            raise SessionError(path, "", f"OBSGEO-X/Y/Z = ({xyz[0]:g}, {xyz[1]:g}, {xyz[2]:g}) m: {float(h):.4g} m "
+                                         f"above the WGS84 ellipsoid; expected a site on the ground (height in "
+                                         f"[{HEIGHT_RANGE_M[0]:g}, {HEIGHT_RANGE_M[1]:g}] m)")
+        return SiteGuess(math.degrees(phi), math.degrees(elong), float(h), "OBSGEO-X/Y/Z")
     return None
 
 
@@ -293,37 +336,63 @@ _MID = re.compile(r"\b(mid|middle|cent(er|re)|average|avg)\b", re.IGNORECASE)
 _END = re.compile(r"\bend\b", re.IGNORECASE)
 
 
+def header_exposure_s(path, hdr: dict) -> float | None:
+    """EXPTIME (else EXPOSURE) in s, in [0, 86400]; 0 is taken as unknown (None), as the session format
+    wants an exposure > 0 or none; SessionError naming the file and the key otherwise."""
+    key = "EXPTIME" if "EXPTIME" in hdr else "EXPOSURE"
+    exp = header_number(path, hdr, key, 0.0, MAX_EXPOSURE_S, "an exposure in s")
+    return exp if exp else None
+
+
+def check_time_us(path, what: str, t_us: int) -> int:
+    """``t_us`` if it lies in [1960, 2100) UTC, else SessionError naming ``path`` and where it came from."""
+    if not T_MIN_US <= t_us < T_MAX_US:
+        shown = us_to_iso(t_us) if -10**17 < t_us < 10**17 else f"{t_us / US_PER_S / 86400 / 365.25:.3g} years from 1970"
+        raise SessionError(path, "", f"{what}: {shown} is not a time fgcal can use; expected one between "
+                                     f"{us_to_iso(T_MIN_US)} and {us_to_iso(T_MAX_US)} (UTC's leap-second table "
+                                     "starts in 1960)")
+    return t_us
+
+
+_DATE_ONLY = re.compile(r"\d{4}-\d\d-\d\d")
+
+
 def header_time_us(path: Path, hdr: dict, comments: dict) -> tuple[int, float | None, str]:
     """(mid-exposure t_us, exposure_s or None, how it was found) from a FITS header; SessionError
-    naming the file when it has no usable time."""
-    exp = _number(hdr.get("EXPTIME", hdr.get("EXPOSURE")))
-    if exp is not None and exp < 0:
-        raise SessionError(path, "", f"EXPTIME = {exp}: expected an exposure ≥ 0 s")
+    naming the file and the key when it has no usable time (or one outside [1960, 2100))."""
+    exp = header_exposure_s(path, hdr)
+    zero = exp is None and _number(hdr.get("EXPTIME", hdr.get("EXPOSURE"))) == 0
     ts = str(hdr.get("TIMESYS", "UTC")).strip().upper()
     if ts not in ("UTC", "UT", ""):
         raise SessionError(path, "", f"TIMESYS = {ts!r}: expected UTC (times in TAI, TT or GPS are not converted)")
 
     def parse(key):
         text = str(hdr[key]).strip()
-        if "T" not in text and len(text) <= 10:  # old style: the date here, the time in TIME-OBS / UT
+        if _DATE_ONLY.fullmatch(text):  # old style: the date here, the time in TIME-OBS / UT
             tk = next((k for k in ("TIME-OBS", "UT", "UTC") if k in hdr), None)
             if tk is None:
                 raise SessionError(path, "", f"{key} = {text!r} holds a date only and TIME-OBS is missing")
             text = f"{text}T{str(hdr[tk]).strip()}"
         try:
-            return iso_to_us(text)
+            t_us = iso_to_us(text)
         except ValueError as exc:
             raise SessionError(path, "", f"{key} = {hdr[key]!r}: {exc}") from None
+        return check_time_us(path, f"{key} = {hdr[key]!r}", t_us)
+
+    def mjd(key):
+        lo, hi = (_MJD_1970 + t / US_PER_S / 86400 for t in (T_MIN_US, T_MAX_US))
+        v = header_number(path, hdr, key, lo, hi, "a modified Julian date (UTC, 1960 … 2100)", hi_open=True)
+        return round((v - _MJD_1970) * 86400 * US_PER_S)
 
     for key in ("DATE-AVG", "DATE-MID"):
         if key in hdr:
             return parse(key), exp, f"{key} (mid-exposure)"
-    if "MJD-AVG" in hdr and _number(hdr["MJD-AVG"]) is not None:
-        return round((_number(hdr["MJD-AVG"]) - 40587.0) * 86400 * US_PER_S), exp, "MJD-AVG (mid-exposure)"
+    if "MJD-AVG" in hdr:
+        return mjd("MJD-AVG"), exp, "MJD-AVG (mid-exposure)"
     key = next((k for k in ("DATE-OBS", "DATE-BEG") if k in hdr), None)
     if key is None:
-        if "MJD-OBS" in hdr and _number(hdr["MJD-OBS"]) is not None:
-            t0, key, comment = round((_number(hdr["MJD-OBS"]) - 40587.0) * 86400 * US_PER_S), "MJD-OBS", ""
+        if "MJD-OBS" in hdr:
+            t0, key, comment = mjd("MJD-OBS"), "MJD-OBS", ""
         else:
             raise SessionError(path, "", "no time in its header (DATE-OBS, DATE-AVG or MJD-OBS); give "
                                          "--time-source filename:REGEX or csv:FILE")
@@ -335,7 +404,8 @@ def header_time_us(path: Path, hdr: dict, comments: dict) -> tuple[int, float | 
     if _END.search(comment) and key == "DATE-OBS":
         return t0 - half_us, exp, f"{key} − EXPTIME/2 (its comment says end of exposure)"
     if exp is None:
-        return t0, None, f"{key} (start of exposure; no EXPTIME, so not moved to mid-exposure)"
+        why = "EXPTIME = 0, taken as unknown" if zero else "no EXPTIME"
+        return t0, None, f"{key} (start of exposure; {why}, so not moved to mid-exposure)"
     return t0 + half_us, exp, f"{key} + EXPTIME/2 (start of exposure)"
 
 
@@ -394,10 +464,12 @@ def scan_camera(camera: str, folder, source: TimeSource, log: CsvLog | None = No
             t_us, exp, note = header_time_us(p, hdr, comments)
         elif source.kind == "filename":
             t_us, note = _name_time_us(p, source.regex), "file name"
-            exp = _number(hdr.get("EXPTIME", hdr.get("EXPOSURE")))
+            check_time_us(p, "the time in its name", t_us)
+            exp = header_exposure_s(p, hdr)
         else:
             t_us, exp = log.time_of(camera, p)
-            exp = exp if exp is not None else _number(hdr.get("EXPTIME", hdr.get("EXPOSURE")))
+            check_time_us(p, f"its time in the CSV log {log.path.name}", t_us)
+            exp = exp if exp is not None else header_exposure_s(p, hdr)
             note = f"CSV log {log.path.name}"
         out.append(ImageInfo(camera, p, (int(w), int(h)), int(ch), int(t_us), exp, note, hdr))
     sizes = [i.size_px for i in out]

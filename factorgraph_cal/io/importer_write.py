@@ -21,7 +21,15 @@ import numpy as np
 import tomlkit
 
 from factorgraph_cal.io.atomic import OutputPathError, _inside, refuse_files_inside, safe_relpath
-from factorgraph_cal.io.importer import FrameSet, ImageInfo, SiteGuess, _number, site_from_header, us_to_iso
+from factorgraph_cal.io.importer import (
+    FrameSet,
+    ImageInfo,
+    SiteGuess,
+    _number,
+    header_number,
+    site_from_header,
+    us_to_iso,
+)
 from factorgraph_cal.io.model import SESSION_FORMAT, Camera, Frames, NominalOrientation, Session, Site, Weather
 from factorgraph_cal.io.outputs import JOURNAL, OutputDir
 from factorgraph_cal.io.session import read_session, write_session_files
@@ -35,6 +43,7 @@ K_SIGMA = (0.5, 5.0)  # radial distortion [k1, k2]: loose
 REF_NOMINAL_SIGMA_DEG = 1.0
 OTHER_NOMINAL_SIGMA_DEG = 30.0  # an unknown design orientation: the stars find it (Wahba), the prior barely holds
 SITE_AGREE_DEG = 0.01  # ≈ 1 km: images whose headers' sites differ more are named
+AGREE_FRACTION = 0.01  # a camera's images whose headers' pixel size or focal length differ more are refused
 
 
 def _warn(message: str) -> None:
@@ -63,6 +72,28 @@ def _first(images: list[ImageInfo], keys) -> tuple[float | None, ImageInfo | Non
     return None, None, ""
 
 
+def _agreed(cam_id: str, images: list[ImageInfo], keys, hi: float, noun: str, unit: str, option: str):
+    """(value, image, key) of a camera's headers (the first of ``keys`` each has), every one checked to be
+    in (0, hi] and all to agree within AGREE_FRACTION; SessionError naming the files and the values."""
+    found = []
+    for img in images:
+        k = next((k for k in keys if k in img.header), None)
+        if k is not None:
+            found.append((header_number(img.path, img.header, k, 0.0, hi, f"a {noun} in {unit}", lo_open=True),
+                          img, k))
+    if not found:
+        return None, None, ""
+    v0, img0, k0 = found[0]
+    odd = [(v, img, k) for v, img, k in found if abs(v - v0) > AGREE_FRACTION * v0]
+    if odd:
+        v1, img1, k1 = odd[0]
+        raise SessionError(img1.path, "", f"{k1} = {v1:g} {unit}, but {k0} = {v0:g} {unit} in {img0.path.name} "
+                                          f"(of camera {cam_id}'s {len(found)} images, {len(found) - len(odd)} at "
+                                          f"{v0:g} {unit}, {len(odd)} at other values): one camera has one {noun} — give "
+                                          f"{option} (the value to use)")
+    return v0, img0, k0
+
+
 def _plan_site(plan: Plan, all_images: list[ImageInfo], site_arg) -> Site:
     if site_arg is not None:
         lat, lon, h = site_arg
@@ -70,7 +101,7 @@ def _plan_site(plan: Plan, all_images: list[ImageInfo], site_arg) -> Site:
         plan.checks.append("height_m (--site) is above the WGS84 ellipsoid, not above sea level (add the geoid "
                            "height to an altitude above sea level)")
         return Site(float(lat), float(lon), float(h))
-    guesses = [(img, g) for img in all_images if (g := site_from_header(img.header)) is not None]
+    guesses = [(img, g) for img in all_images if (g := site_from_header(img.header, img.path)) is not None]
     if not guesses:
         first = all_images[0].path
         raise SessionError(first.parent, "", "no site: the images' headers have no SITELAT/SITELONG or OBSGEO-* "
@@ -134,7 +165,8 @@ def _plan_camera(plan: Plan, cam_id: str, images: list[ImageInfo], reference: bo
             _warn(f"{img.path}: {key} = {hdr_a:g} µm, but --pixel-size-um gives {a_um:g} µm for camera {cam_id} "
                   "(the option is used)")
     else:
-        a_um, img, key = _first(images, ("XPIXSZ", "PIXSIZE1"))
+        a_um, img, key = _agreed(cam_id, images, ("XPIXSZ", "PIXSIZE1"), 100.0, "pixel size", "µm",
+                                 "--pixel-size-um")
         if a_um is None:
             raise SessionError(images[0].path, "", f"camera {cam_id}: no pixel size (XPIXSZ or PIXSIZE1) in the "
                                                    "headers; give --pixel-size-um (the sensor's pitch, times the "
@@ -153,7 +185,8 @@ def _plan_camera(plan: Plan, cam_id: str, images: list[ImageInfo], reference: bo
     if focal_length_mm is not None:
         f_mm, f_src = float(focal_length_mm), "--focal-length-mm"
     else:
-        f_mm, img, key = _first(images, ("FOCALLEN",))
+        f_mm, img, key = _agreed(cam_id, images, ("FOCALLEN",), 100000.0, "focal length", "mm",
+                                 "--focal-length-mm")
         if f_mm is None:
             raise SessionError(images[0].path, "", f"camera {cam_id}: no focal length (FOCALLEN) in the headers; "
                                                    "give --focal-length-mm (the lens's nominal value: the "
@@ -221,9 +254,9 @@ def plan_session(name: str, per_camera: dict, frames: list[FrameSet], *, site=No
         plan.checks.append("times: those of the file names / the CSV log are taken as UTC at mid-exposure; if "
                            "they mark the start, they are half an exposure early (at 15″/s of sky motion, 0.1 s "
                            "is 1.5″: absorbed by each frame's attitude, but not across cameras of one set)")
-    if "no EXPTIME" in time_note:
-        plan.checks.append("times: DATE-OBS is the exposure start and no EXPTIME was found, so the frame times "
-                           "are not moved to mid-exposure (half an exposure early)")
+    if "not moved to mid-exposure" in time_note:
+        plan.checks.append("times: DATE-OBS is the exposure start and no EXPTIME (or EXPTIME = 0) was found, so "
+                           "the frame times are not moved to mid-exposure (half an exposure early)")
     plan.checks.append("frames.csv has no position column: add the calibration position p of each frame "
                        "(the mount static within one) if you recorded it")
     return plan
