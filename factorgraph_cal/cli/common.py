@@ -20,7 +20,8 @@ def _print_warning(message, category, filename, lineno, file=None, line=None):
 
 
 def _say(args):
-    return (lambda m: None) if getattr(args, "quiet", False) else (lambda m: print(f"fgcal: {m}", file=sys.stderr))
+    return ((lambda m: None) if getattr(args, "quiet", False)  # names from input may carry control characters
+            else (lambda m: print(printable(f"fgcal: {m}"), file=sys.stderr)))
 
 
 def _kept_note(od, say) -> None:

@@ -130,11 +130,39 @@ def _write_new(path: Path, data: bytes) -> None:
         while view:
             view = view[os.write(fd, view):]
         os.fsync(fd)
-    except BaseException:
+    except BaseException as exc:
         os.close(fd)
         Path(path).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno and not exc.filename:  # os.write names no file: this one
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
     os.close(fd)
+
+
+def copy_file(src, dst, chunk_bytes: int = 1 << 20) -> None:
+    """Copy ``src`` (a link followed) to the new file ``dst`` (``O_EXCL|O_NOFOLLOW``); an error names the
+    file it concerns: a read error ``src``, a write error (a full disk) ``dst``."""
+    with open(src, "rb") as fsrc:
+        fd = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o666)
+        try:
+            while True:
+                try:
+                    chunk = fsrc.read(chunk_bytes)
+                except OSError as exc:
+                    raise OSError(exc.errno, exc.strerror, str(src)) from None
+                if not chunk:
+                    break
+                view = memoryview(chunk)
+                try:
+                    while view:
+                        view = view[os.write(fd, view):]
+                except OSError as exc:
+                    raise OSError(exc.errno, exc.strerror, str(dst)) from None
+        except BaseException:
+            os.close(fd)
+            Path(dst).unlink(missing_ok=True)
+            raise
+        os.close(fd)
 
 
 def _replace_atomic(path: Path, data: bytes) -> None:

@@ -175,6 +175,8 @@ class OutputDir:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if isinstance(exc, OSError) and exc.errno and not exc.filename:  # a full disk in a write that names
+            exc.filename = str(self.path)  # no file: the output it was writing
         with signals_deferred():
             self._release()
 

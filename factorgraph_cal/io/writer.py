@@ -3,13 +3,13 @@ byte-identical."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 import tomlkit
 
+from factorgraph_cal.io.atomic import copy_file
 from factorgraph_cal.io.images import _write_fits
 from factorgraph_cal.io.model import _CAMERA_ID, _IMU_COLUMNS, _STAR_COLUMNS, SESSION_FORMAT, Session, Truth
 from factorgraph_cal.io.outputs import OutputDir
@@ -172,7 +172,7 @@ def write_session_files(session: Session, od, *, table_format: str = "csv",
     if session.truth is not None:
         od.write("truth.toml", tomlkit.dumps(_truth_dict(session.truth)).encode("utf-8"))
     for (cam, frame), src in sorted(session.images.items()):
-        shutil.copyfile(src, od.file(f"images/{cam}/{int(frame):06d}{Path(src).suffix.lower()}"))
+        copy_file(src, od.file(f"images/{cam}/{int(frame):06d}{Path(src).suffix.lower()}"))
     for (cam, frame), arr in sorted((image_arrays or {}).items()):
         _write_fits(od.file(f"images/{cam}/{int(frame):06d}.fits"), arr)
 
