@@ -675,7 +675,7 @@ def _refuse_pending_commit(root: Path) -> None:
     if (root / JOURNAL).exists() or (root / JOURNAL).is_symlink():
         raise SessionError(root, "", f"an fgcal run was interrupted while replacing this session (its commit "
                                      f"journal {JOURNAL} is pending), or is replacing it now; run the command "
-                                     "that wrote it (fgcal simulate, fgcal init) into it again, which completes "
+                                     "that wrote it (fgcal simulate, detect -o or init) into it again, which completes "
                                      "the commit first, then retry")
 
 
