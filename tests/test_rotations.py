@@ -196,3 +196,28 @@ def test_robust_wahba_with_forty_percent_outliers():
         R, keep = rot.solve_wahba_robust(e_b, e_a)
         assert rot.angle_rad(R.T @ R_a_b) < 5e-5  # 18 inliers over 10°: ≈ 1e-5 rad roll
         assert not keep[bad].any()
+
+
+def test_wahba_robust_groups_equals_one_group_at_a_time():
+    """The batched gated Wahba (initial values of every frame at once) gives the rotations of
+    solve_wahba_robust per group, including groups with a gross outlier and groups half outliers
+    (those take the least-median fallback).  Tolerance 1e-12 rad: the same arithmetic summed in another
+    order (a start's error is arc-seconds, 5e-6 rad)."""
+    rng = np.random.default_rng(3)
+    e_b, e_a, start = [], [], [0]
+    for g in range(300):
+        n = int(rng.integers(3, 40))
+        R = rot.exp_so3(rng.normal(size=3))
+        b = rng.normal(size=(n, 3)) * 0.1 + np.array([0.0, 0.0, 1.0])
+        b /= np.linalg.norm(b, axis=1)[:, None]
+        a = b @ R.T + rng.normal(scale=1e-5, size=(n, 3))
+        if g % 3 == 0:
+            a[0] = rng.normal(size=3)  # one misidentified star
+        if g % 20 == 0:
+            a[:n // 2 + 1] = rng.normal(size=(n // 2 + 1, 3))  # more than half: the fallback's case
+        a /= np.linalg.norm(a, axis=1)[:, None]
+        e_b.append(b), e_a.append(a), start.append(start[-1] + n)
+    one = np.array([rot.solve_wahba_robust(b, a)[0] for b, a in zip(e_b, e_a)])
+    batch = rot.solve_wahba_robust_groups(np.concatenate(e_b), np.concatenate(e_a), start[:-1])
+    angle = [np.linalg.norm(rot.log_so3(x.T @ y)) for x, y in zip(one, batch)]
+    assert max(angle) < 1e-12

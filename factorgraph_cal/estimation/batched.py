@@ -247,9 +247,9 @@ class FastStarGraph:
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3  # local columns: a, t
         NC = lay.nc
-        X = np.empty((len(sa), 2, nl + NC + 1))  # [J_a | J_t | J_b | J_p | J_rig | −r], whitened
-        e_raw = sa._evaluate(st, X, sa.whitening())
-        r = -X[:, :, -1]
+        Xt = np.empty((nl + NC + 1, 2, len(sa)))  # [J_a | J_t | J_b | J_p | J_rig | −r]ᵀ, whitened, per star
+        e_raw = sa._evaluate(st, Xt, sa.whitening(), column_major=True)
+        r = -Xt[-1]
         err = 0.5 * float(np.sum(r * r))
         if has_t:
             err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
@@ -260,9 +260,8 @@ class FastStarGraph:
             fam_lin = self.fam_graph.linearize(fv)
             # Gaussian noise models: the linearized factors' ½|b|² is the error (one pass of the callbacks)
             err += fam_lin.error(self._fam_zero) if self._fam_gaussian else self.fam_graph.error(fv)
-        L = X[:, :, :nl]
         G = len(sa.keys)
-        W = X.shape[2]
+        W = Xt.shape[0]
         P = np.empty((G, nl, W))  # per block Lᵀ [L | J_c | −r]
         bstart = np.append(sa.start, len(sa))
         g0 = 0
@@ -270,7 +269,8 @@ class FastStarGraph:
             g1 = int(np.searchsorted(bstart, bstart[g0] + _CHUNK_STARS, side="right")) - 1
             g1 = min(max(g1, g0 + 1), G)
             s0, s1 = bstart[g0], bstart[g1]
-            P[g0:g1] = np.add.reduceat(np.einsum("kri,krj->kij", L[s0:s1], X[s0:s1]), sa.start[g0:g1] - s0, axis=0)
+            Q = np.einsum("irk,jrk->ijk", Xt[:nl, :, s0:s1], Xt[:, :, s0:s1])  # (nl, W, stars): contiguous sums
+            P[g0:g1] = np.add.reduceat(Q, sa.start[g0:g1] - s0, axis=2).transpose(2, 0, 1)
             g0 = g1
         Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
         gc = np.zeros(lay.Mc + 1)
@@ -278,8 +278,8 @@ class FastStarGraph:
             s0, s1 = sa.cam_span[i]
             if s1 == s0:
                 continue
-            Xi = X[s0:s1, :, nl:].reshape(-1, NC + 1)  # [J_c | −r] of camera i
-            HJ = Xi.T @ Xi[:, :NC]
+            Xi = Xt[nl:, :, s0:s1]  # [J_c | −r]ᵀ of camera i, (NC + 1, 2, stars)
+            HJ = Xi[:, 0] @ Xi[:NC, 0].T + Xi[:, 1] @ Xi[:NC, 1].T
             ci = lay.cols[i]
             Hcc[np.ix_(ci, ci)] += HJ[:NC]
             np.add.at(gc, ci, HJ[NC])

@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal.estimation import graph as gr
-from factorgraph_cal.estimation import factors
+from factorgraph_cal.geometry.camera import CAMERA_MODEL
 from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.estimation.stars import exp_so3_batch
 from factorgraph_cal.geometry import camera as cm
@@ -202,6 +202,15 @@ def _utc_seconds(canonical: str) -> float:
     return days * 86400.0 + ns * 1e-9
 
 
+def _positions(keys: np.ndarray, items: np.ndarray) -> np.ndarray:
+    """Per item its index in ``keys`` (distinct values), −1 where it is not among them."""
+    if not len(keys) or not len(items):
+        return np.full(len(items), -1, dtype=np.int64)
+    order = np.argsort(keys, kind="stable")
+    at = np.minimum(np.searchsorted(keys[order], items), len(keys) - 1)
+    return np.where(keys[order][at] == items, order[at], -1).astype(np.int64)
+
+
 def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionTable:
     """The record of every identified detection of ``session`` (module docstring), from the calibration's
     ``directions`` (astrometry.StarDirections), its ``problem`` (graph.Problem: blocks with the final IRLS
@@ -221,7 +230,7 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
     times = list(session.frames.time_utc)
     secs = np.array([_utc_seconds(t) for t in times])
     t0 = secs.min() if len(secs) else 0.0
-    time_utc = np.array([times[i] for i in directions.frame_index], dtype=str) if n else np.zeros(0, dtype=str)
+    time_utc = np.asarray(times, dtype=str)[np.asarray(directions.frame_index, dtype=np.int64)] if n else np.zeros(0, dtype=str)
     t_s = secs[directions.frame_index] - t0 if n else np.zeros(0)
     s_enu = np.asarray(directions.s_enu, dtype=float).reshape(n, 3)
 
@@ -234,18 +243,22 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
         weight[k], sigma[k] = fit.weights[key], fit.sigma_px[key]
     in_fit = np.isfinite(weight)
 
-    cam_pos = {c: i for i, c in enumerate(problem.camera_ids)}
-    frame_pos = {int(f): j for j, f in enumerate(problem.frame_numbers.tolist())}
+    nf_of = _positions(problem.frame_numbers.astype(np.int64), frame)  # graph frame, −1: none
+    i_of = _positions(np.asarray(problem.camera_ids, dtype=str), camera)  # graph camera, −1: none
     values, opts = fit.values, fit.options
-    nf_of = np.array([frame_pos.get(int(f), -1) for f in frame.tolist()], dtype=np.int64)  # graph frame, −1: none
-    i_of = np.array([cam_pos.get(str(c), -1) for c in camera.tolist()], dtype=np.int64)  # graph camera, −1: none
     calibrated = (nf_of >= 0) & (i_of >= 0)
     R_enu_vf = np.array([values.atRot3(gr.A(j)).matrix() for j in range(problem.n_frames)]).reshape(-1, 3, 3)
 
-    def tilt(nf: int, i: int):
-        """The image motion t (rad) of (graph frame nf, camera i), None where it has none."""
-        key = gr.tilt_key(problem, nf, i)
-        return values.atVector(key) if opts.image_motion_sigma_rad is not None and values.exists(key) else None
+    def tilts(i: int) -> np.ndarray:
+        """The image motion t (rad) of camera i per graph frame, (n_frames, 2); zero where it has none."""
+        t = np.zeros((problem.n_frames, 2))
+        if opts.image_motion_sigma_rad is None:
+            return t
+        for nf in range(problem.n_frames):
+            key = gr.tilt_key(problem, nf, i)
+            if values.exists(key):
+                t[nf] = values.atVector(key)
+        return t
 
     rig = problem.rig if problem.has_rig else None
     for i, cid in enumerate(problem.camera_ids):  # one pass per camera, its frames' rotations gathered per star
@@ -261,6 +274,7 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
             s_cam = s_enu.copy()
             s_cam[ks_all] = s_enu[ks_all] @ exp_so3_batch((vec[4] * rig.w_sky)[None])[0].T
         # a rig that changes: one camera per frame (its covariate); else one for the night
+        t_cam = tilts(i)
         groups = ([ks_all] if rig is None or not rig.u else
                   [ks_all[nf_of[ks_all] == nf] for nf in np.unique(nf_of[ks_all]).tolist()])
         for ks in groups:
@@ -268,7 +282,7 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
             if rig is not None and rig.u:
                 u = rig.u.get((int(problem.frame_numbers[nf_of[ks[0]]]), i), 0.0)
                 R_vf_cam, p = rg.camera_at(R_vf_cam0, p0, vec, u)
-            _record_rows(ks, nf_of, in_fit, x_px, y_px, s_cam, R_enu_vf, R_vf_cam, p, a_mm, tilt, i, ex, ey,
+            _record_rows(ks, nf_of, in_fit, x_px, y_px, s_cam, R_enu_vf, R_vf_cam, p, a_mm, t_cam, ex, ey,
                          miss_deg, x_pred, y_pred, radius, problem.sensor_px[i])
 
     beyond = np.asarray(directions.beyond_limit, dtype=bool)
@@ -287,25 +301,23 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
 
 
 
-def _record_rows(ks, nf_of, in_fit, x_px, y_px, s_enu, R_enu_vf, R_vf_cam, p, a_mm, tilt, i, ex, ey, miss_deg,
+def _record_rows(ks, nf_of, in_fit, x_px, y_px, s_enu, R_enu_vf, R_vf_cam, p, a_mm, t_cam, ex, ey, miss_deg,
                  x_pred, y_pred, radius, sensor_px) -> None:
     """The record's residuals (for the stars left out of the fit), miss angles, predicted positions and radii
-    of rows ``ks`` of camera i, with its ``R_vf_cam`` and ``p`` (at the rows' frame where the rig changes)."""
+    of rows ``ks`` of camera i, with its ``R_vf_cam`` and ``p`` (at the rows' frame where the rig changes) and
+    its image motion ``t_cam`` (n_frames, 2) rad per graph frame: ``o = s + [t, 0] × s``, ``s = R_vf_camᵀ
+    R_enu_vfᵀ s_enu`` (factors.star_residuals), one array pass over the rows."""
     model = cm.Intrinsics.from_vector(p, a_mm)
     nfs = nf_of[ks]
-    for nf in np.unique(nfs[~in_fit[ks]]).tolist():  # left out of the fit: the one measurement equation
-        out = ks[(nfs == nf) & ~in_fit[ks]]
-        block = factors.StarBlock(x_px[out], y_px[out], s_enu[out], np.ones(out.size), a_mm)
-        e = factors.star_residuals(block, R_enu_vf[nf], R_vf_cam, p, tilt(nf, i))[0]
-        ex[out], ey[out] = e[:, 0], e[:, 1]
     v = np.einsum("kji,kj->ki", R_enu_vf[nfs], s_enu[ks])  # R_enu_vfᵀ s_enu per star
     o = v @ R_vf_cam  # rows: R_vf_camᵀ v
     t_rad = np.zeros((ks.size, 3))
-    for nf in np.unique(nfs).tolist():
-        t = tilt(nf, i)
-        if t is not None:
-            t_rad[nfs == nf, :2] = t
+    t_rad[:, :2] = t_cam[nfs]
     o = o + np.cross(t_rad, o)  # Exp([t, 0]) s to first order, as star_residuals
+    out = ~in_fit[ks]  # left out of the fit: the one measurement equation gives their residuals
+    if out.any():
+        e = CAMERA_MODEL.residual(x_px[ks[out]], y_px[ks[out]], o[out], p, a_mm)
+        ex[ks[out]], ey[ks[out]] = e[:, 0], e[:, 1]
     o = o / np.linalg.norm(o, axis=1, keepdims=True)
     e_cam = cm.raster_to_direction(x_px[ks], y_px[ks], model)  # measured direction, camera frame
     miss_deg[ks] = np.degrees(np.arctan2(np.linalg.norm(np.cross(e_cam, o), axis=1), np.sum(e_cam * o, axis=1)))

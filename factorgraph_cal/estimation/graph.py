@@ -277,11 +277,15 @@ def initial_values(problem: Problem, options: GraphOptions, init_p=None, init_R_
     R_cam = problem.nominal_R_vf_cam.copy() if init_R_vf_cam is None else init_R_vf_cam.copy()
     R_cam[problem.reference] = np.eye(3)
     dirs = _block_directions(problem, p)
+    anchor = [n for n in range(problem.n_frames)
+              if (n, problem.reference) in problem.blocks and len(problem.blocks[(n, problem.reference)]) >= 3]
     R_frame = {}
-    for n in range(problem.n_frames):
-        ref = problem.blocks.get((n, problem.reference))
-        if ref is not None and len(ref) >= 3:
-            R_frame[n] = rotations.solve_wahba_robust(dirs[(n, problem.reference)], ref.s_enu)[0]  # R_enu_vf
+    if anchor:  # R_enu_vf of each anchored frame, all frames' robust Wahba at once
+        e_vf = [dirs[(n, problem.reference)] for n in anchor]
+        R_all = rotations.solve_wahba_robust_groups(
+            np.concatenate(e_vf), np.concatenate([problem.blocks[(n, problem.reference)].s_enu for n in anchor]),
+            np.cumsum([0] + [len(e) for e in e_vf[:-1]]))
+        R_frame = dict(zip(anchor, R_all))
     anchored, oriented = set(R_frame), {problem.reference}
     for i in range(I):
         frames_i = [n for n in range(problem.n_frames) if (n, i) in dirs and n in anchored]

@@ -138,10 +138,12 @@ class StarArrays:
         self._evaluate(st, X, rig_columns=tuple(range(rg.N_COMPONENTS)))
         return X[:, :, nl + 3 + dim:nl + 3 + dim + rg.N_COMPONENTS].copy()
 
-    def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None, rig_columns=None):
+    def _evaluate(self, st: State, X: np.ndarray | None, w: np.ndarray | None = None, rig_columns=None,
+                  column_major: bool = False):
         """Residuals (R, 2); with ``X`` (R, 2, nl + 3 + dim + 1) also the Jacobians written into its
         columns ``[J_a | J_t | J_b | J_p | −r]`` (nl = 3 or 5 with image motion, dim the camera model's),
-        whitened by ``w`` when given (a star behind the camera gets weight 0 and zero rows).  The camera
+        whitened by ``w`` when given (a star behind the camera gets weight 0 and zero rows); with
+        ``column_major`` X is the transposed layout (nl + 3 + dim + 1, 2, R), written in place.  The camera
         part, ``e = m − q`` with ``J_o = ∂e/∂o`` and ``J_p = ∂e/∂p``, is CAMERA_MODEL.residual_columns;
         the rotation chain, column by column:
 
@@ -176,7 +178,7 @@ class StarArrays:
             return e
         has_t = st.t_rad is not None
         nl = 5 if has_t else 3
-        Xt = np.empty((X.shape[2], 2, len(s)))  # column-major: each write below is contiguous
+        Xt = X if column_major else np.empty((X.shape[2], 2, len(s)))  # column-major: each write is contiguous
         for r in (0, 1):  # J_b = J_o [s×]
             Xt[nl, r], Xt[nl + 1, r], Xt[nl + 2, r] = _row_cross(J_o[r], (sx, sy, sz))
         for i, (s0, s1) in enumerate(self.cam_span):  # J_a = J_b R_vf_camᵀ: J_a[:, l] = Σ_j J_b[:, j] R[l, j]
@@ -218,7 +220,8 @@ class StarArrays:
             if bad.any():
                 Xt[:, :, bad] = 0.0
             Xt *= w
-        X[...] = Xt.transpose(2, 1, 0)
+        if not column_major:
+            X[...] = Xt.transpose(2, 1, 0)
         return e
 
     def whitening(self) -> np.ndarray:

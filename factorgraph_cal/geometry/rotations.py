@@ -277,6 +277,76 @@ def solve_wahba_robust(e_b, e_a, *, min_gate_rad: float = 3e-4, k: float = 5.0, 
     return R, keep
 
 
+def _group_medians(values: np.ndarray, group: np.ndarray, keep: np.ndarray, n_groups: int) -> np.ndarray:
+    """np.median of ``values[keep]`` per group (NaN for a group with none kept)."""
+    order = np.lexsort((values, ~keep, group))  # per group: the kept values first, ascending
+    counts = np.bincount(group[keep], minlength=n_groups)
+    start = np.searchsorted(group[order], np.arange(n_groups))
+    lo = start + np.maximum(counts - 1, 0) // 2
+    hi = start + counts // 2
+    v = values[order]
+    med = 0.5 * (v[np.minimum(lo, len(v) - 1)] + v[np.minimum(hi, len(v) - 1)])
+    return np.where(counts > 0, med, np.nan)
+
+
+def solve_wahba_robust_groups(e_b, e_a, group_start, *, min_gate_rad: float = 3e-4, k: float = 5.0,
+                              iterations: int = 5) -> np.ndarray:
+    """solve_wahba_robust on each group of rows ``[group_start[g], group_start[g + 1])`` at once: the gated
+    least squares of step 1 as array operations over all groups (``B_g = Σ_r∈g e_a,r e_b,rᵀ``, one batched
+    SVD), the least-median fallback of step 2 group by group where step 1 leaves the median angle above
+    ``min_gate_rad``.  The same rotations as calling solve_wahba_robust per group (tested).  Returns
+    R_a_b (G, 3, 3)."""
+    e_b = np.asarray(e_b, dtype=float)
+    e_a = np.asarray(e_a, dtype=float)
+    starts = np.asarray(group_start, dtype=np.int64)
+    G, n_rows = len(starts), len(e_a)
+    sizes = np.diff(np.append(starts, n_rows))
+    if G == 0:
+        return np.zeros((0, 3, 3))
+    if np.any(sizes < 1):
+        raise ValueError("solve_wahba_robust_groups: every group needs at least one row")
+    group = np.repeat(np.arange(G), sizes)
+    outer = e_a[:, :, None] * e_b[:, None, :]  # (R, 3, 3)
+
+    def solve(keep):
+        B = np.add.reduceat(outer * keep[:, None, None], starts, axis=0)
+        U, S, Vt = np.linalg.svd(B)
+        D = np.zeros((G, 3, 3))
+        D[:, 0, 0] = D[:, 1, 1] = 1.0
+        D[:, 2, 2] = np.linalg.det(U) * np.linalg.det(Vt)
+        return U @ D @ Vt, S[:, 1] > 1e-12 * np.maximum(S[:, 0], 1e-300)
+
+    def angles(R):
+        return np.arccos(np.clip(np.einsum("rk,rk->r", np.einsum("rkl,rl->rk", R[group], e_b), e_a), -1.0, 1.0))
+
+    R, ok = solve(np.ones(n_rows, dtype=bool))
+    keep = np.ones(n_rows, dtype=bool)
+    active = ok.copy()  # groups still iterating (a degenerate group is left to solve_wahba_robust)
+    for it in range(iterations):
+        if not active.any():
+            break
+        angle = angles(R)
+        gate = np.maximum(k * _group_medians(angle, group, keep, G), min_gate_rad)
+        new_keep = angle <= gate[group]
+        n_new = np.bincount(group[new_keep], minlength=G)
+        same = np.bincount(group[new_keep != keep], minlength=G) == 0
+        stop = (n_new < 2) | (same & (it > 0))
+        active &= ~stop
+        upd = active[group]
+        keep = np.where(upd, new_keep, keep)
+        R_new, ok_new = solve(keep)
+        R = np.where(active[:, None, None], R_new, R)
+        bad = active & ~ok_new
+        ok &= ~bad
+        active &= ok_new
+    median = _group_medians(angles(R), group, np.ones(n_rows, dtype=bool), G)
+    redo = ~ok | ((sizes >= 4) & ~(median <= min_gate_rad))
+    for g in np.flatnonzero(redo).tolist():
+        s0, s1 = starts[g], starts[g] + sizes[g]
+        R[g] = solve_wahba_robust(e_b[s0:s1], e_a[s0:s1], min_gate_rad=min_gate_rad, k=k, iterations=iterations)[0]
+    return R
+
+
 def ypr_sigma_arcsec(R_vf_cam: np.ndarray, cov_rot: np.ndarray) -> np.ndarray:
     """1σ of (ψ, ϑ, γ) in arcsec from the right-perturbation covariance of R_vf_cam."""
     J = np.zeros((3, 3))
