@@ -208,7 +208,7 @@ CASES = [  # (name, make_session kwargs, file, where, expected)
     ("negative bias sigma", dict(toml=_sub("= 4.8e-8", "= -4.8e-8")), "session.toml",
      "key 'imu.gyro_bias_sigma_rad_s'", "expected a sigma >= 0"),
     ("sigma 200 deg", dict(toml=_sub("nominal_sigma_deg = 1.0", "nominal_sigma_deg = 200.0")), "session.toml",
-     "key 'imu.nominal_sigma_deg'", "expected a sigma > 0 and <= 180 deg"),
+     "key 'imu.nominal_sigma_deg'", "expected a sigma of 1e-06 … 180 deg, got 200"),
     ("two orientations", dict(toml=_sub("ypr_deg = [1.0, -2.0, 3.0]", "ypr_deg = [0, 0, 0]\n"
                                         "rotation = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]")), "session.toml", "[imu]",
      "expected exactly one of ypr_deg, quaternion_wxyz, rotation (the nominal R_vf_mf), got ['ypr_deg', 'rotation']"),
@@ -223,6 +223,27 @@ CASES = [  # (name, make_session kwargs, file, where, expected)
      "expected times strictly increasing, got 2023-10-03T20:15:00.04Z, which repeats row 5 (line 6)"),
     ("a step back", dict(edit=_set_time(100, "2023-10-03T20:14:59Z")), "imu.csv", "row 101 (line 102) column 'time_utc'",
      "which steps back 1.99 s from row 100 (line 101) (2023-10-03T20:15:00.99Z)"),
+    # a year-9999 row: 7976 years overflow int64 ns (the elapsed time wrapped and read "steps back 6.5e9 s")
+    ("a year-9999 row", dict(edit=_set_time(50, "9999-01-01T00:00:00Z")), "imu.csv",
+     "row 51 (line 52) column 'time_utc'", "expected the times of one recording, got 9999-01-01T00:00:00Z, 7975 years "
+     "after row 1 (line 2)"),
+    ("a row ahead of both neighbours", dict(edit=_set_time(50, "2023-10-03T21:00:00Z")), "imu.csv",
+     "row 51 (line 52) column 'time_utc'", "got 2023-10-03T21:00:00Z, after row 50 (line 51) (2023-10-03T20:15:00.49Z) "
+     "and before row 52 (line 53) (2023-10-03T20:15:00.51Z): it jumps ahead of both neighbours"),
+    # the noise densities and sigmas within what IMUs have (io/imu.py's bounds): 1e-300 made the alignment's
+    # system singular (LinAlgError, GTSAM's "Indeterminate linear system"), 1 left the gyros no weight
+    ("gyro noise 1e-300", dict(toml=_sub("gyro_noise_rad_s_sqrt_hz = 5.8e-7", "gyro_noise_rad_s_sqrt_hz = 1e-300")),
+     "session.toml", "key 'imu.gyro_noise_rad_s_sqrt_hz'",
+     "expected a gyro noise density of 1e-10 … 0.01 rad/s/√Hz, got 1e-300"),
+    ("gyro noise 1", dict(toml=_sub("gyro_noise_rad_s_sqrt_hz = 5.8e-7", "gyro_noise_rad_s_sqrt_hz = 1.0")),
+     "session.toml", "key 'imu.gyro_noise_rad_s_sqrt_hz'", "got 1"),
+    ("accel noise 1e-300", dict(toml=IMU_TOML + "accel_noise_m_s2_sqrt_hz = 1e-300\naccel_bias_sigma_m_s2 = 1e-3\n"),
+     "session.toml", "key 'imu.accel_noise_m_s2_sqrt_hz'",
+     "expected an accelerometer noise density of 1e-08 … 1 m/s²/√Hz, got 1e-300"),
+    ("nominal sigma 1e-300", dict(toml=_sub("nominal_sigma_deg = 1.0", "nominal_sigma_deg = 1e-300")), "session.toml",
+     "key 'imu.nominal_sigma_deg'", "expected a sigma of 1e-06 … 180 deg, got 1e-300"),
+    ("scale sigma 1e-300", dict(toml=IMU_TOML + "gyro_scale_sigma_ppm = 1e-300\n"), "session.toml",
+     "key 'imu.gyro_scale_sigma_ppm'", "expected 0 (held) or a sigma of at least 1e-06, got 1e-300"),
     ("a bad time", dict(edit=_set_time(7, "2023-10-03T25:15:00Z")), "imu.csv", "row 8 (line 9) column 'time_utc'",
      "not a valid date and time (hour must be in 0..23)"),
     ("NaN gyro", dict(edit=_set_gyro(41, 1, np.nan)), "imu.csv", "row 42 (line 43) column 'gyro_y_rad_s'",

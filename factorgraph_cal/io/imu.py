@@ -36,6 +36,15 @@ MAX_GYRO_RAD_S = 1.0  # bounds of the noise densities, bias sigmas and instabili
 MAX_ACCEL_M_S2 = 100.0  # ≈ 10 g
 MAX_SCALE_PPM = 1e6
 MAX_TIME_OFFSET_S = 86_400.0
+# the plausible noise densities: 100× below the best gyros (ring lasers, ARW ≈ 1e-4 °/√h ≈ 3e-8 rad/s/√Hz) and
+# accelerometers (≈ 1 µg/√Hz ≈ 1e-5 m/s²/√Hz), and above the noisiest MEMS (0.5 °/s/√Hz, 0.1 m/s²/√Hz); beyond
+# them the alignment's system is singular (1e-300: no inverse) or carries no information from the IMU
+GYRO_NOISE_BOUNDS = (1e-10, 1e-2)  # rad/s/√Hz
+ACCEL_NOISE_BOUNDS = (1e-8, 1.0)  # m/s²/√Hz
+MIN_NOMINAL_SIGMA_DEG = 1e-6  # 0.0036″: a mounting held tighter than this would only make the system singular
+# a sigma that is > 0 (the variable estimated) is at least this; below, its prior's weight is beyond float64
+MIN_SIGMAS = {"gyro_bias_sigma_rad_s": 1e-15, "gyro_bias_instability_rad_s": 1e-15, "gyro_scale_sigma_ppm": 1e-6,
+              "accel_bias_sigma_m_s2": 1e-12, "time_offset_sigma_s": 1e-9}
 
 _COLUMNS = ("time_utc",) + _IMU_COLUMNS
 _NS_PER_DAY = 86_400_000_000_000
@@ -60,20 +69,25 @@ def parse_imu_config(t, nominal: NominalOrientation) -> ImuConfig:
     config = ImuConfig(
         rate_hz=t.number("rate_hz", lo=0, lo_open=True, hi=MAX_RATE_HZ, unit="Hz", what="a sample rate"),
         nominal=nominal,
-        nominal_sigma_deg=t.number("nominal_sigma_deg", lo=0, hi=180, lo_open=True, unit="deg", what="a sigma"),
-        gyro_noise_rad_s_sqrt_hz=t.number("gyro_noise_rad_s_sqrt_hz", lo=0, lo_open=True, hi=g, unit="rad/s/√Hz",
-                                          what="a noise density"),
+        nominal_sigma_deg=t.plausible("nominal_sigma_deg", (MIN_NOMINAL_SIGMA_DEG, 180.0), "deg", "a sigma"),
+        gyro_noise_rad_s_sqrt_hz=t.plausible("gyro_noise_rad_s_sqrt_hz", GYRO_NOISE_BOUNDS, "rad/s/√Hz",
+                                             "a gyro noise density"),
         gyro_bias_sigma_rad_s=t.number("gyro_bias_sigma_rad_s", lo=0, hi=g, unit="rad/s", what="a sigma"),
         gyro_bias_instability_rad_s=opt("gyro_bias_instability_rad_s", 0.0, lo=0, hi=g, unit="rad/s per √s",
                                         what="a random-walk density"),
         gyro_scale_sigma_ppm=opt("gyro_scale_sigma_ppm", 0.0, lo=0, hi=MAX_SCALE_PPM, unit="ppm", what="a sigma"),
-        accel_noise_m_s2_sqrt_hz=opt("accel_noise_m_s2_sqrt_hz", None, lo=0, lo_open=True, hi=a, unit="m/s²/√Hz",
-                                     what="a noise density"),
+        accel_noise_m_s2_sqrt_hz=(t.plausible("accel_noise_m_s2_sqrt_hz", ACCEL_NOISE_BOUNDS, "m/s²/√Hz",
+                                              "an accelerometer noise density")
+                                  if t.has("accel_noise_m_s2_sqrt_hz") else None),
         accel_bias_sigma_m_s2=opt("accel_bias_sigma_m_s2", None, lo=0, hi=a, unit="m/s²", what="a sigma"),
         time_offset_s=opt("time_offset_s", 0.0, lo=-MAX_TIME_OFFSET_S, hi=MAX_TIME_OFFSET_S, unit="s",
                           what="a clock offset"),
         time_offset_sigma_s=opt("time_offset_sigma_s", 0.0, lo=0, hi=MAX_TIME_OFFSET_S, unit="s", what="a sigma"),
     )
+    for key, floor in MIN_SIGMAS.items():  # 0 holds (or leaves out) the variable; a positive sigma is a weight
+        v = getattr(config, key)
+        if v is not None and 0 < v < floor:
+            raise t.error(key, f"expected 0 (held) or a sigma of at least {floor:g}, got {v:g}")
     t.warn_unknown()
     return config
 
@@ -209,6 +223,16 @@ def _check_increasing(canonical, e_ns: np.ndarray, label: str, lines) -> None:
     bad = np.flatnonzero(d <= 0)
     if bad.size:
         i = int(bad[0]) + 1
+        sec = lambda k: int(np.datetime64(canonical[k][:19], "s").astype(np.int64))  # noqa: E731 (no ns overflow)
+        if d[i - 1] < 0 and sec(i) > sec(i - 1) + 1:  # beyond int64 ns (292 years) from the first sample: the elapsed time wrapped
+            raise SessionError(label, f"{_where(lines, i)} column 'time_utc'",
+                               f"expected the times of one recording, got {canonical[i]}, "
+                               f"{(sec(i) - sec(0)) / 31_557_600:.4g} years after {_where(lines, 0)} ({canonical[0]})")
+        if d[i - 1] < 0 and i >= 2 and e_ns[i] > e_ns[i - 2]:  # row i − 1 jumps ahead of both neighbours: it is the odd one
+            raise SessionError(label, f"{_where(lines, i - 1)} column 'time_utc'",
+                               f"expected times strictly increasing, got {canonical[i - 1]}, after "
+                               f"{_where(lines, i - 2)} ({canonical[i - 2]}) and before {_where(lines, i)} "
+                               f"({canonical[i]}): it jumps ahead of both neighbours")
         how = "repeats" if d[i - 1] == 0 else f"steps back {(-d[i - 1]) * 1e-9:.9g} s from"
         raise SessionError(label, f"{_where(lines, i)} column 'time_utc'",
                            f"expected times strictly increasing, got {canonical[i]}, which {how} "
