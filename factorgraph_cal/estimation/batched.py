@@ -579,10 +579,13 @@ class FastResult:
 
 
 def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1e-9, rel_tol: float = 1e-12,
-                             max_iterations: int = 100, lambda_initial: float = 1e-5, log=None) -> FastResult:
+                             max_iterations: int = 100, lambda_initial: float = 1e-5, log=None,
+                             leave_small_step: bool = False) -> FastResult:
     """solve.levenberg_marquardt on the reduced system: the same damping, acceptance, λ schedule and
     stopping rule (largest correction as its effect on a direction < ``tol_rad``, or the relative
-    decrease of the error < ``rel_tol``)."""
+    decrease of the error < ``rel_tol``).  ``leave_small_step``: a step already below ``tol_rad`` is not
+    taken (converged where it stands; no pass over the stars to confirm it) — for the outer loop's
+    intermediate solves, whose weights change after them anyway."""
     lin = fg.linearize(st)
     err = lin.error
     lam = lambda_initial
@@ -597,6 +600,9 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
         for v in fg.fam_vars:
             corr.append(np.max(np.abs(dfam.at(v.key) * np.asarray(v.scale_rad))))
         max_corr = float(max(corr))
+        if leave_small_step and max_corr < tol_rad and it > 1:
+            out.converged = True
+            break
         candidate = fg.retract(st, da, dc, dt, dfam)
         lin_c = fg.linearize(candidate)  # the error, and the next iteration's system if accepted
         new_err = lin_c.error

@@ -267,7 +267,7 @@ class _ReferencePath(_Path):
         r = block_residuals(self.problem, self.values, opts)
         return np.concatenate([r[k] for k in self.stars.keys]) if r else np.zeros((0, 2))
 
-    def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
+    def solve(self, scale: float, sigma_c, family_scales: dict, final: bool = True) -> int:
         self._begin_solve(scale, sigma_c, family_scales)
         # the star factors read their block's weights and sigmas: this solve's copies, not the problem's
         w, sig = self.stars.split(self.stars.weight), self.stars.split(self.stars.sigma_px)
@@ -327,14 +327,14 @@ class _FastPath(_Path):
         self.e = self.e_before = self.stars.evaluate(self.st)[0]
         self._cov = None
 
-    def solve(self, scale: float, sigma_c, family_scales: dict) -> int:
+    def solve(self, scale: float, sigma_c, family_scales: dict, final: bool = True) -> int:
         self._begin_solve(scale, sigma_c, family_scales)
         self.fg = bt.FastStarGraph(self.problem, self.opts, self.stars, self.extra, self.family_scales)
         st = self.st
         if sigma_c is not None and st.t_rad is None:
             st = st.copy()
             st.t_rad = np.zeros((len(self.stars.keys), 2))
-        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append)
+        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final)
         self.st, self.lin, self._cov = res.state, res.linearization, None
         self.e = res.linearization.e
         return res.n_iterations
@@ -439,7 +439,7 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         rounds = outer
         w_change = reweight()
         _check_every_frame_has_weight(problem, path.frame_weight())
-        n_lm = path.solve(star_scale(), sigma_c, family_scales)
+        n_lm = path.solve(star_scale(), sigma_c, family_scales, final=False)
         total_iter += n_lm
         solved = True
         chi2_in, n_in = chi2_full_weight()
