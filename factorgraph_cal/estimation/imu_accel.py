@@ -267,7 +267,22 @@ def accel_family(session, trajectory=None) -> AccelFamily:
     check_frames_inside(session)
     _require_accel_keys(session)
     spans = static_spans_s(session, trajectory)
-    return AccelFamily(lambda problem: accel_intervals(session, problem, spans),
+    judged: list = []
+
+    def intervals(problem):
+        out = accel_intervals(session, problem, spans)
+        if not judged:  # the whole night's problem first: the accelerometers' up against the stars' attitudes
+            judged.append(True)
+            from factorgraph_cal.estimation import imu_plausibility as pl
+
+            t_all = frame_times_s(session)
+            row_of = {int(fr): k for k, fr in enumerate(session.frames.frame.tolist())}
+            t = t_all[[row_of[int(fr)] for fr in problem.frame_numbers]]
+            pl.judge_accelerometers(session, pl.star_frames_of_problem(session, problem, t),
+                                    [(problem.frame_numbers[iv.a], iv) for iv in out])
+        return out
+
+    return AccelFamily(intervals,
                        session.imu.config.accel_bias_sigma_m_s2,
                        normal_gravity_m_s2(session.site.latitude_deg, session.site.height_m))
 

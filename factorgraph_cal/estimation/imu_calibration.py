@@ -17,6 +17,7 @@ from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.errors import CalibrationWarning
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu, imu_accel
+from factorgraph_cal.estimation import imu_plausibility as plausibility
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.imu import check_frames_inside, frame_times_s
 from factorgraph_cal.sky.earth_rotation import R_i_enu
@@ -31,8 +32,14 @@ def gyro_family(session, engine: str = "numpy") -> imu.GyroFamily:
     t_all = frame_times_s(session)
     row_of = {int(f): k for k, f in enumerate(session.frames.frame.tolist())}
 
+    judged: list = []
+
     def increments(problem):
         rows = np.array([row_of[int(f)] for f in problem.frame_numbers])
+        if not judged:  # the first problem is the whole night's: the gyros against its stars, before the solve
+            judged.append(True)
+            plausibility.judge_gyros(session, plausibility.star_frames_of_problem(session, problem, t_all[rows]),
+                                     "joint")
         order = np.argsort(t_all[rows], kind="stable")
         Ri = R_i_enu([session.frames.time_utc[r] for r in rows[order]], session.site)
         return imu.preintegrate(session.imu.t_s, session.imu.gyro_rad_s, t_all[rows[order]], order, Ri,
@@ -161,8 +168,9 @@ def imu_outputs(session, options, families, fam_results, problem, fit, frames, P
         fam = next(f for f in families if isinstance(f, imu_accel.AccelFamily))
         ivs, batch = fam.intervals_of(problem), fam.batch(problem)
         section["accel_outliers"] = [[int(problem.frame_numbers[iv.a]), int(problem.frame_numbers[iv.b]), float(w)]
-                                     for iv, w in zip(ivs, batch.weights) if w < 1.0]
+                                     for iv, w in zip(ivs, batch.weights) if w < 1.0] if batch is not None else []
     rows = gyro_residuals(gyro, problem, fit.values, float(result.noise_scale), problem.frame_numbers)
     section["n_increments"] = len(rows)
     section["gyro_outliers"] = [[r["frame_a"], r["frame_b"], r["weight"]] for r in rows if r["weight"] < 1.0]
+    plausibility.judge_solution(section, session.imu.config, "joint")
     return section, rows

@@ -49,10 +49,11 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from factorgraph_cal.errors import CalibrationWarning
+from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import families as fm
 from factorgraph_cal.estimation import graph as gr
 from factorgraph_cal.estimation import imu
+from factorgraph_cal.estimation import imu_plausibility as plausibility
 from factorgraph_cal.geometry import rotations
 from factorgraph_cal.io.imu import check_frames_inside, frame_times_s
 from factorgraph_cal.sky.earth_rotation import R_i_enu
@@ -218,11 +219,25 @@ def two_stage(session, cal, weak_arcsec: float = imu.WEAK_ARCSEC, say=None) -> d
         raise ValueError(f"two-stage IMU alignment: {len(attitudes)} calibrated frame(s) with stars; at least 2 "
                          "are needed for a gyro increment")
     t_s = np.array([a.t_s for a in attitudes])
+    # stage 1's attitudes hold the gyros to the stars' rotations before stage 2 trusts them
+    plausibility.judge_gyros(session, plausibility.StarFrames(
+        np.array([a.frame for a in attitudes]), t_s, [a.time_utc for a in attitudes],
+        np.array([a.R_enu_vf for a in attitudes]), np.array([a.P_rad2 for a in attitudes])), "two-stage")
     Ri = R_i_enu([a.time_utc for a in attitudes], session.site)
     increments = imu.preintegrate(session.imu.t_s, session.imu.gyro_rad_s, t_s, np.arange(len(attitudes)), Ri,
                                   cfg.gyro_noise_rad_s_sqrt_hz, engine=getattr(cal.options, "imu_preintegration", "numpy"))
-    sol = solve_mounting(attitudes, increments, P_cal, cfg.R_vf_mf_nominal, np.radians(cfg.nominal_sigma_deg),
-                         cfg.gyro_bias_sigma_rad_s, cfg.gyro_scale_sigma_ppm * 1e-6, cfg.time_offset_sigma_s)
+    try:
+        sol = solve_mounting(attitudes, increments, P_cal, cfg.R_vf_mf_nominal, np.radians(cfg.nominal_sigma_deg),
+                             cfg.gyro_bias_sigma_rad_s, cfg.gyro_scale_sigma_ppm * 1e-6, cfg.time_offset_sigma_s)
+    except (RuntimeError, np.linalg.LinAlgError) as exc:  # GTSAM's "Indeterminate linear system", a singular block
+        raise CalibrationError(
+            f"two-stage IMU alignment: stage 2 (R_vf_mf, the gyro bias from {len(increments)} gyro increments) has no "
+            f"unique solution ({' '.join(str(exc).split())[:120]}): the [imu] sigmas and noise densities make its "
+            "system singular (a noise or sigma far too small or large beside the others), or the gyro samples are "
+            "not finite rates; check session.toml [imu] and imu.csv") from None
+    if not all(np.all(np.isfinite(sol[k])) for k in ("R_vf_mf", "bias_rad_s", "covariance")):
+        raise CalibrationError("two-stage IMU alignment: stage 2's solution is not finite; check session.toml [imu]'s "
+                               "noise densities and sigmas and imu.csv's gyro columns")
     R, b = sol["R_vf_mf"], sol["bias_rad_s"]
     P, P_given_cal = sol["covariance"], sol["covariance_given_calibration"]
     sig = np.sqrt(np.maximum(np.diag(P), 0))
@@ -252,4 +267,5 @@ def two_stage(session, cal, weak_arcsec: float = imu.WEAK_ARCSEC, say=None) -> d
     if sol["time_offset_s"] is not None:
         out["time_offset_s"] = float(cfg.time_offset_s + sol["time_offset_s"])
         out["time_offset_sigma_s"] = float(sig[at])
+    plausibility.judge_solution(out, cfg, "two-stage")
     return out
