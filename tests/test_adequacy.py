@@ -336,3 +336,23 @@ def test_fitted_patterns_that_take_every_dof_skip_the_camera_with_a_note():
                             [(1000, 1000)], camera_ids=["cam1"], grid=(4, 4),
                             fitted=("shift", "rotation", "radial"))
     assert not s.tests and len(s.notes) == 1 and "no degree of freedom" in s.notes[0]
+
+
+# ---------------------------------------------------------------- the noise level (issue 30 item 7)
+
+
+def test_the_noise_level_test_holds_the_residuals_to_ten_times_the_centroid_noise():
+    """sigma0 against MAX_NOISE_RATIO = 10 (one-sided χ² on 2 × the stars): the paper nights' 1.4 passes with
+    p ≈ 1; 7967 (star ids shuffled within each frame and camera: 785 px RMS) fails with the named cause, and
+    the verdict is inadequate with it; 10.5 on 15 000 dof (χ²/dof 1.1025, 8.9σ of its spread √(2/dof)) fails,
+    10 itself sits at p ≈ 0.5."""
+    ok = aq.noise_level_test(1.367, 15380)
+    assert ok.p_value > 0.999 and ok.pattern is None
+    bad = aq.noise_level_test(7967.0, 15380)
+    assert bad.log10_p_value < -1e6 and bad.pattern == "misidentified stars or wrong centroids"
+    assert bad.what == "noise level: sigma0 = 7967 (residuals 7967× the centroid noise, at most 10× expected)"
+    assert aq.noise_level_test(10.5, 15000).log10_p_value < -15
+    assert 0.4 < aq.noise_level_test(10.0, 15000).p_value < 0.6
+    v = aq.verdict([ok, bad])
+    assert v.verdict == "inadequate" and v.failed == (bad,)
+    assert v.advice.startswith("noise level: sigma0 = 7967") and "misidentified stars or wrong centroids" in v.advice

@@ -506,6 +506,24 @@ def _time_pattern(comp, labels, slope_t, slope_T) -> tuple[str, str]:
     return f"{comp} drifts in time", words
 
 
+# ---------------------------------------------------------------- the noise level
+
+MAX_NOISE_RATIO = 10.0  # sigma0 above this (residuals 10× the stated centroid noise) is not a calibration's noise
+
+
+def noise_level_test(sigma0: float, dof: int, limit: float = MAX_NOISE_RATIO) -> AdequacyTest:
+    """Are the residuals within ``limit`` × the stated centroid noise?  One-sided: under ``σ̂ ≤ limit σ``,
+    ``χ² = dof σ̂² / limit²`` (σ̂ = sigma0 in units of the stated noise) is at most χ²(dof); the adequacy tests
+    above are relative to the *estimated* noise, which a wrong star identification in every frame (ids
+    shuffled) or random centroids inflate to hundreds of px without any structure — this test is the one
+    that sees it.  ``dof``: 2 × the stars (the parameters' few hundred leave the one-sided test conservative)."""
+    stat = float(dof) * float(sigma0) ** 2 / limit ** 2
+    what = (f"noise level: sigma0 = {sigma0:.4g} (residuals {sigma0:.4g}× the centroid noise, at most {limit:g}× "
+            "expected)")
+    return chi2_test("noise_level", stat, max(int(dof), 1), what,
+                     pattern="misidentified stars or wrong centroids" if sigma0 > limit else None)
+
+
 # ---------------------------------------------------------------- the verdict
 
 
@@ -588,6 +606,10 @@ def _advice(failed: Sequence[AdequacyTest]) -> str:
                 said.add(key)
                 parts.append(f"{t.camera}: {_SENSOR_ADVICE.get(t.pattern or 'unexplained')}"
                              f"{f' ({t.detail})' if t.detail else ''}")
+        elif t.name == "noise_level":
+            parts.append(f"{t.what}: misidentified stars or wrong centroids — the residuals are far above any "
+                         "centroid noise; check the star ids (fgcal detect) and the x_px, y_px columns of detections.csv, "
+                         "and the cameras' centroid_sigma_px")
         elif t not in changes:
             parts.append(f"{t.what} fails (p = {t.p_value:.2g}): "
                          + ("the parts of the night calibrate differently beyond their uncertainty"

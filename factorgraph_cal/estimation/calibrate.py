@@ -39,7 +39,7 @@ from factorgraph_cal.constants import ARCSEC_RAD
 from factorgraph_cal.errors import CalibrationError, CalibrationWarning
 from factorgraph_cal.estimation import checks
 from factorgraph_cal.estimation import graph as gr
-from factorgraph_cal.estimation import imu_calibration, imu_two_stage
+from factorgraph_cal.estimation import imu_calibration, imu_plausibility, imu_two_stage
 from factorgraph_cal.estimation import noise
 from factorgraph_cal.estimation import rig as rg
 from factorgraph_cal.estimation import verdict as vd
@@ -430,6 +430,10 @@ def calibrate(session, options: Options = Options(), say=None) -> Calibration:
             what = gr.describe_key(problem_box[0], exc.key, options.families)
         else:  # the sequential mode's first step numbers its variables per camera
             what = f"variable {gtsam.DefaultKeyFormatter(exc.key)}" if exc.key is not None else "a variable"
+        imu_says = imu_plausibility.indeterminate_message(exc.key, what, bool(
+            options.imu and session.imu is not None and options.imu_mode == "joint" and options.mode == "joint"))
+        if imu_says:
+            raise CalibrationError(imu_says) from None
         raise CalibrationError(
             f"{what} is not determined by the stars (the linear system is singular there): too few "
             "stars with weight left after the robust loss, or stars on one line; check that frame's "
@@ -457,6 +461,7 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     lap("astrometry")
     problem, ex = build_problem(session, directions)
     problem_box.append(problem)
+    checks.cameras_without_stars(ex.cameras_without_stars, options.allow_unestimated)  # exit 2, or marked
     ex.unidentified_note = checks.unidentified_note(session)
     for line in ex.lines():
         say(line)
@@ -525,6 +530,11 @@ def _calibrate(session, options: Options, say, problem_box: list) -> Calibration
     for message in checks.prior_conflicts(problem, [c.R_vf_cam for c in cams], [c.intrinsics for c in cams],
                                           estimated, free_intrinsics=not options.fix_intrinsics):
         warnings.warn(CalibrationWarning(message), stacklevel=3)
+    cams = checks.with_starless_cameras(session, cams, ex.cameras_without_stars,
+                                        lambda cam: CameraResult(cam.id, cam.R_vf_cam_nominal, np.array(
+                                            cam.intrinsics_prior.vector), checks.prior_covariance(cam), float("nan"),
+                                            float("nan"), 0, False, cam.pixel_size_um * 1e-3, cam.width_px,
+                                            cam.height_px, estimated=False))
     frames = [(int(problem.frame_numbers[n]), f.values.atRot3(gr.A(n)).matrix(),
                int(stars_per_frame[n])) for n in range(problem.n_frames)]
     outliers = []

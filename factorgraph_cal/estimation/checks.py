@@ -111,6 +111,37 @@ def estimated_cameras(problem: gr.Problem, weights: dict, free_intrinsics: bool,
     return [sup.estimated for sup in support]
 
 
+def cameras_without_stars(camera_ids: list, allow_unestimated: bool) -> None:
+    """A camera left with no usable identified star is not calibrated: a CalibrationError naming it (as one
+    with too few stars, estimated_cameras), unless ``allow_unestimated`` (then a CalibrationWarning; it is
+    written marked \"estimated\": false with its priors, with_starless_cameras)."""
+    if not camera_ids:
+        return
+    names = ", ".join(camera_ids)
+    what = (f"camera{'s' if len(camera_ids) > 1 else ''} {names} {'have' if len(camera_ids) > 1 else 'has'} no usable "
+            "identified detection (none in detections.csv, or all beyond the zenith limit or duplicates)")
+    if not allow_unestimated:
+        raise CalibrationError(f"{what}: not estimated; allow it with --allow-unestimated (Options.allow_unestimated) "
+                               "to write the other cameras' results with it marked")
+    warnings.warn(CalibrationWarning(f"{what}: marked \"estimated\": false, its values are its prior"), stacklevel=3)
+
+
+def prior_covariance(cam) -> np.ndarray:
+    """A camera's prior as a covariance over [rotation (3), intrinsics]: ``diag(σ_nominal², σ_p²)`` (rad², …)."""
+    sig = np.concatenate([np.full(3, np.radians(cam.nominal_sigma_deg)), np.asarray(cam.intrinsics_sigma, dtype=float)])
+    return np.diag(sig ** 2)
+
+
+def with_starless_cameras(session, cams: list, starless: list, make) -> list:
+    """``cams`` (the calibrated cameras' results) with a ``make(camera)`` result for each camera of ``starless``,
+    in the session's camera order."""
+    if not starless:
+        return cams
+    have = {c.id: c for c in cams}
+    return [have[cid] if cid in have else make(session.camera(cid)) for cid in session.camera_ids
+            if cid in have or cid in starless]
+
+
 def _angle_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.linalg.norm(rotations.log_so3(R_a.T @ R_b)))
 

@@ -13,8 +13,11 @@ shift); with the temperature model, the drift is tested against the temperature.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
+
+from factorgraph_cal.errors import CalibrationWarning
 
 from factorgraph_cal.estimation import adequacy as aq
 from factorgraph_cal.estimation import cross_validation as cv
@@ -58,6 +61,8 @@ def adequacy_of(session, problem, f, detections, say=None, night=None) -> aq.Ver
         notes.append(f"cross-validation not made: a half of the night has fewer than {cv.MIN_FRAMES_PER_HALF} frames "
                      f"or fewer than {cv.MIN_STARS_PER_CAMERA_HALF} stars of a camera")
     tests += cvt
+    if len(cam_idx):  # the residuals against the stated centroid noise (the tests above are against the estimated)
+        tests.append(aq.noise_level_test(float(f.scale * np.sqrt(f.variance_factor)), 2 * problem.n_stars()))
     return aq.verdict(tests, notes=notes)
 
 
@@ -79,6 +84,11 @@ def verdict_json(session, problem, f, detections, say=None) -> dict:
     v = adequacy_of(session, problem, f, detections, say, night)
     out = v.to_json()
     out["positions"] = positions_of(session, problem, f, night)
+    noisy = next((t for t in v.failed if t.name == "noise_level"), None)
+    if noisy is not None:  # never "converged" silently: said on the terminal too, however quiet
+        warnings.warn(CalibrationWarning(f"the calibration is inadequate — {noisy.what}: misidentified stars or "
+                                         "wrong centroids; check the star ids and the centroids of detections.csv"),
+                      stacklevel=3)
     say(f"adequacy: {v.verdict} ({len(v.tests)} tests, {len(v.failed)} failed; each of "
         f"{len(out['positions'])} positions calibrated alone for the report; {time.perf_counter() - t:.1f} s)")
     return out
