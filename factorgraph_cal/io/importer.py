@@ -32,8 +32,7 @@ T_MIN_US = -315_619_200 * US_PER_S  # 1960-01-01T00:00:00Z
 T_MAX_US = 4_102_444_800 * US_PER_S  # 2100-01-01T00:00:00Z
 _MJD_1970 = 40587.0
 MAX_EXPOSURE_S = 86400.0  # an EXPTIME beyond a day is not a star frame's
-# header ranges: those of session.toml's [site] and of init's --pixel-size-um / --focal-length-mm
-HEIGHT_RANGE_M = (-500.0, 50_000.0)
+HEIGHT_RANGE_M = (-500.0, 50_000.0)  # a site above the WGS84 ellipsoid, as session.toml's [site] takes it
 
 
 class InitWarning(UserWarning):
@@ -254,14 +253,14 @@ def header_number(path, hdr: dict, key: str, lo: float, hi: float, what: str, *,
     return v
 
 
-def _header_angle(path, hdr: dict, key: str, lo: float, hi: float, what: str) -> float:
+def _header_angle_deg(path, hdr: dict, key: str, lo: float, hi: float, what: str, hi_open: bool) -> float:
     try:
         v = angle_deg(hdr[key])
     except ValueError as exc:
         raise SessionError(path, "", f"{key} = {hdr[key]!r}: {exc} (±D M S)") from None
-    if v is None or not (lo <= v < hi if hi == 360 else lo <= v <= hi):
+    if v is None or not lo <= v <= hi or (hi_open and v == hi):
         raise SessionError(path, "", f"{key} = {hdr[key]!r}: expected {what} in degrees in [{lo:g}, {hi:g}"
-                                     f"{')' if hi == 360 else ']'} (a number, or ±D M S)")
+                                     f"{')' if hi_open else ']'} (a number, or ±D M S)")
     return v
 
 
@@ -269,8 +268,8 @@ def site_from_header(hdr: dict, path="header") -> SiteGuess | None:
     """The site in a FITS header: SITELAT/SITELONG[/SITEELEV], or OBSGEO-B/L[/H], or OBSGEO-X/Y/Z
     (all zero: none); SessionError naming ``path`` and the key for a value out of its range (latitude
     in [−90, 90]°, longitude in [−180, 360)°, height in [−500, 50000] m, minutes and seconds < 60)."""
-    lat_of = lambda k: _header_angle(path, hdr, k, -90.0, 90.0, "a latitude north")  # noqa: E731
-    lon_of = lambda k: _header_angle(path, hdr, k, -180.0, 360.0, "a longitude east")  # noqa: E731
+    lat_of = lambda k: _header_angle_deg(path, hdr, k, -90.0, 90.0, "a latitude north", False)  # noqa: E731
+    lon_of = lambda k: _header_angle_deg(path, hdr, k, -180.0, 360.0, "a longitude east", True)  # noqa: E731
     height_of = lambda k: header_number(path, hdr, k, *HEIGHT_RANGE_M, "a height in m")  # noqa: E731
     if "SITELAT" in hdr and "SITELONG" in hdr:
         lat, lon, h = lat_of("SITELAT"), lon_of("SITELONG"), height_of("SITEELEV")
@@ -347,7 +346,8 @@ def header_exposure_s(path, hdr: dict) -> float | None:
 def check_time_us(path, what: str, t_us: int) -> int:
     """``t_us`` if it lies in [1960, 2100) UTC, else SessionError naming ``path`` and where it came from."""
     if not T_MIN_US <= t_us < T_MAX_US:
-        shown = us_to_iso(t_us) if -10**17 < t_us < 10**17 else f"{t_us / US_PER_S / 86400 / 365.25:.3g} years from 1970"
+        years = t_us / US_PER_S / 86400 / 365.25
+        shown = us_to_iso(t_us) if abs(years) < 3000 else f"{years:+.3g} years from 1970"
         raise SessionError(path, "", f"{what}: {shown} is not a time fgcal can use; expected one between "
                                      f"{us_to_iso(T_MIN_US)} and {us_to_iso(T_MAX_US)} (UTC's leap-second table "
                                      "starts in 1960)")

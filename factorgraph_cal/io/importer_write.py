@@ -89,8 +89,8 @@ def _agreed(cam_id: str, images: list[ImageInfo], keys, hi: float, noun: str, un
         v1, img1, k1 = odd[0]
         raise SessionError(img1.path, "", f"{k1} = {v1:g} {unit}, but {k0} = {v0:g} {unit} in {img0.path.name} "
                                           f"(of camera {cam_id}'s {len(found)} images, {len(found) - len(odd)} at "
-                                          f"{v0:g} {unit}, {len(odd)} at other values): one camera has one {noun} — give "
-                                          f"{option} (the value to use)")
+                                          f"{v0:g} {unit}, {len(odd)} at other values): one camera has one {noun} — "
+                                          f"give {option} (the value to use)")
     return v0, img0, k0
 
 
