@@ -57,7 +57,7 @@ def test_csv_round_trip_is_exact(tmp_path):
 @pytest.mark.parametrize("edit, where, expected", [
     (lambda L: L.__setitem__(0, L[0].replace("e_mf_x_arcsec", "ex")), "", "expected the header frame_a,frame_b"),
     (lambda L: L.__setitem__(3, L[3].replace(L[3].split(",")[6], "abc")), "row 3 (line 4) column 'e_mf_y_arcsec'",
-     "expected a finite number, got 'abc'"),
+     "expected a residual within ±648000″ (π rad), got 'abc'"),
     (lambda L: L.__setitem__(2, ",".join(L[2].split(",")[:9] + ["0.0"] + L[2].split(",")[10:])),
      "row 2 (line 3) column 'sigma_mf_y_arcsec'", "expected a positive sigma in arc-seconds, got 0.0"),
     (lambda L: L.__setitem__(4, ",".join(L[4].split(",")[:4] + ["-3"] + L[4].split(",")[5:])),
@@ -65,6 +65,11 @@ def test_csv_round_trip_is_exact(tmp_path):
     (lambda L: L.__setitem__(5, ",".join(L[5].split(",")[:3] + [L[5].split(",")[2]] + L[5].split(",")[4:])),
      "row 5 (line 6) column 't_b_s'", "expected the increment's end after its start"),
     (lambda L: L.__setitem__(1, "1,2,3"), "row 1 (line 2)", "expected 11 fields as in the header, got 3"),
+    # a residual of 1e308″ made the report's plot a LinAlgError: a rotation's residual is at most π rad
+    (lambda L: L.__setitem__(3, ",".join(L[3].split(",")[:5] + ["1e308"] + L[3].split(",")[6:])),
+     "row 3 (line 4) column 'e_mf_x_arcsec'", "expected a residual within ±648000″ (π rad), got 1e+308"),
+    (lambda L: L.__setitem__(3, ",".join(L[3].split(",")[:8] + ["1e300"] + L[3].split(",")[9:])),
+     "row 3 (line 4) column 'sigma_mf_x_arcsec'", "expected a positive sigma in arc-seconds, got 1e+300"),
     (lambda L: L.__delitem__(slice(1, None)), "", "no row; expected one row per gyro increment"),
 ])
 def test_a_malformed_file_is_refused_naming_file_row_and_expectation(tmp_path, edit, where, expected):
@@ -211,6 +216,31 @@ def test_fgcal_report_reads_gyro_residuals_and_refuses_a_malformed_one(imu_out, 
     assert main(["report", str(bad), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert f"{bad / gy.GYRO_FILE}: row 2 (line 3) column 'sigma_mf_x_arcsec': expected a positive sigma" in err
+
+
+@pytest.mark.parametrize("edit,where", [
+    (lambda im: im.update(ypr_deg="x"), "'imu'.ypr_deg"),  # was an IndexError in the report
+    (lambda im: im.update(observability={"axes": "x"}), "'imu'.observability"),  # was a KeyError
+    (lambda im: im["observability"]["axes"][0].update(sigma_arcsec=float("nan")), "'imu'.observability.axes[0]"),
+    (lambda im: im.update(ypr_sigma_arcsec=[float("nan")] * 3), "'imu'.ypr_sigma_arcsec"),
+    (lambda im: im.update(gyro_bias_sigma_rad_s=[-1.0, 0.0, 0.0]), "'imu'.gyro_bias_sigma_rad_s"),
+    (lambda im: im.update(rotation_vf_mf=[[1, 0, 0], [0, 1, 0], [0, 0, 2]]), "'imu'.rotation_vf_mf"),
+    (lambda im: im.update(gyro_variance_factor=float("inf")), "'imu'.gyro_variance_factor"),
+    (lambda im: im.update(mode="both"), "'imu'.mode"),
+])
+def test_a_tampered_imu_section_is_one_line_exit_2(imu_out, tmp_path, capsys, edit, where):
+    """fgcal report on results.json's imu section tampered: one line naming results.json and the key (the
+    report had tracebacks for these, and took NaN sigmas and a non-orthonormal R_vf_mf)."""
+    _, out, _ = imu_out
+    bad = shutil.copytree(out, tmp_path / "bad")
+    res = _res(bad)
+    edit(res["imu"])
+    (bad / "results.json").write_text(json.dumps(res), encoding="utf-8")
+    capsys.readouterr()
+    assert main(["report", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"fgcal: error: {bad / 'results.json'}") and f"key {where}" in err, err
+    assert err.count("\n") == 1
 
 
 def test_the_recording_holds_the_imu_attitude_and_the_gyro_residuals(imu_out):

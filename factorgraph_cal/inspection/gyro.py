@@ -36,6 +36,8 @@ COLUMNS = ("frame_a", "frame_b", "t_a_s", "t_b_s", "turn_deg") + tuple(
     f"e_mf_{a}_arcsec" for a in AXES) + tuple(f"sigma_mf_{a}_arcsec" for a in AXES)
 ROW_KEYS = ("frame_a", "frame_b", "t_a_s", "t_b_s", "turn_deg", "e_arcsec", "sigma_arcsec")  # imu_residuals' dicts
 RAD_S_TO_DEG_H = 180.0 / np.pi * 3600.0
+MAX_RESIDUAL_ARCSEC = 648000.0  # π rad: the largest angle of a rotation's residual
+MAX_SIGMA_ARCSEC = 1e9
 
 
 @dataclass
@@ -106,9 +108,11 @@ def read_gyro_residuals(path) -> GyroResiduals:
     fa, fb = int_column(raw, "frame_a"), int_column(raw, "frame_b")
     ta, tb = float_column(raw, "t_a_s"), float_column(raw, "t_b_s")
     turn = float_column(raw, "turn_deg", what="a rotation angle in [0, 180] degrees", check=lambda v: 0 <= v <= 180)
-    e = np.stack([float_column(raw, f"e_mf_{a}_arcsec") for a in AXES], 1)
+    # a rotation's residual is at most π rad (648 000″) per axis; a σ beyond 1e9″ is no gyro's (1e308 overflowed)
+    e = np.stack([float_column(raw, f"e_mf_{a}_arcsec", what=f"a residual within ±{MAX_RESIDUAL_ARCSEC:g}″ (π rad)",
+                               check=lambda v: abs(v) <= MAX_RESIDUAL_ARCSEC) for a in AXES], 1)
     s = np.stack([float_column(raw, f"sigma_mf_{a}_arcsec", what="a positive sigma in arc-seconds",
-                               check=lambda v: v > 0) for a in AXES], 1)
+                               check=lambda v: 0 < v <= MAX_SIGMA_ARCSEC) for a in AXES], 1)
     back = np.flatnonzero(tb <= ta)
     if back.size:
         raise raw.error(int(back[0]), "t_b_s", f"expected the increment's end after its start t_a_s = "

@@ -438,7 +438,54 @@ def validate_results(res, path) -> dict:
     _validate_families(res.get("families", []), n - sum(p in IMU_JOINT_PARAMETERS for p in cov["parameters"]), path)
     _validate_adequacy(res.get("adequacy"), ids, path)
     _validate_rig_model(res.get("rig"), path)
+    _validate_imu(res.get("imu"), path)
     return res
+
+
+def _validate_imu(im, path) -> None:
+    """results.json ``imu`` (imu_calibration.imu_results, imu_two_stage.two_stage), when present: what the
+    summary, the report, camchain.yaml and fgcal attitude read — R_vf_mf an orthonormal rotation, its angles
+    and sigmas, covariances and the gyro bias finite, sigmas ≥ 0, the observability's axes."""
+    if im is None:
+        return
+    w = "'imu'"
+    _check(isinstance(im, dict) and im.get("mode") in ("joint", "two-stage"), path, f"{w}.mode",
+           "an object with mode joint or two-stage")
+    R = _finite_array(im.get("rotation_vf_mf"), (3, 3), path, f"{w}.rotation_vf_mf", "a rotation")
+    _check(np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0, path, f"{w}.rotation_vf_mf",
+           "an orthonormal rotation")
+    vectors = [("ypr_deg", "three angles (deg)", False), ("ypr_sigma_arcsec", "three sigmas (″)", True),
+               ("gyro_bias_rad_s", "the gyro bias (rad/s, MF)", False),
+               ("gyro_bias_sigma_rad_s", "three sigmas (rad/s)", True)]
+    vectors += [(k, what, sig) for k, what, sig in (
+        ("gyro_scale_ppm", "three scale errors (ppm)", False), ("gyro_scale_sigma_ppm", "three sigmas (ppm)", True),
+        ("accel_bias_m_s2", "the accelerometer bias (m/s², MF)", False),
+        ("accel_bias_sigma_m_s2", "three sigmas (m/s²)", True)) if im.get(k) is not None]
+    for key, what, sigma in vectors:
+        v = _finite_array(im.get(key), (3,), path, f"{w}.{key}", what)
+        _check(not sigma or np.all(v >= 0), path, f"{w}.{key}", f"{what} ≥ 0, got {v.tolist()}")
+    for key in ("rotation_covariance_rad2", "rotation_covariance_given_calibration_rad2"):
+        if key in im or key == "rotation_covariance_rad2":
+            _finite_array(im.get(key), (3, 3), path, f"{w}.{key}", "a covariance (rad²)")
+    _number(im, "gyro_variance_factor", path, f"{w}.gyro_variance_factor", 0, 1e300)
+    _number(im, "accel_variance_factor", path, f"{w}.accel_variance_factor", 0, 1e300, optional=True)
+    _number(im, "n_increments", path, f"{w}.n_increments", 0, optional=True, integer=True)
+    _number(im, "time_offset_s", path, f"{w}.time_offset_s", -86400, 86400, optional=True)
+    _number(im, "time_offset_sigma_s", path, f"{w}.time_offset_sigma_s", 0, 86400, optional=True)
+    obs = im.get("observability")
+    if obs is None:
+        return
+    wo = f"{w}.observability"
+    _check(isinstance(obs, dict) and isinstance(obs.get("axes"), list) and isinstance(obs.get("weak", []), list),
+           path, wo, "an object with a list of axes")
+    _number(obs, "weak_arcsec", path, f"{wo}.weak_arcsec", 0)
+    _check(isinstance(obs.get("basis", ""), str), path, f"{wo}.basis", "a text")
+    for k, a in enumerate(obs["axes"]):
+        wa = f"{wo}.axes[{k}]"
+        _check(isinstance(a, dict) and isinstance(a.get("fix"), str), path, wa, "an axis with its sigma, axes and fix")
+        _number(a, "sigma_arcsec", path, f"{wa}.sigma_arcsec", 0)
+        for key in ("axis_mf", "axis_vf"):
+            _finite_array(a.get(key), (3,), path, f"{wa}.{key}", "a unit vector")
 
 
 def _validate_rig_model(rig, path) -> None:
