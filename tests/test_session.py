@@ -227,3 +227,72 @@ def test_an_unclosed_quote_is_named_where_it_opens(tmp_path):
         (s / table).write_text("\n".join(lines))
         with pytest.raises(SessionError, match=rf"{table} line {line}: malformed CSV: a quoted field opened here"):
             read_session(s)
+
+
+def _detections_both_ways(root):
+    """(columnar reader's Detections or None, the guarded reader's, the warnings of each)."""
+    from factorgraph_cal.io import columnar
+    from factorgraph_cal.io import session as sess
+    from factorgraph_cal.io.tables import read_csv
+    from factorgraph_cal.sky.catalog import load_hipparcos
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        base = sess.read_session(helpers.SAMPLE_SESSION)
+    known = sess._KnownIds(load_hipparcos(), None)
+    said_fast, said_slow = [], []
+    fast = columnar.detections(root / "detections.csv", base.cameras, base.frames, known, said_fast.append,
+                               sess.MAX_STAR_ID_CHARS)
+    slow = sess._parse_detections(read_csv(root / "detections.csv", str(root / "detections.csv")), base.cameras,
+                                  base.frames, known, said_slow.append)
+    return fast, slow, said_fast, said_slow
+
+
+def test_columnar_detections_equal_the_guarded_reader(tmp_path):
+    """The C-speed reader of a plain detections.csv (io/columnar.py) gives the guarded reader's arrays and
+    warnings exactly: on the sample, and on a copy with spelling variants of HIP ids, empty flux cells,
+    a duplicated star and an unknown column.  Exact equality: both parse the same decimal text."""
+    root = tmp_path / "s"
+    shutil.copytree(helpers.SAMPLE_SESSION, root)
+    fast, slow, wf, ws = _detections_both_ways(root)
+    assert fast is not None
+    for name in ("frame", "camera", "x_px", "y_px", "flux", "star_id"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+    lines = (root / "detections.csv").read_text().splitlines()
+    head, rows = lines[0] + ",note", [r + ",x" for r in lines[1:]]
+    f, c, x, y, flux, sid = rows[0].split(",")[:6]
+    rows[1] = ",".join(rows[1].split(",")[:4] + ["", rows[1].split(",")[5], "x"])  # empty flux
+    rows[2] = ",".join(rows[2].split(",")[:5] + [rows[2].split(",")[5].replace("HIP ", "HIP00"), "x"])
+    rows.append(",".join([f, c, str(float(x) + 1), y, flux, sid, "x"]))  # the same star twice in (frame, camera)
+    (root / "detections.csv").write_text("\n".join([head] + rows) + "\n")
+    fast, slow, wf, ws = _detections_both_ways(root)
+    assert fast is not None
+    for name in ("frame", "camera", "x_px", "y_px", "flux", "star_id"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+    assert np.isnan(fast.flux[1]) and "HIP 00" not in fast.star_id[2]
+    assert wf == ws and any("appear twice" in w for w in wf) and any("note" in w for w in wf)
+
+
+def test_columnar_detections_leave_a_bad_file_to_the_guarded_reader(tmp_path):
+    """A cell the guarded reader refuses (an unknown frame, a camera not in session.toml, a centroid off
+    the sensor, a NaN) makes the columnar reader give up (None), so the row is named as before."""
+    root = tmp_path / "s"
+    shutil.copytree(helpers.SAMPLE_SESSION, root)
+    text = (root / "detections.csv").read_text()
+    first = text.splitlines()[1]
+    f, c, x, y = first.split(",")[:4]
+    for bad in (first.replace(f"{f},{c}", f"999999,{c}", 1), first.replace(c, "cam9", 1),
+                first.replace(x, "1e9", 1), first.replace(y, "nan", 1)):
+        (root / "detections.csv").write_text(text.replace(first, bad, 1))
+        from factorgraph_cal.io import columnar
+        from factorgraph_cal.io import session as sess
+        from factorgraph_cal.sky.catalog import load_hipparcos
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            base = sess.read_session(helpers.SAMPLE_SESSION)
+        assert columnar.detections(root / "detections.csv", base.cameras, base.frames,
+                                   sess._KnownIds(load_hipparcos(), None), lambda m: None, 64) is None
+        with pytest.raises(sess.SessionError, match="row 1 "):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sess.read_session(root)

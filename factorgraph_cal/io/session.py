@@ -19,6 +19,7 @@ import numpy as np
 
 from factorgraph_cal.geometry import camera as cm
 from factorgraph_cal.geometry import rotations
+from factorgraph_cal.io import columnar
 from factorgraph_cal.io.images import check_image_size, decode_image, image_header, mono_image, read_image
 from factorgraph_cal.io.imu import frames_outside_error, parse_imu_config, read_imu
 from factorgraph_cal.io.model import (
@@ -637,16 +638,20 @@ def read_session(path, *, catalog: Catalog | None = None) -> Session:
         temperatures = _parse_temperatures(temps_t, cameras, frames, warn)
         _check_every_camera_has_a_temperature(temps_t, cameras, frames, temperatures)
 
-    det_t = _load_table(root, "detections", required=False)
-    detections = None
-    if det_t is not None:
+    det_found = _find_table(root, "detections", required=False)
+    det_t, detections = None, None
+    if det_found is not None:
         base = catalog if catalog is not None else load_hipparcos()
         known = _KnownIds(base, stars)
-        detections = _parse_detections(det_t, cameras, frames, known, warn)
+        if det_found[1] == "csv":  # a plain file at C speed; else (or anything amiss) row by row, naming the row
+            detections = columnar.detections(det_found[0], cameras, frames, known, warn, MAX_STAR_ID_CHARS)
+        if detections is None:
+            det_t = _load_table(root, "detections", required=False)
+            detections = _parse_detections(det_t, cameras, frames, known, warn)
 
     images = _index_images(root, cameras, frames, warn)
     if (detections is None or len(detections) == 0) and not images:
-        where = det_t.label if det_t is not None else str(root / "detections.csv")
+        where = str(det_found[0]) if det_found is not None else str(root / "detections.csv")
         raise SessionError(where, "", "the session has no detections and no images; expected detections.csv "
                                       "rows or images/<camera>/<frame>.<ext>")
 
