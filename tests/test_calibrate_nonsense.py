@@ -101,3 +101,24 @@ def test_cameras_without_any_detection_are_exit_2_or_marked(night, tmp_path, cap
         assert cams[cid]["focal_length_mm"] == prior.focal_length_mm
     camchain = (tmp_path / "c" / "camchain.yaml").read_text(encoding="utf-8")
     assert camchain.count("camera_model") == 3
+
+
+def test_a_prior_conflict_counts_its_sigmas_in_few_digits():
+    """A prior sigma of 1e-300 (a focal length held "exactly") made the prior-conflict warning print a
+    300-digit σ count: 3 significant digits beyond 10 000σ, one decimal below."""
+    import dataclasses
+
+    import numpy as np
+    from helpers import paper_problem
+
+    from factorgraph_cal.estimation import checks
+
+    pb = paper_problem(60.0)
+    sig = pb.prior_p_sigma.copy()
+    sig[1, 0] = 1e-300
+    pb = dataclasses.replace(pb, prior_p_sigma=sig)
+    p = pb.prior_p.copy()
+    p[1, 0] += 0.01  # 0.01 mm from the prior: 1e298 σ
+    msgs = checks.prior_conflicts(pb, list(pb.nominal_R_vf_cam), list(p), [True] * pb.n_cameras, True)
+    assert len(msgs) == 1 and "is 1e+298σ from its prior" in msgs[0] and len(msgs[0]) < 200, msgs
+    assert checks.sigmas(7.26) == "7.3" and checks.sigmas(123456.0) == "1.23e+05"

@@ -142,6 +142,11 @@ def with_starless_cameras(session, cams: list, starless: list, make) -> list:
             if cid in have or cid in starless]
 
 
+def sigmas(x: float) -> str:
+    """A count of σ for a message: one decimal up to 10 000, then 3 significant digits ("1e+300σ", not 300 digits)."""
+    return f"{x:.1f}" if abs(x) < 1e4 else f"{x:.3g}"
+
+
 def _angle_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.linalg.norm(rotations.log_so3(R_a.T @ R_b)))
 
@@ -162,13 +167,13 @@ def prior_conflicts(problem: gr.Problem, R_vf_cam: list, p: list, estimated: lis
         if i != ref:
             angle = _angle_rad(nominal[i], R_vf_cam[i])
             if angle > PRIOR_CONFLICT_SIGMA * sigma[i]:
-                parts.append(f"orientation {np.degrees(angle):.3f}° from its nominal, {angle / sigma[i]:.1f}σ of "
+                parts.append(f"orientation {np.degrees(angle):.3f}° from its nominal, {sigmas(angle / sigma[i])}σ of "
                              f"nominal_sigma_deg {np.degrees(sigma[i]):g}")
         if free_intrinsics:
             for k, name in enumerate(cm.CAMERA_MODEL.names):
                 s0 = problem.prior_p_sigma[i, k]
                 if s0 > 0 and abs(p[i][k] - problem.prior_p[i, k]) > PRIOR_CONFLICT_SIGMA * s0:
-                    parts.append(f"{name} {p[i][k]:.6g} is {abs(p[i][k] - problem.prior_p[i, k]) / s0:.1f}σ from its "
+                    parts.append(f"{name} {p[i][k]:.6g} is {sigmas(abs(p[i][k] - problem.prior_p[i, k]) / s0)}σ from its "
                                  f"prior {problem.prior_p[i, k]:.6g} ± {s0:.3g}")
         if not parts:
             continue
