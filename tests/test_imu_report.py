@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -311,3 +312,25 @@ def test_a_gyro_file_beside_results_without_imu_is_refused(imu_out, tmp_path):
     shutil.copy(out / gy.GYRO_FILE, mixed / gy.GYRO_FILE)
     with pytest.raises(OutputError, match="present, but results.json has no imu section"):
         gy.load(mixed, _res(mixed))
+
+
+def test_a_recording_on_a_full_disk_is_one_line_naming_its_path(imu_out, tmp_path, capsys, monkeypatch):
+    """calibrate --rrd with the recording's file system full (rerun's file writer raised "Failed to write: No
+    space left on device" as a RuntimeError traceback): exit 2, one line naming the recording's path, and no
+    output left. The disk is made full by sending rerun's writes to /dev/full (ENOSPC on every write)."""
+    import rerun as rr
+
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full")
+    session, _, _ = imu_out
+    save = rr.RecordingStream.save
+    monkeypatch.setattr(rr.RecordingStream, "save", lambda self, path, **kw: save(self, "/dev/full", **kw))
+    out, rrd = tmp_path / "out", tmp_path / "elsewhere" / "night.rrd"
+    rrd.parent.mkdir()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["calibrate", str(session.path), "-o", str(out), "--rrd", str(rrd), "--quiet", "--no-report"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the rerun recording could not be written" in err, err
+    assert str(rrd.parent) in err and "No space left on device" in err
+    assert not out.exists() and not rrd.exists()

@@ -148,7 +148,18 @@ def blueprint(camera_ids, imu: bool = False):
 def record(path, res: dict, table: DetectionTable, session=None, arrow_scale: float | None = None,
            say=None, gyro=None) -> RecordingSummary:
     """Write the recording to ``path`` (the caller makes it atomic: inspection.py); see the module docstring.
-    ``gyro``: the gyro.GyroResiduals of a calibration with an IMU (its time series), else None."""
+    ``gyro``: the gyro.GyroResiduals of a calibration with an IMU (its time series), else None.  rerun's
+    file writer failing (a full disk: its RuntimeError) is an OutputPathError naming the path."""
+    from factorgraph_cal.io.atomic import OutputPathError
+
+    try:
+        return _record(path, res, table, session, arrow_scale, say, gyro)
+    except RuntimeError as exc:
+        raise OutputPathError(f"{path}: the rerun recording could not be written ({' '.join(str(exc).split())[:200]}); "
+                              "expected room for it on that file system") from None
+
+
+def _record(path, res: dict, table: DetectionTable, session, arrow_scale, say, gyro) -> RecordingSummary:
     import rerun as rr
 
     say = say or (lambda m: None)
