@@ -637,3 +637,26 @@ def test_a_session_whose_commit_was_killed_is_refused_by_its_readers(tmp_path, c
     assert not (tmp_path / "cal").exists()
     assert main(args + ["--seed", "2"]) == 0  # completes the commit, then writes seed 2 whole
     assert not (s / JOURNAL).exists() and main(["info", str(s)]) == 0
+
+
+def test_a_full_disk_names_the_file_or_the_output(tiny, tmp_path, capsys, monkeypatch):
+    """Issue 30 item 9: ENOSPC in os.write names the staged file being written; one that the OS raises
+    without a file inside an output names the output."""
+    out = tmp_path / "out"
+    real_write = os.write
+
+    def full(fd, data):
+        if len(data) > 100_000:  # residuals.csv, not the lock's few bytes
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(atomic.os, "write", full)
+    assert main(["calibrate", str(tiny), "-o", str(out), "--no-report", "--quiet"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"fgcal: error: {out}/{outputs.STAGE_PREFIX}") and "no space left on device" in line
+    monkeypatch.undo()
+    with pytest.raises(OSError) as caught:
+        with OutputDir(tmp_path / "o2", "study") as od:
+            od.write("a.txt", "x")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    assert caught.value.filename == str(tmp_path / "o2") and not (tmp_path / "o2").exists()
