@@ -315,3 +315,19 @@ def test_misidentified_rule_is_the_angle_to_the_catalog_star(sample):
     mis = t.status == "misidentified"
     assert np.array_equal(mis, miss > rs.MISIDENTIFIED_DEG)
     assert miss[mis].min() > 5.0 and miss[~mis].max() * 3600 < 10.0  # ° and ″: the gap the rule sits in
+
+
+def test_the_record_knows_its_session_rows(sample):
+    """The record calibrate made carries each row's row of the session's detections: session_rows gives it
+    without matching (frame, camera, star, centroid) row by row, and the same rows as that matching."""
+    import dataclasses
+
+    session, cal = sample
+    t = cal.detections
+    assert t.made_from is session.detections
+    fast = rs.session_rows(t, session)
+    slow = rs.session_rows(dataclasses.replace(t, session_row=None, made_from=None), session)
+    np.testing.assert_array_equal(fast, slow)
+    det = session.detections
+    np.testing.assert_array_equal(det.x_px[fast], t.x_px)
+    np.testing.assert_array_equal(det.star_id[fast], t.star_id)

@@ -524,7 +524,7 @@ class FastStarGraph:
             sa = self.stars
             X = red["Haa_inv"] @ red["Hac"]  # (N, 3, Mc+1)
             Pac = -X @ Pc  # (N, 3, Mc+1)
-            Paa = red["Haa_inv"] + np.einsum("nia,ab,njb->nij", X, Pc, X)
+            Paa = red["Haa_inv"] + (X @ Pc) @ np.swapaxes(X, 1, 2)
             if self._chain is not None and lay.Mc:  # the touched frames' blocks at once
                 z = self._chain.border_at[CALIBRATION][0]
                 ch, tf = self._chain, self.touched_frames

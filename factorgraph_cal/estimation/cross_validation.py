@@ -39,11 +39,8 @@ CV_RCOND = 1e-13  # eigenvalues of C_d below this × the largest are rounding (t
 CV_FLOOR_RAD = np.radians(1e-3 / 3600)  # … and so are those of a mapping σ below 0.001″ (poses no real constraint)
 MIN_STARS_PER_CAMERA_HALF = 100  # a part of the night with fewer of a camera's stars is not calibrated apart
 # a part's solve starts at the night's solution (the parts differ from it by their noise, ≈ 0.1″, where the
-# problem is linear): at most two steps, stopping when one moves a direction by < 0.002″ — on the sample one
-# step already gives the halves' χ² to 0.1 % and each position's F to 0.05 ppm of the converged values
-SUB_TOL_RAD = 1e-8
-SUB_REL_TOL = 1e-9
-SUB_MAX_STEPS = 2
+# problem is linear): one Gauss–Newton step, the covariance at the start — on the sample one step already
+# gives the halves' χ² to 0.1 % and each position's F to 0.05 ppm of the converged values
 CV_GRID = 5  # grid points per side of each sensor for the mapping difference
 MIN_FRAMES_PER_HALF = 3
 
@@ -87,9 +84,10 @@ def _half(night: Night, frames_kept: np.ndarray):
         t = np.array([st_full.t_rad[night.keys[(old_n[int(sub.frame_numbers[n])], i)]] for (n, i) in fg.stars.keys])
     st = bt.State(st_full.R_enu_vf[[old_n[int(fn)] for fn in sub.frame_numbers]], st_full.R_vf_cam.copy(),
                   st_full.p.copy(), t, None if st_full.rig is None else st_full.rig.copy())
-    res = bt.levenberg_marquardt_fast(fg, st, tol_rad=SUB_TOL_RAD, rel_tol=SUB_REL_TOL, max_iterations=SUB_MAX_STEPS)
-    Pc, _ = fg.covariances(res.linearization)
-    return res.state, Pc, fg.layout
+    lin = fg.linearize(st)  # one pass over the part's stars: the step and the covariance from it
+    da, dc, dt, _ = fg.solve_step(lin, 0.0)
+    Pc, _ = fg.covariances(lin)
+    return fg.retract(st, da, dc, dt), Pc, fg.layout
 
 
 def _parameters(problem, layout, st, Pc):

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -103,12 +103,17 @@ class DetectionTable:
     weight: np.ndarray  # final IRLS weight (1 full), NaN when not in the fit
     sigma_px: np.ndarray  # noise sigma of the final solve, NaN when not in the fit
     status: np.ndarray  # str, one of STATUSES
+    # made by detection_table: each row's row of ``made_from`` (the session's Detections), for session_rows
+    session_row: np.ndarray | None = field(default=None, repr=False, compare=False)
+    made_from: object = field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.frame)
 
     def select(self, mask) -> "DetectionTable":
-        return DetectionTable(**{c: getattr(self, c)[mask] for c in COLUMNS})
+        return DetectionTable(**{c: getattr(self, c)[mask] for c in COLUMNS},
+                              session_row=None if self.session_row is None else self.session_row[mask],
+                              made_from=self.made_from)
 
     @property
     def s_enu(self) -> np.ndarray:
@@ -296,7 +301,8 @@ def detection_table(session, directions, problem: gr.Problem, fit) -> DetectionT
     status[calibrated & ~(miss_deg <= MISIDENTIFIED_DEG)] = "misidentified"  # NaN (no direction) too
     table = DetectionTable(frame, time_utc, t_s, camera, star_id, mag, np.asarray(directions.zenith_deg, float),
                            s_enu[:, 0], s_enu[:, 1], s_enu[:, 2], x_px, y_px, x_pred, y_pred, ex, ey, radius,
-                           weight, sigma, status.astype(str))
+                           weight, sigma, status.astype(str), session_row=np.asarray(rows, dtype=np.int64),
+                           made_from=det)
     return table.select(np.lexsort((star_id, camera, frame)))
 
 
@@ -346,6 +352,8 @@ def session_rows(table: DetectionTable, session) -> np.ndarray | None:
     det = session.detections
     if det is None or det.star_id is None or len(table) != int(np.sum(det.identified)):
         return None
+    if table.made_from is det and table.session_row is not None:  # made from these very detections
+        return table.session_row
     times = dict(zip(session.frames.frame.tolist(), session.frames.time_utc))
     for f, t in dict(zip(table.frame.tolist(), table.time_utc.tolist())).items():
         if times.get(f) != t:
