@@ -341,10 +341,10 @@ def _is_our_link(root: Path, rel: str, target: str) -> bool:
     return os.path.islink(p) and os.readlink(p) == target
 
 
-def _remove_links(root: Path, links: dict) -> list[str]:
+def _remove_links(root: Path, links: dict, removed: list | None = None) -> list[str]:
     """Remove the links of ``links`` (rel → target) that still point at their target; never follow one.
-    Returns the names removed."""
-    removed = []
+    Returns the names removed (appended to ``removed`` as it goes)."""
+    removed = [] if removed is None else removed
     for rel, target in links.items():
         p = _inside(root, PurePosixPath(rel), make_parents=False)
         if _is_our_link(root, rel, target):
@@ -403,8 +403,9 @@ def write_init_session(out, plan: Plan, *, link: bool = True, header: str = "", 
                 raise OutputPathError(f"{p}: exists and was not written by fgcal into this output; refusing to "
                                       "overwrite it (move it away)")
         od.check_commit(ours)
-        removed = _remove_links(od.path, old)
+        removed: list = []
         try:
+            _remove_links(od.path, old, removed)
             od.commit()
         except BaseException:
             if not os.path.lexists(od.path / JOURNAL):  # refused before the commit was decided: links back
