@@ -138,3 +138,18 @@ def test_camchain_says_its_ids_and_the_k1_sign(sample):
         assert entry["fgcal_id"] == c["id"]
         k1_radtan, k1 = entry["distortion_coeffs"][0], c["radial_distortion"][0]
         assert abs(k1_radtan + k1) <= 1e-3 * abs(k1), (k1_radtan, k1)
+
+
+def test_the_readme_shows_the_samples_output_as_measured(sample, capsys):
+    """The README's annotated output is what fgcal calibrate and fgcal evaluate print on the sample."""
+    out, _, _ = sample
+    readme = (helpers.REPO / "README.md").read_text(encoding="utf-8")
+    lines = (out / "summary.txt").read_text().splitlines()
+    for line in lines[:5]:
+        assert line in readme, line
+    stars = next(line for line in lines if " stars in the fit " in line)
+    assert stars.split(" (robust threshold")[0] in readme.replace("\n", " ")
+    capsys.readouterr()
+    assert main(["evaluate", str(helpers.SAMPLE_SESSION), str(out)]) == 0
+    for line in capsys.readouterr().out.splitlines()[:5]:
+        assert line in readme, line
