@@ -164,10 +164,16 @@ def test_exclusions_are_reported(tmp_path):
     keep = [det[0]] + [l for l in det[1:] if not l.startswith("0,")] + frame0[:2]  # frame 0: 2 stars left
     keep = [l for l in keep if ",cam3," not in l]  # cam3 loses all its stars
     (root / "detections.csv").write_text("\n".join(keep) + "\n")
-    c = cal.calibrate(read_session(root))
+    # a camera left without stars is not calibrated: exit 2 (issue 30: it vanished from the outputs), or with
+    # allow_unestimated written marked, with its prior
+    with pytest.raises(cal.CalibrationError, match=r"camera cam3 has no usable identified detection"):
+        cal.calibrate(read_session(root))
+    with pytest.warns(cal.CalibrationWarning, match=r"camera cam3 has no usable identified detection .*marked"):
+        c = cal.calibrate(read_session(root), cal.Options(allow_unestimated=True))
     assert c.exclusions.frames_too_few_stars == [0]
     assert c.exclusions.cameras_without_stars == ["cam3"]
-    assert [r.id for r in c.cameras] == ["cam1", "cam2"]
+    assert [(r.id, r.estimated, r.n_stars) for r in c.cameras][2] == ("cam3", False, 0)
+    assert [r.id for r in c.cameras if r.estimated] == ["cam1", "cam2"]
     assert s.frames.frame[0] == 0 and 0 not in [f for f, _, _ in c.frames]
 
 

@@ -180,6 +180,18 @@ def test_one_camera_summary_and_plurals(base, tmp_path, capsys):
     "1 camera"; the closing line names the calibration's and the total time; the first lines give the
     mapping accuracy."""
     path = _edit(base, tmp_path, "one", lambda rows: [r for r in rows if r[1] == "cam1"])
+    # a camera without detections is exit 2 (issue 30): a one-camera session has one [[camera]] table
+    toml = (path / "session.toml").read_text().split("[[camera]]\n")
+    kept = [toml[0]]
+    for block in toml[1:]:
+        if block.startswith(('id = "cam2"', 'id = "cam3"')):
+            rest = block.find("\n[")  # the tables after a dropped camera stay
+            if rest >= 0:
+                kept[-1] += block[rest + 1:]
+        else:
+            kept.append(block)
+    (path / "session.toml").write_text("[[camera]]\n".join(kept))
+    (path / "truth.toml").unlink()  # it names the three cameras
     out = tmp_path / "out"
     assert main(["calibrate", str(path), "-o", str(out), "--no-report"]) == 0
     captured = capsys.readouterr()

@@ -207,3 +207,32 @@ def test_stage_2_without_a_unique_solution_is_one_error(night):
 
 def test_big_numbers_are_short():
     assert pl.big(1e300) == "1e+300" and pl.big(124330673346201124864.0) == "1.24e+20" and pl.big(57.2958) == "57.3"
+
+
+def test_frames_left_out_with_the_imu_in_the_graph_say_so(monkeypatch):
+    """"frame 68: every star was rejected" came of gyros that pulled the frame off its stars (gyro_noise = 1):
+    with the IMU's family in the graph the message says the IMU may be the cause."""
+    from types import SimpleNamespace
+
+    from factorgraph_cal.estimation import checks
+
+    def fake_fit(problem, gopt, say=None, **kw):
+        exc = CalibrationError("frame(s) 68: every star was rejected as a gross outlier")
+        exc.frames_rejected = [68]
+        raise exc
+
+    monkeypatch.setattr(checks, "fit", fake_fit)
+    with pytest.raises(CalibrationError, match=r"frame\(s\) 68: every star was rejected .*; the IMU's factors are in "
+                                               r"the graph too: if --no-imu keeps these frames"):
+        checks.fit_leaving_out_frames(SimpleNamespace(n_frames=1), None, lambda m: None,
+                                      families=(SimpleNamespace(name="imu"),))
+    with pytest.raises(CalibrationError, match=r"gross outlier$"):
+        checks.fit_leaving_out_frames(SimpleNamespace(n_frames=1), None, lambda m: None, families=())
+
+
+def test_the_increments_are_the_preintegrations(night):
+    """delta_R (the judge's ΔR̃ without the Jacobians) is imu.prefix_increments' ΔR̃ to 1e-12 rad."""
+    s, _, frames = night
+    a = pl.delta_R(s.imu.t_s, s.imu.gyro_rad_s, frames.t_s)
+    b = imu.prefix_increments(s.imu.t_s, s.imu.gyro_rad_s, frames.t_s)[0]
+    assert np.max(np.abs(ro.log_so3(np.swapaxes(a, -1, -2) @ b))) < 1e-12

@@ -207,18 +207,24 @@ def fit_leaving_out_frames(problem: gr.Problem, gopt: gr.GraphOptions, say, **fi
     naming them and the fit runs again without them (at most MAX_REFITS times; never every frame).
     Returns (problem, fit, the session frame numbers left out)."""
     left_out: list = []
+    # with the IMU in the graph its gyros can pull a frame off its stars: say so, not only the stars
+    imu_hint = ("; the IMU's factors are in the graph too: if --no-imu keeps these frames, the gyros pull them off "
+                "their stars (check session.toml [imu] and imu.csv)"
+                if any(getattr(fam, "name", "") == "imu" for fam in fit_options.get("families", ())) else "")
     for attempt in range(MAX_REFITS + 1):
         try:
             return problem, fit(problem, gopt, say=say, **fit_options), left_out
         except CalibrationError as exc:
             dead = getattr(exc, "frames_rejected", None)
             if not dead or attempt == MAX_REFITS or len(dead) >= problem.n_frames:
+                if dead and imu_hint:
+                    raise CalibrationError(f"{exc}{imu_hint}") from None
                 raise
         shown = ", ".join(map(str, dead[:10])) + (" …" if len(dead) > 10 else "")
         warnings.warn(CalibrationWarning(
             f"{count(len(dead), 'frame')} left out ({shown}): every star was rejected as a gross outlier (residual "
             "beyond 10 × the robust threshold), so the frame's attitude is undetermined; the calibration is fitted "
-            "again without it; check those frames' time stamps and identifications"), stacklevel=3)
+            f"again without it; check those frames' time stamps and identifications{imu_hint}"), stacklevel=3)
         say(f"fitting again without {count(len(dead), 'frame')} whose every star was rejected: {shown}")
         left_out += dead
         problem = without_frames(problem, dead)

@@ -161,12 +161,24 @@ class Increments:
         return TOL_ANGLE_RAD + (TOL_FRACTION + extra_fraction) * size + 5.0 * self.sigma
 
 
+def delta_R(t_imu_s, omega_mf_rad_s, t_frames_s) -> np.ndarray:
+    """ΔR̃ = C_aᵀ C_b per interval of consecutive frames at zero bias (imu.prefix_increments' first output,
+    without the Jacobians: C the prefix product of the pieces' Exp(ω̃ Δt)); (F − 1, 3, 3)."""
+    om, dt, j = imu._pieces(np.asarray(t_imu_s, float), np.asarray(omega_mf_rad_s, float),
+                            np.asarray(t_frames_s, float))
+    C = rotations.matrix_from_quaternion_wxyz(imu._prefix_product(imu._quaternion_of_rotvec(om * dt[:, None])))
+    last = np.searchsorted(j, np.arange(len(t_frames_s) - 1), side="right") - 1
+    C_b = C[last]
+    C_a = np.concatenate([np.eye(3)[None], C_b[:-1]])
+    return np.swapaxes(C_a, -1, -2) @ C_b
+
+
 def increments(session, frames: StarFrames) -> Increments:
     """The stars' and the gyros' rotation between each pair of consecutive frames (module docstring)."""
     from factorgraph_cal.sky.earth_rotation import R_i_enu
 
     im, cfg = session.imu, session.imu.config
-    dR, _, _ = imu.prefix_increments(im.t_s, im.gyro_rad_s, frames.t_s)
+    dR = delta_R(im.t_s, im.gyro_rad_s, frames.t_s)
     Ri = R_i_enu(frames.time_utc, session.site)
     R = frames.R_enu_vf
     E = np.swapaxes(Ri[:-1], -1, -2) @ Ri[1:]
