@@ -292,3 +292,28 @@ def test_times_beyond_the_leap_second_table_warn_once_in_our_words():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         am.as_utc_time("2023-10-03T19:00:00Z")
+
+
+def test_a_nights_astrom_equals_apco13_frame_by_frame():
+    """full_frame_astrom on a night of many frames (CIP and ephemeris on 60-s nodes, interpolated) against
+    ERFA's apco13 called for every frame.  Tolerances in the units they move a star by: the aberration
+    velocity and the bias-precession-nutation matrix within 1e-13 (rad on the sky; a calibration resolves
+    1e-7 rad), the barycentric position within 1e-9 au (150 m: 4e-15 rad of parallax at the nearest star);
+    the Earth rotation angle, polar motion and refraction constants as apco13's to rounding."""
+    import erfa
+    from types import SimpleNamespace
+
+    n = 3000
+    utc1, utc2 = np.full(n, 2460221.5), 0.3 + np.arange(n) * 7.0 / 86400.0  # 5.8 h, a frame every 7 s
+    site = am.Site(55.75, 37.62, 180.0)
+    atm = SimpleNamespace(pressure_hpa=995.0, temperature_c=4.0, relative_humidity=0.7, wavelength_um=0.65)
+    eop = SimpleNamespace(dut1_s=np.linspace(0.010, 0.011, n), xp_arcsec=np.linspace(0.10, 0.1001, n),
+                          yp_arcsec=np.full(n, 0.3))
+    ours = am.full_frame_astrom(utc1, utc2, site, atm, eop)
+    ref, _ = erfa.apco13(utc1, utc2, eop.dut1_s, np.radians(37.62), np.radians(55.75), 180.0,
+                         eop.xp_arcsec * erfa.DAS2R, eop.yp_arcsec * erfa.DAS2R, 995.0, 4.0, 0.7, 0.65)
+    diff = {f: float(np.max(np.abs(np.asarray(ours[f]) - np.asarray(ref[f])))) for f in ref.dtype.names}
+    assert diff["v"] < 1e-13 and diff["bpn"] < 1e-13 and diff["bm1"] < 1e-15
+    assert diff["eb"] < 1e-9 and diff["eh"] < 1e-9 and diff["em"] < 1e-9
+    for f in ("eral", "along", "xpl", "ypl", "sphi", "cphi", "diurab", "refa", "refb", "pmt"):
+        assert diff[f] < 1e-14, f

@@ -281,15 +281,48 @@ def space_motion(ra_rad, dec_rad, pmra_mas_per_yr, pmdec_mas_per_yr, parallax_ma
         return erfa.pmsafe(ra_rad, dec_rad, pmr, pmd, parallax_mas * 1e-3, rv_km_s, ep1, ep2, tt1, tt2)
 
 
+ASTROM_GRID_S = 60.0  # node spacing of the slowly varying terms (CIP X, Y, s; the Earth's barycentric pv)
+
+
 def full_frame_astrom(utc1, utc2, site: Site, atmosphere: Atmosphere, eop: EarthOrientationUsed):
-    """ERFA ``apco13`` per frame: the star-independent parameters of the full chain."""
+    """ERFA ``apco13`` per frame: the star-independent parameters of the full chain.
+
+    For a night of many frames, apco13's own steps with its two costly series — the CIP's X, Y, s
+    (``xys06a``: ``pnm06a``, ``bpn2xy``, ``s06``, ≈ 0.2 ms a date) and the Earth's ephemeris (``epv00``) —
+    evaluated on nodes every ASTROM_GRID_S of TT and interpolated linearly to each frame: their fastest
+    terms (the fortnightly nutation, the Moon's pull on the Earth) bend by ≈ 1e-9″ over a minute (the
+    interpolation's error, (2π h / P)² A / 8).  The Earth rotation angle, the TIO locator, polar motion
+    and the observer's place are each frame's own (``era00``, ``sp00``, ``apco``), as in apco13.  Tested
+    against apco13 per frame."""
+    utc1, utc2 = np.atleast_1d(np.asarray(utc1, dtype=float)), np.atleast_1d(np.asarray(utc2, dtype=float))
+    elong, phi = np.radians(site.longitude_deg), np.radians(site.latitude_deg)
+    xp, yp = eop.xp_arcsec * erfa.DAS2R, eop.yp_arcsec * erfa.DAS2R
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", erfa.ErfaWarning)
-        astrom, _eo = erfa.apco13(utc1, utc2, eop.dut1_s, np.radians(site.longitude_deg),
-                                  np.radians(site.latitude_deg), site.height_m, eop.xp_arcsec * erfa.DAS2R,
-                                  eop.yp_arcsec * erfa.DAS2R, atmosphere.pressure_hpa, atmosphere.temperature_c,
-                                  atmosphere.relative_humidity, atmosphere.wavelength_um)
-    return astrom
+        tt1, tt2 = tt_parts(utc1, utc2)
+        t_days = (tt1 - tt1[0]) + tt2 if len(tt1) else tt2  # TT days since tt1[0] (two-part: full precision)
+        span_s = 86400.0 * (float(np.max(t_days) - np.min(t_days))) if len(t_days) else 0.0
+        n_nodes = int(np.ceil(span_s / ASTROM_GRID_S)) + 1
+        if len(utc1) <= 2 * n_nodes + 2:  # few frames: apco13 itself
+            astrom, _eo = erfa.apco13(utc1, utc2, eop.dut1_s, elong, phi, site.height_m, xp, yp,
+                                      atmosphere.pressure_hpa, atmosphere.temperature_c,
+                                      atmosphere.relative_humidity, atmosphere.wavelength_um)
+            return astrom
+        nodes = np.min(t_days) + np.arange(n_nodes) * (ASTROM_GRID_S / 86400.0)
+        x_n, y_n, s_n = erfa.xys06a(np.full(n_nodes, tt1[0]), nodes)
+        ehpv_n, ebpv_n = erfa.epv00(np.full(n_nodes, tt1[0]), nodes)
+        lin = lambda v: np.interp(t_days, nodes, v)  # noqa: E731
+        x, y, s = lin(x_n), lin(y_n), lin(s_n)
+        ebpv = np.zeros(len(utc1), dtype=ebpv_n.dtype)
+        for k in range(3):
+            ebpv["p"][:, k], ebpv["v"][:, k] = lin(ebpv_n["p"][:, k]), lin(ebpv_n["v"][:, k])
+        ehp = np.stack([lin(ehpv_n["p"][:, k]) for k in range(3)], axis=-1)
+        ut11, ut12 = erfa.utcut1(utc1, utc2, eop.dut1_s)
+        theta = erfa.era00(ut11, ut12)
+        sp = erfa.sp00(tt1, tt2)
+        refa, refb = erfa.refco(atmosphere.pressure_hpa, atmosphere.temperature_c, atmosphere.relative_humidity,
+                                atmosphere.wavelength_um)
+        return erfa.apco(tt1, tt2, ebpv, ehp, x, y, s, theta, elong, phi, site.height_m, xp, yp, sp, refa, refb)
 
 
 @dataclass(frozen=True, eq=False)
