@@ -180,9 +180,11 @@ def test_the_solution_is_judged_against_its_priors(night):
         pl.judge_solution(_section(gyro_variance_factor=3.0), cfg, "joint")
     with pytest.warns(CalibrationWarning, match=r"scale error on x is 20 ppm, 6.67σ of \[imu\] gyro_scale_sigma_ppm = 3"):
         pl.judge_solution(_section(gyro_scale_ppm=[20.0, 0.0, 0.0]), cfg, "joint")
+    with pytest.raises(CalibrationError, match=r"the accelerometers' residuals are 31.6× their stated noise"):
+        pl.judge_solution(_section(accel_variance_factor=1e3), cfg, "joint")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        pl.judge_solution(_section(), cfg, "joint")
+        pl.judge_solution(_section(accel_variance_factor=1.1), cfg, "joint")
 
 
 def test_an_imu_variable_the_system_leaves_singular_is_not_blamed_on_the_stars():

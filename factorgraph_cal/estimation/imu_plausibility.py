@@ -422,6 +422,13 @@ def judge_solution(section: dict, config, mode: str) -> None:
         warnings.warn(CalibrationWarning(
             f"{where}: the gyros' variance factor is {big(vf)} (residuals {math.sqrt(vf):.2g}× the stated noise): "
             f"{noise} overstates this IMU's noise; its sigmas are pessimistic"), stacklevel=3)
+    va = section.get("accel_variance_factor")
+    if va is not None and (not math.isfinite(va) or va > VARIANCE_FACTOR_ERROR):
+        raise CalibrationError(
+            f"{where}: the accelerometers' residuals are {big(math.sqrt(va))}× their stated noise (variance factor "
+            f"{big(va)}): their up at rest does not fit the stars' attitudes at [imu] accel_noise_m_s2_sqrt_hz = "
+            f"{config.accel_noise_m_s2_sqrt_hz:g} — axes or sign of acc_x/y/z_m_s2, an IMU not at rest, or a "
+            "noise density far too small")
     s = section.get("gyro_scale_ppm")
     if s is not None:
         s = np.asarray(s, dtype=float)
