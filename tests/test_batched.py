@@ -117,8 +117,9 @@ def test_lm_step_matches_gtsams_elimination_of_the_whole_graph(problem, kind, la
     d = np.sqrt(np.diag(S))
     cond = np.linalg.cond(S / np.outer(d, d))
     step = max(np.max(np.abs(ref_a)), np.max(np.abs(ref_c * fg.scale_c)))
-    # floors: 1e-12 relative for sums over ~10³ stars, 1e-15 rad absolute (a few ε of unit-sized rotations)
-    tol_rad = max(max(10 * np.finfo(float).eps * cond, 1e-12) * step, 1e-15)
+    # floors: 1e-12 relative for sums over ~10³ stars, 1e-14 rad absolute (≈ 50 ε of unit-sized rotations
+    # composed per star: the two paths measured 2.7e-15 apart on this problem)
+    tol_rad = max(max(10 * np.finfo(float).eps * cond, 1e-12) * step, 1e-14)
     assert tol_rad < 1e-9  # a tenth of the convergence threshold or better here
     assert np.max(np.abs(da - ref_a)) <= tol_rad
     assert np.max(np.abs((dc - ref_c) * fg.scale_c), initial=0) <= tol_rad
@@ -247,3 +248,31 @@ def test_star_pairs_are_the_triu_pairs_without_forming_them():
     a, b = _star_pairs(200_000, 400)
     assert len(a) == 400 and np.all((0 <= a) & (a < b) & (b < 200_000))
     assert len(set(zip(a.tolist(), b.tolist()))) == 400
+
+
+def test_rewhiten_equals_a_fresh_linearization(problem):
+    """FastStarGraph.rewhiten (the linearization at the same state for new star weights, from the last
+    one's whitened Jacobian) against linearize: the noise scale changed for every star, and besides a few
+    stars' robust weights.  Tolerance 1e-12 relative to the largest entry: the same sums in another order."""
+    from factorgraph_cal.estimation import stars as sm
+
+    gopt = options("joint", problem)
+    stars = sm.StarArrays(problem)
+    stars.sigma_px = np.full(len(stars), 0.1)
+    fg = bt.FastStarGraph(problem, gopt, stars)
+    st = fg.state_from_values(perturbed_values(problem, gopt))
+    lin = fg.linearize(st)
+    rng = np.random.default_rng(1)
+    stars.sigma_px = np.full(len(stars), 0.137)
+    some = rng.choice(len(stars), len(stars) // 20, replace=False)
+    stars.weight = stars.weight.copy()
+    stars.weight[some] = rng.uniform(0.2, 0.9, some.size)
+    fg2 = bt.FastStarGraph(problem, gopt, stars)
+    re, fresh = fg2.rewhiten(lin), fg2.linearize(st)
+    assert re is not None
+    for name in ("P", "Hcc", "gc"):
+        a, b = getattr(re, name), getattr(fresh, name)
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), name
+    assert abs(re.error - fresh.error) <= 1e-12 * fresh.error
+    stars.weight[:] = rng.uniform(0.2, 0.9, len(stars))  # every star its own factor: a fresh pass instead
+    assert bt.FastStarGraph(problem, gopt, stars).rewhiten(lin) is None

@@ -44,6 +44,7 @@ gr.register_key("z", "the whole calibration vector δc in the fast path's reduce
                 "the fast path")
 CALIBRATION = gtsam.symbol("z", 0)
 
+REWHITEN_MAX_CHANGED = 0.25  # rewhiten when at most this fraction of the stars change otherwise than by one factor
 _CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
 
 
@@ -248,9 +249,10 @@ class FastStarGraph:
         nl = 5 if has_t else 3  # local columns: a, t
         NC = lay.nc
         Xt = np.empty((nl + NC + 1, 2, len(sa)))  # [J_a | J_t | J_b | J_p | J_rig | −r]ᵀ, whitened, per star
-        e_raw = sa._evaluate(st, Xt, sa.whitening(), column_major=True)
+        wh = sa.whitening()
+        e_raw = sa._evaluate(st, Xt, wh, column_major=True)
         r = -Xt[-1]
-        err = 0.5 * float(np.sum(r * r))
+        err = err_stars = 0.5 * float(np.sum(r * r))
         if has_t:
             err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
         err += self.priors.error(self._calibration_values(st))
@@ -283,7 +285,62 @@ class FastStarGraph:
             ci = lay.cols[i]
             Hcc[np.ix_(ci, ci)] += HJ[:NC]
             np.add.at(gc, ci, HJ[NC])
-        return Linearization(st, e_raw, err, P, Hcc, gc, nl, fam_lin)
+        return Linearization(st, e_raw, err, P, Hcc, gc, nl, fam_lin, Xt=Xt, whitening=wh,
+                             base=(P, Hcc, gc, err_stars))
+
+    def _star_products(self, Xt: np.ndarray, rows: np.ndarray, factor: np.ndarray, nl: int):
+        """Σ over star ``rows`` of ``factor`` × their normal-equation pieces from the whitened Jacobian Xt:
+        per block (G, nl, W) as linearize's P, the camera part (Mc+1, Mc+1) and (Mc+1,), ½Σ factor |r|²."""
+        sa, lay = self.stars, self.layout
+        NC = lay.nc
+        X = Xt[:, :, rows]
+        Q = np.einsum("irk,jrk->kij", X[:nl], X) * factor[:, None, None]
+        P = np.zeros((len(sa.keys), nl, Xt.shape[0]))
+        np.add.at(P, sa.block[rows], Q)
+        Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
+        gc = np.zeros(lay.Mc + 1)
+        cam = sa.cam[rows]
+        for i in range(self.I):
+            m = cam == i
+            if not m.any():
+                continue
+            Xi, fi = X[nl:, :, m], factor[m]
+            HJ = (Xi[:, 0] * fi) @ Xi[:NC, 0].T + (Xi[:, 1] * fi) @ Xi[:NC, 1].T
+            ci = lay.cols[i]
+            Hcc[np.ix_(ci, ci)] += HJ[:NC]
+            np.add.at(gc, ci, HJ[NC])
+        return P, Hcc, gc, 0.5 * float(np.sum(factor * np.sum(X[-1] ** 2, axis=0)))
+
+    def rewhiten(self, lin: "Linearization", max_changed: float = REWHITEN_MAX_CHANGED) -> "Linearization | None":
+        """``lin`` (made at the same state by a graph of the same stars) for this graph's star whitening, without
+        a pass over the stars: with ``f_j`` each star's whitening over the one Xt was made with and ``c`` the
+        most common of them, ``P = c² P₀ + Σ_{f_j ≠ c} (f_j² − c²) P_j`` (likewise the camera part and the
+        error; P₀ lin's own pieces, P_j star j's from Xt) — exact, the same sums in another order.  None (the
+        caller linearizes) with families, or when more than ``max_changed`` of the stars change otherwise than
+        by c (the brightness model's rounds), or a star gains weight from none."""
+        if self.has_families or lin.Xt is None or lin.base is None:
+            return None
+        wh_new, wh_old = self.stars.whitening(), lin.whitening
+        live = wh_old > 0
+        if np.any(~live & (wh_new > 0)):
+            return None
+        f = np.where(live, wh_new / np.where(live, wh_old, 1.0), 0.0)
+        c = float(np.median(f[live])) if live.any() else 1.0
+        f2 = f * f
+        changed = np.flatnonzero(live & (f2 != c * c))
+        if changed.size > max_changed * len(f):
+            return None
+        P0, Hcc0, gc0, err0 = lin.base
+        P, Hcc, gc, err = c * c * P0, c * c * Hcc0, c * c * gc0, c * c * err0
+        if changed.size:
+            dP, dH, dg, de = self._star_products(lin.Xt, changed, f2[changed] - c * c, lin.nl)
+            P, Hcc, gc, err = P + dP, Hcc + dH, gc + dg, err + de
+        st = lin.state
+        if st.t_rad is not None:
+            err += 0.5 * float(np.sum(st.t_rad ** 2)) / self.sigma_c ** 2
+        err += self.priors.error(self._calibration_values(st))
+        return Linearization(st, lin.e, err, P, Hcc, gc, lin.nl, None, Xt=lin.Xt, whitening=lin.whitening,
+                             base=lin.base)
 
     def reduced_system(self, lin, lam: float):
         """Normal equations ``(JᵀJ + λI) δ = −Jᵀr`` with the frame-local variables eliminated: first each
@@ -564,6 +621,11 @@ class Linearization:
     gc: np.ndarray
     nl: int
     fam: gtsam.GaussianFactorGraph | None = None  # the extra families' factors linearized by GTSAM
+    # for FastStarGraph.rewhiten: the whitened Jacobian (nl + nc + 1, 2, R), the whitening it was made with,
+    # and its own (P, Hcc, gc, ½Σ|r|²) — the pieces above are these reweighted when rewhiten made them
+    Xt: np.ndarray | None = field(default=None, repr=False)
+    whitening: np.ndarray | None = field(default=None, repr=False)
+    base: tuple | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -580,13 +642,14 @@ class FastResult:
 
 def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1e-9, rel_tol: float = 1e-12,
                              max_iterations: int = 100, lambda_initial: float = 1e-5, log=None,
-                             leave_small_step: bool = False) -> FastResult:
+                             leave_small_step: bool = False, lin0: "Linearization | None" = None) -> FastResult:
     """solve.levenberg_marquardt on the reduced system: the same damping, acceptance, λ schedule and
     stopping rule (largest correction as its effect on a direction < ``tol_rad``, or the relative
     decrease of the error < ``rel_tol``).  ``leave_small_step``: a step already below ``tol_rad`` is not
     taken (converged where it stands; no pass over the stars to confirm it) — for the outer loop's
-    intermediate solves, whose weights change after them anyway."""
-    lin = fg.linearize(st)
+    intermediate solves, whose weights change after them anyway.  ``lin0``: the linearization at ``st``
+    when the caller has it (FastStarGraph.rewhiten)."""
+    lin = lin0 if lin0 is not None else fg.linearize(st)
     err = lin.error
     lam = lambda_initial
     out = FastResult(st)

@@ -334,7 +334,11 @@ class _FastPath(_Path):
         if sigma_c is not None and st.t_rad is None:
             st = st.copy()
             st.t_rad = np.zeros((len(self.stars.keys), 2))
-        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final)
+        lin0 = None
+        if getattr(self, "lin", None) is not None and self.lin.state is st:  # where the last solve ended
+            lin0 = self.fg.rewhiten(self.lin)
+        self.lin = None  # its Jacobian lives on in lin0 only (memory: one star pass's worth at a time)
+        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final, lin0=lin0)
         self.st, self.lin, self._cov = res.state, res.linearization, None
         self.e = res.linearization.e
         return res.n_iterations
