@@ -238,3 +238,15 @@ def test_the_increments_are_the_preintegrations(night):
     a = pl.delta_R(s.imu.t_s, s.imu.gyro_rad_s, frames.t_s)
     b = imu.prefix_increments(s.imu.t_s, s.imu.gyro_rad_s, frames.t_s)[0]
     assert np.max(np.abs(ro.log_so3(np.swapaxes(a, -1, -2) @ b))) < 1e-12
+
+
+def test_the_two_stage_mode_warns_of_accelerometers_it_does_not_use(night):
+    """Stage 2 is gyro-only, so negated accelerometers or ones in g leave its R_vf_mf sound: a warning (the
+    joint mode's error) instead of silence; |f| in g is 1.0 against the site's 9.8156 m/s²."""
+    s, stage1, _ = night
+    for acc, pattern in ((-s.imu.acc_m_s2, r"sign is flipped .*the two-stage mode does not use the accelerometers"),
+                         (s.imu.acc_m_s2 / 9.80665, r"force at rest is 1 m/s² .*\(in g instead of m/s²\?\)")):
+        bad = dataclasses.replace(s, imu=dataclasses.replace(s.imu, acc_m_s2=acc))
+        with pytest.warns(CalibrationWarning, match=pattern):
+            out = ts.two_stage(bad, stage1)
+        assert out["mode"] == "two-stage"

@@ -191,7 +191,7 @@ def increments(session, frames: StarFrames) -> Increments:
 
 
 def _ypr(R) -> str:
-    y, p, r = rotations.ypr_deg_from_matrix(R)
+    y, p, r = (round(float(v), 2) + 0.0 for v in rotations.ypr_deg_from_matrix(R))  # + 0.0: no "-0.00"
     return f"ψ {y:.2f}°, ϑ {p:.2f}°, γ {r:.2f}°"
 
 
@@ -385,6 +385,15 @@ def judge_accelerometers(session, frames: StarFrames, intervals) -> None:
             ups.append(R @ Q @ (iv.f_mf_m_s2 / np.linalg.norm(iv.f_mf_m_s2)))
     if not ups:
         return
+    from factorgraph_cal.simulation.imu import normal_gravity_m_s2
+
+    g = normal_gravity_m_s2(session.site.latitude_deg, session.site.height_m)
+    norm = float(np.median([np.linalg.norm(iv.f_mf_m_s2) for _, iv in intervals]))
+    if abs(norm / g - 1.0) > 0.02:  # imu_accel.GRAVITY_TOLERANCE
+        unit = " (in g instead of m/s²?)" if abs(norm - 1.0) < 0.02 else ""
+        raise CalibrationError(f"IMU alignment: {session.imu.source or 'imu.csv'}: the accelerometers' mean specific "
+                               f"force at rest is {big(norm)} m/s² over {len(intervals)} static intervals; expected the "
+                               f"normal gravity at the site, {g:.6g} m/s², within 2 %{unit}")
     up = np.mean(ups, axis=0)
     angle = float(np.degrees(np.arccos(np.clip(up[2] / max(np.linalg.norm(up), 1e-300), -1.0, 1.0))))
     limit = PRIOR_SIGMAS * cfg.nominal_sigma_deg + np.degrees(TOL_UP_RAD)

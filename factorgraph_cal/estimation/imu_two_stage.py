@@ -205,6 +205,24 @@ def solve_mounting(attitudes, increments, P_cal, nominal_R_vf_mf, nominal_sigma_
             "values": sol}
 
 
+def _warn_of_accelerometers(session, frames) -> None:
+    """Stage 2 does not use the accelerometers, but what the joint mode would refuse in them (their magnitude
+    or their up at rest against the stars, imu_plausibility.judge_accelerometers) is said as a warning."""
+    from factorgraph_cal.estimation import imu_accel  # it builds on imu_calibration's pieces: import late
+
+    cfg = session.imu.config
+    if not imu_accel.accel_configured(cfg):
+        return
+    ivs = imu_accel.static_intervals(session.imu.t_s, session.imu.acc_m_s2, frames.t_s, np.arange(len(frames.t_s)),
+                                     imu_accel.static_spans_s(session), cfg.accel_noise_m_s2_sqrt_hz)
+    try:
+        plausibility.judge_accelerometers(session, frames, [(frames.frame[iv.a], iv) for iv in ivs
+                                                            if imu_accel.at_rest(session, iv)])
+    except CalibrationError as exc:
+        warnings.warn(CalibrationWarning(f"{exc} (the two-stage mode does not use the accelerometers: its R_vf_mf "
+                                         "stands; the joint mode would refuse them)"), stacklevel=3)
+
+
 def two_stage(session, cal, weak_arcsec: float = imu.WEAK_ARCSEC, say=None) -> dict:
     """results.json's ``imu`` section (the shape of imu_calibration.imu_results, ``"mode": "two-stage"``)
     from a session with an IMU and its cameras-only calibration ``cal`` (calibrate(session,
@@ -220,9 +238,11 @@ def two_stage(session, cal, weak_arcsec: float = imu.WEAK_ARCSEC, say=None) -> d
                          "are needed for a gyro increment")
     t_s = np.array([a.t_s for a in attitudes])
     # stage 1's attitudes hold the gyros to the stars' rotations before stage 2 trusts them
-    plausibility.judge_gyros(session, plausibility.StarFrames(
-        np.array([a.frame for a in attitudes]), t_s, [a.time_utc for a in attitudes],
-        np.array([a.R_enu_vf for a in attitudes]), np.array([a.P_rad2 for a in attitudes])), "two-stage")
+    star_frames = plausibility.StarFrames(np.array([a.frame for a in attitudes]), t_s, [a.time_utc for a in attitudes],
+                                          np.array([a.R_enu_vf for a in attitudes]),
+                                          np.array([a.P_rad2 for a in attitudes]))
+    plausibility.judge_gyros(session, star_frames, "two-stage")
+    _warn_of_accelerometers(session, star_frames)
     Ri = R_i_enu([a.time_utc for a in attitudes], session.site)
     increments = imu.preintegrate(session.imu.t_s, session.imu.gyro_rad_s, t_s, np.arange(len(attitudes)), Ri,
                                   cfg.gyro_noise_rad_s_sqrt_hz, engine=getattr(cal.options, "imu_preintegration", "numpy"))
