@@ -44,7 +44,8 @@ def test_a_loop_stopped_at_its_limit_warns_and_says_what_moved(problem, fast):
     with pytest.warns(cal.CalibrationWarning) as caught:
         f = cal.fit(_fresh(problem), opts, max_outer=2, fast=fast, label="test session")
     text = str(caught[0].message)
-    assert "test session: the outer loop stopped at its limit of 2 rounds before it settled" in text
+    assert ("test session: the outer loop stopped after 2 rounds, at its limit of 2 rounds per noise phase, before "
+            "it settled") in text  # the rounds run and the limit (issue 29: it named 15 after 25 rounds)
     assert "image motion σ_c" in text and "noise scale" in text and '"converged": false' in text
     assert f.converged is False and f.outer_iterations == 2
 
