@@ -110,6 +110,7 @@ def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
 
 
 GROSS_OUTLIER_FACTOR = 10.0  # residuals beyond this × the Huber threshold get weight 0
+INTERMEDIATE_LM_STEPS = 1  # LM steps of an outer round before its weights and noise levels are re-estimated
 
 
 def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
@@ -338,7 +339,8 @@ class _FastPath(_Path):
         if getattr(self, "lin", None) is not None and self.lin.state is st:  # where the last solve ended
             lin0 = self.fg.rewhiten(self.lin)
         self.lin = None  # its Jacobian lives on in lin0 only (memory: one star pass's worth at a time)
-        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final, lin0=lin0)
+        res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final, lin0=lin0,
+                                          max_iterations=100 if final else INTERMEDIATE_LM_STEPS)
         self.st, self.lin, self._cov = res.state, res.linearization, None
         self.e = res.linearization.e
         return res.n_iterations
