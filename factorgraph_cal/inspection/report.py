@@ -474,7 +474,8 @@ def build_html(res: dict, table: DetectionTable, out_dir=None, say=None, gyro=No
                  ("stars", left_out_text(counted)), ("in the fit", fit_stars_text(counted)),
                  ("robust threshold", "off" if thr is None else f"{thr:.4f} px"),
                  ("image motion σ_c", "not modelled" if sc is None else f"{sc:.3f}″"),
-                 ("sigma0", f"{res['sigma0']:.4f} (the stars' noise in units of the stated centroid_sigma_px; 1 as stated)"), ("variance factor", f"{res['variance_factor']:.4f}"),
+                 ("sigma0", f"{res['sigma0']:.4f} (the stars' noise in units of the stated centroid_sigma_px; 1 as "
+                            "stated)"), ("variance factor", f"{res['variance_factor']:.4f}"),
                  ("LM iterations", res["iterations"]),
                  ("residual RMS per axis", f"{res['residual_rms_before_px']:.4f} px before, "
                                            f"{res['residual_rms_after_px']:.4f} px after"),
