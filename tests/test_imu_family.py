@@ -112,6 +112,18 @@ def test_numpy_preintegration_equals_gtsams():
         imu.preintegrate(t, w, tf, range(len(tf)), Ri, 1e-4, engine="fortran")
 
 
+def test_preintegration_in_runs_equals_one_run(monkeypatch):
+    """A night's preintegration in runs of whole intervals (memory bounded) equals the one-run product:
+    the intervals' increments do not depend on where the prefix product starts.  1e-13 (rad, rad per
+    rad/s): rounding of products taken from another origin over ≤ 2000 pieces."""
+    t, w, tf = _varying_rates()
+    whole = imu.prefix_increments(t, w, tf)
+    monkeypatch.setattr(imu, "PREINTEGRATION_CHUNK", 300)  # runs of one or two intervals
+    runs = imu.prefix_increments(t, w, tf)
+    for a, b in zip(whole, runs):
+        assert np.max(np.abs(a - b)) < 1e-13
+
+
 def test_scale_jacobian_against_integrating_scaled_rates():
     """J_s (no GTSAM counterpart) against integrating ω̃ ∓ h ω̃ on one axis: the increment's right
     perturbation per unit scale error, step 1e-6 (truncation ~1e-12 against J_s ~ 1), 1e-8 absolute."""

@@ -642,13 +642,14 @@ class FastResult:
 
 def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1e-9, rel_tol: float = 1e-12,
                              max_iterations: int = 100, lambda_initial: float = 1e-5, log=None,
-                             leave_small_step: bool = False, lin0: "Linearization | None" = None) -> FastResult:
+                             leave_small_step: bool = False, lin0: "Linearization | None" = None,
+                             max_accepted: int | None = None) -> FastResult:
     """solve.levenberg_marquardt on the reduced system: the same damping, acceptance, λ schedule and
     stopping rule (largest correction as its effect on a direction < ``tol_rad``, or the relative
     decrease of the error < ``rel_tol``).  ``leave_small_step``: a step already below ``tol_rad`` is not
     taken (converged where it stands; no pass over the stars to confirm it) — for the outer loop's
     intermediate solves, whose weights change after them anyway.  ``lin0``: the linearization at ``st``
-    when the caller has it (FastStarGraph.rewhiten)."""
+    when the caller has it (FastStarGraph.rewhiten); ``max_accepted`` as solve.levenberg_marquardt's."""
     lin = lin0 if lin0 is not None else fg.linearize(st)
     err = lin.error
     lam = lambda_initial
@@ -672,7 +673,7 @@ def levenberg_marquardt_fast(fg: FastStarGraph, st: State, *, tol_rad: float = 1
         accepted, lam, stop = lm_step_outcome(out, it, err, new_err, lam, max_corr, tol_rad, rel_tol, log)
         if accepted:
             st, err, lin = candidate, new_err, lin_c
-        if stop:
+        if stop or (max_accepted is not None and out.n_iterations >= max_accepted):
             break
     out.state = st
     out.linearization = lin

@@ -110,7 +110,7 @@ def _n_parameters(problem: gr.Problem, options: gr.GraphOptions) -> int:
 
 
 GROSS_OUTLIER_FACTOR = 10.0  # residuals beyond this × the Huber threshold get weight 0
-INTERMEDIATE_LM_STEPS = 1  # LM steps of an outer round before its weights and noise levels are re-estimated
+INTERMEDIATE_LM_STEPS = 1  # accepted LM steps of an outer round before its weights and noise levels are re-estimated
 
 
 def _huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
@@ -277,7 +277,8 @@ class _ReferencePath(_Path):
             for key, b in self.problem.blocks.items()})
         self.graph = gr.build_graph(current, self.opts, self.values, self.families, self.family_scales)
         res = levenberg_marquardt(self.graph, self.values, log=self.log.append,
-                                  scale=lambda k, d: gr.key_scale_rad(self.problem, k, d, self.key_scales))
+                                  scale=lambda k, d: gr.key_scale_rad(self.problem, k, d, self.key_scales),
+                                  max_accepted=None if final else INTERMEDIATE_LM_STEPS)
         self.values, self._marg = res.values, None
         self.e = self._residuals(self.opts)
         return res.n_iterations
@@ -340,7 +341,7 @@ class _FastPath(_Path):
             lin0 = self.fg.rewhiten(self.lin)
         self.lin = None  # its Jacobian lives on in lin0 only (memory: one star pass's worth at a time)
         res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final, lin0=lin0,
-                                          max_iterations=100 if final else INTERMEDIATE_LM_STEPS)
+                                          max_accepted=None if final else INTERMEDIATE_LM_STEPS)
         self.st, self.lin, self._cov = res.state, res.linearization, None
         self.e = res.linearization.e
         return res.n_iterations

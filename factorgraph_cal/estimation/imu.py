@@ -153,16 +153,35 @@ def prefix_increments(t_imu_s, omega_mf_rad_s, t_frames_s):
     tested against GTSAM and numerical derivatives.  Returns (ΔR̃, J_b, J_s), each (F − 1, 3, 3)."""
     t, w, tf = (np.asarray(x, dtype=float) for x in (t_imu_s, omega_mf_rad_s, t_frames_s))
     om, dt, j = _pieces(t, w, tf)
+    n = len(tf) - 1
+    first = np.searchsorted(j, np.arange(n), side="left")  # every interval has a piece: frame times ascend
+    ends = np.append(first[1:], len(j))
+    dR, J_b, J_s = np.empty((n, 3, 3)), np.empty((n, 3, 3)), np.empty((n, 3, 3))
+    a = 0
+    while a < n:  # runs of whole intervals of ≤ PREINTEGRATION_CHUNK pieces: memory bounded over a night
+        b = max(a + 1, int(np.searchsorted(ends, first[a] + PREINTEGRATION_CHUNK, side="right")))
+        b = min(b, n)
+        p0, p1 = first[a], ends[b - 1]
+        # C within the run: an interval's ΔR̃, J_b, J_s are products C_aᵀ C_k, so where C starts cancels
+        dR[a:b], J_b[a:b], J_s[a:b] = _run_increments(om[p0:p1], dt[p0:p1], first[a:b] - p0)
+        a = b
+    return dR, J_b, J_s
+
+
+PREINTEGRATION_CHUNK = 250_000  # pieces per run of prefix_increments (≈ 100 MB of 3 × 3 stacks)
+
+
+def _run_increments(om: np.ndarray, dt: np.ndarray, first: np.ndarray):
+    """prefix_increments over consecutive intervals whose pieces are ``om``, ``dt`` (interval k's from
+    ``first[k]``), C the prefix product from the run's first piece."""
     theta = om * dt[:, None]
     C = rotations.matrix_from_quaternion_wxyz(_prefix_product(_quaternion_of_rotvec(theta)))
-    n = len(tf) - 1
-    last = np.searchsorted(j, np.arange(n), side="right") - 1  # each interval's last piece
+    last = np.append(first[1:], len(dt)) - 1  # each interval's last piece
     C_b = C[last]
     C_a = np.concatenate([np.eye(3)[None], C_b[:-1]])  # C before each interval's first piece
     Ct_b = np.swapaxes(C_b, -1, -2)
     T_b = C @ right_jacobian(theta) * dt[:, None, None]
     out = [np.swapaxes(C_a, -1, -2) @ C_b]
-    first = np.searchsorted(j, np.arange(n), side="left")  # every interval has a piece: frame times ascend
     for T in (T_b, T_b * om[:, None, :]):  # … diag(ω̃_k) scales the columns
         out.append(-Ct_b @ np.add.reduceat(T, first, axis=0))
     return out[0], out[1], out[2]

@@ -44,9 +44,10 @@ class SolveResult:
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, *, scale=None,
                         tol_rad: float = 1e-9, rel_tol: float = 1e-12, max_iterations: int = 100,
-                        lambda_initial: float = 1e-5, log=None) -> SolveResult:
+                        lambda_initial: float = 1e-5, log=None, max_accepted: int | None = None) -> SolveResult:
     """Minimize ``graph.error`` from ``values``; ``scale(key, dim)`` turns a key's tangent correction
-    into rad on a direction (default: 1)."""
+    into rad on a direction (default: 1).  ``max_accepted``: stop after that many accepted steps (the
+    outer loop's intermediate solves)."""
     values = gtsam.Values(values)
     dims = {key: _dim(values, key) for key in values.keys()}
     scales = {key: (scale(key, d) if scale else np.ones(d)) for key, d in dims.items()}
@@ -65,7 +66,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         accepted, lam, stop = lm_step_outcome(out, it, err, new_err, lam, max_corr, tol_rad, rel_tol, log)
         if accepted:
             values, err = candidate, new_err
-        if stop:
+        if stop or (max_accepted is not None and out.n_iterations >= max_accepted):
             break
     out.values = values
     return out
