@@ -169,7 +169,8 @@ def _section(**kw):
 def test_the_solution_is_judged_against_its_priors(night):
     """After the solve: the two-stage numbers of the gyro_z = 100 night (variance factor 1.45e8, scale error
     184 151 ppm) and of negated gyros (−704 097 ppm) are errors; a factor 3 (residuals 1.7× the noise, dof
-    405: 1 ± 0.07) and a 20-ppm scale error (6.7σ of 3 ppm) are warnings; the true night's numbers pass."""
+    405: 1 ± 0.07), a 20-ppm scale error (6.7σ of 3 ppm) and an accelerometer factor of 1000 (their own
+    variance component down-weights them) are warnings; the true night's numbers pass."""
     cfg = night[0].imu.config
     with pytest.raises(CalibrationError, match=r"residuals are 1.2e\+04× their stated noise \(variance factor "
                                                r"1.45e\+08, expected 1 ± 0.07\)"):
@@ -180,7 +181,7 @@ def test_the_solution_is_judged_against_its_priors(night):
         pl.judge_solution(_section(gyro_variance_factor=3.0), cfg, "joint")
     with pytest.warns(CalibrationWarning, match=r"scale error on x is 20 ppm, 6.67σ of \[imu\] gyro_scale_sigma_ppm = 3"):
         pl.judge_solution(_section(gyro_scale_ppm=[20.0, 0.0, 0.0]), cfg, "joint")
-    with pytest.raises(CalibrationError, match=r"the accelerometers' residuals are 31.6× their stated noise"):
+    with pytest.warns(CalibrationWarning, match=r"the accelerometers' residuals are 31.6× their stated noise"):
         pl.judge_solution(_section(accel_variance_factor=1e3), cfg, "joint")
     with warnings.catch_warnings():
         warnings.simplefilter("error")

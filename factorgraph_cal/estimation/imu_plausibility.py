@@ -201,7 +201,7 @@ def _angle_deg(A, B) -> float:
 
 def judge_gyros(session, frames: StarFrames, mode: str) -> None:
     """The gyros against the stars' increments (module docstring): a CalibrationError naming the likely
-    cause when they disagree; nothing when they agree (or when fewer than 2 frames have star attitudes)."""
+    cause when they disagree; nothing when they agree (or when fewer than 3 frames have star attitudes)."""
     im, cfg = session.imu, session.imu.config
     src = im.source or "imu.csv"
     if len(frames.frame) < 3:
@@ -433,11 +433,13 @@ def judge_solution(section: dict, config, mode: str) -> None:
             f"{noise} overstates this IMU's noise; its sigmas are pessimistic"), stacklevel=3)
     va = section.get("accel_variance_factor")
     if va is not None and (not math.isfinite(va) or va > VARIANCE_FACTOR_ERROR):
-        raise CalibrationError(
+        # a warning: their own variance component down-weights them (a mount that wobbles at its positions
+        # puts 1e4 here while R_vf_mf stays within its σ), and their sign and magnitude were judged before
+        warnings.warn(CalibrationWarning(
             f"{where}: the accelerometers' residuals are {big(math.sqrt(va))}× their stated noise (variance factor "
             f"{big(va)}): their up at rest does not fit the stars' attitudes at [imu] accel_noise_m_s2_sqrt_hz = "
-            f"{config.accel_noise_m_s2_sqrt_hz:g} — axes or sign of acc_x/y/z_m_s2, an IMU not at rest, or a "
-            "noise density far too small")
+            f"{config.accel_noise_m_s2_sqrt_hz:g} — an IMU not quite at rest between frames, or a noise density far "
+            "too small; they are down-weighted by it"), stacklevel=3)
     s = section.get("gyro_scale_ppm")
     if s is not None:
         s = np.asarray(s, dtype=float)
