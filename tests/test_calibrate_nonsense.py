@@ -61,10 +61,19 @@ def _random_centroids(h, body):
 @pytest.mark.parametrize("edit", [_shuffle_ids, _random_centroids], ids=["ids shuffled", "random centroids"])
 def test_nonsense_stars_are_an_inadequate_verdict_naming_the_cause(night, tmp_path, edit):
     """The fit "converges" on them (residuals of hundreds of px; sigma0 in the thousands against the stated
-    0.1 px), but the noise-level test fails at p < 1e-1000 and the verdict says why, with a warning."""
+    0.1 px), but the noise-level test fails at p < 1e-1000 and the verdict says why, with a warning — or the
+    robust loss rejects so many stars that a camera is undetermined, a CalibrationError naming the
+    identifications; never a silent "converged"."""
     s = read_session(_edit_detections(night, tmp_path / "s", edit))
-    with pytest.warns(CalibrationWarning, match=r"the calibration is inadequate — noise level: sigma0 = \d{3,}"):
-        c = cal.calibrate(s, cal.Options(rig="constant"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            c = cal.calibrate(s, cal.Options(rig="constant"))
+        except CalibrationError as exc:  # loud as well: the robust loss left a camera undetermined
+            assert "identifications" in str(exc)
+            return
+    assert any(isinstance(w.message, CalibrationWarning) and str(w.message).startswith(
+        "the calibration is inadequate — noise level: sigma0 = ") for w in caught), [str(w.message) for w in caught]
     assert c.sigma0 > 100 and c.residual_rms_after_px > 10
     ad = c.adequacy
     assert ad["verdict"] == "inadequate"
