@@ -446,7 +446,8 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         rounds = outer
         w_change = reweight()
         _check_every_frame_has_weight(problem, path.frame_weight())
-        n_lm = path.solve(star_scale(), sigma_c, family_scales, final=False)
+        # the first round from the start converges (a start can be far off); later ones take a step each
+        n_lm = path.solve(star_scale(), sigma_c, family_scales, final=outer == 1)
         total_iter += n_lm
         solved = True
         chi2_in, n_in = chi2_full_weight()

@@ -20,21 +20,43 @@ import pyarrow.csv as pa_csv
 _NOT_PLAIN = (b'"', b"\x00", b"\n\n", b"\r\n\r\n", b"\r\r")
 
 
+_SCAN_BYTES = 1 << 24  # the plain-file scan reads 16 MB at a time: memory bounded whatever the file's size
+
+
+def plain_header(path: Path) -> list[str] | None:
+    """The header's names when the file at ``path`` is plain (module docstring; scanned in bounded memory),
+    else None."""
+    with open(path, "rb") as f:
+        head = f.read(_SCAN_BYTES)
+        if head[:3] == b"\xef\xbb\xbf" or head[:1] in (b"\n", b"\r", b""):
+            return None
+        tail = b""
+        chunk = head
+        while chunk:
+            window = tail + chunk
+            if any(b in window for b in _NOT_PLAIN):
+                return None
+            tail, chunk = window[-3:], f.read(_SCAN_BYTES)
+    line = head.split(b"\n", 1)[0].rstrip(b"\r")
+    if len(line) == len(head):  # no line end in the first 16 MB: not a header
+        return None
+    header = line.decode("utf-8", "replace").split(",")
+    if len(set(header)) != len(header) or any(h != h.strip() or not h for h in header):
+        return None
+    return header
+
+
 def plain_csv(path: Path, column_types: dict[str, pa.DataType], required: tuple[str, ...]) -> pa.Table | None:
     """The CSV file at ``path`` as an Arrow table when it is plain (module docstring) and holds the
     ``required`` columns, ``column_types`` giving the type of the columns it names (the others: text), or
-    None (the guarded reader decides)."""
-    data = Path(path).read_bytes()
-    if any(b in data for b in _NOT_PLAIN) or data[:3] == b"\xef\xbb\xbf" or data[:1] in (b"\n", b"\r", b""):
-        return None
-    header = data.split(b"\n", 1)[0].rstrip(b"\r").decode("utf-8", "replace").split(",")
-    if len(set(header)) != len(header) or any(h != h.strip() or not h for h in header) \
-            or not set(required) <= set(header):
+    None (the guarded reader decides).  Arrow reads the file itself, block by block."""
+    header = plain_header(path)
+    if header is None or not set(required) <= set(header):
         return None
     types = {c: t for c, t in column_types.items() if c in header}
     types.update({c: pa.string() for c in header if c not in types})
     try:
-        return pa_csv.read_csv(pa.BufferReader(data), convert_options=pa_csv.ConvertOptions(
+        return pa_csv.read_csv(str(path), convert_options=pa_csv.ConvertOptions(
             column_types=types, strings_can_be_null=False))
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None

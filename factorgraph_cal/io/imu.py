@@ -18,7 +18,9 @@ import pyarrow.compute as pc
 import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 
-from factorgraph_cal.io.model import _IMU_COLUMNS, Imu, ImuConfig, NominalOrientation, utc_elapsed_ns, utc_seconds_since
+from factorgraph_cal.io import columnar
+from factorgraph_cal.io.model import (_IMU_COLUMNS, Imu, ImuConfig, NominalOrientation, TextColumn, utc_elapsed_ns,
+                                      utc_seconds_since)
 from factorgraph_cal.io.tables import (
     RawTable,
     SessionError,
@@ -138,18 +140,9 @@ def _clean_csv(path: Path) -> pa.Table | None:
     lines, a header of distinct names without spaces, the seven columns present, every cell of the six
     numeric ones a finite number — or None: then the guarded :func:`tables.read_csv` reads it and names
     the first bad cell."""
-    data = Path(path).read_bytes()
-    if any(b in data for b in (b'"', b"\x00", b"\n\n", b"\r\n\r\n", b"\r\r")) or data[:3] == b"\xef\xbb\xbf" \
-            or data[:1] in (b"\n", b"\r"):
-        return None
-    header = data.split(b"\n", 1)[0].rstrip(b"\r").decode("utf-8", "replace").split(",")
-    if len(set(header)) != len(header) or any(h != h.strip() or not h for h in header) \
-            or not set(_COLUMNS) <= set(header):
-        return None
-    try:
-        table = pa_csv.read_csv(pa.BufferReader(data), convert_options=pa_csv.ConvertOptions(
-            column_types={c: (pa.string() if c == "time_utc" else pa.float64()) for c in _COLUMNS}))
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+    table = columnar.plain_csv(path, {c: (pa.string() if c == "time_utc" else pa.float64()) for c in _COLUMNS},
+                               _COLUMNS)
+    if table is None:
         return None
     for c in _IMU_COLUMNS:
         col = table.column(c)
@@ -208,14 +201,14 @@ def _fast_string_times(arr: pa.Array, cells: list | None):
         return None  # an invalid date, second 60, a year beyond 1677 … 2262
     ns = ts.cast(pa.int64()).to_numpy(zero_copy_only=False)
     if pc.all(pc.match_substring_regex(arr, _CANONICAL)).as_py():  # already canonical (as fgcal writes them)
-        return tuple(cells if cells is not None else arr.to_pylist()), ns
+        return (tuple(cells) if cells is not None else TextColumn(arr)), ns
     return _canonical_from_posix_ns(ns), ns
 
 
-def _canonical_from_posix_ns(ns: np.ndarray) -> tuple[str, ...]:
+def _canonical_from_posix_ns(ns: np.ndarray) -> "TextColumn":
     """``parse_utc``'s canonical spelling of POSIX ns, ``YYYY-MM-DDThh:mm:ss[.f]Z`` (no trailing zeros)."""
     text = pc.cast(pa.array(ns, pa.timestamp("ns")), pa.string())
-    return tuple(pc.replace_substring_regex(text, *_ARROW_TO_CANONICAL).to_pylist())
+    return TextColumn(pc.replace_substring_regex(text, *_ARROW_TO_CANONICAL))
 
 
 def _check_increasing(canonical, e_ns: np.ndarray, label: str, lines) -> None:

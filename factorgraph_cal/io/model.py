@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
 from types import MappingProxyType
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import erfa
 import numpy as np
@@ -243,6 +243,47 @@ class ImuConfig:
         return self.nominal.matrix
 
 
+class TextColumn(Sequence):
+    """An immutable column of text held as one Arrow string array — about 30 bytes a cell where a tuple of
+    Python strings takes 80 (5 M IMU times: 150 MB instead of 400) — read like a tuple: len, index, slice
+    (a tuple), iteration, equality with any sequence of the same strings."""
+
+    __slots__ = ("_arr",)
+
+    def __init__(self, arr):
+        import pyarrow as pa
+
+        self._arr = arr.combine_chunks() if isinstance(arr, pa.ChunkedArray) else arr
+
+    def __len__(self) -> int:
+        return len(self._arr)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return tuple(self._arr[k].to_pylist())
+        n = len(self._arr)
+        if not -n <= k < n:
+            raise IndexError("TextColumn index out of range")
+        return self._arr[k % n].as_py()
+
+    def __iter__(self):
+        for a in range(0, len(self._arr), 100_000):
+            yield from self._arr.slice(a, 100_000).to_pylist()
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, TextColumn):
+            return self._arr.equals(other._arr)
+        try:
+            return len(other) == len(self) and all(a == b for a, b in zip(self, other))
+        except TypeError:
+            return NotImplemented
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        return f"TextColumn({len(self)} cells)"
+
+
 @dataclass(frozen=True, eq=False)
 class Imu:
     """``imu.csv`` / ``imu.parquet`` with its ``[imu]`` table: sample k holds the mean rates over
@@ -264,7 +305,8 @@ class Imu:
     def __post_init__(self):
         object.__setattr__(self, "gyro_rad_s", frozen_array(np.reshape(self.gyro_rad_s, (-1, 3)), float))
         object.__setattr__(self, "acc_m_s2", frozen_array(np.reshape(self.acc_m_s2, (-1, 3)), float))
-        object.__setattr__(self, "time_utc", tuple(self.time_utc))
+        if not isinstance(self.time_utc, TextColumn):
+            object.__setattr__(self, "time_utc", tuple(self.time_utc))
         t_s = self.t_s if self.t_s is not None else utc_seconds_since(self.time_utc, self.time_utc[:1])
         object.__setattr__(self, "t_s", frozen_array(t_s, float))
         if self.lines is not None:

@@ -403,9 +403,10 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
             progress(f"position {p + 1}/{len(R_enu_vf_pos)}: {fidx.size} frames")
         # candidates: stars near a boresight at the position's middle time (the sky turns ω·Δt meanwhile)
         mid = fidx[fidx.size // 2]
+        eop_mid = am.EarthOrientationUsed(eop.dut1_s[mid:mid + 1], eop.xp_arcsec[mid:mid + 1],
+                                          eop.yp_arcsec[mid:mid + 1], eop.source)
         s_mid = am.apparent_enu_pairs(cat, np.arange(len(cat)), times[mid:mid + 1], np.zeros(len(cat), int), site,
-                                      atm, am.EarthOrientationUsed(eop.dut1_s[mid:mid + 1], eop.xp_arcsec[mid:mid + 1],
-                                                                   eop.yp_arcsec[mid:mid + 1], eop.source), "full")
+                                      atm, eop_mid, "full", per_frame=True)
         span_s = offsets[fidx[-1]] - offsets[fidx[0]]
         near = np.zeros(len(cat), dtype=bool)
         for c in truth_cams:
@@ -414,13 +415,13 @@ def simulate(cfg: dict, seed: int = 0, images: bool = False, progress=None) -> S
         cand = np.flatnonzero(near)
         star_index = np.tile(cand, fidx.size)
         frame_index = np.repeat(fidx, cand.size)
-        s_enu = am.apparent_enu_pairs(cat, star_index, times, frame_index, site, atm, eop, "full")
+        s_enu = am.apparent_enu_pairs(cat, star_index, times, frame_index, site, atm, eop, "full", per_frame=True)
         z_ok = am.zenith_deg_of(s_enu) <= zlimit
         s_enu_at, z_ok_at = {}, {}  # per time offset δ: the same pairs at t + δ
         for dt in sorted(set(shifted.values())):
             times_dt = times + dt * u.s
             s_enu_at[dt] = am.apparent_enu_pairs(cat, star_index, times_dt, frame_index, site, atm,
-                                                 am.earth_orientation(times_dt), "full")
+                                                 am.earth_orientation(times_dt), "full", per_frame=True)
             z_ok_at[dt] = am.zenith_deg_of(s_enu_at[dt]) <= zlimit
         for fi in fidx:
             sel = frame_index == fi

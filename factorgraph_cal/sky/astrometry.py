@@ -284,7 +284,8 @@ def space_motion(ra_rad, dec_rad, pmra_mas_per_yr, pmdec_mas_per_yr, parallax_ma
 ASTROM_GRID_S = 60.0  # node spacing of the slowly varying terms (CIP X, Y, s; the Earth's barycentric pv)
 
 
-def full_frame_astrom(utc1, utc2, site: Site, atmosphere: Atmosphere, eop: EarthOrientationUsed):
+def full_frame_astrom(utc1, utc2, site: Site, atmosphere: Atmosphere, eop: EarthOrientationUsed,
+                      per_frame: bool = False):
     """ERFA ``apco13`` per frame: the star-independent parameters of the full chain.
 
     For a night of many frames, apco13's own steps with its two costly series — the CIP's X, Y, s
@@ -293,7 +294,7 @@ def full_frame_astrom(utc1, utc2, site: Site, atmosphere: Atmosphere, eop: Earth
     terms (the fortnightly nutation, the Moon's pull on the Earth) bend by ≈ 1e-9″ over a minute (the
     interpolation's error, (2π h / P)² A / 8).  The Earth rotation angle, the TIO locator, polar motion
     and the observer's place are each frame's own (``era00``, ``sp00``, ``apco``), as in apco13.  Tested
-    against apco13 per frame."""
+    against apco13 per frame.  ``per_frame``: apco13 for every frame (the simulator's truth)."""
     utc1, utc2 = np.atleast_1d(np.asarray(utc1, dtype=float)), np.atleast_1d(np.asarray(utc2, dtype=float))
     elong, phi = np.radians(site.longitude_deg), np.radians(site.latitude_deg)
     xp, yp = eop.xp_arcsec * erfa.DAS2R, eop.yp_arcsec * erfa.DAS2R
@@ -303,7 +304,7 @@ def full_frame_astrom(utc1, utc2, site: Site, atmosphere: Atmosphere, eop: Earth
         t_days = (tt1 - tt1[0]) + tt2 if len(tt1) else tt2  # TT days since tt1[0] (two-part: full precision)
         span_s = 86400.0 * (float(np.max(t_days) - np.min(t_days))) if len(t_days) else 0.0
         n_nodes = int(np.ceil(span_s / ASTROM_GRID_S)) + 1
-        if len(utc1) <= 2 * n_nodes + 2:  # few frames: apco13 itself
+        if per_frame or len(utc1) <= 2 * n_nodes + 2:  # few frames: apco13 itself
             astrom, _eo = erfa.apco13(utc1, utc2, eop.dut1_s, elong, phi, site.height_m, xp, yp,
                                       atmosphere.pressure_hpa, atmosphere.temperature_c,
                                       atmosphere.relative_humidity, atmosphere.wavelength_um)
@@ -352,13 +353,14 @@ def annual_aberration(p_bcrs, terms: PaperFrameTerms, frame_index) -> np.ndarray
 
 
 def apparent_enu_pairs(stars, star_index, times: Time, frame_index, site: Site, atmosphere: Atmosphere,
-                       eop: EarthOrientationUsed, model: str = "full"):
+                       eop: EarthOrientationUsed, model: str = "full", per_frame: bool = False):
     """ENU unit vectors for pairs ``(star_index[k], frame_index[k])``.
 
     ``stars``: an object with ``ra_rad, dec_rad, pmra_mas_per_yr, pmdec_mas_per_yr,
     parallax_mas, radial_velocity_km_s, epoch_jyear`` arrays (a :class:`~factorgraph_cal.sky.catalog.Catalog`).
     ``times``: the frames' UTC times; ``eop`` for each of them.  The frame-dependent
-    part (ERFA ``apco13`` or ``epv00`` + ``c2t06a``) is computed once per frame.
+    part (ERFA ``apco13`` or ``epv00`` + ``c2t06a``) is computed once per frame (``per_frame``: apco13
+    itself for each, else full_frame_astrom's nodes for a long night).
     """
     if model not in MODELS:
         raise ValueError(f"model: expected one of {', '.join(MODELS)}, got {model!r}")
@@ -373,7 +375,7 @@ def apparent_enu_pairs(stars, star_index, times: Time, frame_index, site: Site, 
     if model == "full":
         # to ERFA's reference epoch J2000.0 (TDB ≈ TT), then atciq applies the motion to the date itself
         ra0, dec0, pmr, pmd, px, rv = space_motion(*args, erfa.DJ00, 0.0)
-        a = full_frame_astrom(utc1, utc2, site, atmosphere, eop)[frame_index]
+        a = full_frame_astrom(utc1, utc2, site, atmosphere, eop, per_frame)[frame_index]
         ri, di = erfa.atciq(ra0, dec0, pmr, pmd, px, rv, a)
         aob, zob, _hob, _dob, _rob = erfa.atioq(ri, di, a)
         return enu_from_az_zd(aob, zob)
