@@ -253,7 +253,7 @@ def test_star_pairs_are_the_triu_pairs_without_forming_them():
 def test_rewhiten_equals_a_fresh_linearization(problem):
     """FastStarGraph.rewhiten (the linearization at the same state for new star weights, from the last
     one's whitened Jacobian) against linearize: the noise scale changed for every star, and besides a few
-    stars' robust weights.  Tolerance 1e-12 relative to the largest entry: the same sums in another order."""
+    stars' robust weights; then every star by its own factor.  Tolerance 1e-12 relative to the largest entry: the same sums in another order."""
     from factorgraph_cal.estimation import stars as sm
 
     gopt = options("joint", problem)
@@ -274,5 +274,10 @@ def test_rewhiten_equals_a_fresh_linearization(problem):
         a, b = getattr(re, name), getattr(fresh, name)
         assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), name
     assert abs(re.error - fresh.error) <= 1e-12 * fresh.error
-    stars.weight[:] = rng.uniform(0.2, 0.9, len(stars))  # every star its own factor: a fresh pass instead
-    assert bt.FastStarGraph(problem, gopt, stars).rewhiten(lin) is None
+    stars.weight[:] = rng.uniform(0.2, 0.9, len(stars))  # every star its own factor (the brightness model)
+    fg3 = bt.FastStarGraph(problem, gopt, stars)
+    re, fresh = fg3.rewhiten(lin), fg3.linearize(st)
+    for name in ("P", "Hcc", "gc"):
+        a, b = getattr(re, name), getattr(fresh, name)
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), name
+    assert fg3.rewhiten(lin, max_changed=0.25) is None  # a caller's limit: a fresh pass instead

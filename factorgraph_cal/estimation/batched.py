@@ -44,7 +44,7 @@ gr.register_key("z", "the whole calibration vector δc in the fast path's reduce
                 "the fast path")
 CALIBRATION = gtsam.symbol("z", 0)
 
-REWHITEN_MAX_CHANGED = 0.25  # rewhiten when at most this fraction of the stars change otherwise than by one factor
+REWHITEN_MAX_CHANGED = 1.0  # rewhiten when at most this fraction of the stars change otherwise than by one factor
 _CHUNK_STARS = 100000  # stars per chunk of the normal-equation accumulation (5 × 14 numbers per star)
 
 
@@ -293,10 +293,16 @@ class FastStarGraph:
         per block (G, nl, W) as linearize's P, the camera part (Mc+1, Mc+1) and (Mc+1,), ½Σ factor |r|²."""
         sa, lay = self.stars, self.layout
         NC = lay.nc
-        X = Xt[:, :, rows]
-        Q = np.einsum("irk,jrk->kij", X[:nl], X) * factor[:, None, None]
+        all_rows = len(rows) == Xt.shape[2]
+        X = Xt if all_rows else Xt[:, :, rows]
+        blk = sa.block[rows]  # non-decreasing: rows ascend and the stars are sorted by block
+        runs = np.flatnonzero(np.concatenate([[True], blk[1:] != blk[:-1]])) if len(blk) else np.zeros(0, int)
         P = np.zeros((len(sa.keys), nl, Xt.shape[0]))
-        np.add.at(P, sa.block[rows], Q)
+        for k0 in range(0, len(runs), _CHUNK_STARS // 16):  # chunks of runs (memory as linearize's)
+            r = runs[k0:k0 + _CHUNK_STARS // 16]
+            s0, s1 = r[0], (runs[k0 + len(r)] if k0 + len(r) < len(runs) else len(blk))
+            Q = np.einsum("irk,jrk->ijk", X[:nl, :, s0:s1] * factor[s0:s1], X[:, :, s0:s1])
+            P[blk[r]] = np.add.reduceat(Q, r - s0, axis=2).transpose(2, 0, 1)
         Hcc = np.zeros((lay.Mc + 1, lay.Mc + 1))
         gc = np.zeros(lay.Mc + 1)
         cam = sa.cam[rows]
