@@ -1,8 +1,11 @@
 """Property (issue 16): random sequences of fgcal commands over one working folder holding the user's own
-files and sessions — calibrate, study, attitude, report, detect, batch, simulate, montecarlo, re-runs,
-outputs pointed at each other's folders and at the user's, SIGTERM at random moments — leave the user's
-files and the inputs byte-identical, write nothing outside the commands' outputs, end every non-zero exit
-with one line and no traceback, and leave every output whole (or completed by the next run into it).
+files and sessions — calibrate, study, attitude, report, detect, batch, simulate, montecarlo, init --link
+and --copy (issue 30: from a folder of frames, and from one of links into out1's images), the user
+replacing one of init's links by a copy, re-runs, outputs pointed at each other's folders and at the
+user's, SIGTERM at random moments — leave the user's files and the inputs byte-identical, write nothing
+outside the commands' outputs, end every non-zero exit with one line and no traceback, leave no link
+loop, change nothing when an init is refused, and leave every output whole (or completed by the next run
+into it).
 
 Each command runs in a forked child of this process (a real process: SIGTERM ends it as it would end
 fgcal, its open files and locks die with it) with the numerics stubbed by results computed once with the
@@ -12,6 +15,8 @@ sets the count; README, "Bad input and what is never lost", gives the nightly si
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import os
 import shutil
 import signal
@@ -36,7 +41,24 @@ EXAMPLES = int(os.environ.get("FGCAL_PROPERTY_EXAMPLES", "500"))
 USER_FILES = {"user/notes.txt": b"mount re-shimmed 12 Dec\n", "user/results.json": b'{"accuracy": 0.93}\n',
               "user/src/train.py": b"print('x')\n", "study.csv": b"my,own\n", "thesis.rrd": b"not a recording\n",
               "att.csv": b"a,b\n1,2\n"}
-USER_TREES = ("user/", "imgs/", "sessions/a/", "sessions/b/")  # the user's folders: nothing may appear in them
+USER_TREES = ("user/", "imgs/", "sessions/a/", "sessions/b/", "frames/")  # the user's: nothing may appear in them
+MIXED_COPY = "mixed/images/cam1/000001.fits"  # in the template's init session 'mixed': the user's copy
+FRAME_HEADER = {"XPIXSZ": 6.9, "FOCALLEN": 35.0, "SITELAT": 52.08, "SITELONG": 4.37}
+
+
+def write_frames(root: Path) -> None:
+    """frames/cam1: three tiny FITS frames for fgcal init; frames/into: relative links to the images of
+    the template's init session 'copied' (a source that reaches into an output)."""
+    import numpy as np
+    from astropy.io import fits
+
+    for k in range(3):
+        h = fits.Header({"DATE-OBS": f"2023-10-03T20:15:{10 * k:02d}", **FRAME_HEADER})
+        (root / "frames" / "cam1").mkdir(parents=True, exist_ok=True)
+        fits.PrimaryHDU(np.full((16, 24), 100 + k, dtype=np.uint16), header=h).writeto(
+            root / "frames" / "cam1" / f"{k}.fits")
+        (root / "frames" / "into").mkdir(exist_ok=True)
+        os.symlink(f"../../copied/images/cam1/{k:06d}.fits", root / "frames" / "into" / f"{k:06d}.fits")
 
 
 def tiny_cfg(name: str) -> dict:
@@ -61,7 +83,8 @@ def template(tmp_path_factory):
     from factorgraph_cal.io.session import read_session
     from factorgraph_cal.analysis.virtual_camera import VirtualCamera, frame_stars
 
-    root = tmp_path_factory.mktemp("property") / "work"
+    base = tmp_path_factory.mktemp("property")
+    root = base / "ex" / "work"  # built where every example runs: init's absolute links stay valid in a copy
     for rel, data in USER_FILES.items():
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         (root / rel).write_bytes(data)
@@ -71,6 +94,7 @@ def template(tmp_path_factory):
         sim.write_simulation(sims[name], root / "sessions" / name)
         (root / "sessions" / name / outputs.MANIFEST).unlink()  # recorded by the user's rig: not ours
     shutil.copytree(helpers.SAMPLE_IMAGES, root / "imgs")
+    write_frames(root)
     imgs = read_session(root / "imgs")
     dets, report = identify.detect_session(imgs)
     cache = {"calibrate": {}, "residuals": {}, "study": {}}
@@ -79,7 +103,7 @@ def template(tmp_path_factory):
         cal = calibrate(s, opts)
         cache["calibrate"][s.name] = cal
         cache["residuals"][s.name] = residuals.residual_table(s, cal)
-        d = root.parent / f"cal-{s.name}"
+        d = base / f"cal-{s.name}"
         from factorgraph_cal.io.results import calibration_files, write_outputs
 
         write_outputs(d, calibration_files(cal))
@@ -88,7 +112,15 @@ def template(tmp_path_factory):
         cache["study"][s.name] = study.run_study(vc, stars)
     run = run_seed(tiny_cfg("mc"), 1, Options())
     assert run["status"] == "ok"
-    return Template(root, sims["a"], (dets, report), cache, run)
+    for out, mode in (("copied", "--copy"), ("linked", "--link"), ("mixed", "--link")):
+        assert main(["init", str(root / out), "--camera", f"cam1={root / 'frames' / 'cam1'}", mode, "--quiet"]) == 0
+    mine = root / MIXED_COPY  # the user replaced one of mixed's links by a copy: theirs now
+    data = mine.read_bytes()
+    mine.unlink()
+    mine.write_bytes(data)
+    os.rename(root, base / "template")
+    os.rmdir(base / "ex")
+    return Template(base / "template", sims["a"], (dets, report), cache, run)
 
 
 class Template(tuple):
@@ -155,7 +187,8 @@ def stubs(template):
 
 SESSION = st.sampled_from(["sessions/a", "sessions/b"])
 TARGET = st.sampled_from(["out1", "out2", "out1/study", "out2/sub", "user", "sessions", "sessions/a", ".", "imgs",
-                          "sessions/a-calibration"])
+                          "sessions/a-calibration", "linked"])
+INIT_TARGET = st.sampled_from(["copied", "linked", "mixed", "out1", "out2", "user", ".", "sessions/a"])
 RRD = st.sampled_from(["out1/s.rrd", "rec.rrd", "thesis.rrd", "user/notes.txt", "out2", "out1/results.json"])
 CSV = st.sampled_from(["att.csv", "mine.csv", "out1/attitude.csv", "user/notes.txt", "out2"])
 
@@ -163,8 +196,14 @@ CSV = st.sampled_from(["att.csv", "mine.csv", "out1/attitude.csv", "user/notes.t
 @st.composite
 def command(draw):
     kind = draw(st.sampled_from(["calibrate", "calibrate", "study", "attitude", "report", "detect", "batch",
-                                 "simulate", "montecarlo"]))
-    if kind == "calibrate":
+                                 "simulate", "montecarlo", "init", "init", "@copy-link"]))
+    if kind == "@copy-link":  # not fgcal: the user replaces one of init's links in a folder by a copy
+        return ["@copy-link", draw(st.sampled_from(["linked", "copied", "out1", "out2"]))], None
+    if kind == "init":
+        argv = ["init", draw(INIT_TARGET), "--camera", "cam1=" + draw(st.sampled_from(["frames/cam1", "frames/cam1",
+                                                                               "frames/into"]))]
+        argv += [draw(st.sampled_from(["--link", "--copy"]))]
+    elif kind == "calibrate":
         argv = ["calibrate", draw(SESSION)]
         if draw(st.booleans()):
             argv += ["-o", draw(TARGET)]
@@ -245,6 +284,27 @@ def run_forked(argv, cwd: Path, term_after, log: Path) -> tuple[int, str]:
     return os.waitstatus_to_exitcode(status), log.read_text(errors="replace") if log.exists() else ""
 
 
+def copy_a_link(work: Path, target: str) -> dict:
+    """The user replaces the first image link in ``target``/images/cam1 by a copy of what it shows; the
+    copy is theirs from now on (relative path → its tree entry)."""
+    d = work / target / "images" / "cam1"
+    links = sorted(p for p in d.iterdir() if p.is_symlink() and p.is_file()) if d.is_dir() else []
+    if not links:
+        return {}
+    data = links[0].read_bytes()
+    links[0].unlink()
+    links[0].write_bytes(data)
+    return {links[0].relative_to(work).as_posix(): hashlib.sha256(data).hexdigest()}
+
+
+def _loops(p: Path) -> bool:
+    try:
+        os.stat(p)
+    except OSError as exc:
+        return exc.errno == errno.ELOOP
+    return False
+
+
 def under(rel: str, outs, work: Path) -> bool:
     """Inside one of the outputs, or a directory made to hold one."""
     for o in outs:
@@ -260,16 +320,26 @@ def under(rel: str, outs, work: Path) -> bool:
 @given(st.lists(command(), min_size=1, max_size=4))
 def test_random_command_sequences_lose_nothing(template, stubs, tmp_path_factory, seq):
     root0 = template[0]
-    ex = tmp_path_factory.mktemp("ex")
+    ex = root0.parent / "ex"
+    shutil.rmtree(ex, ignore_errors=True)
+    ex.mkdir()
     work = ex / "work"
     shutil.copytree(root0, work, symlinks=True)
     logs = ex / "logs"
     logs.mkdir()
     before = helpers.tree(work)
-    protected = {k: v for k, v in before.items() if k.split("/")[0] in ("user", "sessions", "imgs")
-                 or k in USER_FILES}
+    protected = {k: v for k, v in before.items() if k.split("/")[0] in ("user", "sessions", "imgs", "frames")
+                 or k in USER_FILES or k == MIXED_COPY}
     allowed = []
+    now = before
     for k, (argv, term) in enumerate(seq):
+        if argv[0] == "@copy-link":
+            mine = copy_a_link(work, argv[1])
+            protected.update(mine)
+            now = {**now, **mine}
+            allowed.append(argv[1])
+            continue
+        prev = now if argv[0] == "init" and term is None else None
         rc, err = run_forked(argv, work, term, logs / f"{k}.txt")
         where = f"{' '.join(argv)} (SIGTERM after {term} s)" if term is not None else " ".join(argv)
         assert "Traceback" not in err, (where, err)
@@ -288,6 +358,10 @@ def test_random_command_sequences_lose_nothing(template, stubs, tmp_path_factory
         stray = [p for p, h in now.items() if before.get(p) != h and not under(p, allowed, work)]
         assert not stray, (where, stray)
         assert sorted(os.listdir(ex)) == ["logs", "work"], (where, os.listdir(ex))
+        loops = [p for p in now if now[p].startswith("-> ") and _loops(work / p)]
+        assert not loops, (where, loops)  # a link loop is a lost image (issue 30 item 1)
+        if prev is not None and rc == 2:
+            assert now == prev, (where, err, {p for p in set(now) | set(prev) if now.get(p) != prev.get(p)})
     # nothing of ours is left lying about (a SIGTERM ends a run as Ctrl-C does: staging, journal and lock
     # go with it), and every output's files are as its manifest says
     for dp, dns, fns in os.walk(work):
