@@ -338,7 +338,10 @@ class FastStarGraph:
             return None
         P0, Hcc0, gc0, err0 = lin.base
         P, Hcc, gc, err = c * c * P0, c * c * Hcc0, c * c * gc0, c * c * err0
-        if changed.size:
+        if changed.size > len(f) // 2:  # most stars: every star's correction (0 for the rest), no gather
+            dP, dH, dg, de = self._star_products(lin.Xt, np.arange(len(f)), np.where(live, f2 - c * c, 0.0), lin.nl)
+            P, Hcc, gc, err = P + dP, Hcc + dH, gc + dg, err + de
+        elif changed.size:
             dP, dH, dg, de = self._star_products(lin.Xt, changed, f2[changed] - c * c, lin.nl)
             P, Hcc, gc, err = P + dP, Hcc + dH, gc + dg, err + de
         st = lin.state

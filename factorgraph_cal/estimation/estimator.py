@@ -446,8 +446,10 @@ def fit(problem: gr.Problem, gopt: gr.GraphOptions, *, robust=True, robust_px=No
         rounds = outer
         w_change = reweight()
         _check_every_frame_has_weight(problem, path.frame_weight())
-        # the first round from the start converges (a start can be far off); later ones take a step each
-        n_lm = path.solve(star_scale(), sigma_c, family_scales, final=outer == 1)
+        # the first round from the start converges (a start can be far off); later ones take a step each —
+        # with extra families every round converges (their noise scales are estimated from their χ² too,
+        # which an unconverged state would misjudge)
+        n_lm = path.solve(star_scale(), sigma_c, family_scales, final=outer == 1 or bool(extra))
         total_iter += n_lm
         solved = True
         chi2_in, n_in = chi2_full_weight()
