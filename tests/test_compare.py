@@ -280,7 +280,11 @@ def test_an_imu_in_both_gives_r_vf_mf_s_difference(unit, tmp_path):
     P = np.diag([1.0, 11.0, 11.0]) ** 2 * ARCSEC_RAD ** 2
     paths = []
     for k, X in enumerate((R, R @ rotations.exp_so3(np.array([0.0, 0.0, 20.0]) * ARCSEC_RAD))):
-        res["imu"] = {"rotation_vf_mf": X.tolist(), "rotation_covariance_rad2": P.tolist(), "mode": "two-stage"}
+        res["imu"] = {"rotation_vf_mf": X.tolist(), "rotation_covariance_rad2": P.tolist(), "mode": "two-stage",
+                      # the rest of what a calibration writes there (results.json's reader checks it)
+                      "ypr_deg": rotations.ypr_deg_from_matrix(X).tolist(), "ypr_sigma_arcsec": [1.0, 11.0, 11.0],
+                      "gyro_bias_rad_s": [0.0, 0.0, 0.0], "gyro_bias_sigma_rad_s": [1e-8, 1e-8, 1e-8],
+                      "gyro_variance_factor": 1.0}
         d = tmp_path / f"imu{k}"
         d.mkdir()
         (d / "results.json").write_text(json.dumps(res))
