@@ -527,3 +527,27 @@ def test_a_full_disk_names_the_destination_and_control_characters_are_escaped(tm
     assert "\x1b" not in err and "\x07" not in err
     assert "rec\\x1b[31m" in err and "kept what is not this output's (notes\\x07\\x1b]0;x.txt)" in err
     assert (out / "notes\x07\x1b]0;x.txt").read_text() == "mine"
+
+
+def test_a_time_log_that_is_a_pipe_or_endless_is_refused_before_reading(tmp_path):
+    """`--time-source csv:` on a FIFO is refused without opening it (a read would block forever), and on
+    /dev/zero after reading at most the 64 MB limit and one byte (not until memory runs out)."""
+    import resource
+
+    from factorgraph_cal.io.importer import CsvLog
+    from factorgraph_cal.io.tables import SessionError
+
+    fifo = tmp_path / "log.csv"
+    os.mkfifo(fifo)
+    with pytest.raises(SessionError, match="not a regular file"):
+        CsvLog.read(fifo)
+    if os.path.exists("/dev/zero"):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        with pytest.raises(SessionError, match="not a regular file"):
+            CsvLog.read("/dev/zero")
+        assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200 * 1024  # kB: far below 3 GB
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as f:
+        f.truncate((64 << 20) + 10)
+    with pytest.raises(SessionError, match="larger than 64 MB"):
+        CsvLog.read(big)

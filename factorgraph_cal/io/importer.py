@@ -136,7 +136,11 @@ class CsvLog:
     def read(cls, path) -> "CsvLog":
         p = Path(path)
         try:
-            raw = p.read_bytes()
+            if p.exists() and not p.is_dir() and not p.is_file():  # a FIFO, a device: judged before any read
+                raise SessionError(p, "", "is not a regular file (a pipe or a device); expected the CSV log of "
+                                          "frame times")
+            with open(p, "rb") as f:  # at most the limit and one byte more: /dev/zero-like files stop there
+                raw = f.read(_MAX_CSV_BYTES + 1)
             if len(raw) > _MAX_CSV_BYTES:
                 raise SessionError(p, "", f"larger than {_MAX_CSV_BYTES >> 20} MB; expected a CSV log of frame times")
             text = raw.decode("utf-8-sig")
