@@ -327,7 +327,7 @@ class _FastPath(_Path):
         values0 = init_values if init_values is not None else gr.initial_values(problem, gopt)
         self.st = bt.FastStarGraph(problem, gopt, self.stars, self.extra).state_from_values(values0)
         self.e = self.e_before = self.stars.evaluate(self.st)[0]
-        self._cov = None
+        self._cov, self.lin = None, None  # lin: the last solve's final linearization (rewhitened by the next)
 
     def solve(self, scale: float, sigma_c, family_scales: dict, final: bool = True) -> int:
         self._begin_solve(scale, sigma_c, family_scales)
@@ -337,7 +337,7 @@ class _FastPath(_Path):
             st = st.copy()
             st.t_rad = np.zeros((len(self.stars.keys), 2))
         lin0 = None
-        if getattr(self, "lin", None) is not None and self.lin.state is st:  # where the last solve ended
+        if self.lin is not None and self.lin.state is st:  # where the last solve ended
             lin0 = self.fg.rewhiten(self.lin)
         self.lin = None  # its Jacobian lives on in lin0 only (memory: one star pass's worth at a time)
         res = bt.levenberg_marquardt_fast(self.fg, st, log=self.log.append, leave_small_step=not final, lin0=lin0,
